@@ -1,0 +1,31 @@
+# Both targets bootstrap .venv on a machine that has only Python 3.11.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: reproduce test lint bench-deps clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+reproduce: $(STAMP)
+	$(BIN)/koopman-uq reproduce --out runs/paper
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+# Baselines for benchmarks/: pykoopman pins old numpy/scikit-learn, so it goes in without its pins.
+bench-deps: $(STAMP)
+	$(BIN)/pip install --quiet -c constraints.txt scikit-learn derivative optht prettytable
+	$(BIN)/pip install --quiet --no-deps pykoopman
+
+clean:
+	rm -rf $(VENV) runs

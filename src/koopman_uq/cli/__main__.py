@@ -1,0 +1,5 @@
+import sys
+
+from koopman_uq.cli import main
+
+sys.exit(main())

@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import DataError, DimensionError, ModelFileError
+
+
+def _data(nt=10, T=5, n=2, m=1, seed=0):
+    rng = np.random.default_rng(seed)
+    return TrajectorySet(rng.normal(size=(nt, T + 1, n)), rng.normal(size=(nt, T, m)), 0.01)
+
+
+def test_pairs_stay_within_trajectories():
+    d = _data()
+    p = d.pairs()
+    assert len(p) == 50
+    np.testing.assert_array_equal(p.x_next, d.x[p.trajectory, p.step + 1])
+    np.testing.assert_array_equal(p.x, d.x[p.trajectory, p.step])
+    np.testing.assert_array_equal(p.u, d.u[p.trajectory, p.step])
+
+
+def test_split_by_trajectory_is_a_seeded_partition():
+    d = _data(nt=100)
+    parts = d.split((0.7, 0.2, 0.1), seed=3)
+    assert [q.n_trajectories for q in parts] == [70, 20, 10]
+    rows = np.concatenate([q.x[:, 0, 0] for q in parts])
+    np.testing.assert_array_equal(np.sort(rows), np.sort(d.x[:, 0, 0]))
+    again = d.split((0.7, 0.2, 0.1), seed=3)
+    np.testing.assert_array_equal(parts[1].x, again[1].x)
+
+
+def test_npz_round_trip(tmp_path):
+    d = _data()
+    d.save(tmp_path / "d.npz")
+    e = TrajectorySet.load(tmp_path / "d.npz")
+    np.testing.assert_array_equal(d.x, e.x)
+    assert e.dt == d.dt and e.state_names == ("x1", "x2")
+
+
+@pytest.mark.parametrize(
+    "x, u, dt, err",
+    [
+        (np.zeros((3, 4)), np.zeros((3, 3, 1)), 0.1, DimensionError),
+        (np.zeros((3, 4, 2)), np.zeros((3, 4, 1)), 0.1, DimensionError),
+        (np.zeros((3, 4, 2)), np.zeros((2, 3, 1)), 0.1, DimensionError),
+        (np.full((3, 4, 2), np.nan), np.zeros((3, 3, 1)), 0.1, DataError),
+        (np.zeros((3, 4, 2)), np.zeros((3, 3, 1)), 0.0, DataError),
+        (np.zeros((3, 4, 2)), np.full((3, 3, 1), np.inf), 0.1, DataError),
+    ],
+)
+def test_bad_input_raises_named_errors(x, u, dt, err):
+    with pytest.raises(err):
+        TrajectorySet(x, u, dt)
+
+
+def test_corrupt_or_missing_file(tmp_path):
+    with pytest.raises(ModelFileError):
+        TrajectorySet.load(tmp_path / "missing.npz")
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ModelFileError):
+        TrajectorySet.load(tmp_path / "bad.npz")
+    np.savez(tmp_path / "partial.npz", x=np.zeros((2, 3, 2)))
+    with pytest.raises(DataError, match="lacks"):
+        TrajectorySet.load(tmp_path / "partial.npz")
