@@ -1,0 +1,86 @@
+"""The interface of every uncertainty-set method ("tube") around a multi-step prediction.
+
+A tube method is an estimator: ``fit`` learns what it needs from data (residuals, constants,
+calibration scores); ``radius`` returns, for one prediction, a bound on ``||x_k - x_hat_k||_2`` at
+every step. Sound methods state the assumption under which the bound is a guarantee; calibrated
+methods state their level and exchangeability assumption. Fitted methods serialise to a JSON-able
+dict plus named float arrays (written by the certificate into ``certificate.json`` / ``.npz``).
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from koopman_uq.exceptions import ConfigError
+
+SOUND = "sound"
+CALIBRATED = "calibrated"
+
+
+@dataclass(frozen=True)
+class TubeRadius:
+    """Radii of the uncertainty set D along one prediction.
+
+    radius : (T+1,) upper bound on ``||x_k - x_hat_k||_2``; ``inf`` where the method gives none.
+    lower : (T+1,) or None, a lower bound on the same maximum over the set (how loose the
+        upper bound can be), where the method computes one.
+    """
+
+    radius: np.ndarray
+    method: str
+    guarantee: str  # SOUND or CALIBRATED
+    assumption: str
+    lower: np.ndarray | None = None
+    level: float | None = None  # coverage level of a calibrated tube
+    warnings: tuple[str, ...] = field(default=())
+
+    def horizon(self, dt: float, threshold: float = 1.0) -> float:
+        """Time (s) before the radius first exceeds ``threshold`` (the "certified horizon")."""
+        above = np.flatnonzero(~(self.radius <= threshold))
+        k = above[0] if above.size else self.radius.size
+        return float(max(k - 1, 0) * dt) if above.size else float((self.radius.size - 1) * dt)
+
+
+class AbstractTubeMethod(abc.ABC):
+    """Base of all tube methods. ``__init__`` only stores options (scikit-learn style)."""
+
+    name: str = "abstract"
+    guarantee: str = SOUND
+
+    @abc.abstractmethod
+    def fit(self, model, train, calibration=None):
+        """Learn from ``train`` (TrajectorySet; residual sets are taken on it) and optionally a
+        held-out ``calibration`` TrajectorySet. Returns self."""
+
+    @abc.abstractmethod
+    def radius(self, model, x0: np.ndarray, u: np.ndarray, rollout) -> TubeRadius:
+        """Radii along the prediction ``rollout = model.predict(x0, u)`` (u is (T, m))."""
+
+    @abc.abstractmethod
+    def state(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """The fitted state as (JSON-able metadata, named float arrays)."""
+
+    @classmethod
+    @abc.abstractmethod
+    def from_state(cls, meta: dict, arrays: dict[str, np.ndarray]):
+        """Rebuild a fitted method from ``state()``'s output."""
+
+
+# name -> "module:Class"; each module registers its methods here.
+TUBE_METHODS: dict[str, str] = {}
+
+
+def register(name: str, target: str) -> None:
+    TUBE_METHODS[name] = target
+
+
+def tube_method_class(name: str) -> type[AbstractTubeMethod]:
+    try:
+        module, cls = TUBE_METHODS[name].split(":")
+    except KeyError:
+        raise ConfigError(f"unknown tube method {name!r}; choose one of {sorted(TUBE_METHODS)}") from None
+    return getattr(importlib.import_module(module), cls)
