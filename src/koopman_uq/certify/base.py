@@ -70,12 +70,8 @@ class AbstractTubeMethod(abc.ABC):
         """Rebuild a fitted method from ``state()``'s output."""
 
 
-# name -> "module:Class"; each module registers its methods here.
+# name -> "module:Class", imported lazily. Add a line here for every new method.
 TUBE_METHODS: dict[str, str] = {}
-
-
-def register(name: str, target: str) -> None:
-    TUBE_METHODS[name] = target
 
 
 def tube_method_class(name: str) -> type[AbstractTubeMethod]:
