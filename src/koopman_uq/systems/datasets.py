@@ -1,0 +1,45 @@
+"""The paper's data set and test trajectory (SPEC §1)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError
+from koopman_uq.systems.base import simulate
+from koopman_uq.systems.signals import square_wave, uniform_random
+from koopman_uq.systems.vanderpol import VanDerPol
+
+PAPER_DT = 0.01
+PAPER_TEST_X0 = (-0.1, -0.5)
+# accepted names of the test signal -> square_wave kind ("square"/"square-period" are the CLI's names)
+TEST_SIGNALS = {"korda": "korda", "square": "korda", "period": "period", "square-period": "period"}
+
+
+def paper_dataset(seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,
+                  input_sign: float = -1.0) -> TrajectorySet:
+    """The training data of the paper: Van der Pol, ``n_trajectories`` initial states uniform in
+    ``[-1, 1]^2``, ``n_steps`` RK4 steps of 0.01 s, inputs i.i.d. uniform in ``[-1, 1]``.
+
+    The initial states and the inputs draw from independent streams ``SeedSequence(seed).spawn(2)``,
+    so changing ``n_steps`` does not change the initial states. Returns x ``(n_traj, n_steps+1, 2)``,
+    u ``(n_traj, n_steps, 1)``.
+    """
+    if int(n_trajectories) < 1 or int(n_steps) < 1:
+        raise ConfigError(f"need n_trajectories >= 1 and n_steps >= 1, got {n_trajectories}, {n_steps}")
+    seq_x, seq_u = np.random.SeedSequence(int(seed)).spawn(2)
+    x0 = np.random.default_rng(seq_x).uniform(-1.0, 1.0, size=(int(n_trajectories), 2))
+    u = uniform_random(np.random.default_rng(seq_u), n_trajectories, n_steps, 1)
+    return simulate(VanDerPol(input_sign=input_sign), x0, u, PAPER_DT)
+
+
+def paper_test(signal: str = "korda", n_steps: int = 700, input_sign: float = -1.0) -> TrajectorySet:
+    """The paper's test trajectory: one trajectory from ``x0 = [-0.1, -0.5]`` under a unit square wave
+    (``signal`` "korda"/"square": Korda & Mezic's switching every 0.3 s; "period"/"square-period": a
+    0.3 s period), ``n_steps`` steps of 0.01 s (700 = the 7 s horizon). x ``(1, n_steps+1, 2)``."""
+    try:
+        kind = TEST_SIGNALS[signal]
+    except KeyError:
+        raise ConfigError(f"unknown test signal {signal!r}; choose one of {sorted(TEST_SIGNALS)}") from None
+    u = square_wave(n_steps, PAPER_DT, kind=kind)
+    return simulate(VanDerPol(input_sign=input_sign), np.array([PAPER_TEST_X0]), u[None], PAPER_DT)
