@@ -72,6 +72,10 @@ class AbstractTubeMethod(abc.ABC):
 
 # name -> "module:Class", imported lazily. Add a line here for every new method.
 TUBE_METHODS: dict[str, str] = {}
+TUBE_METHODS["hull"] = "koopman_uq.certify.hull:HullTube"
+TUBE_METHODS["reach"] = "koopman_uq.certify.reach:ReachTube"
+TUBE_METHODS["conformal-step"] = "koopman_uq.certify.conformal:ConformalStepTube"
+TUBE_METHODS["conformal-path"] = "koopman_uq.certify.conformal:ConformalPathTube"
 
 
 def tube_method_class(name: str) -> type[AbstractTubeMethod]:

@@ -1,0 +1,133 @@
+"""Helpers shared by the sound and calibrated tubes (hull, reach, conformal).
+
+Support functions are the workhorse: a convex set ``S`` in R^n is summarised by its support
+``h_S(d) = max_{y in S} d^T y`` in a fixed set of unit directions; from those numbers a sound upper
+bound on ``max_{y in S} ||y||_2`` follows (`norm_bound_from_support`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from koopman_uq.exceptions import ConfigError
+
+# Unit roundoff of float32 and float64.
+_U32 = 2.0**-24
+
+
+@dataclass(frozen=True)
+class AssumptionCheck:
+    """Result of checking a tube's assumption along one observed trajectory.
+
+    ``n_checked`` steps were tested, ``n_violations`` failed (``first_violation`` is the first failing
+    step or None); ``n_unchecked`` steps could not be tested (e.g. a state outside every modelled
+    cell). ``exact`` says whether the test is the assumption itself (True) or only a necessary
+    condition of it (False: passing does not prove the assumption).
+    """
+
+    method: str
+    n_checked: int
+    n_violations: int
+    first_violation: int | None
+    n_unchecked: int
+    exact: bool
+    description: str
+
+    @property
+    def clean(self) -> bool:
+        return self.n_violations == 0
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "n_checked": self.n_checked, "n_violations": self.n_violations,
+                "first_violation": self.first_violation, "n_unchecked": self.n_unchecked,
+                "exact": self.exact, "description": self.description}
+
+
+def directions(n: int, n_directions: int = 16) -> tuple[np.ndarray, float]:
+    """Unit directions ``(K, n)`` and the factor that turns their support into a 2-norm bound.
+
+    n = 1: ``{+1, -1}``, factor 1. n = 2: ``K`` equally spaced directions on the circle, factor
+    ``1 / cos(pi / K)`` (see `norm_bound_from_support`). n > 2: the ``2n`` coordinate directions
+    ``+-e_i``; the bound is then the farthest corner of the bounding box (factor None: handled by
+    `norm_bound_from_support`).
+    """
+    if n < 1:
+        raise ConfigError(f"state dimension must be >= 1, got {n}")
+    if n == 1:
+        return np.array([[1.0], [-1.0]]), 1.0
+    if n == 2:
+        if n_directions < 4 or n_directions % 2:
+            raise ConfigError(f"n_directions must be an even number >= 4, got {n_directions}")
+        ang = 2 * np.pi * np.arange(n_directions) / n_directions
+        return np.stack([np.cos(ang), np.sin(ang)], axis=1), float(1.0 / np.cos(np.pi / n_directions))
+    eye = np.eye(n)
+    return np.concatenate([eye, -eye]), float("nan")
+
+
+def norm_bound_from_support(h: np.ndarray, n: int) -> np.ndarray:
+    """Sound upper bound on ``max_{y in S} ||y||_2`` from supports ``h (..., K)`` in `directions(n)`.
+
+    n = 2: any unit d lies between two adjacent directions d_i, d_{i+1} (angle theta = 2 pi / K),
+    d = a d_i + b d_{i+1} with a, b >= 0 and a + b <= 1 / cos(theta / 2); by sublinearity of the
+    support, ``h(d) <= a h_i + b h_{i+1} <= max(h_i, h_{i+1}, 0) / cos(pi / K)``, and
+    ``max ||y|| = max_{|d|=1} h(d)``. n > 2 (or 1): the set lies in the box
+    ``[-h(-e_i), h(e_i)]``, whose farthest corner bounds the norm.
+    """
+    h = np.asarray(h, dtype=float)
+    if n == 2:
+        K = h.shape[-1]
+        return np.maximum(h.max(axis=-1), 0.0) / np.cos(np.pi / K)
+    hi, lo = h[..., :n], h[..., n:]
+    return np.sqrt(np.sum(np.maximum(np.maximum(hi, lo), 0.0) ** 2, axis=-1))
+
+
+def max_products(G: np.ndarray, W: np.ndarray, *, chunk: int = 16384, fast: bool = True,
+                 want_min: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """``max_j G @ W[j]`` (and optionally ``min_j``) for rows of ``G (q, N)`` over ``W (P, N)``.
+
+    With ``fast`` the products run in float32 and the result is rounded outward by the standard
+    a-priori error bound of a float32 dot product of length N (``gamma_{N+2} * |g|^T |w|``, bounded by
+    ``gamma_{N+2} ||g||_1 max_j ||w_j||_inf``), so the returned max is never below the exact one
+    (and the min never above). Without ``fast`` it is plain float64.
+    """
+    G = np.asarray(G, dtype=float)
+    q, N = G.shape
+    hi = np.full(q, -np.inf)
+    lo = np.full(q, np.inf) if want_min else None
+    if fast:
+        G32 = G.astype(np.float32)
+        gamma = (N + 2) * _U32 / (1 - (N + 2) * _U32)
+        wmax = float(np.max(np.abs(W))) if W.size else 0.0
+        slack = gamma * np.sum(np.abs(G), axis=1) * wmax * (1 + 1e-6)
+    for a in range(0, W.shape[0], chunk):
+        Wc = W[a:a + chunk]
+        prod = (G32 @ Wc.astype(np.float32).T) if fast else G @ Wc.T
+        np.maximum(hi, prod.max(axis=1), out=hi)
+        if want_min:
+            np.minimum(lo, prod.min(axis=1), out=lo)
+    if fast:
+        hi = hi.astype(float) + slack
+        if want_min:
+            lo = lo.astype(float) - slack
+    return hi, lo
+
+
+def reconstruction_error(model, data) -> float:
+    """``r_max = max ||x - decode(lift(x))||_2`` over the states of ``data`` (H3's if available)."""
+    try:
+        from koopman_uq.certify.setd import reconstruction_error as r_max_h3
+    except ImportError:
+        r_max_h3 = None
+    if r_max_h3 is not None:
+        return float(r_max_h3(model, data))
+    x = data.states
+    return float(np.max(np.linalg.norm(x - model.decode(model.lift(x)), axis=1)))
+
+
+def check_level(level: float) -> float:
+    level = float(level)
+    if not 0.0 < level < 1.0:
+        raise ConfigError(f"level must be in (0, 1), e.g. 0.95; got {level}")
+    return level
