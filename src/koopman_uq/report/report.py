@@ -1,0 +1,208 @@
+"""``report.md``: rendered from a run folder (config, manifest, results, tables, figures), never by
+recomputing. The verdict is computed from ``results.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from koopman_uq.experiments.reference import DEVIATIONS
+from koopman_uq.io import write_text
+from koopman_uq.report.tables import all_tables, certified_entry, fmt
+
+FIGURE_CAPTIONS = {
+    "predictions": "Predictions of x1 and x2 against the truth for every model (paper Fig. 1).",
+    "phase_plane_paper": "Phase plane with the paper's set D (paper Fig. 3): paper-mrpi where the invariant "
+                         "set exists, else the paper's finite-horizon box tube.",
+    "phase_plane_sound": "Phase plane with our default sound set D.",
+    "phase_plane_calibrated": "Phase plane with the calibrated (probabilistic, path-wise) set D.",
+    "radius_vs_error": "Radius of D for every tube method against the actual error (log axis).",
+    "evaluation": "Coverage and tightness on held-out trajectories.",
+}
+
+
+def _load(run_dir: Path, name: str) -> dict:
+    path = run_dir / name
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+
+
+def verdict(results: dict) -> list[str]:
+    """Plain-language statements about coverage and tightness, computed from the results."""
+    lines: list[str] = []
+    dt = (results.get("test") or {}).get("dt", 0.01)
+    horizon = (results.get("test") or {}).get("n_steps", 0) * dt
+    by_method: dict[str, list[tuple[str, dict]]] = {}
+    for m in results.get("models", {}).values():
+        c = certified_entry(m)
+        if not c or c.get("status") != "ok":
+            continue
+        for name, t in (c.get("methods") or {}).items():
+            by_method.setdefault(name, []).append((m["label"], t))
+    if not by_method:
+        return ["No model was certified, so there is no set D to judge (see the failures below)."]
+    for name, items in by_method.items():
+        guarantee = items[0][1].get("guarantee", "")
+        kind = ("sound (a guarantee under its stated assumption)" if guarantee == "sound"
+                else f"calibrated (probabilistic, level {items[0][1].get('level')})")
+        always = [lbl for lbl, t in items if t["coverage"].get("first_violation_s") is None]
+        left = [(lbl, t["coverage"]["first_violation_s"]) for lbl, t in items
+                if t["coverage"].get("first_violation_s") is not None]
+        finite = [(lbl, t) for lbl, t in items if t.get("first_infinite_s") is None]
+        useful = [(lbl, t["horizon_s"]) for lbl, t in items]
+        ratios = [t["coverage"]["median_ratio"] for _, t in items if t["coverage"].get("median_ratio")]
+        s = f"- **{name}** ({kind}): "
+        if not left:
+            s += f"the true state stayed inside D at every step of the {horizon:g} s test for all " \
+                 f"{len(items)} certified model(s). "
+        else:
+            s += (f"the true state stayed inside D for {len(always)} of {len(items)} model(s); "
+                  "it left D for " + ", ".join(f"{lbl} at {tt:g} s" for lbl, tt in left) + ". ")
+        if len(finite) < len(items):
+            s += (f"D is unbounded (no finite radius) somewhere on the horizon for "
+                  f"{len(items) - len(finite)} model(s). ")
+        if ratios:
+            lo, hi = min(ratios), max(ratios)
+            s += f"Tightness: the radius is a median {fmt(lo)}" + (f" to {fmt(hi)}" if hi != lo else "") + \
+                 " times the actual error. "
+        hs = [h for _, h in useful]
+        span = fmt(min(hs), 2) + (f" to {fmt(max(hs), 2)}" if max(hs) != min(hs) else "")
+        s += f"The radius stays below 1.0 for {span} s."
+        lines.append(s)
+    return lines
+
+
+def render_report(run_dir: str | os.PathLike) -> str:
+    """The text of report.md for a run folder."""
+    run_dir = Path(run_dir)
+    results = _load(run_dir, "results.json")
+    manifest = _load(run_dir, "manifest.json")
+    toml_path = run_dir / "config.toml"
+    config_toml = (toml_path.read_text(encoding="utf-8") if toml_path.is_file()
+                   else json.dumps(_load(run_dir, "config.json"), indent=2))
+    env = manifest.get("environment", {})
+    failures = results.get("failures", [])
+    out: list[str] = []
+    name = results.get("config_name", "?")
+    out += [f"# koopman-uq reproduction: `{name}`", ""]
+    status = "all stages succeeded" if not failures else f"{len(failures)} stage(s) failed"
+    cmd = " ".join(manifest.get("command") or [])
+    out += [f"Status: **{status}**. Started {manifest.get('started_utc', '?')} UTC; command `{cmd}`; "
+            f"wall time {fmt(manifest.get('wall_s'), 1)} s (without the final rendering).", ""]
+    if name == "quick":
+        out += ["> This is a `--quick` run: the same pipeline on reduced sizes. Its numbers are a smoke "
+                "test, not the paper's experiment.", ""]
+
+    # what was run
+    out += ["## What was run", ""]
+    d = results.get("data") or {}
+    if d:
+        sp = d["split"]
+        out += [f"- Data: `{d.get('source')}` with seed {d.get('seed')}: {d.get('n_trajectories')} "
+                f"trajectories x {d.get('n_steps')} steps of {d.get('dt')} s ({d.get('n_pairs')} pairs "
+                f"within trajectories), input sign {d.get('input_sign')}; split {sp['fractions']} by "
+                f"trajectory with seed {sp['seed']} -> {sp['n_trajectories']} trajectories (train, "
+                f"validation, test). Saved as `{d.get('file')}`."]
+    t = results.get("test") or {}
+    if t:
+        out += [f"- Test trajectory: x0 = {t.get('x0')}, signal `{t.get('signal')}`, {t.get('n_steps')} "
+                f"steps ({t.get('n_steps', 0) * t.get('dt', 0.01):g} s); metrics over "
+                f"{t.get('horizons_s')} s."]
+    for mname, m in results.get("models", {}).items():
+        seeds = [int(k) for k in m.get("seeds", {})]
+        certs = [int(k) for k in m.get("certification") or {}]
+        out.append(f"- `{mname}` ({m['label']}): `{m['kind']}` with {json.dumps(m.get('params'))}; seeds "
+                   f"{seeds}; certified seed(s) {certs}; model folders `models/{mname}-seed<k>/`.")
+    v = env.get("versions", {})
+    git = env.get("git", {})
+    out += ["", "Versions: " + ", ".join(f"{k} {val}" for k, val in v.items() if val) + ".",
+            f"Git revision `{git.get('revision')}`"
+            + (" (working tree had local changes)" if git.get("dirty") else "")
+            + f"; platform {env.get('platform')}, {env.get('cpu_count')} CPUs"
+            + (f", torch threads {env['torch_threads']}" if env.get("torch_threads") else "") + ".", ""]
+    timings = manifest.get("timings_s", {})
+    if timings:
+        out += ["Time per stage (wall clock, seconds):", "", "| stage | status | time [s] |", "|---|---|---|"]
+        status = manifest.get("stages", {})
+        for k, sec in timings.items():
+            out.append(f"| {k} | {status.get(k, {}).get('status', '?')} | {sec:.1f} |")
+        total = sum(timings.values())
+        out += [f"| **total of the stages above** | | **{total:.1f}** |", ""]
+    out += ["<details><summary>Resolved configuration (config.toml)</summary>", "", "```toml",
+            config_toml.rstrip(), "```", "", "</details>", ""]
+
+    # tables
+    out += ["## Results", ""]
+    for table in all_tables(results):
+        md = run_dir / "tables" / f"{table.name}.md"
+        text = md.read_text(encoding="utf-8") if md.is_file() else table.to_markdown()
+        out += [text, f"(also as [`tables/{table.name}.tex`](tables/{table.name}.tex))", ""]
+
+    # figures
+    figs = sorted((run_dir / "figures").glob("*.png")) if (run_dir / "figures").is_dir() else []
+    if figs:
+        out += ["## Figures", ""]
+        order = list(FIGURE_CAPTIONS)
+        figs.sort(key=lambda p: order.index(p.stem) if p.stem in order else len(order))
+        for p in figs:
+            out += [f"![{p.stem}](figures/{p.name})", "",
+                    f"*{FIGURE_CAPTIONS.get(p.stem, p.stem)}* ([PDF](figures/{p.stem}.pdf))", ""]
+
+    # verdict
+    out += ["## Verdict", "", "Did the true state stay inside the sets D on the test trajectory, and how "
+            "tight were they? (computed from results.json)", ""]
+    out += verdict(results) + [""]
+    assumptions = {}
+    for m in results.get("models", {}).values():
+        c = certified_entry(m)
+        for name, tube in ((c or {}).get("methods") or {}).items():
+            if tube.get("assumption"):
+                assumptions.setdefault(name, tube["assumption"])
+    if assumptions:
+        out += ["What each set guarantees, and under which assumption:", ""]
+        out += [f"- **{k}**: {a}" for k, a in assumptions.items()] + [""]
+
+    # deviations
+    out += ["## Deviations from the paper, and why", ""]
+    out += [f"{i}. **{title}.** {text}" for i, (title, text) in enumerate(DEVIATIONS, 1)]
+    notes = _engineer_notes(results)
+    if notes:
+        out += ["", "Notes reported by the certification and tube methods in this run:", ""]
+        out += [f"- {n}" for n in notes]
+    out.append("")
+
+    # failures
+    out += ["## Failures", ""]
+    if failures:
+        out += ["Every stage that failed is listed; the run went on with the other models.", "",
+                "| stage | error |", "|---|---|"]
+        out += [f"| {f['stage']} | {str(f.get('error')).replace('|', '/')} |" for f in failures]
+    else:
+        out.append("None: every stage succeeded.")
+    skipped = [(k, s) for k, s in (results.get("stages") or {}).items() if s.get("status") == "skipped"]
+    if skipped:
+        out += ["", "Skipped stages: " + "; ".join(f"{k} ({s.get('error')})" for k, s in skipped) + "."]
+    out.append("")
+    return "\n".join(out)
+
+
+def _engineer_notes(results: dict) -> list[str]:
+    seen: list[str] = []
+    for m in results.get("models", {}).values():
+        c = certified_entry(m) or {}
+        for w in c.get("warnings", []) or []:
+            s = f"{m['label']}: {w}"
+            if s not in seen:
+                seen.append(s)
+        for name, tube in (c.get("methods") or {}).items():
+            for w in tube.get("warnings", []) or []:
+                s = f"{m['label']}, {name}: {w}"
+                if s not in seen:
+                    seen.append(s)
+    return seen[:40]
+
+
+def write_report(run_dir: str | os.PathLike) -> Path:
+    """Write ``run_dir/report.md`` (atomically)."""
+    return write_text(Path(run_dir) / "report.md", render_report(run_dir))
