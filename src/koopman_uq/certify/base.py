@@ -19,6 +19,9 @@ from koopman_uq.exceptions import ConfigError
 
 SOUND = "sound"
 CALIBRATED = "calibrated"
+# Neither sound nor calibrated: reported for comparison only (e.g. the paper's own mRPI set, which
+# omits the reconstruction error).
+ESTIMATE = "estimate"
 
 
 @dataclass(frozen=True)
@@ -32,7 +35,7 @@ class TubeRadius:
 
     radius: np.ndarray
     method: str
-    guarantee: str  # SOUND or CALIBRATED
+    guarantee: str  # SOUND, CALIBRATED or ESTIMATE
     assumption: str
     lower: np.ndarray | None = None
     level: float | None = None  # coverage level of a calibrated tube
@@ -72,6 +75,8 @@ class AbstractTubeMethod(abc.ABC):
 
 # name -> "module:Class", imported lazily. Add a line here for every new method.
 TUBE_METHODS: dict[str, str] = {}
+TUBE_METHODS["paper-box"] = "koopman_uq.certify.paper:PaperBoxTube"
+TUBE_METHODS["paper-mrpi"] = "koopman_uq.certify.paper:PaperMRPITube"
 TUBE_METHODS["hull"] = "koopman_uq.certify.hull:HullTube"
 TUBE_METHODS["reach"] = "koopman_uq.certify.reach:ReachTube"
 TUBE_METHODS["conformal-step"] = "koopman_uq.certify.conformal:ConformalStepTube"
