@@ -28,3 +28,70 @@ def test_exact_recovery_and_ridge_shrinks():
 def test_too_few_samples():
     with pytest.raises(DataError, match="fewer"):
         lstsq(np.ones((3, 5)), np.ones(3))
+
+
+def _with_condition(rng, M, p, cond):
+    U, _ = np.linalg.qr(rng.normal(size=(M, p)))
+    V, _ = np.linalg.qr(rng.normal(size=(p, p)))
+    return (U * np.logspace(0, -np.log10(cond), p)) @ V.T
+
+
+@pytest.mark.parametrize("cond", [1e2, 1e6])
+def test_cholqr2_gives_the_householder_solution(cond):
+    # Cholesky-QR2 forms Gram matrices: show it matches Householder QR to the accuracy QR itself has.
+    rng = np.random.default_rng(2)
+    F = _with_condition(rng, 4000, 12, cond) * rng.uniform(0.1, 10, 12)  # badly scaled columns too
+    Y = F @ rng.normal(size=(12, 3)) + 1e-3 * rng.normal(size=(4000, 3))
+    hh = lstsq(F, Y, method="householder")
+    cq = lstsq(F, Y, method="cholqr2")
+    assert hh.method == "householder" and cq.method == "cholqr2"
+    rel = np.linalg.norm(cq.coef - hh.coef) / np.linalg.norm(hh.coef)
+    assert rel < 50 * cond * np.finfo(float).eps
+    np.testing.assert_allclose(F @ cq.coef, F @ hh.coef, atol=1e-10 * np.abs(Y).max())
+    assert cq.condition == pytest.approx(hh.condition, rel=1e-6)
+    # a plain normal-equation solve is visibly worse at cond 1e6 (this is why QR is used)
+    if cond > 1e5:
+        ne = np.linalg.solve(F.T @ F, F.T @ Y)
+        assert np.linalg.norm(ne - hh.coef) / np.linalg.norm(hh.coef) > 10 * rel
+
+
+def test_cholqr2_ridge_matches_householder_ridge():
+    rng = np.random.default_rng(4)
+    F = rng.normal(size=(300, 6)) * [1, 10, 100, 1, 1, 0.01]
+    Y = rng.normal(size=(300, 2))
+    a = lstsq(F, Y, ridge=0.5, method="cholqr2")
+    b = lstsq(F, Y, ridge=0.5, method="householder")
+    assert a.method == "cholqr2"
+    np.testing.assert_allclose(a.coef, b.coef, rtol=1e-10, atol=1e-13)
+    # the ridge solution solves (F'F + ridge I) c = F'Y
+    np.testing.assert_allclose((F.T @ F + 0.5 * np.eye(6)) @ a.coef, F.T @ Y, rtol=1e-8, atol=1e-8)
+
+
+def test_auto_falls_back_to_householder_when_ill_conditioned():
+    rng = np.random.default_rng(5)
+    F = _with_condition(rng, 2000, 10, 1e11)
+    Y = F @ rng.normal(size=(10, 2))  # consistent data: every sound solver reproduces F @ coef
+    res = lstsq(F, Y)
+    assert res.method == "householder" and res.condition > 1e10
+    ref = np.linalg.lstsq(F, Y, rcond=None)[0]
+    np.testing.assert_allclose(F @ res.coef, F @ ref, atol=1e-8)
+    ok = lstsq(rng.normal(size=(2000, 10)), rng.normal(size=(2000, 2)))
+    assert ok.method == "cholqr2" and ok.rank == 10
+
+
+@pytest.mark.parametrize("method", ["auto", "householder", "cholqr2"])
+def test_non_finite_data_rejected_by_every_method(method):
+    F = np.random.default_rng(6).normal(size=(50, 3))
+    for bad_f, bad_y in ((np.inf, 0.0), (0.0, np.nan)):
+        Fb, Yb = F.copy(), np.ones((50, 2))
+        Fb[7, 1] += bad_f
+        Yb[3, 0] += bad_y
+        with pytest.raises(DataError, match="NaN or Inf"):
+            lstsq(Fb, Yb, method=method)
+
+
+def test_unknown_method():
+    from koopman_uq.exceptions import ConfigError
+
+    with pytest.raises(ConfigError, match="method"):
+        lstsq(np.ones((5, 2)), np.ones(5), method="normal")
