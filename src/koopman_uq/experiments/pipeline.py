@@ -480,7 +480,8 @@ class _Runner:
             self.models[(spec.name, seed)] = (model, rollout)
             entry.update({
                 "status": "ok", "model_dir": f"models/{spec.name}-seed{seed}",
-                "metrics": test_metrics(self.x_true, x_hat, self.test.dt, self.config["test"]["horizons_s"]),
+                "metrics": trajectory_metrics(self.x_true, x_hat, self.test.dt,
+                                              self.config["test"]["horizons_s"]),
                 "spectral_radius": float(model.spectral_radius),
                 "n_lifted": int(model.n_lifted_),
                 "fit": _deterministic_fit_info(info),
@@ -597,7 +598,7 @@ def _hkey(h: float) -> str:
     return f"{h:g}s"
 
 
-def test_metrics(x_true: np.ndarray, x_hat: np.ndarray, dt: float, horizons_s) -> dict:
+def trajectory_metrics(x_true: np.ndarray, x_hat: np.ndarray, dt: float, horizons_s) -> dict:
     """Per-state ME = max |x - x_hat| and MSE = mean (x - x_hat)^2 over steps 0..round(h/dt).
 
     x_true, x_hat : (T+1, n). Returns {"7s": {"ME": [n], "MSE": [n], "n_steps": k}, ...}.
@@ -771,5 +772,5 @@ def _check_keywords(fn, keywords: dict, where: str) -> None:
                           f"known: {sorted(k for k in sig.parameters if k != 'self')}")
 
 
-__all__ = ["ModelSpec", "RunResult", "model_specs", "run_reproduction", "test_metrics", "jsonable",
+__all__ = ["ModelSpec", "RunResult", "model_specs", "run_reproduction", "trajectory_metrics", "jsonable",
            "as_array", "environment", "KoopmanUQError"]

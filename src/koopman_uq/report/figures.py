@@ -158,8 +158,10 @@ def plot_phase_plane(results: dict, arrays, which: str = "sound") -> Figure:
     if models:
         axes.flat[0].legend(fontsize=7, loc="upper right")
     span = f"0-{(x.shape[0] - 1) * dt:g} s"
-    fig.suptitle(f"Phase plane over {span}; gray disks: set D ({which}: e.g. {title_method}) at "
-                 f"{', '.join(f'{v:g}' for v in set_times)} s (circles: true, squares: predicted)")
+    fig.suptitle(f"Phase plane over {span}: true (black) and predicted (red dashed) states\n"
+                 f"gray disks: set D ({which}, e.g. {title_method}) at "
+                 f"{', '.join(f'{v:g}' for v in set_times)} s"
+                 " (circles: true, squares: predicted)", fontsize=11)
     return fig
 
 
@@ -179,7 +181,7 @@ def plot_radius_vs_error(results: dict) -> Figure:
         entry = certified_entry(m)
         err = _radius(entry["error_norm"])
         t = np.arange(err.size) * dt
-        ax.semilogy(t, np.maximum(err, 1e-12), color="black", lw=2, label="actual error")
+        ax.semilogy(t, np.where(err > 0, err, np.nan), color="black", lw=2, label="actual error")
         for name, tube in entry["methods"].items():
             r = _radius(tube["radius"])
             color, ls = METHOD_STYLE.get(name, (None, "-"))
