@@ -95,3 +95,23 @@ def test_unknown_method():
 
     with pytest.raises(ConfigError, match="method"):
         lstsq(np.ones((5, 2)), np.ones(5), method="normal")
+
+
+@pytest.mark.parametrize("method", ["householder", "cholqr2"])
+@pytest.mark.parametrize("ridge", [0.0, 0.3])
+def test_factor_leading_columns_solve_equals_separate_fit(method, ridge):
+    from koopman_uq.linalg import qr_factor
+
+    rng = np.random.default_rng(7)
+    F = rng.normal(size=(400, 7)) * [1, 5, 0.2, 1, 30, 1, 1]
+    Y = rng.normal(size=(400, 3))
+    fac = qr_factor(F, ridge=ridge, method=method)
+    assert fac.method == method
+    np.testing.assert_allclose(fac.solve(Y).coef, lstsq(F, Y, ridge=ridge, method="householder").coef,
+                               rtol=1e-10, atol=1e-12)
+    sub = fac.solve(Y, n_leading=4)
+    np.testing.assert_allclose(sub.coef, lstsq(F[:, :4], Y, ridge=ridge, method="householder").coef,
+                               rtol=1e-10, atol=1e-12)
+    # a target that is one of the leading columns is recovered exactly
+    np.testing.assert_allclose(fac.solve(F[:, 1], n_leading=4).coef, [0, 1, 0, 0], atol=1e-12) \
+        if ridge == 0 else None

@@ -44,6 +44,66 @@ class LstsqResult:
     method: str = "householder"
 
 
+@dataclass(frozen=True)
+class QRFactor:
+    """A QR factorisation of the column-scaled feature matrix, reusable for several targets.
+
+    ``Fs = features / scale`` (plus ``sqrt(ridge) diag(1/scale)`` rows when ridge > 0) equals ``Q R``
+    with ``Q = basis @ inv(basis_r)`` on the data rows (``basis (M, p)``; ``basis_r`` is the identity
+    for Householder QR and Cholesky-QR2's second factor otherwise) and ``r (p, p)`` upper triangular.
+    Because the leading ``k`` columns of ``Q`` and the leading ``k x k`` block of ``r`` factor the
+    leading ``k`` columns of ``Fs``, ``solve(targets, n_leading=k)`` fits on those columns alone at
+    no extra factorisation cost.
+    """
+
+    basis: np.ndarray
+    basis_r: np.ndarray
+    r: np.ndarray
+    scale: np.ndarray
+    ridge: float
+    rank: int
+    condition: float
+    method: str
+
+    @property
+    def n_features(self) -> int:
+        return self.r.shape[0]
+
+    def solve(self, targets: np.ndarray, n_leading: int | None = None) -> LstsqResult:
+        """Least-squares coefficients ``(k, q)`` for ``targets (M, q)`` (or ``(M,)``) on the first
+        ``k = n_leading`` (default: all) feature columns."""
+        Y = np.asarray(targets, dtype=float)
+        squeeze = Y.ndim == 1
+        if squeeze:
+            Y = Y[:, None]
+        M, p = self.basis.shape
+        if Y.ndim != 2 or Y.shape[0] != M:
+            raise DimensionError(f"targets must be (M, q) with M = {M}, got {np.shape(targets)}")
+        k = p if n_leading is None else int(n_leading)
+        if not 1 <= k <= p:
+            raise DimensionError(f"n_leading must be in 1..{p}, got {n_leading}")
+        # the ridge rows have zero targets, so Q'Y only involves the data rows
+        QtY = self.basis.T @ Y
+        if not np.all(np.isfinite(QtY)):
+            raise DataError("least-squares targets contain NaN or Inf; remove or repair those samples")
+        if self.method == "cholqr2":
+            QtY = scipy.linalg.solve_triangular(self.basis_r, QtY, trans="T", lower=False,
+                                                check_finite=False)
+        Rk = self.r[:k, :k]
+        if k == p:
+            rank, cond = self.rank, self.condition
+        else:
+            sv = np.linalg.svd(Rk, compute_uv=False)
+            rank = int(np.sum(sv > sv[0] * max(M, p) * np.finfo(float).eps))
+            cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+        if rank == k:
+            coef_s = scipy.linalg.solve_triangular(Rk, QtY[:k], check_finite=False)
+        else:  # rank-deficient: minimum-norm solution through the small triangular factor
+            coef_s = np.linalg.lstsq(Rk, QtY[:k], rcond=None)[0]
+        coef = coef_s / self.scale[:k, None]
+        return LstsqResult(coef[:, 0] if squeeze else coef, cond, rank, self.ridge, self.method)
+
+
 def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,
           method: str = "auto") -> LstsqResult:
     """Solve ``features @ coef ~= targets`` by a QR factorisation of the column-scaled data matrix.
@@ -59,71 +119,61 @@ def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,
         The QR factorisation (see the module docstring). "cholqr2" still falls back to Householder
         when its accuracy conditions fail, so every method is sound.
     """
+    F = np.asarray(features, dtype=float)
+    Y = np.asarray(targets, dtype=float)
+    if Y.ndim not in (1, 2) or (F.ndim >= 1 and Y.shape[0] != F.shape[0]):
+        raise DimensionError(f"targets must be (M, q) with M = {F.shape[0] if F.ndim else '?'}, "
+                             f"got {Y.shape}")
+    if not np.all(np.isfinite(Y)):
+        raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
+    return qr_factor(F, ridge=ridge, method=method).solve(Y)
+
+
+def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto") -> QRFactor:
+    """Factor the column-scaled ``features (M, p)`` once (see `QRFactor`; options as in `lstsq`)."""
     if method not in LSTSQ_METHODS:
         raise ConfigError(f"unknown lstsq method {method!r}; choose one of {LSTSQ_METHODS}")
     F = np.asarray(features, dtype=float)
-    Y = np.asarray(targets, dtype=float)
     if F.ndim != 2:
         raise DimensionError(f"features must be 2-D (M, p), got shape {F.shape}")
-    squeeze = Y.ndim == 1
-    if squeeze:
-        Y = Y[:, None]
-    if Y.ndim != 2 or Y.shape[0] != F.shape[0]:
-        raise DimensionError(f"targets must be (M, q) with M = {F.shape[0]}, got {Y.shape}")
     M, p = F.shape
     if M < p:
         raise DataError(f"{M} samples are fewer than the {p} features to fit; "
                         "provide more data or use fewer lifting functions")
-    if ridge < 0:
-        raise DataError(f"ridge must be >= 0, got {ridge}")
-    solved = _cholqr2_solve(F, Y, float(ridge)) if method != "householder" else None
-    if solved is not None:
-        coef, sv = solved
-        used = "cholqr2"
-        rank = p  # cond <= CHOLQR2_MAX_COND is far from numerical rank deficiency
-    else:
-        coef, sv, rank = _householder_solve(F, Y, float(ridge))
-        used = "householder"
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    return LstsqResult(coef[:, 0] if squeeze else coef, cond, rank, float(ridge), used)
+    if not np.isfinite(ridge) or ridge < 0:
+        raise DataError(f"ridge must be a finite number >= 0, got {ridge}")
+    factor = _cholqr2(F, float(ridge)) if method != "householder" else None
+    return factor if factor is not None else _householder(F, float(ridge))
 
 
-def _check_finite(F: np.ndarray, Y: np.ndarray) -> None:
-    if not (np.all(np.isfinite(F)) and np.all(np.isfinite(Y))):
+def _check_finite(F: np.ndarray) -> None:
+    if not np.all(np.isfinite(F)):
         raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
 
 
-def _householder_solve(F: np.ndarray, Y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """``(coef, singular values of R, rank)`` by Householder QR of the column-scaled matrix."""
-    _check_finite(F, Y)
+def _householder(F: np.ndarray, ridge: float) -> QRFactor:
+    _check_finite(F)
     M, p = F.shape
     scale = np.linalg.norm(F, axis=0)
     scale[scale == 0] = 1.0
     Fs = F / scale
     if ridge > 0:
         Fs = np.vstack([Fs, np.sqrt(ridge) * np.diag(1.0 / scale)])
-        Y = np.vstack([Y, np.zeros((p, Y.shape[1]))])
     Q, R = scipy.linalg.qr(Fs, mode="economic", overwrite_a=True, check_finite=False)
     sv = np.linalg.svd(R, compute_uv=False)
-    tol = sv[0] * max(Fs.shape) * np.finfo(float).eps
-    rank = int(np.sum(sv > tol))
-    QtY = Q.T @ Y
-    if rank == p:
-        coef_s = scipy.linalg.solve_triangular(R, QtY, check_finite=False)
-    else:  # rank-deficient: minimum-norm solution through the small triangular factor
-        coef_s = np.linalg.lstsq(R, QtY, rcond=None)[0]
-    return coef_s / scale[:, None], sv, rank
+    rank = int(np.sum(sv > sv[0] * max(Fs.shape) * np.finfo(float).eps))
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    return QRFactor(Q[:M], np.eye(p), R, scale, ridge, rank, cond, "householder")
 
 
-def _cholqr2_solve(F: np.ndarray, Y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(coef, singular values of R)`` by Cholesky-QR2 of the column-scaled matrix
-    ``Fs = F diag(1/s)`` (augmented by ``sqrt(ridge) diag(1/s)`` rows when ridge > 0), or None where
-    it is not trusted. ``F`` is not modified and never copied."""
+def _cholqr2(F: np.ndarray, ridge: float) -> QRFactor | None:
+    """Cholesky-QR2 of ``Fs = F diag(1/s)`` (plus ridge rows), or None where it is not trusted.
+    ``F`` is not modified and never copied."""
     M, p = F.shape
     G = F.T @ F  # BLAS syrk
     d = np.diag(G).copy()
     if not np.all(np.isfinite(d)):  # a NaN/Inf anywhere in a column makes its squared norm non-finite
-        _check_finite(F, Y)
+        _check_finite(F)
         return None  # overflow of huge finite values: let Householder handle them
     s = np.sqrt(d)
     s[s == 0] = 1.0
@@ -139,14 +189,9 @@ def _cholqr2_solve(F: np.ndarray, Y: np.ndarray, ridge: float) -> tuple[np.ndarr
         return None
     # Q1 = Fs R1^-1 = F (R1 diag(s))^-1, by a triangular solve on F's transposed view:
     # Q1' = (R1 diag(s))^-T F' (BLAS-3 trsm, backward stable row by row; F itself is not copied)
-    R1s = R1 * s[None, :]
-    Q1 = dtrsm(1.0, R1s, F.T, side=0, lower=0, trans_a=1, diag=0, overwrite_b=0).T  # (M, p)
+    Q1 = dtrsm(1.0, R1 * s[None, :], F.T, side=0, lower=0, trans_a=1, diag=0, overwrite_b=0).T
     G2 = Q1.T @ Q1
-    QtY = Q1.T @ Y
-    if not np.all(np.isfinite(QtY)):
-        _check_finite(F, Y)
-        return None
-    if ridge > 0:  # the ridge rows of Q1 and their (zero) targets
+    if ridge > 0:  # the ridge rows of Q1 (their targets are zero, so only G2 needs them)
         Q1_ridge = scipy.linalg.solve_triangular(R1, np.sqrt(ridge) * np.diag(1.0 / s), trans="T",
                                                  lower=False, check_finite=False).T
         G2 += Q1_ridge.T @ Q1_ridge
@@ -156,7 +201,7 @@ def _cholqr2_solve(F: np.ndarray, Y: np.ndarray, ridge: float) -> tuple[np.ndarr
         R2 = scipy.linalg.cholesky(G2, lower=False, check_finite=False)
     except np.linalg.LinAlgError:
         return None
-    QtY = scipy.linalg.solve_triangular(R2, QtY, trans="T", lower=False, check_finite=False)
     R = R2 @ R1
-    coef_s = scipy.linalg.solve_triangular(R, QtY, lower=False, check_finite=False)
-    return coef_s / s[:, None], np.linalg.svd(R, compute_uv=False)
+    sv = np.linalg.svd(R, compute_uv=False)
+    # cond <= CHOLQR2_MAX_COND is far from numerical rank deficiency
+    return QRFactor(Q1, R2, R, s, ridge, p, float(sv[0] / sv[-1]), "cholqr2")
