@@ -112,6 +112,5 @@ def test_factor_leading_columns_solve_equals_separate_fit(method, ridge):
     sub = fac.solve(Y, n_leading=4)
     np.testing.assert_allclose(sub.coef, lstsq(F[:, :4], Y, ridge=ridge, method="householder").coef,
                                rtol=1e-10, atol=1e-12)
-    # a target that is one of the leading columns is recovered exactly
-    np.testing.assert_allclose(fac.solve(F[:, 1], n_leading=4).coef, [0, 1, 0, 0], atol=1e-12) \
-        if ridge == 0 else None
+    if ridge == 0:  # a target that is one of the leading columns is recovered exactly
+        np.testing.assert_allclose(fac.solve(F[:, 1], n_leading=4).coef, [0, 1, 0, 0], atol=1e-12)
