@@ -56,12 +56,16 @@ class Ellipsoid(AbstractSet):
         return float(np.linalg.norm(self.center) + np.linalg.norm(self.shape, 2))
 
     def norm2_lower(self) -> float:
-        """The larger of the points ``c +- L v1`` (v1 the top right singular vector)."""
+        """Largest norm of the points ``c +- L v1`` (v1 the top right singular vector) and of the
+        maximiser of ``c . x`` (exact when c = 0)."""
         if self.shape.size == 0:
             return float(np.linalg.norm(self.center))
         v1 = np.linalg.svd(self.shape)[2][0]
-        a, b = self.center + self.shape @ v1, self.center - self.shape @ v1
-        return float(max(np.linalg.norm(a), np.linalg.norm(b)))
+        cand = [self.center + self.shape @ v1, self.center - self.shape @ v1]
+        g = self.shape.T @ self.center
+        if np.linalg.norm(g) > 0:
+            cand.append(self.center + self.shape @ (g / np.linalg.norm(g)))
+        return float(max(np.linalg.norm(p) for p in cand))
 
 
 @dataclass(frozen=True)

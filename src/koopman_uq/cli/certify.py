@@ -1,0 +1,110 @@
+"""`koopman-uq certify`: compute and save the certificate of a fitted model (certificate.json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from koopman_uq.exceptions import ConfigError, ModelFileError
+
+
+def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
+    """The (fractions, seed) of the train/validation/test split recorded by `koopman-uq fit`."""
+    split = (getattr(model, "fit_info_", None) or {}).get("split")
+    if split is None:
+        try:
+            meta = json.loads((model_dir / "model.json").read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ModelFileError(f"cannot read {model_dir / 'model.json'}: {exc}") from exc
+        split = meta.get("split") or (meta.get("fit_info") or {}).get("split")
+    if not isinstance(split, dict) or "fractions" not in split or "seed" not in split:
+        raise ConfigError(f"{model_dir / 'model.json'} records no data split (fractions and seed); "
+                          "fit the model with `koopman-uq fit`, which records it, or pass --split-seed")
+    return tuple(float(f) for f in split["fractions"]), int(split["seed"])
+
+
+@click.command("certify")
+@click.option("--model", "model_dir", required=True, type=click.Path(file_okay=False),
+              help="Model folder written by `koopman-uq fit`.")
+@click.option("--data", "data_path", required=True, type=click.Path(dir_okay=False),
+              help="The data file the model was fitted on (the recorded split is recreated).")
+@click.option("--method", "methods", multiple=True,
+              help="Tube method to fit (repeatable; default: every registered method).")
+@click.option("--solver", type=click.Choice(["auto", "clarabel", "scs", "barrier"]), default="auto",
+              show_default=True, help="Solver of the Lipschitz SDP.")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False), default=None,
+              help="Held-out trajectories for calibrated methods (default: the validation split).")
+@click.option("--max-steps", type=click.IntRange(min=1), default=1000, show_default=True,
+              help="Horizon (steps) the tubes precompute.")
+@click.option("--split-seed", type=int, default=None,
+              help="Override the split seed recorded in model.json (fractions 0.7/0.2/0.1 if none).")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
+def command(model_dir, data_path, methods, solver, calibration_path, max_steps, split_seed, progress) -> None:
+    """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
+    from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
+    from koopman_uq.data import TrajectorySet
+    from koopman_uq.models import load_model
+
+    model_dir = Path(model_dir)
+    model = load_model(model_dir)
+    data = TrajectorySet.load(data_path)
+    if split_seed is None:
+        fractions, seed = recorded_split(model, model_dir)
+    else:
+        fractions, seed = (0.7, 0.2, 0.1), split_seed
+    parts = data.split(fractions, seed=seed)
+    train, validation = parts[0], (parts[1] if len(parts) > 1 else None)
+    calibration = TrajectorySet.load(calibration_path) if calibration_path else None
+
+    bar = None
+    callback = None
+    if progress:
+        from tqdm import tqdm
+
+        def callback(n_done, n_total, message):
+            nonlocal bar
+            if bar is None:
+                bar = tqdm(total=n_total, desc="certify", unit="step", leave=False)
+            bar.total = n_total
+            bar.set_postfix_str(message)
+            bar.update(n_done - bar.n)
+    try:
+        cert = certify(model, train, validation=validation, calibration=calibration,
+                       methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
+                       progress=callback)
+    finally:
+        if bar is not None:
+            bar.close()
+    cert.save(model_dir)
+    click.echo(summary(cert, model_dir / CERTIFICATE_JSON))
+
+
+def summary(cert, path) -> str:
+    inv = cert.invariant
+    lines = [
+        f"certificate written to {path}",
+        f"  spectral radius of Phi : {cert.spectral_radius:.6f}"
+        f" ({'Schur stable' if cert.spectral_radius < 1 else 'not Schur stable'})",
+        f"  w_max (train)          : {cert.residual.w_max:.4g}"
+        + ("" if cert.residual.check is None else
+           f"  (validation: {cert.residual.check.fraction_outside:.2%} of residuals outside)"),
+        f"  r_max (train)          : {cert.r_max:.4g}",
+        "  invariant set R(a, s)  : " + (f"exists, s = {inv.s}, alpha = {inv.alpha:.4g}" if inv.exists
+                                         else f"none ({inv.status}; best alpha {inv.best_alpha:.4g} "
+                                              f"at s = {inv.best_s})"),
+        "  Lipschitz L            : " + (f"{cert.lipschitz['value']:.6g} ({cert.lipschitz['status']}, "
+                                         f"lower bound {cert.lipschitz['lower']:.4g})" if cert.lipschitz
+                                         else f"failed: {cert.lipschitz_error}"),
+        f"  methods fitted         : {', '.join(cert.methods) or 'none'}",
+    ]
+    for name, err in cert.method_errors.items():
+        lines.append(f"  method failed          : {name}: {err.splitlines()[0][:160]}")
+    lines.append(f"  default sound method   : {cert.default_method}")
+    ref = cert.reference or {}
+    m = (ref.get("methods") or {}).get(cert.default_method or "", {})
+    if "horizon_s" in m:
+        lines.append(f"  horizon (radius <= {ref['threshold']:g}) : {m['horizon_s']:.3g} s on {ref['split']} "
+                     f"trajectory 0 ({ref['n_steps']} steps)")
+    return "\n".join(lines)
