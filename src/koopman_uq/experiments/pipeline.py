@@ -43,6 +43,9 @@ logger = logging.getLogger(__name__)
 
 RUN_MARKER = "koopman-uq reproduce"  # manifest["tool"]: identifies a folder we may replace
 RESULTS_SCHEMA = 1
+# status of a tube method whose set provably does not exist for the model (UnstableModelError):
+# reported, but not a failure of the run
+NO_SET = "does not exist"
 Progress = Callable[[int, int, str], None]
 
 
@@ -134,6 +137,12 @@ class _Stages:
             self.timings[name] = round(dt, 3)
             if self.on_done is not None:
                 self.on_done(name, entry["status"], dt, entry["error"])
+
+    def record(self, name: str, status: str, error: str) -> None:
+        """The outcome of a part of another stage (e.g. one tube method of a certificate)."""
+        self.status[name] = {"status": status, "error": error}
+        if self.on_done is not None:
+            self.on_done(name, status, 0.0, error)
 
     def skip(self, name: str, reason: str) -> None:
         self.status[name] = {"status": "skipped", "error": reason}
@@ -532,6 +541,16 @@ class _Runner:
             cert.save(self.folder / "models" / f"{spec.name}-seed{seed}")
             self.certificates[(spec.name, seed)] = cert
             cert_entry.update(certificate_summary(cert))
+            # parts of a certificate that failed without failing `certify` are failures of their own
+            if cert.lipschitz_error:
+                self.stages.record(f"lipschitz/{spec.name}/seed{seed}", "failed", cert.lipschitz_error)
+            for method, error in cert.method_errors.items():
+                if error.startswith("UnstableModelError"):
+                    # a finding, not a failure: the set does not exist for this model (e.g. the
+                    # paper's invariant set when no alpha(s) < 1); recorded and reported as such
+                    self.stages.record(f"tube/{spec.name}/seed{seed}/{method}", NO_SET, error)
+                else:
+                    self.stages.record(f"tube/{spec.name}/seed{seed}/{method}", "failed", error)
             radii = cert.radii(model, self.x_true[0], self.u_test, rollout)
             err = np.linalg.norm(self.x_true - np.asarray(rollout.x), axis=-1)
             cert_entry["error_norm"] = err
@@ -613,86 +632,48 @@ def trajectory_metrics(x_true: np.ndarray, x_hat: np.ndarray, dt: float, horizon
     return out
 
 
+_VOLATILE = ("time", "thread", "version", "device", "progress")
+
+
 def _deterministic_fit_info(info: dict) -> dict:
-    """The parts of fit_info_ that depend only on data and seed (no wall-clock timings)."""
+    """The scalar parts of fit_info_ that depend only on data, configuration and seed (no timings,
+    thread counts or versions, no loss histories: those stay in the model folder's model.json)."""
     keep = {}
     for k, v in info.items():
-        if "time" in k.lower() or k.lower().endswith("_s") or k in ("split", "data", "progress"):
+        if any(word in k.lower() for word in _VOLATILE) or k.endswith("_s") or k in ("split", "data"):
             continue
         if isinstance(v, dict):
             v = _deterministic_fit_info(v)
+        elif isinstance(v, list | tuple | np.ndarray):
+            continue
         keep[k] = v
     return jsonable(keep)
 
 
-def _get(obj, *names, default=None):
-    """The first attribute (or dict key) of ``obj`` among ``names``."""
-    for n in names:
-        if isinstance(obj, dict) and n in obj:
-            return obj[n]
-        if obj is not None and not isinstance(obj, dict) and hasattr(obj, n):
-            return getattr(obj, n)
-    return default
-
-
 def certificate_summary(cert) -> dict:
-    """The certificate's numbers for results.json (no timings)."""
-    lip = _get(cert, "lipschitz")
-    out: dict[str, Any] = {
+    """The numbers of H3's Certificate for results.json (no timings, no big arrays)."""
+    lip = cert.lipschitz
+    inv = cert.invariant
+    W = cert.residual
+    return jsonable({
         "lipschitz": None if lip is None else {
-            k: _get(lip, k) for k in ("value", "lower", "trivial", "sdp_value", "solver", "status",
-                                      "certified", "max_eig", "method")},
-        "r_max": _get(cert, "r_max"),
-        "default_method": _get(cert, "default_method", "default_sound_method"),
-    }
-    rs = _get(cert, "residual_set", "residuals", "residual_info")
-    w_max = _get(cert, "w_max")
-    if w_max is None and rs is not None:
-        w_max = _get(rs, "w_max")
-    out["w_max"] = w_max
-    if rs is not None:
-        out["residual_set"] = _strip_arrays(_get_public(rs))
-    inv = _get(cert, "invariant", "invariant_set", "mrpi")
-    if inv is not None:
-        inv_d = _strip_arrays(_get_public(inv))
-        out["invariant"] = inv_d
-    out["spectral_radius"] = _get(cert, "spectral_radius")
-    if out["spectral_radius"] is None and inv is not None:
-        out["spectral_radius"] = _get(inv, "spectral_radius")
-    exists = _get(inv, "exists", "ok", "success") if inv is not None else None
-    if exists is None and inv is not None:
-        status = _get(inv, "status")
-        exists = None if status is None else str(status).lower() in ("ok", "exists", "optimal", "found")
-    out["invariant_exists"] = exists
-    out["invariant_s"] = _get(inv, "s") if inv is not None else None
-    out["invariant_alpha"] = _get(inv, "alpha", "best_alpha") if inv is not None else None
-    warnings = _get(cert, "warnings", default=()) or ()
-    out["warnings"] = [str(w) for w in warnings]
-    return jsonable(out)
-
-
-def _get_public(obj) -> dict:
-    if isinstance(obj, dict):
-        return obj
-    if dataclasses.is_dataclass(obj):
-        return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-    return {k: v for k, v in vars(obj).items() if not k.startswith("_")} if hasattr(obj, "__dict__") else {}
-
-
-def _strip_arrays(d: dict, max_size: int = 16) -> dict:
-    """Small fields only (no big arrays, no timings)."""
-    out = {}
-    for k, v in d.items():
-        if "time" in k.lower():
-            continue
-        if isinstance(v, np.ndarray) and v.size > max_size:
-            continue
-        if isinstance(v, list | tuple) and len(v) > max_size:
-            continue
-        if dataclasses.is_dataclass(v) or (hasattr(v, "__dict__") and not isinstance(v, type)):
-            continue
-        out[k] = v
-    return out
+            k: lip.get(k) for k in ("value", "lower", "trivial", "sdp_value", "solver", "status",
+                                    "certified", "max_eig", "margin", "method", "solver_status")},
+        "lipschitz_error": cert.lipschitz_error,
+        "r_max": cert.r_max, "r_max_split": cert.r_max_split, "r_max_validation": cert.r_max_validation,
+        "w_max": W.w_max, "residual_kind": W.kind, "residual_split": W.split,
+        "residual_check": None if W.check is None else W.check.to_dict(),
+        "spectral_radius": cert.spectral_radius,
+        "invariant_exists": bool(inv.exists), "invariant_status": inv.status,
+        "invariant_message": inv.message, "invariant_s": inv.s,
+        "invariant_alpha": inv.alpha if inv.exists else inv.best_alpha,
+        "invariant_best_s": inv.best_s, "invariant_norm2_upper": inv.norm2_upper,
+        "invariant_norm2_lower": inv.norm2_lower,
+        "default_method": cert.default_method,
+        "method_errors": dict(cert.method_errors),
+        "calibration": cert.splits,
+        "warnings": [],
+    })
 
 
 def tube_summary(tr, err: np.ndarray, dt: float, report_times_s, x_true, x_hat) -> dict:
@@ -722,12 +703,13 @@ def tube_summary(tr, err: np.ndarray, dt: float, report_times_s, x_true, x_hat) 
             "max_ratio": float(np.max(finite_ratio)) if finite_ratio.size else None,
         },
     }
-    try:
+    try:  # H3's coverage check, recorded beside ours (it refuses a diverged prediction)
         from koopman_uq.certify.coverage import check_coverage
 
-        out["coverage_report"] = _strip_arrays(_get_public(check_coverage(x_true[:n], x_hat[:n], r)))
-    except ImportError:
-        pass
+        rep = check_coverage(x_true[:n], x_hat[:n], r)
+        out["coverage_report"] = rep.summary()
+    except (ImportError, KoopmanUQError) as exc:
+        out["coverage_report"] = {"error": _describe(exc)}
     return out
 
 

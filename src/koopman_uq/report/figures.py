@@ -94,10 +94,14 @@ def pick_method(entry: dict, want: str) -> str | None:
     return want if want in methods else None
 
 
+DRAW_LIMIT = 10.0  # a set wider than this many times the orbit's extent is annotated, not drawn
+
+
 def plot_phase_plane(results: dict, arrays, which: str = "sound") -> Figure:
     """Paper Fig. 3: the phase plane over the test horizon, with the sets D drawn at the configured
-    times around the prediction. A set larger than the trajectory's extent (or infinite) is not drawn
-    as a disk: its radius is written on the figure."""
+    times around the prediction. A disk up to the orbit's extent is filled; up to DRAW_LIMIT times the
+    extent it is outlined (it covers the window); beyond that, or where D is infinite, it is not drawn
+    and the panel says so. Every panel lists the radii at the set times."""
     t, x = arrays["test/t"], arrays["test/x"]
     dt = float(t[1] - t[0]) if t.size > 1 else 0.01
     set_times = results["test"]["set_times_s"]
@@ -105,34 +109,37 @@ def plot_phase_plane(results: dict, arrays, which: str = "sound") -> Figure:
     n = max(len(models), 1)
     cols = min(n, 4)
     rows = int(np.ceil(n / cols))
-    fig = Figure(figsize=(4.2 * cols, 4.2 * rows + 0.8), layout="constrained")
+    fig = Figure(figsize=(4.4 * cols, 5.0 * rows + 0.8), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     extent = float(max(np.ptp(x[:, 0]), np.ptp(x[:, 1])))
     center = 0.5 * (x.min(axis=0) + x.max(axis=0))
-    half = 0.75 * extent
+    half = 0.7 * extent
+    names = results.get("data", {}).get("state_names") or ["x1", "x2"]
     for ax in axes.flat[n:]:
         ax.set_axis_off()
-    title_method = None
+    shown = []
     for ax, (name, m) in zip(axes.flat, models, strict=False):
         entry = certified_entry(m)
         ax.plot(x[:, 0], x[:, 1], color="black", lw=1.5, label="true")
-        seed = str(entry.get("seed"))
-        key = f"pred/{name}/seed{seed}"
+        ax.plot(*x[0], marker="*", ms=14, color="green", ls="none", label="x0")
         ax.set_xlim(center[0] - half, center[0] + half)
         ax.set_ylim(center[1] - half, center[1] + half)
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
-        ax.set_title(m["label"], fontsize=10)
-        ax.plot(*x[0], marker="*", ms=14, color="green", ls="none", label="x0")
+        ax.set_xlabel(names[0])
+        ax.set_ylabel(names[1])
+        key = f"pred/{name}/seed{entry.get('seed')}"
         if key not in arrays or entry.get("status") != "ok":
-            ax.text(0.5, 0.5, "certification failed:\n" + str(entry.get("error", ""))[:60],
-                    transform=ax.transAxes, ha="center", va="center", fontsize=8, wrap=True)
+            ax.set_title(f"{m['label']}\ncertification failed", fontsize=9)
+            ax.text(0.5, 0.5, str(entry.get("error", ""))[:80], transform=ax.transAxes, ha="center",
+                    va="center", fontsize=7, wrap=True)
             continue
         xh = arrays[key]
         ax.plot(xh[:, 0], xh[:, 1], color="#d62728", lw=1.2, ls="--", label="prediction")
         method = pick_method(entry, which)
-        title_method = title_method or method
         radius = _radius(entry["methods"][method]["radius"]) if method else None
+        if method:
+            shown.append(method)
         notes = []
         for tk in set_times:
             k = int(round(tk / dt))
@@ -140,28 +147,32 @@ def plot_phase_plane(results: dict, arrays, which: str = "sound") -> Figure:
                 continue
             ax.plot(*x[k], marker="o", color="black", ms=6, ls="none")
             ax.plot(*xh[k], marker="s", color="#d62728", ms=6, ls="none")
+            ax.annotate(f"{tk:g}s", x[k], textcoords="offset points", xytext=(5, 4), fontsize=7)
             if radius is None or k >= radius.size:
                 continue
             r = radius[k]
+            inside = bool(np.linalg.norm(x[k] - xh[k]) <= r)
+            flag = "" if inside else ", true state OUTSIDE"
             if np.isfinite(r) and r <= extent:
                 ax.add_patch(Circle(tuple(xh[k]), r, facecolor="0.5", alpha=0.25, edgecolor="0.3", lw=0.8))
-                inside = np.linalg.norm(x[k] - xh[k]) <= r
-                notes.append(f"{tk:g} s: r = {fmt(r)}" + ("" if inside else "  (true state OUTSIDE)"))
+                notes.append(f"{tk:g} s: r = {fmt(r)}{flag}")
+            elif np.isfinite(r) and r <= DRAW_LIMIT * extent:
+                ax.add_patch(Circle(tuple(xh[k]), r, facecolor="0.5", alpha=0.06, edgecolor="0.3", lw=0.8,
+                                    ls="--"))
+                notes.append(f"{tk:g} s: r = {fmt(r)} (covers the window{flag})")
             else:
-                why = "no finite bound" if not np.isfinite(r) else f"{r / extent:.1e}x the orbit"
-                notes.append(f"{tk:g} s: r = {fmt(r)}  (not drawn: {why})")
-        header = f"D = {method} ({entry['methods'][method].get('guarantee')})" if method else "no tube method"
-        ax.text(0.02, 0.02, "\n".join([header] + notes), transform=ax.transAxes, fontsize=7, va="bottom",
-                ha="left", bbox={"facecolor": "white", "alpha": 0.85, "edgecolor": "0.7"})
-        ax.set_xlabel(results.get("data", {}).get("state_names", ["x1", "x2"])[0])
-        ax.set_ylabel(results.get("data", {}).get("state_names", ["x1", "x2"])[1])
+                why = "infinite" if not np.isfinite(r) else f"{r / extent:.1e} x the orbit"
+                notes.append(f"{tk:g} s: r = {fmt(r)}: NOT DRAWN ({why})")
+        guarantee = entry["methods"][method].get("guarantee") if method else None
+        head = f"D = {method} ({guarantee})" if method else "no tube method of this kind"
+        ax.set_title(f"{m['label']}\n{head}\n" + "\n".join(notes), fontsize=8, loc="left")
     if models:
         axes.flat[0].legend(fontsize=7, loc="upper right")
     span = f"0-{(x.shape[0] - 1) * dt:g} s"
-    fig.suptitle(f"Phase plane over {span}: true (black) and predicted (red dashed) states\n"
-                 f"gray disks: set D ({which}, e.g. {title_method}) at "
-                 f"{', '.join(f'{v:g}' for v in set_times)} s"
-                 " (circles: true, squares: predicted)", fontsize=11)
+    methods = ", ".join(dict.fromkeys(shown)) or "none"
+    fig.suptitle(f"Phase plane over {span}: true (black) and predicted (red dashed); set D = {which} "
+                 f"({methods}) at {', '.join(f'{v:g}' for v in set_times)} s (circles: true, squares: "
+                 "predicted)", fontsize=10)
     return fig
 
 

@@ -44,8 +44,9 @@ def verdict(results: dict) -> list[str]:
         return ["No model was certified, so there is no set D to judge (see the failures below)."]
     for name, items in by_method.items():
         guarantee = items[0][1].get("guarantee", "")
-        kind = ("sound (a guarantee under its stated assumption)" if guarantee == "sound"
-                else f"calibrated (probabilistic, level {items[0][1].get('level')})")
+        kind = {"sound": "sound: a guarantee under its stated assumption",
+                "calibrated": f"calibrated: probabilistic, level {items[0][1].get('level')}",
+                "estimate": "estimate: no guarantee, shown for comparison"}.get(guarantee, guarantee)
         always = [lbl for lbl, t in items if t["coverage"].get("first_violation_s") is None]
         left = [(lbl, t["coverage"]["first_violation_s"]) for lbl, t in items
                 if t["coverage"].get("first_violation_s") is not None]
@@ -53,6 +54,12 @@ def verdict(results: dict) -> list[str]:
         useful = [(lbl, t["horizon_s"]) for lbl, t in items]
         ratios = [t["coverage"]["median_ratio"] for _, t in items if t["coverage"].get("median_ratio")]
         s = f"- **{name}** ({kind}): "
+        vacuous = [lbl for lbl, t in items if t.get("first_infinite_s") == 0.0]
+        if vacuous and len(vacuous) == len(items):
+            s += (f"D has no finite radius from the first step on, for all {len(items)} model(s): the "
+                  "set is vacuous on this trajectory. ")
+            lines.append(s)
+            continue
         if not left:
             s += f"the true state stayed inside D at every step of the {horizon:g} s test for all " \
                  f"{len(items)} certified model(s). "
@@ -171,6 +178,11 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["", "Notes reported by the certification and tube methods in this run:", ""]
         out += [f"- {n}" for n in notes]
     out.append("")
+
+    no_set = [(k, s) for k, s in (results.get("stages") or {}).items() if s.get("status") == "does not exist"]
+    if no_set:
+        out += ["Sets that provably do not exist for a model (a finding, not a failure of the run):", ""]
+        out += [f"- `{k}`: {s.get('error')}" for k, s in no_set] + [""]
 
     # failures
     out += ["## Failures", ""]

@@ -1,0 +1,152 @@
+"""`koopman-uq reproduce --quick`: the real pipeline (no mocks) on reduced sizes, its run folder, its
+determinism, failure recording, and the atomic completion of the run folder."""
+
+import json
+
+import numpy as np
+import pytest
+
+from koopman_uq.cli import main
+from koopman_uq.exceptions import ConfigError
+from koopman_uq.experiments import load_config, run_reproduction
+from koopman_uq.experiments.pipeline import RUN_MARKER
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick") / "run"
+    rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress"])
+    return out, rc
+
+
+def _results(folder):
+    return json.loads((folder / "results.json").read_text())
+
+
+def test_quick_run_writes_the_run_folder(quick_run):
+    out, rc = quick_run
+    for name in ("config.json", "manifest.json", "results.json", "report.md", "arrays.npz", "data.npz"):
+        assert (out / name).is_file(), name
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] is True and manifest["tool"] == RUN_MARKER
+    assert manifest["environment"]["versions"]["numpy"] == np.__version__
+    assert "revision" in manifest["environment"]["git"]
+    assert manifest["timings_s"]["data"] >= 0 and manifest["seeds"]["data"] == 0
+    results = _results(out)
+    failures = results["failures"]
+    assert rc == (1 if failures else 0)
+    assert not failures, failures  # every stage of the quick run must work
+    assert set(results["models"]) == {"edmd-r2logr", "edmd-rlogr", "ae8-reconstruction", "ae8-koopman"}
+    for name, m in results["models"].items():
+        seed0 = m["seeds"]["0"]
+        assert seed0["status"] == "ok", name
+        assert len(seed0["metrics"]["3s"]["ME"]) == 2 and seed0["spectral_radius"] > 0
+        assert (out / seed0["model_dir"] / "model.json").is_file()
+        cert = m["certification"]["0"]
+        assert cert["status"] == "ok", (name, cert.get("error"))
+        assert cert["lipschitz"]["value"] >= cert["lipschitz"]["lower"] > 0
+        assert cert["w_max"] > 0 and "invariant_exists" in cert
+        assert (out / seed0["model_dir"] / "certificate.json").is_file()
+        for method, tube in cert["methods"].items():
+            assert len(tube["radius"]) == results["test"]["n_steps"] + 1, method
+            assert 0.0 <= tube["coverage"]["fraction_inside"] <= 1.0
+    # EDMD's decoder is linear: its certified constant is ||C||_2 exactly, no gap to the lower bound
+    lip = results["models"]["edmd-r2logr"]["certification"]["0"]["lipschitz"]
+    assert lip["value"] == pytest.approx(lip["lower"], rel=1e-6)
+    # mean over seeds in the summary equals the mean of the per-seed numbers
+    m = results["models"]["edmd-r2logr"]
+    me = np.mean([s["metrics"]["3s"]["ME"] for s in m["seeds"].values()], axis=0)
+    assert m["summary"]["3s"]["ME"]["mean"] == pytest.approx(me.tolist())
+    for ext in ("png", "pdf"):
+        for stem in ("predictions", "phase_plane_paper", "phase_plane_sound", "radius_vs_error"):
+            assert (out / "figures" / f"{stem}.{ext}").stat().st_size > 0
+    assert (out / "tables" / "table1_3s.md").is_file() and (out / "tables" / "table1_3s.tex").is_file()
+    report = (out / "report.md").read_text()
+    assert "## Verdict" in report and "0.350" in report
+    assert not list(out.parent.glob("run.partial-*"))
+
+
+def test_same_config_same_numbers(quick_run, tmp_path):
+    """A second run of a subset of the quick configuration reproduces the first run's numbers exactly."""
+    out, _ = quick_run
+    cfg = tmp_path / "subset.toml"
+    cfg.write_text("[quick.autoencoder.koopman]\nenabled = false\n[quick.evaluation]\nenabled = false\n"
+                   "[quick.edmd]\nkernels = ['rlogr']\n")
+    config = load_config(cfg, quick=True)
+    again = run_reproduction(config, tmp_path / "again")
+    first, second = _results(out), _results(again.path)
+    assert set(second["models"]) == {"edmd-rlogr", "ae8-reconstruction"}
+    for name in second["models"]:
+        assert second["models"][name] == first["models"][name], name
+    assert second["data"] == first["data"] and second["test"] == first["test"]
+    with np.load(out / "arrays.npz") as a, np.load(again.path / "arrays.npz") as b:
+        np.testing.assert_array_equal(a["pred/ae8-reconstruction/seed1"], b["pred/ae8-reconstruction/seed1"])
+
+
+def _tiny_config(**certify):
+    c = load_config(quick=True)
+    c["autoencoder"]["enabled"] = False
+    c["evaluation"]["enabled"] = False
+    c["edmd"]["kernels"] = ["r2logr"]
+    c["edmd"]["seeds"] = [0]
+    c["certify"].update(certify)
+    return c
+
+
+def test_failing_stage_is_recorded_and_the_run_goes_on(tmp_path):
+    c = _tiny_config(methods=["no-such-method"])
+    c["edmd"]["kernels"] = ["r2logr", "rlogr"]
+    res = run_reproduction(c, tmp_path / "run")
+    assert not res.ok
+    stages = {f["stage"] for f in res.failures}
+    assert stages == {"certify/edmd-r2logr/seed0", "certify/edmd-rlogr/seed0"}
+    results = _results(res.path)
+    assert results["models"]["edmd-rlogr"]["seeds"]["0"]["status"] == "ok"  # the run went on
+    cert = results["models"]["edmd-r2logr"]["certification"]["0"]
+    assert cert["status"] == "failed" and "no-such-method" in cert["error"]
+    report = (res.path / "report.md").read_text()
+    assert "certify/edmd-r2logr/seed0" in report and "2 stage(s) failed" in report
+    rc = main(["reproduce", "--quick", "--out", str(tmp_path / "cli"), "--no-progress", "--config",
+               str(_write(tmp_path, "[quick.certify]\nmethods = ['no-such-method']\n"
+                                    "[quick.autoencoder]\nenabled = false\n[quick.edmd]\nseeds = [0]\n"
+                                    "kernels = ['r2logr']\n[quick.evaluation]\nenabled = false\n"))])
+    assert rc == 1
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return p
+
+
+def test_interrupted_run_leaves_the_previous_run_intact(tmp_path):
+    out = tmp_path / "run"
+    c = _tiny_config()
+    c["certify"]["seeds"] = []  # nothing to certify: fast
+    first = run_reproduction(c, out)
+    before = (out / "results.json").read_bytes()
+
+    def interrupt(n_done, n_total, message):
+        if message.startswith("fit"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_reproduction(c, out, progress=interrupt)
+    assert first.ok and (out / "results.json").read_bytes() == before
+    assert json.loads((out / "manifest.json").read_text())["complete"] is True
+    assert not list(tmp_path.glob("run.partial-*"))
+    # a half-written folder of a killed run (its process is gone) is cleaned up by the next run
+    stale = tmp_path / "run.partial-999999999"
+    (stale / "models").mkdir(parents=True)
+    run_reproduction(c, out)
+    assert not stale.exists()
+
+
+def test_refuses_to_replace_a_folder_that_is_not_a_run(tmp_path):
+    keep = tmp_path / "mine"
+    keep.mkdir()
+    (keep / "thesis.tex").write_text("precious")
+    with pytest.raises(ConfigError, match="not a koopman-uq run folder"):
+        run_reproduction(_tiny_config(), keep)
+    assert (keep / "thesis.tex").read_text() == "precious"
+    assert main(["reproduce", "--quick", "--out", str(keep), "--no-progress"]) == 2
