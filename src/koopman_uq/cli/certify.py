@@ -105,6 +105,9 @@ def summary(cert, path) -> str:
     ref = cert.reference or {}
     m = (ref.get("methods") or {}).get(cert.default_method or "", {})
     if "horizon_s" in m:
-        lines.append(f"  horizon (radius <= {ref['threshold']:g}) : {m['horizon_s']:.3g} s on {ref['split']} "
-                     f"trajectory 0 ({ref['n_steps']} steps)")
+        whole = m["radius_final"] <= ref["threshold"]
+        lines.append(f"  horizon (radius <= {ref['threshold']:g}) : "
+                     + (f">= {m['horizon_s']:.3g} s (the whole" if whole
+                        else f"{m['horizon_s']:.3g} s (of the")
+                     + f" {ref['n_steps']}-step {ref['split']} trajectory 0)")
     return "\n".join(lines)

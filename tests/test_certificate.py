@@ -1,0 +1,131 @@
+import json
+
+import numpy as np
+import pytest
+from _tube_fixtures import data_from_residuals, linear_state_model
+
+from koopman_uq.certify.base import SOUND
+from koopman_uq.certify.certificate import (
+    CERTIFICATE_JSON,
+    CERTIFICATE_NPZ,
+    certify,
+    load_certificate,
+    prediction_radii,
+)
+from koopman_uq.exceptions import ConfigError, ModelFileError
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rng = np.random.default_rng(0)
+    A = np.array([[0.9, 0.2], [-0.1, 0.85]])
+    model = linear_state_model(A, np.array([[0.0], [1.0]]))
+    u = rng.uniform(-1, 1, (12, 40, 1))
+    data = data_from_residuals(model, rng.uniform(-1, 1, (12, 2)), u, rng.uniform(-0.01, 0.01, (12, 40, 2)))
+    train, val = data.subset(slice(0, 8)), data.subset(slice(8, 12))
+    return model, train, val
+
+
+def test_certify_records_everything_and_survives_failing_methods(setup):
+    model, train, val = setup
+    calls = []
+    cert = certify(model, train, validation=val, max_steps=60, progress=lambda *a: calls.append(a))
+    assert cert.spectral_radius == pytest.approx(model.spectral_radius)
+    assert cert.lipschitz["value"] == pytest.approx(1.0, rel=1e-9)  # identity decoder
+    assert cert.r_max == pytest.approx(0.0, abs=1e-15) and cert.r_max_split == "train"
+    assert cert.residual.split == "train" and cert.residual.check.split == "validation"
+    assert cert.invariant.exists  # Schur-stable Phi with a small box
+    assert {"paper-box", "paper-mrpi"} <= set(cert.methods)
+    # every registered method is either fitted or recorded with its error
+    from koopman_uq.certify.base import TUBE_METHODS
+
+    assert set(cert.methods) | set(cert.method_errors) == set(TUBE_METHODS)
+    assert cert.default_method in cert.sound_methods()
+    assert cert.method_info["paper-box"]["guarantee"] == SOUND
+    assert calls[-1][0] == calls[-1][1]  # progress reached n_total
+    ref = cert.reference["methods"][cert.default_method]
+    assert ref["coverage"]["all_inside"]
+
+
+def test_save_load_round_trip_and_prediction_radii(setup, tmp_path):
+    model, train, val = setup
+    cert = certify(model, train, validation=val, methods=["paper-box", "paper-mrpi"], max_steps=50)
+    assert cert.default_method == "paper-box"
+    assert prediction_radii(tmp_path, model, val.x[0, 0], val.u[0], None) == {}  # no certificate yet
+    cert.save(tmp_path)
+    doc = json.loads((tmp_path / CERTIFICATE_JSON).read_text())
+    assert doc["invariant_set"]["exists"] and doc["residual_set"]["split"] == "train"
+    assert "assumption" in doc["methods"]["paper-box"]["info"]
+    loaded = load_certificate(tmp_path)
+    x0, u = val.x[0, 0], val.u[0]
+    roll = model.predict(x0, u)
+    a = cert.radii(model, x0, u, roll)
+    b = loaded.radii(model, x0, u, roll)
+    for name in a:
+        np.testing.assert_array_equal(a[name].radius, b[name].radius)
+    np.testing.assert_array_equal(loaded.residual.half_widths, cert.residual.half_widths)
+    np.testing.assert_array_equal(loaded.invariant.half_widths, cert.invariant.half_widths)
+    out = prediction_radii(tmp_path, model, x0, u, roll)
+    np.testing.assert_array_equal(out["radius"], a["paper-box"].radius)
+    assert "radius_calibrated" not in out
+    est = prediction_radii(tmp_path, model, x0, u, roll, method="paper-mrpi")
+    np.testing.assert_array_equal(est["radius"], a["paper-mrpi"].radius)
+    with pytest.raises(ConfigError, match="not in the certificate"):
+        prediction_radii(tmp_path, model, x0, u, roll, method="hull")
+    other = linear_state_model(np.eye(2) * 0.5, np.ones((2, 1)))
+    with pytest.raises(ModelFileError, match="different model"):
+        prediction_radii(tmp_path, other, x0, u, roll)
+
+
+def test_unstable_model_certifies_with_a_recorded_failure(setup):
+    _, train, val = setup
+    model = linear_state_model(np.array([[1.001, 0.0], [0.0, 0.5]]), np.array([[0.0], [1.0]]))
+    cert = certify(model, train, validation=val, methods=["paper-box", "paper-mrpi"], max_steps=20)
+    assert not cert.invariant.exists and cert.invariant.status == "not_schur_stable"
+    assert "paper-mrpi" in cert.method_errors and "spectral radius" in cert.method_errors["paper-mrpi"]
+    assert cert.default_method == "paper-box"
+
+
+def test_bad_requests_and_corrupt_files(setup, tmp_path):
+    model, train, val = setup
+    with pytest.raises(ConfigError, match="unknown tube method"):
+        certify(model, train, methods=["nope"])
+    with pytest.raises(ConfigError, match="default_method"):
+        certify(model, train, methods=["paper-box"], default_method="paper-mrpi", max_steps=5)
+    (tmp_path / CERTIFICATE_JSON).write_text("{not json")
+    with pytest.raises(ModelFileError, match="corrupt"):
+        load_certificate(tmp_path)
+    cert = certify(model, train, methods=["paper-box"], max_steps=5)
+    cert.save(tmp_path)
+    (tmp_path / CERTIFICATE_NPZ).unlink()
+    with pytest.raises(ModelFileError, match="missing"):
+        load_certificate(tmp_path)
+
+
+def test_cli_certify_writes_certificate_for_edmd(tmp_path):
+    edmd = pytest.importorskip("koopman_uq.models.edmd")
+    from koopman_uq.cli import main
+    from koopman_uq.data import TrajectorySet
+
+    rng = np.random.default_rng(1)
+    x = np.empty((20, 31, 2))
+    u = rng.uniform(-1, 1, (20, 30, 1))
+    x[:, 0] = rng.uniform(-1, 1, (20, 2))
+    for k in range(30):  # a mildly nonlinear system
+        x[:, k + 1] = np.stack([x[:, k, 0] + 0.01 * x[:, k, 1],
+                                x[:, k, 1] + 0.01 * (-x[:, k, 0] - 0.3 * x[:, k, 1] + u[:, k, 0]
+                                                     - 0.2 * x[:, k, 0] ** 3)], axis=1)
+    data = TrajectorySet(x, u, 0.01)
+    data.save(tmp_path / "data.npz")
+    train, _, _ = data.split((0.7, 0.2, 0.1), seed=3)
+    model = edmd.EDMD(n_centers=10).fit(train)
+    model.fit_info_["split"] = {"fractions": [0.7, 0.2, 0.1], "seed": 3}
+    model.save(tmp_path / "m")
+    code = main(["certify", "--model", str(tmp_path / "m"), "--data", str(tmp_path / "data.npz"),
+                 "--method", "paper-box", "--method", "paper-mrpi", "--max-steps", "30", "--no-progress"])
+    assert code == 0
+    doc = json.loads((tmp_path / "m" / CERTIFICATE_JSON).read_text())
+    assert doc["splits"]["train"] == train.n_trajectories
+    assert doc["lipschitz"]["value"] == pytest.approx(np.linalg.norm(model.decoder_network().weights[0], 2),
+                                                      rel=1e-6)
+    assert main(["certify", "--model", str(tmp_path / "m"), "--data", str(tmp_path / "nope.npz")]) == 2
