@@ -169,18 +169,25 @@ def test_verdict_is_computed_from_results(run_dir):
     assert "calibrated" in text and "unbounded" in text
 
 
+def _panel_texts(fig):
+    return " ".join([ax.get_title(loc="left") for ax in fig.axes] + [t.get_text() for ax in fig.axes
+                                                                   for t in ax.texts])
+
+
 def test_phase_plane_says_when_the_set_is_not_drawn(run_dir):
     with np.load(run_dir / "arrays.npz") as f:
         arrays = {k: f[k] for k in f.files}
     fig = plot_phase_plane(load(run_dir), arrays, "paper")
-    texts = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
-    assert "not drawn: no finite bound" in texts  # model B: infinite from 1 s
-    assert re.search(r"not drawn: \d\.\de\+\d+x the orbit", texts)  # model A: 10^(210/30) at 2.1 s
+    texts = _panel_texts(fig)
+    assert "NOT DRAWN (infinite)" in texts  # model B: infinite from 1 s
+    assert re.search(r"NOT DRAWN \(\d\.\de\+\d+ x the orbit\)", texts)  # model A: 10^(210/30) at 2.1 s
+    # model A at 0.5 s: 10^(50/30) = 46 > 10 x the extent 2; B at 0.5 s: 1e5
+    assert not [p for ax in fig.axes for p in ax.patches]
     fig = plot_phase_plane(load(run_dir), arrays, "sound")
     patches = [p for ax in fig.axes for p in ax.patches]
     assert len(patches) == 8  # hull disks at four times for both models
-    texts = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
-    assert "OUTSIDE" in texts  # B at 2.9 s: error 0.29 > 0.25
+    assert "true state OUTSIDE" in _panel_texts(fig)  # B at 2.9 s: error 0.29 > 0.25
+    assert _panel_texts(fig).count("OUTSIDE") == 1
 
 
 def test_write_everything_and_report_links(run_dir):
