@@ -114,3 +114,18 @@ def test_factor_leading_columns_solve_equals_separate_fit(method, ridge):
                                rtol=1e-10, atol=1e-12)
     if ridge == 0:  # a target that is one of the leading columns is recovered exactly
         np.testing.assert_allclose(fac.solve(F[:, 1], n_leading=4).coef, [0, 1, 0, 0], atol=1e-12)
+
+
+def test_rank_deficient_solution_has_the_reported_rank():
+    # Columns 3..5 repeat columns 0..2 up to 1e-13: numerically rank 3 at M = 2000. The minimum-norm
+    # solution must be the truncated one (numpy.linalg.lstsq with its default cutoff eps * max(M, p)),
+    # not a solve that keeps the 1e-13 directions and blows the coefficients up.
+    rng = np.random.default_rng(7)
+    base = rng.normal(size=(2000, 3))
+    F = np.hstack([base, base + 1e-13 * rng.normal(size=(2000, 3))])
+    Y = base @ rng.normal(size=(3, 2)) + 1e-3 * rng.normal(size=(2000, 2))
+    res = lstsq(F, Y, method="householder")
+    assert res.rank == 3
+    ref = np.linalg.lstsq(F, Y, rcond=None)[0]
+    np.testing.assert_allclose(res.coef, ref, rtol=1e-6, atol=1e-8)
+    assert np.linalg.norm(res.coef) < 10 * np.linalg.norm(ref)

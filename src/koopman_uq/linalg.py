@@ -98,8 +98,10 @@ class QRFactor:
             cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
         if rank == k:
             coef_s = scipy.linalg.solve_triangular(Rk, QtY[:k], check_finite=False)
-        else:  # rank-deficient: minimum-norm solution through the small triangular factor
-            coef_s = np.linalg.lstsq(Rk, QtY[:k], rcond=None)[0]
+        else:  # rank-deficient: minimum-norm solution through the small triangular factor,
+            # truncated at the same relative tolerance that defined `rank` (numpy's default rcond,
+            # eps * k, would keep directions below it and return a solution of higher rank)
+            coef_s = np.linalg.lstsq(Rk, QtY[:k], rcond=max(M, p) * np.finfo(float).eps)[0]
         coef = coef_s / self.scale[:k, None]
         return LstsqResult(coef[:, 0] if squeeze else coef, cond, rank, self.ridge, self.method)
 
