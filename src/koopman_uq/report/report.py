@@ -116,6 +116,18 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += [f"- Test trajectory: x0 = {t.get('x0')}, signal `{t.get('signal')}`, {t.get('n_steps')} "
                 f"steps ({t.get('n_steps', 0) * t.get('dt', 0.01):g} s); metrics over "
                 f"{t.get('horizons_s')} s."]
+    cfg = _load(run_dir, "config.json")
+    if cfg.get("certify"):
+        c = cfg["certify"]
+        methods = c.get('methods') or 'all registered'
+        out += [f"- Certification (koopman_uq.certify.certify): methods {methods}, "
+                f"Lipschitz solver `{c.get('lipschitz_solver')}`, tubes precomputed for {c.get('max_steps')} "
+                f"steps; W and r_max on the training split (checked on validation); calibrated tubes "
+                f"calibrated on the `{c.get('calibration')}` split (never used for fitting)."]
+    if cfg.get("evaluation", {}).get("enabled"):
+        e = cfg["evaluation"]
+        out += [f"- Evaluation (koopman_uq.evaluation): {e.get('n_trajectories')} held-out trajectories, "
+                f"seed {e.get('seed')}, options {e.get('options')}."]
     for mname, m in results.get("models", {}).items():
         seeds = [int(k) for k in m.get("seeds", {})]
         certs = [int(k) for k in m.get("certification") or {}]
