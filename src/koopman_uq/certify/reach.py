@@ -1,0 +1,536 @@
+"""Data-driven reachability tube of the TRUE state (any state dimension).
+
+The state space is cut into a grid of boxes ("cells"). In every cell with enough training pairs a
+local one-step model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, u, x (x) u, u^2, 1]``, is fit by
+least squares; for a known input it is affine in x. Its training residuals ``r = x+ - f_c(x, u)``
+span a convex hull ``H_c``; the widened set ``W_c = {r : a_i^T r <= b_i + delta_c}`` pushes every facet
+of ``H_c`` out by ``delta_c = margin * diam(H_c)``.
+
+Assumption (checked exactly by `ReachTube.check_assumption`): whenever the true state ``x_k`` lies in
+cell c (half-open cells), the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial
+state is the given ``x0``. Under it the true state lies in the reach set
+``X_{k+1} = U_c [f_c(X_k n cell_c, u_k) (+) W_c]``, propagated as one convex polytope (vertex list)
+per cell: each cell's piece is mapped (exact for an affine map), summed with ``W_c`` (exact), clipped
+to every cell it touches (exact), and the clipped parts landing in one cell are replaced by their
+convex hull (an over-approximation, the only one). The radius is the farthest vertex of the reach
+set from the prediction ``x_hat_k`` (exact for a union of polytopes). Once the reach set touches a
+cell without a model (outside the data), the radius is infinite.
+
+The margin is chosen on held-out data (the ``calibration`` set passed to ``fit``): the smallest
+margin with a clean check there, times a safety factor. Never on the test data.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import time
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+
+from koopman_uq.certify.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.certify.tube_utils import AssumptionCheck
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
+
+logger = logging.getLogger(__name__)
+
+
+def _assumption(margin: float) -> str:
+    return ("the initial state is x0, and whenever the true state x_k lies in a grid cell c the true "
+            "one-step residual x_{k+1} - f_c(x_k, u_k) of that cell's affine model lies in the cell's "
+            f"training-residual hull with every facet pushed out by {margin:.4g} x the hull's diameter")
+
+
+def features(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``phi(x, u) = [x, u, x (x) u, u^2, 1]`` for ``x (P, n)``, ``u (P, m)``; returns ``(P, n+m+nm+m+1)``."""
+    P = x.shape[0]
+    xu = (x[:, :, None] * u[:, None, :]).reshape(P, -1)
+    return np.concatenate([x, u, xu, u**2, np.ones((P, 1))], axis=1)
+
+
+def _prune(P: np.ndarray) -> np.ndarray:
+    """Vertices of conv(P). A failed hull (flat set) keeps all points: the same set, just more rows."""
+    n = P.shape[1]
+    if n == 1:
+        return np.array([[P.min()], [P.max()]])
+    if P.shape[0] <= n + 1:
+        return P
+    try:
+        return P[ConvexHull(P).vertices]
+    except (QhullError, ValueError):
+        return np.unique(P, axis=0)
+
+
+def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """conv(P) intersected with the box [lo, hi], as a vertex list (exact), or None if empty.
+
+    For a half-space: conv(P) n H = conv(inside points, crossings of every segment inside-outside);
+    every edge is such a segment, so no adjacency is needed.
+    """
+    n = P.shape[1]
+    for j in range(n):
+        for bound, sign in ((hi[j], 1.0), (lo[j], -1.0)):
+            s = sign * (P[:, j] - bound)
+            inside = s <= 0
+            if inside.all():
+                continue
+            if not inside.any():
+                return None
+            Pi, Po, si, so = P[inside], P[~inside], s[inside], s[~inside]
+            t = si[:, None] / (si[:, None] - so[None, :])
+            X = Pi[:, None, :] + t[..., None] * (Po[None, :, :] - Pi[:, None, :])
+            X[..., j] = bound
+            P = _prune(np.concatenate([Pi, X.reshape(-1, n)]))
+    return P
+
+
+class ReachTube(AbstractTubeMethod):
+    """Reachability tube of the true state (sound under the per-cell residual assumption).
+
+    Parameters
+    ----------
+    cell_size : float
+        Edge of the grid cells (same in every coordinate, in state units).
+    margin : float or "auto"
+        Facet push-out as a multiple of each cell's residual-hull diameter. "auto": the smallest
+        margin with a clean check on the ``calibration`` data of ``fit`` times ``safety``, at least
+        ``min_margin`` (without calibration data: ``default_margin``, flagged as not validated).
+    min_points : int
+        Pairs a cell needs to get a model (fewer: the cell is unmodelled).
+    stop_radius : float
+        Propagation stops (radius infinite from there) once the radius passes this value.
+    max_pieces : int
+        Propagation stops when the reach set spans more cells than this.
+    """
+
+    name = "reach"
+    guarantee = SOUND
+
+    def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 2.0,
+                 min_margin: float = 0.05, default_margin: float = 1.0, min_points: int = 30,
+                 pool_points: int = 0, stop_radius: float = 5.0, max_pieces: int = 5000):
+        self.cell_size = cell_size
+        self.margin = margin
+        self.safety = safety
+        self.min_margin = min_margin
+        self.default_margin = default_margin
+        self.min_points = min_points
+        self.pool_points = pool_points
+        self.stop_radius = stop_radius
+        self.max_pieces = max_pieces
+
+    # --- fitting -----------------------------------------------------------------------------------
+
+    def fit(self, model, train, calibration=None):
+        """Fit per-cell models and residual hulls on ``train``; choose the margin on ``calibration``."""
+        t0 = time.perf_counter()
+        h = float(self.cell_size)
+        if not h > 0:
+            raise ConfigError(f"cell_size must be > 0, got {self.cell_size}")
+        p = train.pairs()
+        n, m = train.n_states, train.n_inputs
+        self.n_states_, self.n_inputs_ = n, m
+        self.grid_lo_ = p.x.min(axis=0) - 1e-9
+        self.grid_shape_ = tuple(int(s) for s in np.floor((p.x.max(axis=0) - self.grid_lo_) / h) + 1)
+        keys = self._keys(p.x)
+        order = np.argsort(keys, kind="stable")
+        uniq, start, counts = np.unique(keys[order], return_index=True, return_counts=True)
+        F_all = features(p.x, p.u)
+        n_feat = F_all.shape[1]
+        need = max(int(self.min_points), 2 * n_feat, n + 2)
+        cells, thetas, hull_v, spreads = [], [], [], []
+        for key, s0, c in zip(uniq, start, counts, strict=True):
+            if c < need:
+                continue
+            idx = order[s0:s0 + c]
+            if c < int(self.pool_points):
+                idx = self._pooled(p.x, key, idx)
+            F = F_all[idx]
+            theta = np.linalg.lstsq(F, p.x_next[idx], rcond=None)[0]  # small, well-posed per cell
+            r = p.x_next[idx] - F @ theta
+            A, _ = _hull_hrep(r)
+            if A is None:  # flat residual set: no full-dimensional hull to widen
+                continue
+            cells.append(key)
+            thetas.append(theta)
+            hull_v.append(_prune(r))
+            spreads.append(np.maximum(r.max(axis=0) - r.min(axis=0), 1e-12))
+        if not cells:
+            raise DataError(f"no grid cell of size {h} holds {need} training pairs; use a larger "
+                            "cell_size or more data")
+        self.cells_ = np.asarray(cells, dtype=np.int64)
+        self.theta_ = np.stack(thetas)  # (C, n_feat, n)
+        self.spread_ = np.stack(spreads)  # (C, n) per-coordinate residual range
+        self.hull_offsets_ = np.concatenate([[0], np.cumsum([v.shape[0] for v in hull_v])])
+        self.hull_v_ = np.concatenate(hull_v)
+        self._index = {int(k): i for i, k in enumerate(self.cells_)}
+        # --- margin -------------------------------------------------------------------------------
+        self.needed_margin_ = None
+        if self.margin == "auto":
+            if calibration is not None:
+                self.margin_, self.needed_margin_, n_held = self._auto_margin(calibration.pairs())
+                self.margin_source_ = (f"auto: {self.safety:g} x the smallest margin with a clean check "
+                                       f"on {n_held} held-out pairs ({self.needed_margin_:.4g}), "
+                                       f"at least {self.min_margin:g}")
+            else:
+                self.margin_ = float(self.default_margin)
+                self.margin_source_ = "default (NOT validated: no held-out data was given to fit)"
+        else:
+            self.margin_ = float(self.margin)
+            if not self.margin_ >= 0:
+                raise ConfigError(f"margin must be >= 0 or 'auto', got {self.margin}")
+            self.margin_source_ = "user"
+        self._build_vertices()
+        self.fit_time_s_ = time.perf_counter() - t0
+        logger.info("reach tube: %d cells, margin %.4g (%s), %.2f s", len(cells), self.margin_,
+                    self.margin_source_, self.fit_time_s_)
+        return self
+
+    def _widened(self, margin: float):
+        """Vertex lists and H-representations of ``W_c = H_c (+) margin * spread_c * [-1, 1]^n``."""
+        n = self.n_states_
+        corners = np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
+        verts, A_all, b_all = [], [], []
+        for i in range(self.cells_.size):
+            Hv = self.hull_v_[self.hull_offsets_[i]:self.hull_offsets_[i + 1]]
+            V = _prune((Hv[:, None, :] + (margin * self.spread_[i]) * corners[None]).reshape(-1, n))
+            A, b = _hull_hrep(V)
+            if A is None:  # margin 0 on a thin hull: fall back to the hull itself
+                A, b = _hull_hrep(Hv)
+            verts.append(V)
+            A_all.append(A)
+            b_all.append(b)
+        return verts, A_all, b_all
+
+    def _build_vertices(self):
+        verts, self._A, self._b = self._widened(self.margin_)
+        self.w_offsets_ = np.concatenate([[0], np.cumsum([v.shape[0] for v in verts])])
+        self.w_vertices_ = np.concatenate(verts)
+
+    def _auto_margin(self, pairs):
+        """Smallest margin on a geometric grid with no held-out violation, times ``safety``."""
+        keys = self._keys(pairs.x)
+        ci = np.array([self._index.get(int(k), -1) for k in keys])
+        ok = ci >= 0
+        F = features(pairs.x[ok], pairs.u[ok])
+        ci = ci[ok]
+        r = pairs.x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[ci])
+        grid = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
+
+        def clean(m):
+            _, A_all, b_all = self._widened(m)
+            return all(not np.any(r[ci == i] @ A_all[i].T - b_all[i] > 1e-12 * (1 + np.abs(b_all[i])))
+                       for i in np.unique(ci))
+
+        # W_c grows with the margin, so cleanliness is monotone: bisect on the grid
+        found = None
+        if clean(grid[-1]):
+            a, b = -1, grid.size - 1  # clean(grid[b]) holds, grid[a] is not known clean
+            while b - a > 1:
+                mid = (a + b) // 2
+                if clean(grid[mid]):
+                    b = mid
+                else:
+                    a = mid
+            found = float(grid[b])
+        if found is None:
+            raise DataError("no margin up to 1000 x the residual spread gives a clean check on the "
+                            "held-out data: the per-cell models do not describe it; use smaller cells")
+        return max(float(self.min_margin), float(self.safety) * found), found, int(ok.sum())
+
+    def _pooled(self, x: np.ndarray, key: int, idx: np.ndarray) -> np.ndarray:
+        """Pairs within the cell grown by half-cell steps (at most one cell each side) until
+        ``pool_points`` are in: a sparse cell gets a model and a hull from more data."""
+        h = float(self.cell_size)
+        lo = self.grid_lo_ + np.asarray(np.unravel_index(key, self.grid_shape_)) * h
+        for grow in (0.5 * h, h):
+            inside = np.all((x >= lo - grow) & (x <= lo + h + grow), axis=1)
+            idx = np.flatnonzero(inside)
+            if idx.size >= int(self.pool_points):
+                break
+        return idx
+
+    def _keys(self, x: np.ndarray) -> np.ndarray:
+        """Flat cell index of states ``x (P, n)``; -1 outside the grid (half-open cells)."""
+        idx = np.floor((x - self.grid_lo_) / float(self.cell_size)).astype(np.int64)
+        shape = np.asarray(self.grid_shape_)
+        ok = np.all((idx >= 0) & (idx < shape), axis=1)
+        flat = np.full(x.shape[0], -1, dtype=np.int64)
+        if ok.any():
+            flat[ok] = np.ravel_multi_index(tuple(idx[ok].T), self.grid_shape_)
+        return flat
+
+    def _residual_excess(self, x, u, x_next):
+        """For pairs: model index (-1 if unmodelled) and ``max_i (a_i^T r - b_i)`` over the facets of
+        the widened set (<= 0: inside)."""
+        keys = self._keys(x)
+        ci = np.array([self._index.get(int(k), -1) for k in keys], dtype=np.int64)
+        excess = np.full(x.shape[0], np.nan)
+        F = features(x, u)
+        for i in np.unique(ci[ci >= 0]):
+            sel = ci == i
+            r = x_next[sel] - F[sel] @ self.theta_[i]
+            excess[sel] = np.max(r @ self._A[i].T - self._b[i], axis=1)
+        return ci, excess
+
+    def _check(self):
+        if not hasattr(self, "theta_"):
+            raise NotFittedError("this ReachTube is not fitted yet; call fit(model, train, calibration)")
+
+    # --- propagation -------------------------------------------------------------------------------
+
+    def _affine(self, i: int, u: np.ndarray):
+        """``x+ = M x + v`` of cell model i at input ``u (m,)``."""
+        n, m = self.n_states_, self.n_inputs_
+        th = self.theta_[i]
+        M = th[:n].T.copy()
+        xu = th[n + m:n + m + n * m].reshape(n, m, n)  # feature x_a u_j -> row a*m + j
+        M += np.einsum("ajb,j->ba", xu, u)
+        v = th[n:n + m].T @ u + th[n + m + n * m:n + 2 * m + n * m].T @ (u**2) + th[-1]
+        return M, v
+
+    def reach_sets(self, x0: np.ndarray, u: np.ndarray):
+        """Propagate the reach set from ``x0 (n,)`` under ``u (T, m)``.
+
+        Yields, per step k = 0..T, a list of vertex arrays (one convex piece per cell), or None from
+        the step where the set leaves the modelled cells (or grows past ``max_pieces`` cells).
+        """
+        self._check()
+        n = self.n_states_
+        h = float(self.cell_size)
+        x0 = np.asarray(x0, dtype=float).reshape(n)
+        k0 = int(self._keys(x0[None])[0])
+        if k0 < 0 or k0 not in self._index:
+            yield None
+            return
+        two = n == 2
+        pieces = {k0: [tuple(x0)] if two else x0[None].copy()}
+        wlist = {}
+        yield [np.asarray(V, dtype=float) for V in pieces.values()]
+        shape = np.asarray(self.grid_shape_)
+        for k in range(u.shape[0]):
+            new: dict[int, list[np.ndarray]] = {}
+            for key, V in pieces.items():
+                i = self._index[key]
+                M, v = self._affine(i, u[k])
+                Wv = self.w_vertices_[self.w_offsets_[i]:self.w_offsets_[i + 1]]
+                if two:  # ordered polygons: exact sums and clips, hulls only to merge
+                    if i not in wlist:
+                        wlist[i] = _hull2([tuple(w) for w in Wv.tolist()])
+                    Y = _mink2(_affine2(V, M, v), wlist[i])
+                    ymin = np.array([min(p[0] for p in Y), min(p[1] for p in Y)])
+                    ymax = np.array([max(p[0] for p in Y), max(p[1] for p in Y)])
+                else:
+                    Y = _prune(((V @ M.T + v)[:, None, :] + Wv[None]).reshape(-1, n))
+                    ymin, ymax = Y.min(axis=0), Y.max(axis=0)
+                lo_i = np.floor((ymin - self.grid_lo_) / h).astype(np.int64)
+                hi_i = np.floor((ymax - self.grid_lo_) / h).astype(np.int64)
+                for idx in itertools.product(*(range(a, b + 1) for a, b in zip(lo_i, hi_i, strict=True))):
+                    idx = np.asarray(idx)
+                    box_lo = self.grid_lo_ + idx * h
+                    if two:
+                        C = _clip2(Y, box_lo.tolist(), (box_lo + h).tolist())
+                    else:
+                        C = _clip(Y, box_lo, box_lo + h)
+                    if C is None:
+                        continue
+                    if np.any(idx < 0) or np.any(idx >= shape):
+                        yield None
+                        return
+                    dest = int(np.ravel_multi_index(tuple(idx), self.grid_shape_))
+                    if dest not in self._index:
+                        yield None
+                        return
+                    new.setdefault(dest, []).append(C)
+            if len(new) > self.max_pieces:
+                yield None
+                return
+            if two:
+                pieces = {key: (parts[0] if len(parts) == 1 else _hull2([p for q in parts for p in q]))
+                          for key, parts in new.items()}
+                yield [np.asarray(V, dtype=float) for V in pieces.values()]
+            else:
+                pieces = {key: (parts[0] if len(parts) == 1 else _prune(np.concatenate(parts)))
+                          for key, parts in new.items()}
+                yield list(pieces.values())
+
+    def radius(self, model, x0, u, rollout) -> TubeRadius:
+        """Farthest point of the reach set from ``rollout.x`` at every step, ``(T+1,)``."""
+        self._check()
+        u = np.asarray(u, dtype=float)
+        x_hat = np.asarray(rollout.x, dtype=float)
+        T = u.shape[0]
+        if x_hat.shape != (T + 1, self.n_states_):
+            raise DimensionError(f"rollout.x must be ({T + 1}, {self.n_states_}), got {x_hat.shape}")
+        radius = np.full(T + 1, np.inf)
+        warnings = []
+        stopped = None
+        for k, sets in enumerate(self.reach_sets(x0, u)):
+            if sets is None:
+                stopped = k
+                warnings.append(f"the reach set leaves the modelled cells at step {k} "
+                                f"(t = {k * model.dt_:.3g} s): no bound from there on")
+                break
+            V = np.concatenate(sets)
+            radius[k] = float(np.max(np.linalg.norm(V - x_hat[k], axis=1)))
+            if radius[k] > self.stop_radius:
+                stopped = k + 1
+                warnings.append(f"propagation stopped at step {k} (radius {radius[k]:.3g} > "
+                                f"stop_radius {self.stop_radius:g})")
+                break
+        if stopped is not None:
+            radius[stopped:] = np.inf
+        if self.margin_source_.startswith("default"):
+            warnings.append("margin not validated on held-out data")
+        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
+                          assumption=_assumption(self.margin_), warnings=tuple(warnings))
+
+    # --- assumption check --------------------------------------------------------------------------
+
+    def check_assumption(self, model, x_true: np.ndarray, u: np.ndarray) -> AssumptionCheck:
+        """Exact check along ``x_true (T+1, n)``, ``u (T, m)``: every residual of the visited cell's
+        model must lie in its widened hull. Steps in unmodelled cells are counted as unchecked."""
+        self._check()
+        x_true = np.asarray(x_true, dtype=float)
+        u = np.asarray(u, dtype=float)
+        ci, excess = self._residual_excess(x_true[:-1], u, x_true[1:])
+        ok = ci >= 0
+        bad = ok & (excess > 1e-12)
+        first = int(np.flatnonzero(bad)[0]) if bad.any() else None
+        return AssumptionCheck(self.name, int(ok.sum()), int(bad.sum()), first, int((~ok).sum()), True,
+                               "residual of the visited cell's model inside its widened hull (exact)")
+
+    # --- serialisation ------------------------------------------------------------------------------
+
+    def state(self):
+        self._check()
+        meta = {"name": self.name, "cell_size": float(self.cell_size), "margin": self.margin,
+                "safety": self.safety, "min_margin": self.min_margin, "default_margin": self.default_margin,
+                "min_points": int(self.min_points), "pool_points": int(self.pool_points),
+                "stop_radius": float(self.stop_radius),
+                "max_pieces": int(self.max_pieces), "n_states": self.n_states_, "n_inputs": self.n_inputs_,
+                "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
+                "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
+                "fit_time_s": self.fit_time_s_, "assumption": _assumption(self.margin_)}
+        arrays = {"grid_lo": self.grid_lo_, "cells": self.cells_.astype(float), "theta": self.theta_,
+                    "spread": self.spread_, "hull_offsets": self.hull_offsets_.astype(float),
+                  "hull_vertices": self.hull_v_}
+        return meta, arrays
+
+    @classmethod
+    def from_state(cls, meta, arrays):
+        obj = cls(cell_size=meta["cell_size"], margin=meta["margin"], safety=meta["safety"],
+                  min_margin=meta["min_margin"], default_margin=meta["default_margin"],
+                  min_points=meta["min_points"], pool_points=meta["pool_points"],
+                  stop_radius=meta["stop_radius"],
+                  max_pieces=meta["max_pieces"])
+        obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
+        obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
+        obj.margin_ = float(meta["margin_value"])
+        obj.margin_source_ = meta["margin_source"]
+        obj.needed_margin_ = meta["needed_margin"]
+        obj.fit_time_s_ = float(meta["fit_time_s"])
+        obj.grid_lo_ = np.asarray(arrays["grid_lo"], dtype=float)
+        obj.cells_ = np.asarray(arrays["cells"]).astype(np.int64)
+        obj.theta_ = np.asarray(arrays["theta"], dtype=float)
+        obj.spread_ = np.asarray(arrays["spread"], dtype=float)
+        obj.hull_offsets_ = np.asarray(arrays["hull_offsets"]).astype(np.int64)
+        obj.hull_v_ = np.asarray(arrays["hull_vertices"], dtype=float)
+        obj._index = {int(k): i for i, k in enumerate(obj.cells_)}
+        obj._build_vertices()
+        return obj
+
+
+# --- 2-D convex polygons as counter-clockwise lists of (x, y) tuples ---------------------------------
+# Plain Python on ~10-40 vertices is several times faster than numpy's per-call overhead here.
+
+
+def _hull2(pts) -> list:
+    """Counter-clockwise convex hull (Andrew's monotone chain); collinear points dropped."""
+    P = sorted(set(pts))
+    if len(P) <= 2:
+        return P
+
+    def half(seq):
+        out = []
+        for p in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(P), half(reversed(P))
+    return lower[:-1] + upper[:-1]
+
+
+def _affine2(V, M, v) -> list:
+    m00, m01, m10, m11 = float(M[0, 0]), float(M[0, 1]), float(M[1, 0]), float(M[1, 1])
+    v0, v1 = float(v[0]), float(v[1])
+    Y = [(m00 * x + m01 * y + v0, m10 * x + m11 * y + v1) for x, y in V]
+    return Y[::-1] if m00 * m11 - m01 * m10 < 0 else Y  # a reflection reverses the orientation
+
+
+def _edges_from_lowest(P):
+    i = min(range(len(P)), key=lambda j: (P[j][1], P[j][0]))
+    P = P[i:] + P[:i]
+    n = len(P)
+    return P[0], [(P[(j + 1) % n][0] - P[j][0], P[(j + 1) % n][1] - P[j][1]) for j in range(n)]
+
+
+def _mink2(P, Q) -> list:
+    """Minkowski sum of two convex CCW polygons (points and segments allowed) by merging edges
+    sorted by angle from the lowest vertex: exact, linear size."""
+    if len(P) == 1:
+        return [(q[0] + P[0][0], q[1] + P[0][1]) for q in Q]
+    if len(Q) == 1:
+        return [(p[0] + Q[0][0], p[1] + Q[0][1]) for p in P]
+    p0, eP = _edges_from_lowest(P)
+    q0, eQ = _edges_from_lowest(Q)
+    two_pi = 2 * math.pi
+    edges = sorted(eP + eQ, key=lambda e: math.atan2(e[1], e[0]) % two_pi)
+    x, y = p0[0] + q0[0], p0[1] + q0[1]
+    out = [(x, y)]
+    for ex, ey in edges[:-1]:
+        x += ex
+        y += ey
+        out.append((x, y))
+    return out
+
+
+def _clip2(P, lo, hi):
+    """Sutherland-Hodgman clip of a convex CCW polygon to the box [lo, hi] (exact), or None."""
+    for j, bound, sign in ((0, hi[0], 1.0), (0, lo[0], -1.0), (1, hi[1], 1.0), (1, lo[1], -1.0)):
+        s = [sign * (p[j] - bound) for p in P]
+        if max(s) <= 0:
+            continue
+        if min(s) > 0:
+            return None
+        out = []
+        n = len(P)
+        for i in range(n):
+            si, sn = s[i], s[(i + 1) % n]
+            if si <= 0:
+                out.append(P[i])
+            if (si <= 0) != (sn <= 0):
+                t = si / (si - sn)
+                a, b = P[i], P[(i + 1) % n]
+                pt = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
+                pt[j] = bound
+                out.append((pt[0], pt[1]))
+        P = out
+    return P
+
+
+def _hull_hrep(r: np.ndarray):
+    """H-representation ``A r <= b`` (unit normals) of conv(r), or (None, None) if it is flat."""
+    n = r.shape[1]
+    if n == 1:
+        return np.array([[1.0], [-1.0]]), np.array([r.max(), -r.min()])
+    try:
+        eq = ConvexHull(r).equations  # rows [a, c] with a^T r + c <= 0, |a| = 1
+    except (QhullError, ValueError):
+        return None, None
+    return eq[:, :n], -eq[:, n]
