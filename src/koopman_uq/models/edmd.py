@@ -1,0 +1,265 @@
+"""Extended dynamic mode decomposition with control (Korda & Mezic 2018), the paper's baseline.
+
+Lifting ``z = [x; pi_1(x) .. pi_K(x)]`` with thin-plate RBFs; ``[A B]`` by least squares on the lifted
+pairs ``[z_k; u_k] -> z_{k+1}`` and ``C`` by least squares ``z_k -> x_k``; prediction lifts ``x0`` once
+and iterates ``z+ = A z + B u``, ``x_hat = C z``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError
+from koopman_uq.io import atomic_write, write_json
+from koopman_uq.lifting.rbf import KERNELS, RBFLift
+from koopman_uq.linalg import LSTSQ_METHODS, qr_factor
+from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
+
+FORMAT_VERSION = 1
+ARRAYS_FILE = "edmd.npz"
+
+
+class EDMD(AbstractKoopmanModel):
+    """EDMD with a thin-plate RBF dictionary (N = n + n_centers lifted states).
+
+    Parameters
+    ----------
+    n_centers : int
+        Number of RBFs (the paper: 100, so N = 102 for Van der Pol).
+    kernel : {"r2logr", "rlogr"}
+        ``r^2 log r`` (canonical, default) or ``r log r`` (as printed in the paper).
+    ridge : float
+        Tikhonov weight (>= 0) of the least-squares fits (on the column-scaled features; it applies
+        to ``[A B]`` and ``C`` alike). 0 is plain least squares, as in the paper.
+    random_state : int
+        Seed of the RBF centers.
+    domain : {"unit", "data"} or (low, high)
+        Box of the RBF centers (see `RBFLift`): "unit" ``[-1, 1]^n`` is the paper's; use "data" (the
+        training states' bounding box) for data in other units.
+    lstsq_method : {"auto", "householder", "cholqr2"}
+        QR factorisation of the least-squares problem (see `koopman_uq.linalg`); every choice is
+        numerically sound, "auto" is the fastest one that is.
+
+    Learned attributes: ``A_ (N, N)``, ``B_ (N, m)``, ``C_ (n, N)``, ``lift_`` (the fitted `RBFLift`),
+    ``n_states_``, ``n_inputs_``, ``n_lifted_``, ``dt_``, ``state_names_``, ``input_names_`` and
+    ``fit_info_`` (timings in s, condition number and rank of the scaled data matrix, the QR method,
+    ``C_identity_error = max |C - [I 0]|``, the one-step lifted residual RMS on the validation data).
+    """
+
+    kind = "edmd"
+
+    def __init__(self, n_centers: int = 100, kernel: str = "r2logr", ridge: float = 0.0,
+                 random_state: int = 0, domain="unit", lstsq_method: str = "auto"):
+        self.n_centers = n_centers
+        self.kernel = kernel
+        self.ridge = ridge
+        self.random_state = random_state
+        self.domain = domain
+        self.lstsq_method = lstsq_method
+
+    def get_params(self) -> dict:
+        domain = self.domain
+        if not isinstance(domain, str):
+            domain = [np.asarray(b, dtype=float).tolist() for b in domain]
+        return {"n_centers": self.n_centers, "kernel": self.kernel, "ridge": self.ridge,
+                "random_state": self.random_state, "domain": domain, "lstsq_method": self.lstsq_method}
+
+    def _check_params(self) -> None:
+        if self.kernel not in KERNELS:
+            raise ConfigError(f"unknown kernel {self.kernel!r}; choose one of {KERNELS}")
+        if self.lstsq_method not in LSTSQ_METHODS:
+            raise ConfigError(f"unknown lstsq_method {self.lstsq_method!r}; choose one of {LSTSQ_METHODS}")
+        ridge = self.ridge
+        if isinstance(ridge, bool) or not isinstance(ridge, int | float) or not (0 <= ridge < np.inf):
+            raise ConfigError(f"ridge must be a finite number >= 0, got {self.ridge!r}")
+        K = self.n_centers
+        if isinstance(K, bool) or not isinstance(K, int | np.integer) or K < 1:
+            raise ConfigError(f"n_centers must be a positive integer, got {K!r}")
+
+    def fit(self, data: TrajectorySet, validation: TrajectorySet | None = None) -> EDMD:
+        """Fit on the one-step pairs of ``data`` (pairs within trajectories only).
+
+        ``validation``, if given, is only evaluated (one-step residual RMS in ``fit_info_``): EDMD has
+        no iterative training to stop early.
+        """
+        t_start = time.perf_counter()
+        self._check_params()
+        if not isinstance(data, TrajectorySet):
+            raise DataError(f"data must be a TrajectorySet, got {type(data).__name__}")
+        n, m = data.n_states, data.n_inputs
+        N = n + int(self.n_centers)
+        if data.n_pairs < N + m:
+            raise DataError(f"{data.n_pairs} one-step pairs are fewer than the {N + m} lifted features "
+                            f"plus inputs to fit (n_centers={self.n_centers}); provide more data or "
+                            "use fewer centers")
+        if validation is not None:
+            self._check_compatible(validation, n, m, "validation")
+        lift = RBFLift(n_centers=int(self.n_centers), kernel=self.kernel, domain=self.domain,
+                       include_state=True, random_state=self.random_state).fit(data.x)
+        t0 = time.perf_counter()
+        Z = lift.transform(data.x)  # (n_traj, T+1, N): every state lifted once
+        features = np.empty((data.n_pairs, N + m))
+        features.reshape(data.n_trajectories, data.n_steps, N + m)[..., :N] = Z[:, :-1]
+        features[:, N:] = data.u.reshape(-1, m)
+        targets = Z[:, 1:].reshape(-1, N)
+        t_lift = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        factor = qr_factor(features, ridge=float(self.ridge), method=self.lstsq_method)
+        t_factor = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        AB = factor.solve(targets).coef  # (N+m, N)
+        # C on the leading N columns (z_k alone) of the same factorisation; the state is lifted
+        # first, so the targets are those columns and the solution is [I 0] up to rounding
+        C = factor.solve(features[:, :n], n_leading=N).coef.T
+        t_solve = time.perf_counter() - t0
+        self.lift_ = lift
+        self.A_ = np.ascontiguousarray(AB[:N].T)
+        self.B_ = np.ascontiguousarray(AB[N:].T)
+        self.C_ = np.ascontiguousarray(C)
+        self.n_states_, self.n_inputs_, self.n_lifted_ = n, m, N
+        self.dt_ = data.dt
+        self.state_names_, self.input_names_ = data.state_names, data.input_names
+        info = {
+            "n_pairs": data.n_pairs,
+            "n_trajectories": data.n_trajectories,
+            "n_features": N + m,
+            "condition": factor.condition,
+            "rank": factor.rank,
+            "lstsq_method": factor.method,
+            "ridge": float(self.ridge),
+            "C_identity_error": float(np.max(np.abs(C - np.eye(n, N)))),
+            "spectral_radius": self.spectral_radius,
+            "lift_time_s": t_lift,
+            "factor_time_s": t_factor,
+            "solve_time_s": t_solve,
+        }
+        if validation is not None:
+            Wv = self.residuals(validation)
+            info["residual_rms_validation"] = float(np.sqrt(np.mean(Wv * Wv)))
+        info["fit_time_s"] = time.perf_counter() - t_start
+        self.fit_info_ = info
+        return self
+
+    def _check_compatible(self, data: TrajectorySet, n: int, m: int, what: str) -> None:
+        if not isinstance(data, TrajectorySet):
+            raise DataError(f"{what} must be a TrajectorySet, got {type(data).__name__}")
+        if (data.n_states, data.n_inputs) != (n, m):
+            raise DimensionError(f"{what} has n={data.n_states}, m={data.n_inputs}; the training data "
+                                 f"have n={n}, m={m}")
+
+    def lift(self, x: np.ndarray) -> np.ndarray:
+        """Lifted states ``(..., N)`` of ``x (..., n)``."""
+        self.check_fitted()
+        return self.lift_.transform(x)
+
+    def decode(self, z: np.ndarray) -> np.ndarray:
+        """``x_hat = C z``: ``(..., N)`` -> ``(..., n)``."""
+        self.check_fitted()
+        z = np.asarray(z, dtype=float)
+        if z.shape[-1:] != (self.n_lifted_,):
+            raise DimensionError(f"z must have shape (..., {self.n_lifted_}), got {z.shape}")
+        return z @ self.C_.T
+
+    def decoder_network(self) -> DecoderNetwork:
+        """The linear decoder as a single affine layer ``x = C z`` (Lipschitz constant ``||C||_2``)."""
+        self.check_fitted()
+        return DecoderNetwork(weights=(self.C_.copy(),), biases=(np.zeros(self.n_states_),),
+                              activation="identity", slope=(1.0, 1.0))
+
+    # --- files -------------------------------------------------------------------------------
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``edmd.npz`` (A, B, C, centers) and ``model.json`` (kind, format version,
+        hyperparameters, shapes, names, fit_info), each atomically, ``model.json`` last."""
+        self.check_fitted()
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+
+        def write_npz(p: Path) -> None:
+            with open(p, "wb") as fh:
+                np.savez(fh, A=self.A_, B=self.B_, C=self.C_, centers=self.lift_.centers_)
+
+        atomic_write(directory / ARRAYS_FILE, write_npz)
+        meta = {
+            "kind": self.kind,
+            "format_version": FORMAT_VERSION,
+            "hyperparameters": self.get_params(),
+            "n_states": self.n_states_,
+            "n_inputs": self.n_inputs_,
+            "n_lifted": self.n_lifted_,
+            "dt": self.dt_,
+            "state_names": list(self.state_names_),
+            "input_names": list(self.input_names_),
+            "lifting": {"type": "thin-plate RBF", "kernel": self.kernel, "include_state": True,
+                        "n_centers": int(self.lift_.centers_.shape[0])},
+            "files": {"arrays": ARRAYS_FILE},
+            "fit_info": self.fit_info_,
+        }
+        write_json(directory / "model.json", meta)
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> EDMD:
+        """Read a model folder written by `save` (no pickle). Missing/corrupt files -> ModelFileError."""
+        directory = Path(directory)
+        meta_path = directory / "model.json"
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ModelFileError(f"{meta_path} not found: is {directory} a model folder written by "
+                                 "`koopman-uq fit`?") from None
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
+            raise ModelFileError(f"{meta_path} is corrupt ({exc}); re-run `koopman-uq fit`") from exc
+        try:
+            if meta["kind"] != cls.kind:
+                raise ModelFileError(f"{meta_path} holds a {meta['kind']!r} model, not {cls.kind!r}; "
+                                     "use koopman_uq.models.load_model")
+            if meta["format_version"] != FORMAT_VERSION:
+                raise ModelFileError(f"{meta_path} has format_version {meta['format_version']!r}; this "
+                                     f"koopman-uq reads version {FORMAT_VERSION}: re-run `koopman-uq fit`")
+            hp = dict(meta["hyperparameters"])
+            if not isinstance(hp["domain"], str):
+                hp["domain"] = tuple(hp["domain"])
+            model = cls(**hp)
+            model._check_params()
+            n, m, N = int(meta["n_states"]), int(meta["n_inputs"]), int(meta["n_lifted"])
+            dt = float(meta["dt"])
+            state_names = tuple(str(s) for s in meta["state_names"])
+            input_names = tuple(str(s) for s in meta["input_names"])
+            arrays_file = meta["files"]["arrays"]
+            fit_info = dict(meta["fit_info"])
+        except ModelFileError:
+            raise
+        except (KeyError, TypeError, ValueError, ConfigError) as exc:
+            raise ModelFileError(f"{meta_path} lacks or garbles a field ({type(exc).__name__}: {exc}); "
+                                 "re-run `koopman-uq fit`") from exc
+        arr_path = directory / arrays_file
+        try:
+            with np.load(arr_path, allow_pickle=False) as f:
+                A, B, C, centers = (np.asarray(f[k], dtype=float) for k in ("A", "B", "C", "centers"))
+        except FileNotFoundError:
+            raise ModelFileError(f"{arr_path} not found; the model folder is incomplete") from None
+        except (KeyError, ValueError, OSError, EOFError) as exc:
+            raise ModelFileError(f"{arr_path} is not a readable .npz with arrays A, B, C, centers "
+                                 f"({exc})") from exc
+        K = N - n
+        checks = {"A": (A, (N, N)), "B": (B, (N, m)), "C": (C, (n, N)), "centers": (centers, (K, n))}
+        for name, (arr, shape) in checks.items():
+            if arr.shape != shape:
+                raise ModelFileError(f"{arr_path}: {name} should have shape {shape}, got {arr.shape}")
+        if not all(np.all(np.isfinite(a)) for a in (A, B, C, centers)):
+            raise ModelFileError(f"{arr_path}: the stored arrays contain NaN or Inf")
+        if not (np.isfinite(dt) and dt > 0) or len(state_names) != n or len(input_names) != m:
+            raise ModelFileError(f"{meta_path}: dt or the state/input names do not fit the arrays")
+        model.lift_ = RBFLift(kernel=model.kernel, centers=centers, include_state=True).fit(np.zeros((1, n)))
+        model.A_, model.B_, model.C_ = A, B, C
+        model.n_states_, model.n_inputs_, model.n_lifted_ = n, m, N
+        model.dt_ = dt
+        model.state_names_, model.input_names_ = state_names, input_names
+        model.fit_info_ = fit_info
+        return model
