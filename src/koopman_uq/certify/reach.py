@@ -2,9 +2,11 @@
 
 The state space is cut into a grid of boxes ("cells"). In every cell with enough training pairs a
 local one-step model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, u, x (x) u, u^2, 1]``, is fit by
-least squares; for a known input it is affine in x. Its training residuals ``r = x+ - f_c(x, u)``
-span a convex hull ``H_c``; the widened set ``W_c = {r : a_i^T r <= b_i + delta_c}`` pushes every facet
-of ``H_c`` out by ``delta_c = margin * diam(H_c)``.
+least squares; for a known input it is affine in x. A sparse cell (fewer than ``pool_points`` pairs)
+takes its model and residuals from the pairs in the cell grown by up to one cell on each side. The
+training residuals ``r = x+ - f_c(x, u)`` span a convex hull ``H_c``; the assumption set is
+``W_c = H_c (+) margin * diag(spread_c) [-1, 1]^n`` (Minkowski sum with a box whose half-widths are
+``margin`` times the per-coordinate range of the residuals), held as vertices and facets.
 
 Assumption (checked exactly by `ReachTube.check_assumption`): whenever the true state ``x_k`` lies in
 cell c (half-open cells), the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial
@@ -40,7 +42,7 @@ logger = logging.getLogger(__name__)
 def _assumption(margin: float) -> str:
     return ("the initial state is x0, and whenever the true state x_k lies in a grid cell c the true "
             "one-step residual x_{k+1} - f_c(x_k, u_k) of that cell's affine model lies in the cell's "
-            f"training-residual hull with every facet pushed out by {margin:.4g} x the hull's diameter")
+            f"training-residual hull plus a box of {margin:.4g} x the residuals' per-coordinate range")
 
 
 def features(x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -99,6 +101,9 @@ class ReachTube(AbstractTubeMethod):
         ``min_margin`` (without calibration data: ``default_margin``, flagged as not validated).
     min_points : int
         Pairs a cell needs to get a model (fewer: the cell is unmodelled).
+    pool_points : int
+        A cell with fewer pairs fits its model and hull on the cell grown by half a cell, then one
+        cell, on every side, until this many pairs are in (0: never).
     stop_radius : float
         Propagation stops (radius infinite from there) once the radius passes this value.
     max_pieces : int
@@ -110,7 +115,7 @@ class ReachTube(AbstractTubeMethod):
 
     def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 2.0,
                  min_margin: float = 0.05, default_margin: float = 1.0, min_points: int = 30,
-                 pool_points: int = 0, stop_radius: float = 5.0, max_pieces: int = 5000):
+                 pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
