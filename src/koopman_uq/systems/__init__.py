@@ -1,7 +1,7 @@
 """Dynamical systems, their RK4 discretisation, input signals and the paper's data sets."""
 
 from koopman_uq.systems.base import ControlSystem, FunctionSystem, rk4_step, simulate
-from koopman_uq.systems.datasets import paper_dataset, paper_test
+from koopman_uq.systems.datasets import paper_dataset, paper_test, random_dataset
 from koopman_uq.systems.signals import square_wave, uniform_random
 from koopman_uq.systems.vanderpol import VanDerPol
 
@@ -9,4 +9,4 @@ from koopman_uq.systems.vanderpol import VanDerPol
 SYSTEMS = {"vanderpol": VanDerPol}
 
 __all__ = ["SYSTEMS", "ControlSystem", "FunctionSystem", "VanDerPol", "paper_dataset", "paper_test",
-           "rk4_step", "simulate", "square_wave", "uniform_random"]
+           "random_dataset", "rk4_step", "simulate", "square_wave", "uniform_random"]

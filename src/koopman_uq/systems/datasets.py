@@ -6,7 +6,7 @@ import numpy as np
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError
-from koopman_uq.systems.base import simulate
+from koopman_uq.systems.base import ControlSystem, simulate
 from koopman_uq.systems.signals import square_wave, uniform_random
 from koopman_uq.systems.vanderpol import VanDerPol
 
@@ -16,21 +16,34 @@ PAPER_TEST_X0 = (-0.1, -0.5)
 TEST_SIGNALS = {"korda": "korda", "square": "korda", "period": "period", "square-period": "period"}
 
 
-def paper_dataset(seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,
-                  input_sign: float = -1.0) -> TrajectorySet:
-    """The training data of the paper: Van der Pol, ``n_trajectories`` initial states uniform in
-    ``[-1, 1]^2``, ``n_steps`` RK4 steps of 0.01 s, inputs i.i.d. uniform in ``[-1, 1]``.
+def random_dataset(system: ControlSystem, seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,
+                   dt: float = PAPER_DT, low: float = -1.0, high: float = 1.0, u_low: float = -1.0,
+                   u_high: float = 1.0) -> TrajectorySet:
+    """Trajectories of ``system`` from initial states uniform in ``[low, high]^n`` under inputs i.i.d.
+    uniform in ``[u_low, u_high]``, ``n_steps`` RK4 steps of ``dt``.
 
     The initial states and the inputs draw from independent streams ``SeedSequence(seed).spawn(2)``,
-    so changing ``n_steps`` does not change the initial states. Returns x ``(n_traj, n_steps+1, 2)``,
-    u ``(n_traj, n_steps, 1)``.
+    so changing ``n_steps`` does not change the initial states. Returns x ``(n_traj, n_steps+1, n)``,
+    u ``(n_traj, n_steps, m)``.
     """
     if int(n_trajectories) < 1 or int(n_steps) < 1:
         raise ConfigError(f"need n_trajectories >= 1 and n_steps >= 1, got {n_trajectories}, {n_steps}")
+    if not low < high:
+        raise ConfigError(f"need low < high for the initial-state box, got low={low}, high={high}")
     seq_x, seq_u = np.random.SeedSequence(int(seed)).spawn(2)
-    x0 = np.random.default_rng(seq_x).uniform(-1.0, 1.0, size=(int(n_trajectories), 2))
-    u = uniform_random(np.random.default_rng(seq_u), n_trajectories, n_steps, 1)
-    return simulate(VanDerPol(input_sign=input_sign), x0, u, PAPER_DT)
+    x0 = np.random.default_rng(seq_x).uniform(low, high, size=(int(n_trajectories), system.n_states))
+    u = uniform_random(np.random.default_rng(seq_u), n_trajectories, n_steps, system.n_inputs, u_low, u_high)
+    return simulate(system, x0, u, dt)
+
+
+def paper_dataset(seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,
+                  input_sign: float = -1.0) -> TrajectorySet:
+    """The training data of the paper: Van der Pol, ``n_trajectories`` initial states uniform in
+    ``[-1, 1]^2``, ``n_steps`` RK4 steps of 0.01 s, inputs i.i.d. uniform in ``[-1, 1]``
+    (`random_dataset` with the paper's settings). Returns x ``(n_traj, n_steps+1, 2)``,
+    u ``(n_traj, n_steps, 1)``.
+    """
+    return random_dataset(VanDerPol(input_sign=input_sign), seed, n_trajectories, n_steps, PAPER_DT)
 
 
 def paper_test(signal: str = "korda", n_steps: int = 700, input_sign: float = -1.0) -> TrajectorySet:
