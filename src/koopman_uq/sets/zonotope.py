@@ -102,9 +102,10 @@ class Zonotope(AbstractSet):
         if res.status != 0:
             raise CertificationError(f"containment LP failed ({res.message}); the zonotope may be too "
                                      "ill-conditioned for an exact test, use box_hull().contains")
-        xi = res.x[:q]
-        # accept only when the reconstructed point is within tol (the LP's own tolerance aside)
-        return bool(res.x[-1] <= 1 + tol and np.all(np.abs(G @ np.clip(xi, -1, 1) - r) <= max(tol, 1e-9)))
+        xi = np.clip(res.x[:q], -1, 1)
+        # accept only when the clipped coefficients reproduce the point (to the LP's relative accuracy)
+        slack = max(tol, 1e-9 * (1.0 + float(np.abs(r).max()) + float(np.abs(G).sum(axis=1).max())))
+        return bool(res.x[-1] <= 1 + tol and np.all(np.abs(G @ xi - r) <= slack))
 
     def norm2_upper(self) -> float:
         """Sound upper bound on ``max ||x||_2``: exact for <= 14 generators or n <= 2 (up to
@@ -155,6 +156,14 @@ def _zonotope_norm_upper(center: np.ndarray, G: np.ndarray) -> float:
     cols = c + float(np.linalg.norm(G, axis=0).sum())
     spec = c + np.sqrt(G.shape[1]) * float(np.linalg.norm(G, 2)) if G.size else c
     return min(box, cols, spec)
+
+
+def _spectral_upper(G: np.ndarray) -> float:
+    """``||G||_2`` by SVD for small G, else the cheaper sound bound min(Frobenius, Holder)."""
+    if G.shape[0] <= 40:
+        return float(np.linalg.norm(G, 2))
+    a = np.abs(G)
+    return min(float(np.linalg.norm(G)), float(np.sqrt(a.sum(axis=0).max() * a.sum(axis=1).max())))
 
 
 @dataclass(frozen=True)
@@ -258,7 +267,8 @@ class PowerSumZonotope(AbstractSet):
 
     def norm2_upper(self) -> float:
         """Least of: box-hull corner, and ``||c|| + sum_i b_i`` with ``b_i`` the lesser of the
-        generator-column-norm sum and ``sqrt(p) ||G_i||_2`` of block i; exact-ish in the plane."""
+        generator-column-norm sum and ``sqrt(p)`` times an upper bound on ``||G_i||_2`` of block i;
+        in the plane, support sampling (within 0.001%)."""
         if self.dim == 2:
             return norm2_upper_planar(self.support)
         c = np.zeros(self.dim)
@@ -268,7 +278,7 @@ class PowerSumZonotope(AbstractSet):
             c += c_i
             h += np.abs(G_i).sum(axis=1)
             blocks += min(float(np.linalg.norm(G_i, axis=0).sum()),
-                          np.sqrt(G_i.shape[1]) * float(np.linalg.norm(G_i, 2)))
+                          np.sqrt(G_i.shape[1]) * _spectral_upper(G_i))
         box = float(np.linalg.norm(np.abs(c) + h))
         return self.scale * min(box, float(np.linalg.norm(c)) + blocks)
 
