@@ -1,0 +1,838 @@
+"""Autoencoder Koopman models: the paper's reconstruction autoencoder and a prediction-trained variant.
+
+Architecture (the paper's, SPEC §1): with the state min-max normalised to ``[-1, 1]`` on the training
+data, ``xn = (x - c) / s``,
+
+    encoder  z = tanh(E1 tanh(E0 xn + e0) + e1)           (n -> n1 -> N)
+    decoder  x = s * (D1 tanh(D0 z + d0)) + c             (N -> n1 -> n, last layer linear, no bias)
+
+and the lifted linear model ``z+ = Phi z + Gamma u`` (``A_``, ``B_``) by least squares on the encoded
+pairs of the training trajectories (QR on the data matrix, `koopman_uq.linalg.lstsq`).
+
+``training="reconstruction"`` is the paper: the network minimises the mean squared reconstruction error
+(normalised units) plus ``rho * sum(W**2)`` over the weight matrices (not the biases), with full-batch
+L-BFGS (strong Wolfe line search) and early stopping on the validation split. The paper used MATLAB's
+scaled conjugate gradient, another full-batch second-order-flavoured method; L-BFGS is its closest
+analogue in PyTorch.
+
+``training="koopman"`` trains encoder, decoder and a free linear model (Phi, Gamma) together, in the
+style of Lusch, Kutz & Brunton (2018): reconstruction + one-step latent linearity + multi-step prediction
+in state space (through the decoder) over windows of ``horizon`` steps cut from the training trajectories;
+afterwards Phi and Gamma are re-fitted by least squares on the final encoder (``koopman_matrices``),
+so that ``A_``/``B_`` are the least-squares model of the lifted data, exactly as for the paper's model.
+
+Training runs in torch (``dtype`` float32 by default: see `AutoencoderKoopman`); the fitted model is
+stored and evaluated in numpy float64, so `lift`, `decode`, `decoder_network` and saved files do not need
+torch and agree to rounding.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError, NotFittedError
+from koopman_uq.io import atomic_write, write_json
+from koopman_uq.linalg import lstsq
+from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
+
+logger = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+TRAINING_MODES = ("reconstruction", "koopman")
+KOOPMAN_MATRICES = ("lstsq", "trained")
+DTYPES = ("float32", "float64")
+
+# Network parameter names (also the safetensors keys); weights are (out, in), as in torch.
+_NET_KEYS = ("encoder.0.weight", "encoder.0.bias", "encoder.1.weight", "encoder.1.bias",
+             "decoder.0.weight", "decoder.0.bias", "decoder.1.weight")
+_WEIGHT_KEYS = ("encoder.0.weight", "encoder.1.weight", "decoder.0.weight", "decoder.1.weight")
+_KOOPMAN_KEYS = ("koopman.Phi", "koopman.Gamma")
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+class AutoencoderKoopman(AbstractKoopmanModel):
+    """Autoencoder lifting + least-squares linear model in the lifted space (an estimator).
+
+    Parameters
+    ----------
+    hidden : int
+        n1, the width of the encoder's and the decoder's hidden tanh layer (paper: 20, 60, 100).
+    lifted : int or None
+        N, the lifted dimension (the encoder's tanh output); None means ``N = hidden`` (SPEC §1).
+    training : {"reconstruction", "koopman"}
+        The paper's reconstruction-only training, or joint training for linear predictability.
+    random_state : int
+        Seed of the weight initialisation (and of ``subsample``). Same seed, same weights on CPU.
+    device : str
+        Torch device for training ("cpu", "cuda", "cuda:1", ...); checked for availability.
+    progress : callable or None
+        ``progress(n_done, n_total, message)`` after every validation check (iterations of L-BFGS);
+        None (default) reports nothing.
+    rho : float
+        Weight of the L2 penalty ``rho * sum(W**2)`` over all weight matrices of the network.
+    max_iter : int
+        Maximum number of L-BFGS iterations.
+    patience : int
+        Early stopping: stop after this many validation checks without improvement (needs validation).
+    check_every : int
+        L-BFGS iterations between validation checks.
+    min_delta : float
+        Relative decrease of the validation loss that counts as an improvement.
+    history_size : int
+        L-BFGS memory.
+    dtype : {"float32", "float64"}
+        Training precision. float32 is the default: on CPU it is ~1.5x faster per full-batch pass, and the
+        L-BFGS line search works on loss decreases far above float32 rounding at the iteration counts
+        used here (the loss is a mean of O(1e5) terms, summed blockwise by torch). The trained weights
+        are then frozen in float64, which defines the model (least squares, lift, decode, certificates).
+    pretrain_iter : int
+        Koopman training: L-BFGS iterations of reconstruction-only pretraining (early-stopped like the
+        paper's model) before the joint training of up to ``max_iter`` iterations.
+    horizon : int
+        Koopman training: prediction window length in steps (windows are cut back to back from each
+        training trajectory, so every state after the first is a prediction target once).
+    loss_weights : (float, float, float)
+        Koopman training: weights of (reconstruction, one-step latent linearity, multi-step prediction).
+    koopman_matrices : {"lstsq", "trained"}
+        Koopman training: whether ``A_, B_`` are the least-squares fit on the final encoder (default,
+        consistent with the paper's model and the residual analysis) or the jointly trained Phi, Gamma.
+        Both are evaluated and recorded in ``fit_info_["koopman_vs_lstsq"]``.
+    ridge : float
+        Tikhonov weight of the least-squares fit of ``[Phi Gamma]`` (0 = plain least squares).
+    subsample : int or None
+        Optional, explicit: train the network on this many training trajectories (seeded choice); the
+        least-squares fit still uses every training pair. None (default) uses all of them.
+    n_threads : int or None
+        Torch intra-op threads during ``fit`` (restored afterwards); None leaves torch's setting.
+
+    Learned attributes: ``A_ (N, N)``, ``B_ (N, m)``, ``weights_`` (dict of float64 arrays, keys as in
+    the safetensors file), ``x_min_``, ``x_max_`` (n,) (the normalisation), ``Phi_trained_``,
+    ``Gamma_trained_`` (koopman training only), plus those of `AbstractKoopmanModel`.
+    """
+
+    kind = "autoencoder"
+
+    def __init__(
+        self,
+        hidden: int = 60,
+        lifted: int | None = None,
+        training: str = "reconstruction",
+        random_state: int = 0,
+        device: str = "cpu",
+        progress: ProgressFn | None = None,
+        *,
+        rho: float = 1e-7,
+        max_iter: int = 120,
+        patience: int = 4,
+        check_every: int = 5,
+        min_delta: float = 1e-4,
+        history_size: int = 50,
+        dtype: str = "float32",
+        horizon: int = 50,
+        pretrain_iter: int = 100,
+        loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        koopman_matrices: str = "lstsq",
+        ridge: float = 0.0,
+        subsample: int | None = None,
+        n_threads: int | None = None,
+    ) -> None:
+        self.hidden = hidden
+        self.lifted = lifted
+        self.training = training
+        self.random_state = random_state
+        self.device = device
+        self.progress = progress
+        self.rho = rho
+        self.max_iter = max_iter
+        self.patience = patience
+        self.check_every = check_every
+        self.min_delta = min_delta
+        self.history_size = history_size
+        self.dtype = dtype
+        self.horizon = horizon
+        self.pretrain_iter = pretrain_iter
+        self.loss_weights = loss_weights
+        self.koopman_matrices = koopman_matrices
+        self.ridge = ridge
+        self.subsample = subsample
+        self.n_threads = n_threads
+
+    # --- hyperparameters ---------------------------------------------------------------------
+
+    def get_params(self) -> dict[str, Any]:
+        """The constructor arguments (JSON-able ones; ``progress`` is left out)."""
+        return {
+            "hidden": self.hidden, "lifted": self.lifted, "training": self.training,
+            "random_state": self.random_state, "device": self.device, "rho": self.rho,
+            "max_iter": self.max_iter, "patience": self.patience, "check_every": self.check_every,
+            "min_delta": self.min_delta, "history_size": self.history_size, "dtype": self.dtype,
+            "horizon": self.horizon, "pretrain_iter": self.pretrain_iter,
+            "loss_weights": list(self.loss_weights),
+            "koopman_matrices": self.koopman_matrices, "ridge": self.ridge, "subsample": self.subsample,
+            "n_threads": self.n_threads,
+        }
+
+    @property
+    def n_lifted(self) -> int:
+        """N as configured (``lifted``, or ``hidden`` when ``lifted`` is None)."""
+        return int(self.hidden if self.lifted is None else self.lifted)
+
+    def _validate_params(self) -> None:
+        def positive_int(name: str, value: Any, fix: str) -> None:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}; {fix}")
+
+        positive_int("hidden", self.hidden, "the paper uses 20, 60 or 100")
+        if self.lifted is not None:
+            positive_int("lifted", self.lifted, "or pass None for lifted = hidden")
+        if self.training not in TRAINING_MODES:
+            raise ConfigError(f"training must be one of {TRAINING_MODES}, got {self.training!r}")
+        if self.koopman_matrices not in KOOPMAN_MATRICES:
+            raise ConfigError(f"koopman_matrices must be one of {KOOPMAN_MATRICES}, "
+                              f"got {self.koopman_matrices!r}")
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if isinstance(self.random_state, bool) or not isinstance(self.random_state, (int, np.integer)) \
+                or self.random_state < 0:
+            raise ConfigError(f"random_state must be a non-negative integer seed, got {self.random_state!r}")
+        for name in ("rho", "min_delta", "ridge"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        positive_int("max_iter", self.max_iter, "e.g. 120")
+        positive_int("patience", self.patience, "the number of validation checks without improvement")
+        positive_int("check_every", self.check_every, "L-BFGS iterations between validation checks")
+        positive_int("history_size", self.history_size, "the L-BFGS memory, e.g. 50")
+        positive_int("horizon", self.horizon, "the prediction window in steps, e.g. 50")
+        positive_int("pretrain_iter", self.pretrain_iter, "reconstruction iterations before joint training")
+        lw = tuple(self.loss_weights)
+        if len(lw) != 3 or not all(isinstance(w, (int, float)) and math.isfinite(w) and w >= 0 for w in lw) \
+                or lw[0] == 0 and lw[2] == 0:
+            raise ConfigError("loss_weights must be three finite numbers >= 0 (reconstruction, linearity, "
+                              "prediction), not both reconstruction and prediction 0; "
+                              f"got {self.loss_weights!r}")
+        if self.subsample is not None:
+            positive_int("subsample", self.subsample, "or None to train on every trajectory")
+        if self.n_threads is not None:
+            positive_int("n_threads", self.n_threads, "or None to keep torch's setting")
+        if self.progress is not None and not callable(self.progress):
+            raise ConfigError(f"progress must be None or a callable (n_done, n_total, message), "
+                              f"got {type(self.progress).__name__}")
+        if not isinstance(self.device, str):
+            raise ConfigError(f"device must be a string such as 'cpu' or 'cuda', got {self.device!r}")
+
+    def _torch_device(self):
+        import torch
+
+        try:
+            dev = torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ConfigError(f"device {self.device!r} is not a torch device ({exc}); use 'cpu' or "
+                              "'cuda'") from None
+        if dev.type == "cuda":
+            if not torch.cuda.is_available():
+                raise ConfigError(f"device {self.device!r} requested but CUDA is not available in this "
+                                  f"torch build ({torch.__version__}) or machine; use device='cpu'")
+            if dev.index is not None and dev.index >= torch.cuda.device_count():
+                raise ConfigError(f"device {self.device!r}: only {torch.cuda.device_count()} CUDA "
+                                  "device(s) visible")
+        elif dev.type == "mps":
+            if not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
+                raise ConfigError(f"device {self.device!r} requested but MPS is not available; use 'cpu'")
+            if self.dtype == "float64":
+                raise ConfigError("MPS does not support float64; use dtype='float32' or device='cpu'")
+        elif dev.type != "cpu":
+            raise ConfigError(f"device {self.device!r} is not supported; use 'cpu' or 'cuda'")
+        return dev
+
+    # --- fitting -----------------------------------------------------------------------------
+
+    def fit(self, data: TrajectorySet, validation: TrajectorySet | None = None) -> AutoencoderKoopman:
+        """Train the network on ``data`` (early stopping on ``validation``) and fit ``[Phi Gamma]``.
+
+        ``data`` and ``validation`` are `TrajectorySet` s with ``x (n_traj, T+1, n)``,
+        ``u (n_traj, T, m)``. Without ``validation`` the network trains for ``max_iter`` iterations (or
+        until L-BFGS converges) and the final weights are kept. Returns self.
+        """
+        import torch
+
+        self._validate_params()
+        if not isinstance(data, TrajectorySet):
+            raise DataError(f"data must be a TrajectorySet, got {type(data).__name__}")
+        if validation is not None:
+            if not isinstance(validation, TrajectorySet):
+                raise DataError("validation must be a TrajectorySet or None, "
+                                f"got {type(validation).__name__}")
+            if (validation.n_states, validation.n_inputs) != (data.n_states, data.n_inputs):
+                raise DimensionError(f"validation has n={validation.n_states}, m={validation.n_inputs} but "
+                                     f"the training data n={data.n_states}, m={data.n_inputs}")
+        if self.training == "koopman":
+            shortest = min(data.n_steps, validation.n_steps if validation is not None else data.n_steps)
+            if self.horizon > shortest:
+                raise ConfigError(f"horizon={self.horizon} exceeds the {shortest} steps of the (training or "
+                                  "validation) trajectories; choose horizon <= the trajectory length")
+        device = self._torch_device()
+        t_start = time.perf_counter()
+
+        x_min = data.states.min(axis=0)
+        x_max = data.states.max(axis=0)
+        if np.any(x_max - x_min <= 0):
+            bad = [data.state_names[i] for i in np.flatnonzero(x_max - x_min <= 0)]
+            raise DataError(f"state(s) {bad} are constant over the training data: min-max normalisation "
+                            "needs a range > 0; remove them or vary the data")
+
+        net_data = data
+        if self.subsample is not None and self.subsample < data.n_trajectories:
+            chosen = np.random.default_rng(self.random_state).choice(
+                data.n_trajectories, self.subsample, replace=False)
+            net_data = data.subset(np.sort(chosen))
+            logger.info("training the network on %d of %d trajectories (subsample)", self.subsample,
+                        data.n_trajectories)
+
+        old_threads = torch.get_num_threads()
+        old_det = torch.are_deterministic_algorithms_enabled()
+        try:
+            if self.n_threads is not None:
+                torch.set_num_threads(int(self.n_threads))
+            if device.type == "cpu":
+                torch.use_deterministic_algorithms(True)
+            trainer = _Trainer(self, device, x_min, x_max, data.n_states, data.n_inputs)
+            params, train_info = trainer.run(net_data, validation)
+        finally:
+            torch.use_deterministic_algorithms(old_det)
+            torch.set_num_threads(old_threads)
+
+        self.weights_ = {k: params[k] for k in _NET_KEYS}
+        self.x_min_ = x_min
+        self.x_max_ = x_max
+        self.n_states_ = data.n_states
+        self.n_inputs_ = data.n_inputs
+        self.n_lifted_ = self.n_lifted
+        self.dt_ = data.dt
+        self.state_names_ = data.state_names
+        self.input_names_ = data.input_names
+
+        t_ls = time.perf_counter()
+        A, B, ls = self._least_squares(data)
+        time_ls = time.perf_counter() - t_ls
+        info: dict[str, Any] = {"training": self.training, **train_info}
+        if self.training == "koopman":
+            self.Phi_trained_ = params["koopman.Phi"]
+            self.Gamma_trained_ = params["koopman.Gamma"]
+            info["koopman_vs_lstsq"] = self._compare_koopman(A, B, data, validation)
+            if self.koopman_matrices == "trained":
+                A, B = self.Phi_trained_.copy(), self.Gamma_trained_.copy()
+        self.A_, self.B_ = A, B
+        info["koopman_matrices"] = "lstsq" if self.training == "reconstruction" else self.koopman_matrices
+        info["lstsq"] = {"condition": ls.condition, "rank": ls.rank, "ridge": ls.ridge,
+                         "n_pairs": data.n_pairs, "time_s": time_ls}
+        info["spectral_radius"] = self.spectral_radius
+        info["reconstruction_max_error_train"] = float(np.max(np.linalg.norm(
+            self.decode(self.lift(data.states)) - data.states, axis=-1)))
+        if validation is not None:
+            w_val = self.residuals(validation)
+            info["one_step_residual_rms_validation"] = float(np.sqrt(np.mean(w_val ** 2)))
+        info["time_total_s"] = time.perf_counter() - t_start
+        self.fit_info_ = info
+        logger.info("autoencoder (%s) fitted in %.1f s: %s iterations, spectral radius %.6f, cond %.3g",
+                    self.training, info["time_total_s"], info["iterations"], info["spectral_radius"],
+                    ls.condition)
+        return self
+
+    def fit_linear(self, data: TrajectorySet) -> AutoencoderKoopman:
+        """Re-fit only ``A_, B_`` (Phi, Gamma) by least squares on ``data``'s pairs with the current
+        network (``weights_`` and normalisation must be set, e.g. by `fit` or `load`). Returns self."""
+        if not hasattr(self, "weights_"):
+            raise NotFittedError(f"this {type(self).__name__} has no trained network yet; call fit() first")
+        if (data.n_states, data.n_inputs) != (self.n_states_, self.n_inputs_):
+            raise DimensionError(f"data has n={data.n_states}, m={data.n_inputs}; the model expects "
+                                 f"n={self.n_states_}, m={self.n_inputs_}")
+        t0 = time.perf_counter()
+        self.A_, self.B_, ls = self._least_squares(data)
+        info = dict(getattr(self, "fit_info_", {}))
+        info["lstsq"] = {"condition": ls.condition, "rank": ls.rank, "ridge": ls.ridge,
+                         "n_pairs": data.n_pairs, "time_s": time.perf_counter() - t0}
+        info["koopman_matrices"] = "lstsq"
+        info["spectral_radius"] = self.spectral_radius
+        self.fit_info_ = info
+        return self
+
+    def _least_squares(self, data: TrajectorySet):
+        """``[Phi Gamma]`` from ``lift(x+) ~= Phi lift(x) + Gamma u`` over the pairs within trajectories."""
+        z = self._lift(data.x)  # (n_traj, T+1, N): every state lifted once
+        N, m = self.n_lifted_, data.n_inputs
+        features = np.concatenate([z[:, :-1], data.u], axis=-1).reshape(-1, N + m)
+        targets = z[:, 1:].reshape(-1, N)
+        res = lstsq(features, targets, ridge=float(self.ridge))
+        if res.rank < N + m:
+            logger.warning("encoded pairs are rank deficient (rank %d < %d): minimum-norm [Phi Gamma]",
+                           res.rank, N + m)
+        return res.coef[:N].T.copy(), res.coef[N:].T.copy(), res
+
+    def _compare_koopman(self, A, B, data, validation) -> dict[str, Any]:
+        """How far the jointly trained (Phi, Gamma) are from the least-squares refit, and which predicts
+        better over the training horizon (windowed mean squared error in normalised state units)."""
+        Phi, Gamma = self.Phi_trained_, self.Gamma_trained_
+        out: dict[str, Any] = {
+            "rel_diff_Phi": float(np.linalg.norm(Phi - A) / max(np.linalg.norm(A), 1e-300)),
+            "rel_diff_Gamma": float(np.linalg.norm(Gamma - B) / max(np.linalg.norm(B), 1e-300)),
+            "spectral_radius_trained": float(np.max(np.abs(np.linalg.eigvals(Phi)))),
+            "spectral_radius_lstsq": float(np.max(np.abs(np.linalg.eigvals(A)))),
+        }
+        for split, ts in (("train", data), ("validation", validation)):
+            if ts is None:
+                continue
+            out[f"window_mse_{split}_trained"] = self._window_mse(ts, Phi, Gamma)
+            out[f"window_mse_{split}_lstsq"] = self._window_mse(ts, A, B)
+        return out
+
+    def _window_mse(self, ts: TrajectorySet, A: np.ndarray, B: np.ndarray,
+                    horizon: int | None = None) -> float:
+        """Mean squared multi-step error (normalised units) over back-to-back windows of ``horizon``
+        steps (default ``self.horizon``), each started from the lifted true state."""
+        H = int(self.horizon if horizon is None else horizon)
+        n_win = ts.n_steps // H
+        scale = (self.x_max_ - self.x_min_) / 2
+        z = self._lift(ts.x[:, 0:n_win * H:H])  # (n_traj, n_win, N)
+        err = 0.0
+        for j in range(1, H + 1):
+            z = z @ A.T + ts.u[:, j - 1:n_win * H:H][:, :n_win] @ B.T
+            target = ts.x[:, j:n_win * H + 1:H][:, :n_win]
+            err += float(np.sum(((self._decode(z) - target) / scale) ** 2))
+        return err / (ts.n_trajectories * n_win * H * ts.n_states)
+
+    # --- evaluation (numpy float64) ------------------------------------------------------------
+
+    def _normalisation(self) -> tuple[np.ndarray, np.ndarray]:
+        center = (self.x_max_ + self.x_min_) / 2
+        scale = (self.x_max_ - self.x_min_) / 2
+        return center, scale
+
+    def lift(self, x: np.ndarray) -> np.ndarray:
+        """Lifted states ``(..., N)`` of states ``(..., n)`` (the encoder, in float64)."""
+        self.check_fitted()
+        return self._lift(x)
+
+    def _lift(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.ndim < 1 or x.shape[-1] != self.n_states_:
+            raise DimensionError(f"x must have shape (..., {self.n_states_}), got {x.shape}")
+        center, scale = self._normalisation()
+        w = self.weights_
+        h = np.tanh(((x - center) / scale) @ w["encoder.0.weight"].T + w["encoder.0.bias"])
+        return np.tanh(h @ w["encoder.1.weight"].T + w["encoder.1.bias"])
+
+    def decode(self, z: np.ndarray) -> np.ndarray:
+        """Reconstructed states ``(..., n)`` of lifted states ``(..., N)`` (the decoder, in float64)."""
+        self.check_fitted()
+        return self._decode(z)
+
+    def _decode(self, z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=float)
+        if z.ndim < 1 or z.shape[-1] != self.n_lifted_:
+            raise DimensionError(f"z must have shape (..., {self.n_lifted_}), got {z.shape}")
+        center, scale = self._normalisation()
+        w = self.weights_
+        h = np.tanh(z @ w["decoder.0.weight"].T + w["decoder.0.bias"])
+        return (h @ w["decoder.1.weight"].T) * scale + center
+
+    def encoder_network(self) -> DecoderNetwork:
+        """The encoder as affine/tanh layers in physical units (normalisation folded into layer 0).
+
+        ``z = tanh(W1 tanh(W0 x + b0) + b1)``; returned as a `DecoderNetwork` whose last layer is the
+        pre-activation of z (apply tanh to its output), for bounding the lifting if needed.
+        """
+        self.check_fitted()
+        center, scale = self._normalisation()
+        w = self.weights_
+        W0 = w["encoder.0.weight"] / scale[None, :]
+        b0 = w["encoder.0.bias"] - W0 @ center
+        return DecoderNetwork(weights=(W0, w["encoder.1.weight"].copy()),
+                              biases=(b0, w["encoder.1.bias"].copy()))
+
+    def decoder_network(self) -> DecoderNetwork:
+        """The decoder in physical units: ``x = W1' tanh(W0 z + b0) + b1'`` with the de-normalisation
+        folded into the last layer (``W1' = diag(s) D1``, ``b1' = c``)."""
+        self.check_fitted()
+        center, scale = self._normalisation()
+        w = self.weights_
+        return DecoderNetwork(
+            weights=(w["decoder.0.weight"].copy(), scale[:, None] * w["decoder.1.weight"]),
+            biases=(w["decoder.0.bias"].copy(), center.copy()),
+            activation="tanh",
+            slope=(0.0, 1.0),
+        )
+
+    # --- files -------------------------------------------------------------------------------
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``model.json``, ``weights.safetensors`` (float64 network) and ``koopman.npz`` (A, B).
+
+        Every file is written atomically; ``model.json`` last, so a folder with a model.json is complete.
+        """
+        from safetensors.numpy import save_file
+
+        self.check_fitted()
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        tensors = {k: np.ascontiguousarray(v, dtype=np.float64) for k, v in self.weights_.items()}
+        if hasattr(self, "Phi_trained_"):
+            tensors["koopman.Phi"] = np.ascontiguousarray(self.Phi_trained_, dtype=np.float64)
+            tensors["koopman.Gamma"] = np.ascontiguousarray(self.Gamma_trained_, dtype=np.float64)
+        atomic_write(directory / "weights.safetensors",
+                     lambda p: save_file(tensors, p, metadata={"format_version": str(FORMAT_VERSION)}))
+
+        def write_npz(p: Path) -> None:
+            with open(p, "wb") as fh:
+                np.savez(fh, A=self.A_, B=self.B_)
+
+        atomic_write(directory / "koopman.npz", write_npz)
+        meta = {
+            "kind": self.kind,
+            "format_version": FORMAT_VERSION,
+            "hyperparameters": self.get_params(),
+            "n_states": self.n_states_,
+            "n_inputs": self.n_inputs_,
+            "n_lifted": self.n_lifted_,
+            "dt": self.dt_,
+            "state_names": list(self.state_names_),
+            "input_names": list(self.input_names_),
+            "normalisation": {"method": "minmax [-1, 1]", "x_min": self.x_min_.tolist(),
+                              "x_max": self.x_max_.tolist()},
+            "files": {"weights": "weights.safetensors", "koopman": "koopman.npz"},
+            "fit_info": self.fit_info_,
+        }
+        write_json(directory / "model.json", meta)
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> AutoencoderKoopman:
+        """Read a model folder written by `save` (no pickle). Missing/corrupt files -> ModelFileError."""
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+
+        directory = Path(directory)
+        meta_path = directory / "model.json"
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ModelFileError(f"{meta_path} not found: is {directory} a model folder written by "
+                                 "`koopman-uq fit`?") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ModelFileError(f"{meta_path} is corrupt ({exc}); re-run `koopman-uq fit`") from exc
+        try:
+            if meta["kind"] != cls.kind:
+                raise ModelFileError(f"{meta_path} holds a {meta['kind']!r} model, not {cls.kind!r}; "
+                                     "use koopman_uq.models.load_model")
+            if meta["format_version"] != FORMAT_VERSION:
+                raise ModelFileError(f"{meta_path} has format_version {meta['format_version']!r}; this "
+                                     f"koopman-uq reads version {FORMAT_VERSION}: re-run `koopman-uq fit`")
+            hp = dict(meta["hyperparameters"])
+            hp["loss_weights"] = tuple(hp["loss_weights"])
+            hp["device"] = "cpu"  # a loaded model evaluates in numpy; re-training picks its own device
+            model = cls(**hp)
+            n, m, N = int(meta["n_states"]), int(meta["n_inputs"]), int(meta["n_lifted"])
+            norm = meta["normalisation"]
+            x_min = np.asarray(norm["x_min"], dtype=float)
+            x_max = np.asarray(norm["x_max"], dtype=float)
+            files = meta["files"]
+            dt = float(meta["dt"])
+            state_names = tuple(meta["state_names"])
+            input_names = tuple(meta["input_names"])
+            fit_info = meta["fit_info"]
+        except ModelFileError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"{meta_path} lacks or garbles a field ({type(exc).__name__}: {exc}); "
+                                 "re-run `koopman-uq fit`") from exc
+        w_path = directory / files["weights"]
+        k_path = directory / files["koopman"]
+        try:
+            tensors = load_file(w_path)
+        except FileNotFoundError:
+            raise ModelFileError(f"{w_path} not found; the model folder is incomplete") from None
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise ModelFileError(f"{w_path} is not a readable safetensors file ({exc})") from exc
+        try:
+            with np.load(k_path, allow_pickle=False) as f:
+                A, B = np.asarray(f["A"], dtype=float), np.asarray(f["B"], dtype=float)
+        except FileNotFoundError:
+            raise ModelFileError(f"{k_path} not found; the model folder is incomplete") from None
+        except (KeyError, ValueError, OSError, EOFError) as exc:
+            raise ModelFileError(f"{k_path} is not a readable .npz with arrays A and B ({exc})") from exc
+        n1 = int(hp["hidden"])
+        expected = {"encoder.0.weight": (n1, n), "encoder.0.bias": (n1,), "encoder.1.weight": (N, n1),
+                    "encoder.1.bias": (N,), "decoder.0.weight": (n1, N), "decoder.0.bias": (n1,),
+                    "decoder.1.weight": (n, n1)}
+        if hp["training"] == "koopman":
+            expected.update({"koopman.Phi": (N, N), "koopman.Gamma": (N, m)})
+        for key, shape in expected.items():
+            if key not in tensors or tensors[key].shape != shape:
+                got = tensors[key].shape if key in tensors else "missing"
+                raise ModelFileError(f"{w_path}: tensor {key!r} should have shape {shape}, got {got}")
+        checks = {"A": (A, (N, N)), "B": (B, (N, m)), "x_min": (x_min, (n,)), "x_max": (x_max, (n,))}
+        for name, (arr, shape) in checks.items():
+            if arr.shape != shape:
+                raise ModelFileError(f"{directory}: {name} should have shape {shape}, got {arr.shape}")
+        arrays = [A, B, x_min, x_max, *tensors.values()]
+        if not all(np.all(np.isfinite(a)) for a in arrays) or np.any(x_max <= x_min):
+            raise ModelFileError(f"{directory}: the stored arrays contain NaN/Inf or an empty range")
+        model.weights_ = {k: np.asarray(tensors[k], dtype=float) for k in _NET_KEYS}
+        if hp["training"] == "koopman":
+            model.Phi_trained_ = np.asarray(tensors["koopman.Phi"], dtype=float)
+            model.Gamma_trained_ = np.asarray(tensors["koopman.Gamma"], dtype=float)
+        model.x_min_, model.x_max_ = x_min, x_max
+        model.n_states_, model.n_inputs_, model.n_lifted_ = n, m, N
+        model.dt_ = dt
+        model.state_names_, model.input_names_ = state_names, input_names
+        model.fit_info_ = fit_info
+        model.A_, model.B_ = A, B
+        return model
+
+
+class _Trainer:
+    """Full-batch L-BFGS with validation-based early stopping (keeps the best-validation weights).
+
+    Reconstruction training is one L-BFGS run. Koopman training is two: the reconstruction run (up to
+    ``pretrain_iter`` iterations; a random network makes the joint objective collapse to a near-constant
+    latent state that satisfies linearity trivially), then (Phi, Gamma) initialised by least squares on
+    the pretrained encoder and the joint run (up to ``max_iter`` iterations).
+    """
+
+    def __init__(self, model: AutoencoderKoopman, device, x_min, x_max, n: int, m: int) -> None:
+        import torch
+
+        self.model = model
+        self.device = device
+        self.tdtype = torch.float32 if model.dtype == "float32" else torch.float64
+        self.center = (x_max + x_min) / 2
+        self.scale = (x_max - x_min) / 2
+        self.n, self.m = n, m
+        self.n1, self.N = int(model.hidden), model.n_lifted
+
+    # data in normalised units, as torch tensors on the device
+    def _tensors(self, ts: TrajectorySet):
+        import torch
+
+        xn = (ts.x - self.center) / self.scale
+        x = torch.tensor(xn, dtype=self.tdtype, device=self.device)
+        u = torch.tensor(np.array(ts.u), dtype=self.tdtype, device=self.device)
+        return x, u
+
+    def _init_params(self) -> dict[str, np.ndarray]:
+        """Glorot-uniform weights, zero biases, from ``numpy.random.default_rng(random_state)`` (the same
+        on every device)."""
+        rng = np.random.default_rng(self.model.random_state)
+        n, n1, N = self.n, self.n1, self.N
+
+        def glorot(out_dim: int, in_dim: int) -> np.ndarray:
+            a = math.sqrt(6.0 / (in_dim + out_dim))
+            return rng.uniform(-a, a, size=(out_dim, in_dim))
+
+        return {
+            "encoder.0.weight": glorot(n1, n), "encoder.0.bias": np.zeros(n1),
+            "encoder.1.weight": glorot(N, n1), "encoder.1.bias": np.zeros(N),
+            "decoder.0.weight": glorot(n1, N), "decoder.0.bias": np.zeros(n1),
+            "decoder.1.weight": glorot(n, n1),
+        }
+
+    @staticmethod
+    def _encode(p, x):
+        import torch
+
+        h = torch.tanh(torch.nn.functional.linear(x, p["encoder.0.weight"], p["encoder.0.bias"]))
+        return torch.tanh(torch.nn.functional.linear(h, p["encoder.1.weight"], p["encoder.1.bias"]))
+
+    @staticmethod
+    def _decode(p, z):
+        import torch
+
+        h = torch.tanh(torch.nn.functional.linear(z, p["decoder.0.weight"], p["decoder.0.bias"]))
+        return torch.nn.functional.linear(h, p["decoder.1.weight"])
+
+    def _losses(self, p, x, u, mode: str) -> dict[str, Any]:
+        """Loss terms (normalised units) on trajectories ``x (B, T+1, n)``, ``u (B, T, m)``."""
+        if mode == "reconstruction":
+            xs = x.reshape(-1, self.n)
+            return {"reconstruction": ((self._decode(p, self._encode(p, xs)) - xs) ** 2).mean()}
+        import torch
+
+        w_rec, w_lin, w_pred = self.model.loss_weights
+        H = int(self.model.horizon)
+        z = self._encode(p, x)  # (B, T+1, N)
+        Phi, Gamma = p["koopman.Phi"], p["koopman.Gamma"]
+        out = {}
+        if w_rec > 0:
+            out["reconstruction"] = ((self._decode(p, z) - x) ** 2).mean()
+        if w_lin > 0:
+            out["linearity"] = ((z[:, 1:] - z[:, :-1] @ Phi.T - u @ Gamma.T) ** 2).mean()
+        if w_pred > 0:
+            T = u.shape[1]
+            n_win = T // H
+            # windows cut back to back: starts 0, H, 2H, ...; every later state is a target once
+            zk = z[:, 0:n_win * H:H]  # (B, n_win, N)
+            gu = (u[:, :n_win * H] @ Gamma.T).reshape(u.shape[0], n_win, H, self.N)
+            preds = []
+            for j in range(H):
+                zk = zk @ Phi.T + gu[:, :, j]
+                preds.append(zk)
+            zp = torch.stack(preds, dim=2)  # (B, n_win, H, N)
+            target = x[:, 1:n_win * H + 1].reshape(x.shape[0], n_win, H, self.n)
+            out["prediction"] = ((self._decode(p, zp) - target) ** 2).mean()
+        return out
+
+    def _objective(self, terms: dict[str, Any], mode: str):
+        if mode == "reconstruction":
+            return terms["reconstruction"]
+        w = dict(zip(("reconstruction", "linearity", "prediction"), self.model.loss_weights, strict=True))
+        return sum(w[k] * v for k, v in terms.items())
+
+    def run(self, train: TrajectorySet, validation: TrajectorySet | None):
+        import torch
+
+        model = self.model
+        t0 = time.perf_counter()
+        data = (self._tensors(train), self._tensors(validation) if validation is not None else None)
+        params = self._init_params()
+        phases = []
+        if model.training == "koopman":
+            params, rec = self._lbfgs(params, data, "reconstruction", int(model.pretrain_iter), 0,
+                                      int(model.pretrain_iter) + int(model.max_iter))
+            phases.append(rec)
+            params.update(self._init_koopman(params, train))
+            params, joint = self._lbfgs(params, data, "koopman", int(model.max_iter), rec["iterations"],
+                                        int(model.pretrain_iter) + int(model.max_iter))
+            phases.append(joint)
+        else:
+            params, rec = self._lbfgs(params, data, "reconstruction", int(model.max_iter), 0,
+                                      int(model.max_iter))
+            phases.append(rec)
+        last = phases[-1]
+        info = {
+            "optimizer": "L-BFGS (torch, strong Wolfe), full batch",
+            "dtype": model.dtype,
+            "device": str(self.device),
+            "torch_version": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+            "iterations": sum(ph["iterations"] for ph in phases),
+            "function_evaluations": sum(ph["function_evaluations"] for ph in phases),
+            "stopped": last["stopped"],
+            "best_iteration": last["best_iteration"],
+            "best_validation_loss": last["best_validation_loss"],
+            "final_train_loss": last["history"][-1]["train"] if last["history"] else None,
+            "n_train_trajectories": train.n_trajectories,
+            "n_train_states": int(train.n_trajectories * (train.n_steps + 1)),
+            "history": last["history"],
+            "time_train_s": time.perf_counter() - t0,
+        }
+        if model.training == "koopman":
+            info["pretraining"] = phases[0]
+        return params, info
+
+    def _lbfgs(self, init: dict[str, np.ndarray], data, mode: str, max_iter: int, offset: int,
+               n_total: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """One L-BFGS run on the objective of ``mode`` from ``init``; returns the best-validation (or
+        last) parameters as float64 arrays and a record of the run. ``offset``/``n_total`` position the
+        run within the progress report."""
+        import torch
+
+        model = self.model
+        t0 = time.perf_counter()
+        (x, u), val = data
+        p = {k: torch.tensor(v, dtype=self.tdtype, device=self.device, requires_grad=True)
+             for k, v in init.items()}
+        weights = [p[k] for k in _WEIGHT_KEYS]
+        rho = float(model.rho)
+        check_every = int(model.check_every)
+        # max_eval is generous so that only max_iter or the tolerances end a chunk of iterations
+        opt = torch.optim.LBFGS(list(p.values()), lr=1.0, max_iter=check_every, max_eval=25 * check_every,
+                                history_size=int(model.history_size), line_search_fn="strong_wolfe",
+                                tolerance_grad=1e-12, tolerance_change=1e-14)
+        first = next(iter(p.values()))
+        n_evals = 0
+
+        def closure():
+            nonlocal n_evals
+            n_evals += 1
+            opt.zero_grad()
+            loss = self._objective(self._losses(p, x, u, mode), mode)
+            if rho > 0:
+                loss = loss + rho * sum((w_ ** 2).sum() for w_ in weights)
+            loss.backward()
+            return loss
+
+        def evaluate(xe, ue) -> tuple[float, dict[str, float]]:
+            with torch.no_grad():
+                terms = self._losses(p, xe, ue, mode)
+                return float(self._objective(terms, mode)), {k: float(v) for k, v in terms.items()}
+
+        def snapshot() -> dict[str, np.ndarray]:
+            return {k: v.detach().to("cpu", torch.float64).numpy().copy() for k, v in p.items()}
+
+        history: list[dict[str, Any]] = []
+        best_val, best_iter, best = math.inf, 0, snapshot()
+        if val is not None:
+            best_val, _ = evaluate(*val)
+        bad_checks, iters, stopped = 0, 0, "max_iter"
+        while iters < max_iter:
+            opt.param_groups[0]["max_iter"] = min(check_every, max_iter - iters)
+            before = opt.state[first].get("n_iter", 0)
+            opt.step(closure)
+            done = opt.state[first].get("n_iter", 0) - before
+            iters += done
+            train_loss, train_terms = evaluate(x, u)
+            if not math.isfinite(train_loss):
+                raise DataError(f"training diverged (loss {train_loss}) after {iters} L-BFGS iterations "
+                                f"({mode}); try dtype='float64', a larger rho or a smaller network")
+            record: dict[str, Any] = {"iteration": iters, "train": train_loss, "train_terms": train_terms}
+            if val is not None:
+                val_loss, val_terms = evaluate(*val)
+                record.update({"validation": val_loss, "validation_terms": val_terms})
+                if val_loss < best_val * (1.0 - float(model.min_delta)):
+                    best_val, best_iter, best, bad_checks = val_loss, iters, snapshot(), 0
+                else:
+                    bad_checks += 1
+            else:
+                best_iter, best = iters, snapshot()
+            history.append(record)
+            if model.progress is not None:
+                msg = f"{mode} train {train_loss:.3e}" + (f" val {best_val:.3e}" if val is not None else "")
+                model.progress(offset + iters, n_total, msg)
+            if val is not None and bad_checks >= int(model.patience):
+                stopped = "early_stopping"
+                break
+            if done < opt.param_groups[0]["max_iter"]:
+                stopped = "converged"  # L-BFGS stopped on its tolerances
+                break
+        if model.progress is not None and iters < max_iter:  # the run ended early: say so at its end
+            model.progress(offset + max_iter, n_total, f"{mode} {stopped}")
+        return best, {
+            "mode": mode,
+            "iterations": iters,
+            "function_evaluations": n_evals,
+            "stopped": stopped,
+            "best_iteration": best_iter,
+            "best_validation_loss": best_val if val is not None else None,
+            "history": history,
+            "time_s": time.perf_counter() - t0,
+        }
+
+    def _init_koopman(self, params: dict[str, np.ndarray], train: TrajectorySet) -> dict[str, np.ndarray]:
+        """Initial (Phi, Gamma): least squares on the training pairs encoded by ``params``."""
+        xn = (train.x - self.center) / self.scale
+        h = np.tanh(xn @ params["encoder.0.weight"].T + params["encoder.0.bias"])
+        z = np.tanh(h @ params["encoder.1.weight"].T + params["encoder.1.bias"])
+        N = self.N
+        feats = np.concatenate([z[:, :-1], train.u], axis=-1).reshape(-1, N + self.m)
+        coef = lstsq(feats, z[:, 1:].reshape(-1, N)).coef
+        return {"koopman.Phi": coef[:N].T.copy(), "koopman.Gamma": coef[N:].T.copy()}

@@ -1,0 +1,256 @@
+"""Autoencoder Koopman models: reconstruction, exact least-squares recovery, files, determinism, errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from koopman_uq.data import TrajectorySet  # noqa: E402
+from koopman_uq.exceptions import ConfigError, DimensionError, ModelFileError, NotFittedError  # noqa: E402
+from koopman_uq.models import load_model  # noqa: E402
+from koopman_uq.models.autoencoder import AutoencoderKoopman  # noqa: E402
+
+
+def _vdp_rk4(x, u, dt):
+    def f(x):
+        x1, x2 = x[..., 0], x[..., 1]
+        return np.stack([2 * x2, -0.8 * x1 - 10 * x1**2 * x2 + 2 * x2 - u[..., 0]], axis=-1)
+
+    k1 = f(x)
+    k2 = f(x + dt / 2 * k1)
+    k3 = f(x + dt / 2 * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _vdp_data(n_traj, n_steps, seed):
+    """Forced Van der Pol (paper's sign), RK4 at dt = 0.01, x0 and u uniform in [-1, 1]."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-1, 1, (n_traj, n_steps, 1))
+    x = np.empty((n_traj, n_steps + 1, 2))
+    x[:, 0] = rng.uniform(-1, 1, (n_traj, 2))
+    for k in range(n_steps):
+        x[:, k + 1] = _vdp_rk4(x[:, k], u[:, k], 0.01)
+    return TrajectorySet(x, u, 0.01)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return _vdp_data(24, 60, seed=1), _vdp_data(8, 60, seed=2)
+
+
+@pytest.fixture(scope="module")
+def fitted(small):
+    train, val = small
+    return AutoencoderKoopman(hidden=12, max_iter=150, patience=6, dtype="float64",
+                              n_threads=1).fit(train, val)
+
+
+@pytest.fixture(scope="module")
+def fitted_koopman(small):
+    train, val = small
+    # no validation: the joint phase runs its 60 iterations (early stopping is tested elsewhere)
+    return AutoencoderKoopman(hidden=12, training="koopman", horizon=20, max_iter=60, pretrain_iter=150,
+                              patience=6, dtype="float64", n_threads=1).fit(train)
+
+
+def test_autoencoder_reconstructs_small_data(fitted, small):
+    _, val = small
+    x = val.states
+    err = np.linalg.norm(fitted.decode(fitted.lift(x)) - x, axis=-1)
+    spread = np.linalg.norm(x - x.mean(axis=0), axis=-1)
+    # an untrained (mean) predictor has RMS error = RMS spread; the trained one is 30x better
+    assert np.sqrt(np.mean(err**2)) < np.sqrt(np.mean(spread**2)) / 30
+    info = fitted.fit_info_
+    assert info["iterations"] > 0 and info["lstsq"]["n_pairs"] == small[0].n_pairs
+    assert np.isfinite(info["spectral_radius"]) and info["lstsq"]["condition"] >= 1
+    json.dumps(info)  # JSON-able
+
+
+def test_early_stopping_keeps_best_validation_weights(small):
+    train, val = small
+    model = AutoencoderKoopman(hidden=8, max_iter=40, check_every=2, patience=100, dtype="float64",
+                               n_threads=1)
+    model.fit(train, val)
+    info = model.fit_info_
+    vals = [h["validation"] for h in info["history"]]
+    assert info["best_validation_loss"] == pytest.approx(min(vals), rel=1e-12)
+    # the kept weights reproduce the best validation loss (normalised units), not the last one
+    center, scale = (model.x_max_ + model.x_min_) / 2, (model.x_max_ - model.x_min_) / 2
+    recon = (model.decode(model.lift(val.x)) - val.x) / scale
+    assert np.mean(recon**2) == pytest.approx(info["best_validation_loss"], rel=1e-9)
+    assert center.shape == (2,)
+
+
+def test_least_squares_recovers_a_known_linear_latent_model():
+    # An invertible 2-2-2 encoder: generate latent trajectories of a known (Phi, Gamma), map them back to
+    # states with the inverse encoder; the least-squares stage must return (Phi, Gamma) exactly.
+    rng = np.random.default_rng(3)
+    model = AutoencoderKoopman(hidden=2, lifted=2)
+    E0 = np.array([[0.9, 0.2], [-0.3, 0.8]])
+    E1 = np.array([[0.7, -0.1], [0.25, 0.6]])
+    b0, b1 = np.array([0.1, -0.05]), np.array([0.02, 0.03])
+    model.weights_ = {"encoder.0.weight": E0, "encoder.0.bias": b0, "encoder.1.weight": E1,
+                      "encoder.1.bias": b1, "decoder.0.weight": np.eye(2), "decoder.0.bias": np.zeros(2),
+                      "decoder.1.weight": np.eye(2)}
+    model.x_min_, model.x_max_ = np.array([-2.0, -1.0]), np.array([2.0, 3.0])
+    model.n_states_, model.n_inputs_, model.n_lifted_, model.dt_ = 2, 1, 2, 0.1
+    model.state_names_, model.input_names_ = ("x1", "x2"), ("u1",)
+    Phi = np.array([[0.9, 0.2], [-0.2, 0.85]])
+    Gamma = np.array([[0.05], [0.1]])
+    n_traj, T = 20, 30
+    u = rng.uniform(-1, 1, (n_traj, T, 1))
+    z = np.empty((n_traj, T + 1, 2))
+    z[:, 0] = rng.uniform(-0.3, 0.3, (n_traj, 2))
+    for k in range(T):
+        z[:, k + 1] = z[:, k] @ Phi.T + u[:, k] @ Gamma.T
+    assert np.max(np.abs(z)) < 0.6  # stays where tanh is safely invertible
+    center, scale = (model.x_max_ + model.x_min_) / 2, (model.x_max_ - model.x_min_) / 2
+    h = (np.arctanh(z) - b1) @ np.linalg.inv(E1).T
+    x = ((np.arctanh(h) - b0) @ np.linalg.inv(E0).T) * scale + center
+    np.testing.assert_allclose(model._lift(x), z, atol=1e-13)  # the construction is right
+    model.fit_linear(TrajectorySet(x, u, 0.1))
+    np.testing.assert_allclose(model.A_, Phi, atol=1e-10)
+    np.testing.assert_allclose(model.B_, Gamma, atol=1e-10)
+    assert model.fit_info_["lstsq"]["rank"] == 3
+    assert model.spectral_radius == pytest.approx(max(abs(np.linalg.eigvals(Phi))), abs=1e-10)
+
+
+def test_decoder_network_equals_decode_in_physical_units(fitted):
+    z = np.random.default_rng(4).uniform(-1, 1, (200, fitted.n_lifted_))
+    net = fitted.decoder_network()
+    assert net.n_hidden_layers == 1 and net.activation == "tanh"
+    assert net.weights[0].shape == (12, 12) and net.weights[1].shape == (2, 12)
+    np.testing.assert_allclose(net(z), fitted.decode(z), rtol=0, atol=1e-12)
+    x = np.random.default_rng(5).uniform(-1, 1, (200, 2))
+    enc = fitted.encoder_network()
+    np.testing.assert_allclose(np.tanh(enc(x)), fitted.lift(x), rtol=0, atol=1e-12)
+
+
+def test_predict_lifts_once_and_iterates_the_linear_model(fitted, small):
+    train, _ = small
+    x0, u = train.x[0, 0], train.u[0]
+    roll = fitted.predict(x0, u)
+    z = fitted.lift(x0)
+    for k in range(u.shape[0]):
+        z = fitted.A_ @ z + fitted.B_ @ u[k]
+    np.testing.assert_allclose(roll.z[-1], z, atol=1e-12)
+    np.testing.assert_allclose(roll.x[-1], fitted.decode(z), atol=1e-12)
+    assert roll.t[-1] == pytest.approx(u.shape[0] * 0.01)
+
+
+def test_koopman_training_predicts_better_than_reconstruction_training(fitted, fitted_koopman, small):
+    # Both start from the same reconstruction run (same seed, 150 iterations); the joint phase must
+    # lower the multi-step error on held-out trajectories (windows of 20 steps, normalised units).
+    _, val = small
+    info = fitted_koopman.fit_info_
+    assert info["pretraining"]["iterations"] == fitted.fit_info_["iterations"]
+    assert set(info["history"][-1]["train_terms"]) == {"reconstruction", "linearity", "prediction"}
+    mse_recon = fitted._window_mse(val, fitted.A_, fitted.B_, horizon=20)
+    mse_koopman = fitted_koopman._window_mse(val, fitted_koopman.A_, fitted_koopman.B_, horizon=20)
+    assert mse_koopman < 0.8 * mse_recon
+    cmp = info["koopman_vs_lstsq"]
+    assert cmp["window_mse_train_lstsq"] == pytest.approx(
+        fitted_koopman._window_mse(small[0], fitted_koopman.A_, fitted_koopman.B_), rel=1e-12)
+    assert 0 < cmp["rel_diff_Phi"] < 1 and "window_mse_validation_lstsq" not in cmp
+
+
+def test_save_load_round_trip_gives_identical_predictions(fitted, fitted_koopman, small, tmp_path):
+    train, _ = small
+    for i, model in enumerate((fitted, fitted_koopman)):
+        folder = model.save(tmp_path / f"m{i}")
+        meta = json.loads((folder / "model.json").read_text())
+        assert meta["kind"] == "autoencoder" and meta["format_version"] == 1
+        assert (folder / "weights.safetensors").is_file() and (folder / "koopman.npz").is_file()
+        loaded = load_model(folder)
+        assert isinstance(loaded, AutoencoderKoopman)
+        a, b = model.predict(train.x[:3, 0], train.u[:3]), loaded.predict(train.x[:3, 0], train.u[:3])
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.z, b.z)
+        assert loaded.get_params() == model.get_params()
+        assert loaded.fit_info_["iterations"] == model.fit_info_["iterations"]
+    assert np.array_equal(load_model(tmp_path / "m1").Phi_trained_, fitted_koopman.Phi_trained_)
+
+
+def test_same_seed_same_weights_and_numbers(small):
+    train, val = small
+    kw = dict(hidden=6, max_iter=15, check_every=5, n_threads=1)
+    a = AutoencoderKoopman(random_state=7, **kw).fit(train, val)
+    b = AutoencoderKoopman(random_state=7, **kw).fit(train, val)
+    c = AutoencoderKoopman(random_state=8, **kw).fit(train, val)
+    for k in a.weights_:
+        np.testing.assert_array_equal(a.weights_[k], b.weights_[k])
+    np.testing.assert_array_equal(a.A_, b.A_)
+    assert a.fit_info_["history"] == b.fit_info_["history"]
+    assert not np.array_equal(a.weights_["encoder.0.weight"], c.weights_["encoder.0.weight"])
+
+
+def test_progress_is_reported_only_when_asked(small):
+    train, val = small
+    calls = []
+    AutoencoderKoopman(hidden=4, max_iter=10, check_every=5, patience=100, n_threads=1,
+                       progress=lambda i, n, msg: calls.append((i, n, msg))).fit(train, val)
+    assert [c[1] for c in calls] == [10] * len(calls) and calls[-1][0] <= 10
+    assert [c[0] for c in calls] == sorted(c[0] for c in calls) and "val" in calls[-1][2]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(hidden=0), "hidden"), (dict(hidden=2.5), "hidden"), (dict(lifted=-1), "lifted"),
+    (dict(training="prediction"), "training"), (dict(rho=-1e-3), "rho"), (dict(max_iter=0), "max_iter"),
+    (dict(dtype="float16"), "dtype"), (dict(device="tpu"), "device"), (dict(ridge=float("nan")), "ridge"),
+    (dict(loss_weights=(0, 1, 0)), "loss_weights"), (dict(koopman_matrices="both"), "koopman_matrices"),
+    (dict(training="koopman", horizon=500), "horizon"),
+])
+def test_bad_hyperparameters_raise_config_error(small, kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        AutoencoderKoopman(**kwargs).fit(*small)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
+def test_missing_cuda_is_a_config_error(small):
+    with pytest.raises(ConfigError, match="CUDA is not available"):
+        AutoencoderKoopman(device="cuda").fit(*small)
+
+
+def test_untrained_model_raises_not_fitted(tmp_path):
+    model = AutoencoderKoopman()
+    for call in (lambda: model.lift(np.zeros(2)), lambda: model.decode(np.zeros(60)),
+                 lambda: model.predict(np.zeros(2), np.zeros((3, 1))), model.decoder_network,
+                 lambda: model.save(tmp_path / "m")):
+        with pytest.raises(NotFittedError):
+            call()
+
+
+def test_wrong_shapes_raise_dimension_error(fitted):
+    with pytest.raises(DimensionError):
+        fitted.lift(np.zeros(3))
+    with pytest.raises(DimensionError):
+        fitted.decode(np.zeros(5))
+
+
+def test_missing_or_corrupt_files_raise_model_file_error(fitted, tmp_path):
+    with pytest.raises(ModelFileError, match="not found"):
+        AutoencoderKoopman.load(tmp_path / "nothing")
+    folder = fitted.save(tmp_path / "m")
+    (folder / "weights.safetensors").write_bytes(b"garbage")
+    with pytest.raises(ModelFileError, match="safetensors"):
+        load_model(folder)
+    folder = fitted.save(tmp_path / "m")
+    (folder / "koopman.npz").unlink()
+    with pytest.raises(ModelFileError, match="koopman.npz"):
+        load_model(folder)
+    folder = fitted.save(tmp_path / "m")
+    meta = json.loads((folder / "model.json").read_text())
+    meta["n_lifted"] = 5
+    (folder / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelFileError, match="shape"):
+        load_model(folder)
+    meta["format_version"] = 99
+    (folder / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelFileError, match="format_version"):
+        load_model(folder)
+    (folder / "model.json").write_text("{not json")
+    with pytest.raises(ModelFileError, match="corrupt"):
+        AutoencoderKoopman.load(folder)
