@@ -113,6 +113,15 @@ def check_half_widths(d, N: int) -> np.ndarray:
     return d
 
 
+def stability_text(rho: float) -> str:
+    """'Schur stable (spectral radius ...)', flagging radii within 1e-6 of 1 as marginal."""
+    if rho >= 1:
+        return f"not Schur stable (spectral radius {rho:.12g} >= 1)"
+    if 1 - rho < 1e-6:
+        return f"Schur stable only marginally (spectral radius {rho:.12g}, 1 - rho = {1 - rho:.2g})"
+    return f"Schur stable (spectral radius {rho:.6g})"
+
+
 def alpha_of(P: np.ndarray, d: np.ndarray) -> float:
     """``||D^-1 P D||_inf``: the least alpha with ``P W ⊆ alpha W`` for the box W = {|w| <= d}.
 
@@ -188,11 +197,11 @@ def outer_mrpi(A, half_widths, eps: float | None = None, s_max: int = 1000, thro
                 s_max=s_max, alphas=alphas, Phi=A, W_half_widths=d)
     if chosen is None:
         if status == NOT_SCHUR_STABLE:
-            msg = (f"no invariant set: Phi is not Schur stable (spectral radius {rho:.6f} >= 1), so "
+            msg = (f"no invariant set: Phi is not Schur stable (spectral radius {rho:.12g} >= 1), so "
                    f"alpha(s) >= rho^s >= 1 for every s (best alpha {best_alpha:.6g} at s={best_alpha_s}); "
                    "use the finite-horizon tube R_k, which needs no stability")
         else:
-            msg = (f"no invariant set found: Phi is Schur stable (spectral radius {rho:.6f}) but no "
+            msg = (f"no invariant set found: Phi is {stability_text(rho)} but no "
                    f"alpha(s) < 1 for s <= {s_max} (best alpha {best_alpha:.6g} at s={best_alpha_s}); "
                    "increase s_max or use the finite-horizon tube R_k")
         result = InvariantSet(exists=False, status=status, message=msg, s=None, alpha=None, eps_met=False,
@@ -206,7 +215,7 @@ def outer_mrpi(A, half_widths, eps: float | None = None, s_max: int = 1000, thro
     Z = PowerSumZonotope(A, Box(np.zeros(N), d), s, scale=1.0 / (1.0 - a))
     hull = Z.box_hull().half_widths
     eps_met = status == EXISTS
-    msg = (f"R(alpha, s) exists: s={s}, alpha={a:.6g}, spectral radius {rho:.6f}; "
+    msg = (f"R(alpha, s) exists: s={s}, alpha={a:.6g}, spectral radius {rho:.12g}; "
            + ("epsilon-criterion met" if eps_met else
               f"epsilon-criterion (eps={eps:.3g}) not met for s <= {s_max}: the set is a valid RPI outer "
               "approximation chosen by least box-hull size, but not eps-close to the mRPI set"))

@@ -82,11 +82,12 @@ def command(model_dir, data_path, methods, solver, calibration_path, max_steps, 
 
 
 def summary(cert, path) -> str:
+    from koopman_uq.certify.invariant import stability_text
+
     inv = cert.invariant
     lines = [
         f"certificate written to {path}",
-        f"  spectral radius of Phi : {cert.spectral_radius:.6f}"
-        f" ({'Schur stable' if cert.spectral_radius < 1 else 'not Schur stable'})",
+        f"  spectral radius of Phi : {cert.spectral_radius:.12g} ({stability_text(cert.spectral_radius)})",
         f"  w_max (train)          : {cert.residual.w_max:.4g}"
         + ("" if cert.residual.check is None else
            f"  (validation: {cert.residual.check.fraction_outside:.2%} of residuals outside)"),
