@@ -22,10 +22,12 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-# Baselines for benchmarks/: pykoopman pins old numpy/scikit-learn, so it goes in without its pins.
+# Baselines for benchmarks/ (never dependencies of the package): pykoopman pins old numpy, scipy,
+# scikit-learn and torch, so it and pydmd go in without their pins, plus what they import at run time
+# (pkg_resources comes from setuptools < 81).
 bench-deps: $(STAMP)
-	$(BIN)/pip install --quiet -c constraints.txt scikit-learn derivative optht prettytable
-	$(BIN)/pip install --quiet --no-deps pykoopman
+	$(BIN)/pip install --quiet -c constraints.txt scikit-learn derivative optht prettytable "setuptools<81"
+	$(BIN)/pip install --quiet --no-deps "pykoopman==1.2.1" "pydmd>0.4,<=0.4.1"
 
 clean:
 	rm -rf $(VENV) runs
