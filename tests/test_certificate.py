@@ -129,3 +129,8 @@ def test_cli_certify_writes_certificate_for_edmd(tmp_path):
     assert doc["lipschitz"]["value"] == pytest.approx(np.linalg.norm(model.decoder_network().weights[0], 2),
                                                       rel=1e-6)
     assert main(["certify", "--model", str(tmp_path / "m"), "--data", str(tmp_path / "nope.npz")]) == 2
+    model.fit_info_.pop("split")
+    model.save(tmp_path / "nosplit")  # no recorded split: a named error, exit code 2
+    assert main(["certify", "--model", str(tmp_path / "nosplit"), "--data", str(tmp_path / "data.npz"),
+                 "--no-progress"]) == 2
+    assert not (tmp_path / "nosplit" / CERTIFICATE_JSON).exists()
