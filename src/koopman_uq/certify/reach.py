@@ -24,10 +24,12 @@ margin with a clean check there, times a safety factor. Never on the test data.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import logging
 import math
 import time
+from collections import OrderedDict
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
@@ -37,6 +39,9 @@ from koopman_uq.certify.tube_utils import AssumptionCheck
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 
 logger = logging.getLogger(__name__)
+
+_CACHE: OrderedDict = OrderedDict()
+_CACHE_SIZE = 128
 
 
 def _assumption(margin: float) -> str:
@@ -105,7 +110,8 @@ class ReachTube(AbstractTubeMethod):
         A cell with fewer pairs fits its model and hull on the cell grown by half a cell, then one
         cell, on every side, until this many pairs are in (0: never).
     stop_radius : float
-        Propagation stops (radius infinite from there) once the radius passes this value.
+        Propagation stops (radius infinite from there) once the reach set's bounding-box diagonal
+        passes this value (state units).
     max_pieces : int
         Propagation stops when the reach set spans more cells than this.
     """
@@ -115,7 +121,8 @@ class ReachTube(AbstractTubeMethod):
 
     def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 2.0,
                  min_margin: float = 0.05, default_margin: float = 1.0, min_points: int = 30,
-                 pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000):
+                 pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
+                 simplify_tol: float = 1e-6):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
@@ -125,18 +132,21 @@ class ReachTube(AbstractTubeMethod):
         self.pool_points = pool_points
         self.stop_radius = stop_radius
         self.max_pieces = max_pieces
+        self.simplify_tol = simplify_tol
 
     # --- fitting -----------------------------------------------------------------------------------
 
     def fit(self, model, train, calibration=None):
         """Fit per-cell models and residual hulls on ``train``; choose the margin on ``calibration``."""
         t0 = time.perf_counter()
+        self._fp = None
         h = float(self.cell_size)
         if not h > 0:
             raise ConfigError(f"cell_size must be > 0, got {self.cell_size}")
         p = train.pairs()
         n, m = train.n_states, train.n_inputs
         self.n_states_, self.n_inputs_ = n, m
+        self.dt_ = float(train.dt)
         self.grid_lo_ = p.x.min(axis=0) - 1e-9
         self.grid_shape_ = tuple(int(s) for s in np.floor((p.x.max(axis=0) - self.grid_lo_) / h) + 1)
         keys = self._keys(p.x)
@@ -325,6 +335,8 @@ class ReachTube(AbstractTubeMethod):
                     if i not in wlist:
                         wlist[i] = _hull2([tuple(w) for w in Wv.tolist()])
                     Y = _mink2(_affine2(V, M, v), wlist[i])
+                    if len(Y) > 16 and self.simplify_tol > 0:
+                        Y = _simplify2(Y, self.simplify_tol)
                     ymin = np.array([min(p[0] for p in Y), min(p[1] for p in Y)])
                     ymax = np.array([max(p[0] for p in Y), max(p[1] for p in Y)])
                 else:
@@ -336,7 +348,7 @@ class ReachTube(AbstractTubeMethod):
                     idx = np.asarray(idx)
                     box_lo = self.grid_lo_ + idx * h
                     if two:
-                        C = _clip2(Y, box_lo.tolist(), (box_lo + h).tolist())
+                        C = _clip2(Y, box_lo.tolist(), (box_lo + h).tolist(), ymin, ymax)
                     else:
                         C = _clip(Y, box_lo, box_lo + h)
                     if C is None:
@@ -361,6 +373,52 @@ class ReachTube(AbstractTubeMethod):
                           for key, parts in new.items()}
                 yield list(pieces.values())
 
+    def outer_vertices(self, x0: np.ndarray, u: np.ndarray):
+        """Per step, the vertices of the convex hull of the whole reach set (its farthest point from
+        any x_hat is one of them), or None once propagation stopped; and the stop message.
+
+        The reach set does not depend on the Koopman model, so results are cached (a bounded LRU
+        keyed by this tube's fitted state, x0 and u): several models evaluated on the same
+        trajectories propagate once.
+        """
+        x0 = np.asarray(x0, dtype=float)
+        u = np.asarray(u, dtype=float)
+        key = (self._fingerprint(), x0.tobytes(), u.tobytes(), u.shape)
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+        out, message = [], None
+        for k, sets in enumerate(self.reach_sets(x0, u)):
+            if sets is None:
+                message = (f"the reach set leaves the modelled cells at step {k} "
+                           f"(t = {k * self.dt_:.3g} s): no bound from there on")
+                break
+            V = np.concatenate(sets)
+            if V.shape[0] > self.n_states_ + 1:
+                V = _prune(V)
+            out.append(V)
+            size = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+            if size > self.stop_radius:
+                message = (f"propagation stopped at step {k} (reach-set diameter {size:.3g} > "
+                           f"stop_radius {self.stop_radius:g})")
+                break
+        result = (out, message)
+        _CACHE[key] = result
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+        return result
+
+    def _fingerprint(self) -> str:
+        if getattr(self, "_fp", None) is None:
+            h = hashlib.sha1()
+            for a in (self.theta_, self.hull_v_, self.spread_, self.grid_lo_,
+                      np.array([self.margin_, float(self.cell_size), float(self.stop_radius),
+                                float(self.simplify_tol), float(self.max_pieces)])):
+                h.update(np.ascontiguousarray(a).tobytes())
+            self._fp = h.hexdigest()
+        return self._fp
+
     def radius(self, model, x0, u, rollout) -> TubeRadius:
         """Farthest point of the reach set from ``rollout.x`` at every step, ``(T+1,)``."""
         self._check()
@@ -370,23 +428,10 @@ class ReachTube(AbstractTubeMethod):
         if x_hat.shape != (T + 1, self.n_states_):
             raise DimensionError(f"rollout.x must be ({T + 1}, {self.n_states_}), got {x_hat.shape}")
         radius = np.full(T + 1, np.inf)
-        warnings = []
-        stopped = None
-        for k, sets in enumerate(self.reach_sets(x0, u)):
-            if sets is None:
-                stopped = k
-                warnings.append(f"the reach set leaves the modelled cells at step {k} "
-                                f"(t = {k * model.dt_:.3g} s): no bound from there on")
-                break
-            V = np.concatenate(sets)
+        verts, message = self.outer_vertices(x0, u)
+        for k, V in enumerate(verts):
             radius[k] = float(np.max(np.linalg.norm(V - x_hat[k], axis=1)))
-            if radius[k] > self.stop_radius:
-                stopped = k + 1
-                warnings.append(f"propagation stopped at step {k} (radius {radius[k]:.3g} > "
-                                f"stop_radius {self.stop_radius:g})")
-                break
-        if stopped is not None:
-            radius[stopped:] = np.inf
+        warnings = [message] if message else []
         if self.margin_source_.startswith("default"):
             warnings.append("margin not validated on held-out data")
         return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
@@ -415,7 +460,8 @@ class ReachTube(AbstractTubeMethod):
                 "safety": self.safety, "min_margin": self.min_margin, "default_margin": self.default_margin,
                 "min_points": int(self.min_points), "pool_points": int(self.pool_points),
                 "stop_radius": float(self.stop_radius),
-                "max_pieces": int(self.max_pieces), "n_states": self.n_states_, "n_inputs": self.n_inputs_,
+                "max_pieces": int(self.max_pieces), "simplify_tol": float(self.simplify_tol),
+                "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
                 "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
                 "fit_time_s": self.fit_time_s_, "assumption": _assumption(self.margin_)}
@@ -430,8 +476,9 @@ class ReachTube(AbstractTubeMethod):
                   min_margin=meta["min_margin"], default_margin=meta["default_margin"],
                   min_points=meta["min_points"], pool_points=meta["pool_points"],
                   stop_radius=meta["stop_radius"],
-                  max_pieces=meta["max_pieces"])
+                  max_pieces=meta["max_pieces"], simplify_tol=meta["simplify_tol"])
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
+        obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
         obj.margin_ = float(meta["margin_value"])
         obj.margin_source_ = meta["margin_source"]
@@ -471,6 +518,41 @@ def _hull2(pts) -> list:
     return lower[:-1] + upper[:-1]
 
 
+def _simplify2(P: list, tol: float) -> list:
+    """Fewer vertices, outward only: drop an edge by extending its two neighbours to their crossing
+    when the added triangle is lower than ``tol`` (the result contains the input polygon)."""
+    passes = 0
+    while len(P) > 8 and passes < 4:
+        passes += 1
+        out = list(P)
+        i = 0
+        changed = False
+        while i < len(out) and len(out) > 8:
+            n = len(out)
+            a, b, c, d = out[(i - 1) % n], out[i], out[(i + 1) % n], out[(i + 2) % n]
+            # lines a->b and c->d; the edge b->c is replaced by their crossing p
+            e1 = (b[0] - a[0], b[1] - a[1])
+            e2 = (d[0] - c[0], d[1] - c[1])
+            den = e1[0] * e2[1] - e1[1] * e2[0]
+            ex, ey = c[0] - b[0], c[1] - b[1]
+            elen = math.hypot(ex, ey)
+            if den > 1e-300 and elen > 0:  # the neighbours turn left by < pi: they meet outside b->c
+                t = ((c[0] - a[0]) * e2[1] - (c[1] - a[1]) * e2[0]) / den
+                p = (a[0] + t * e1[0], a[1] + t * e1[1])
+                height = abs((p[0] - b[0]) * ey - (p[1] - b[1]) * ex) / elen
+                if t >= 1.0 and height <= tol:
+                    out[i] = p
+                    del out[(i + 1) % n]
+                    if (i + 1) % n < i:
+                        i -= 1
+                    changed = True
+            i += 1
+        P = out
+        if not changed:
+            break
+    return P
+
+
 def _affine2(V, M, v) -> list:
     m00, m01, m10, m11 = float(M[0, 0]), float(M[0, 1]), float(M[1, 0]), float(M[1, 1])
     v0, v1 = float(v[0]), float(v[1])
@@ -505,12 +587,16 @@ def _mink2(P, Q) -> list:
     return out
 
 
-def _clip2(P, lo, hi):
-    """Sutherland-Hodgman clip of a convex CCW polygon to the box [lo, hi] (exact), or None."""
+def _clip2(P, lo, hi, pmin=None, pmax=None):
+    """Sutherland-Hodgman clip of a convex CCW polygon to the box [lo, hi] (exact), or None.
+    ``pmin``/``pmax``: the polygon's bounding box, to skip the sides that do not cut it."""
+    if pmin is None:
+        pmin = (min(p[0] for p in P), min(p[1] for p in P))
+        pmax = (max(p[0] for p in P), max(p[1] for p in P))
     for j, bound, sign in ((0, hi[0], 1.0), (0, lo[0], -1.0), (1, hi[1], 1.0), (1, lo[1], -1.0)):
+        if (pmax[j] <= bound) if sign > 0 else (pmin[j] >= bound):
+            continue  # this side does not cut the polygon (the box only shrinks as we clip)
         s = [sign * (p[j] - bound) for p in P]
-        if max(s) <= 0:
-            continue
         if min(s) > 0:
             return None
         out = []

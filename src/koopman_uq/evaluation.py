@@ -1,0 +1,259 @@
+"""Held-out evaluation of uncertainty tubes: coverage, tightness, certified horizon, checks.
+
+`heldout_trajectories` draws fresh trajectories of a system (default: the paper's Van der Pol):
+initial states uniform in the data domain, half of them under square waves of random period and
+phase, half under i.i.d. uniform inputs. `evaluate_tubes` runs every fitted tube method along every
+trajectory and summarises, per method, a frozen `TubeEvaluation` row; `EvaluationTable` holds them and
+renders JSON and Markdown.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError, DimensionError
+from koopman_uq.models.base import Rollout
+
+logger = logging.getLogger(__name__)
+
+REPORT_TIMES = (0.2, 0.5, 1.0, 7.0)
+HORIZON_THRESHOLD = 1.0
+
+
+def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int = 0, system=None,
+                         dt: float = 0.01, low: float = -1.0, high: float = 1.0,
+                         period_range: tuple[float, float] = (0.2, 1.2)) -> TrajectorySet:
+    """Fresh trajectories: x0 uniform in ``[low, high]^n``; the first half under unit square waves
+    (period uniform in ``period_range`` seconds, phase uniform in one period), the rest under i.i.d.
+    inputs uniform in ``[-1, 1]``. ``system`` defaults to ``VanDerPol()``. Seeded by ``seed``
+    (independent streams for states, periods/phases and random inputs).
+
+    Returns x ``(n_trajectories, n_steps+1, n)``, u ``(n_trajectories, n_steps, m)``.
+    """
+    from koopman_uq.systems.base import simulate
+    from koopman_uq.systems.signals import square_wave, uniform_random
+    from koopman_uq.systems.vanderpol import VanDerPol
+
+    nt, T = int(n_trajectories), int(n_steps)
+    if nt < 1 or T < 1:
+        raise ConfigError(f"need n_trajectories >= 1 and n_steps >= 1, got {n_trajectories}, {n_steps}")
+    lo_p, hi_p = period_range
+    if not 0 < lo_p <= hi_p:
+        raise ConfigError(f"period_range must be 0 < low <= high seconds, got {period_range}")
+    system = VanDerPol() if system is None else system
+    n, m = system.n_states, system.n_inputs
+    s_x, s_sq, s_u = np.random.SeedSequence(int(seed)).spawn(3)
+    x0 = np.random.default_rng(s_x).uniform(low, high, size=(nt, n))
+    n_sq = nt // 2
+    rng_sq = np.random.default_rng(s_sq)
+    u = np.empty((nt, T, m))
+    for i in range(n_sq):
+        period = rng_sq.uniform(lo_p, hi_p)
+        shift = int(rng_sq.integers(0, max(1, int(round(period / dt)))))
+        wave = square_wave(T + shift, dt, kind="period", period=period)[shift:]
+        u[i] = np.repeat(wave, m, axis=1) if m > 1 else wave
+    if nt > n_sq:
+        u[n_sq:] = uniform_random(np.random.default_rng(s_u), nt - n_sq, T, m)
+    return simulate(system, x0, u, dt)
+
+
+@dataclass(frozen=True)
+class TubeEvaluation:
+    """One tube method evaluated on a set of trajectories.
+
+    coverage_per_step : (T+1,) fraction of trajectories inside the tube at each step (an infinite
+        radius counts as inside). path_coverage : fraction inside at every step. finite_fraction :
+        fraction of (trajectory, step) with a finite radius. tightness_median / tightness_max :
+        ``radius / ||x - x_hat||`` over finite radii and nonzero errors. horizon_* : certified horizon
+        (s, last time before the radius first exceeds ``threshold``) over trajectories. radius_at :
+        median radius over trajectories at the report times (s). check_* : the method's assumption
+        check summed over trajectories (None when the method has no check).
+    """
+
+    method: str
+    guarantee: str
+    level: float | None
+    assumption: str
+    n_trajectories: int
+    n_steps: int
+    coverage_per_step: tuple[float, ...]
+    coverage_min: float
+    path_coverage: float
+    finite_fraction: float
+    tightness_median: float
+    tightness_max: float
+    horizon_median: float
+    horizon_min: float
+    horizon_max: float
+    radius_at: dict[str, float]
+    check_exact: bool | None
+    check_steps: int | None
+    check_violations: int | None
+    check_trajectories_violated: int | None
+    warnings: tuple[str, ...] = field(default=())
+    time_s: float = 0.0
+    error: str | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class EvaluationTable:
+    """Rows of `TubeEvaluation` for one model on one set of trajectories."""
+
+    model: str
+    rows: tuple[TubeEvaluation, ...]
+    n_trajectories: int
+    n_steps: int
+    dt: float
+    threshold: float
+    times: tuple[float, ...]
+    description: str = ""
+    time_s: float = 0.0
+
+    def row(self, method: str) -> TubeEvaluation:
+        for r in self.rows:
+            if r.method == method:
+                return r
+        raise ConfigError(f"no row for method {method!r}; rows: {[r.method for r in self.rows]}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["rows"] = [r.to_dict() for r in self.rows]
+        return _jsonable(d)
+
+    def to_markdown(self) -> str:
+        t_cols = " | ".join(f"r({t:g} s)" for t in self.times)
+        head = (f"| model | tube | guarantee | path coverage | min step coverage | median ratio | max ratio "
+                f"| horizon median (min) s | {t_cols} | check violations |")
+        sep = "|" + "---|" * (head.count("|") - 1)
+        lines = [head, sep]
+        for r in self.rows:
+            if r.error:
+                lines.append(f"| {self.model} | {r.method} | failed: {r.error} |")
+                continue
+            g = r.guarantee + (f" {r.level:g}" if r.level is not None else "")
+            radii = " | ".join(_fmt(r.radius_at.get(f"{t:g}", np.nan)) for t in self.times)
+            chk = ("-" if r.check_violations is None else
+                   f"{r.check_violations}/{r.check_steps}" + ("" if r.check_exact else " (necessary)"))
+            lines.append(f"| {self.model} | {r.method} | {g} | {r.path_coverage:.3f} | {r.coverage_min:.3f} "
+                         f"| {_fmt(r.tightness_median)} | {_fmt(r.tightness_max)} "
+                         f"| {r.horizon_median:.2f} ({r.horizon_min:.2f}) | {radii} | {chk} |")
+        return "\n".join(lines) + "\n"
+
+
+def _fmt(v: float) -> str:
+    if v is None or not np.isfinite(v):
+        return "inf" if v is not None and v == np.inf else "-"
+    return f"{v:.3g}"
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None if np.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    return obj
+
+
+def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], trajectories: TrajectorySet,
+                   *, times: Sequence[float] = REPORT_TIMES, threshold: float = HORIZON_THRESHOLD,
+                   model_name: str | None = None, progress: Callable[[int, int, str], None] | None = None,
+                   description: str = "") -> EvaluationTable:
+    """Evaluate fitted tube methods along every trajectory of ``trajectories``.
+
+    Parameters
+    ----------
+    model : a fitted Koopman model (predictions lift ``x[:, 0]`` once and roll out under ``u``).
+    methods : fitted `AbstractTubeMethod` objects, by name (or a sequence: their ``name``).
+    trajectories : TrajectorySet, x ``(B, T+1, n)``, u ``(B, T, m)``.
+    times : report times in seconds for ``radius_at``.
+    progress : optional ``progress(n_done, n_total, message)``.
+    """
+    t_all = time.perf_counter()
+    if not isinstance(methods, Mapping):
+        methods = {m.name: m for m in methods}
+    if trajectories.n_states != model.n_states_:
+        raise DimensionError(f"trajectories have {trajectories.n_states} states, the model "
+                             f"{model.n_states_}")
+    X, U = trajectories.x, trajectories.u
+    B, T = U.shape[0], U.shape[1]
+    roll = model.predict(X[:, 0], U)
+    err = np.linalg.norm(X - roll.x, axis=-1)  # (B, T+1)
+    dt = float(model.dt_)
+    rows = []
+    total = len(methods) * B
+    done = 0
+    for name, method in methods.items():
+        t0 = time.perf_counter()
+        radii = np.full((B, T + 1), np.inf)
+        horizons = np.zeros(B)
+        warn: list[str] = []
+        guarantee, level, assumption, error = getattr(method, "guarantee", "?"), None, "", None
+        checks = []
+        try:
+            for i in range(B):
+                r_i = Rollout(t=roll.t, x=roll.x[i], z=roll.z[i])
+                tr = method.radius(model, X[i, 0], U[i], r_i)
+                radii[i] = tr.radius
+                horizons[i] = tr.horizon(dt, threshold)
+                guarantee, level, assumption = tr.guarantee, tr.level, tr.assumption
+                warn.extend(w for w in tr.warnings if w not in warn and len(warn) < 5)
+                if hasattr(method, "check_assumption"):
+                    checks.append(method.check_assumption(model, X[i], U[i]))
+                done += 1
+                if progress is not None:
+                    progress(done, total, f"{name}: trajectory {i + 1}/{B}")
+        except Exception as exc:  # noqa: BLE001 - one failing method is a row, not a crash
+            logger.warning("evaluation of %s failed: %s", name, exc)
+            error = f"{type(exc).__name__}: {exc}"
+        rows.append(_summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times,
+                               dt, tuple(warn), time.perf_counter() - t0, error))
+    return EvaluationTable(model=model_name or getattr(model, "kind", type(model).__name__),
+                           rows=tuple(rows), n_trajectories=B, n_steps=T, dt=dt, threshold=float(threshold),
+                           times=tuple(float(t) for t in times), description=description,
+                           time_s=time.perf_counter() - t_all)
+
+
+def _summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times, dt, warnings,
+               elapsed, error) -> TubeEvaluation:
+    B, T1 = radii.shape
+    inside = err <= radii
+    finite = np.isfinite(radii)
+    ratio_ok = finite & (err > 1e-12)
+    ratios = radii[ratio_ok] / err[ratio_ok]
+    radius_at = {}
+    for t in times:
+        k = int(round(t / dt))
+        radius_at[f"{t:g}"] = float(np.median(radii[:, k])) if k < T1 else float("nan")
+    if checks:
+        check_exact = all(c.exact for c in checks)
+        check_steps = int(sum(c.n_checked for c in checks))
+        check_viol = int(sum(c.n_violations for c in checks))
+        check_traj = int(sum(c.n_violations > 0 for c in checks))
+    else:
+        check_exact = check_steps = check_viol = check_traj = None
+    return TubeEvaluation(
+        method=name, guarantee=guarantee, level=level, assumption=assumption, n_trajectories=B,
+        n_steps=T1 - 1, coverage_per_step=tuple(float(c) for c in inside.mean(axis=0)),
+        coverage_min=float(inside.mean(axis=0).min()), path_coverage=float(inside.all(axis=1).mean()),
+        finite_fraction=float(finite.mean()),
+        tightness_median=float(np.median(ratios)) if ratios.size else float("nan"),
+        tightness_max=float(np.max(ratios)) if ratios.size else float("nan"),
+        horizon_median=float(np.median(horizons)), horizon_min=float(np.min(horizons)),
+        horizon_max=float(np.max(horizons)), radius_at=radius_at, check_exact=check_exact,
+        check_steps=check_steps, check_violations=check_viol, check_trajectories_violated=check_traj,
+        warnings=warnings, time_s=float(elapsed), error=error)

@@ -1,0 +1,168 @@
+import itertools
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from koopman_uq.certify.reach import ReachTube, _clip, _clip2, _hull2, _mink2, _prune, features
+from koopman_uq.data import TrajectorySet
+from koopman_uq.models.base import Rollout
+
+
+class _Dt:
+    dt_ = 0.01
+
+
+def _system(n=2, seed=0, nt=80, T=60, noise=2e-3):
+    """x+ = 0.99 R x + 0.05 b u + w, w uniform in a box: contracting rotation with bounded noise."""
+    rng = np.random.default_rng(seed)
+    if n == 2:
+        c, s = np.cos(0.05), np.sin(0.05)
+        A = 0.99 * np.array([[c, -s], [s, c]])
+    else:
+        Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        A = 0.99 * (0.9 * np.eye(n) + 0.1 * Q)
+    b = np.zeros(n)
+    b[-1] = 0.05
+
+    def traj(nt, T, rng, u=None):
+        x = np.empty((nt, T + 1, n))
+        x[:, 0] = rng.uniform(-1, 1, (nt, n))
+        u = rng.uniform(-1, 1, (nt, T, 1)) if u is None else u
+        for k in range(T):
+            x[:, k + 1] = x[:, k] @ A.T + u[:, k] * b + rng.uniform(-noise, noise, (nt, n))
+        return TrajectorySet(x, u, 0.01)
+
+    return traj(nt, T, rng), traj(nt // 2, T, rng), traj, rng
+
+
+def _inside_union(x, pieces, tol=1e-9):
+    for V in pieces:
+        V = np.asarray(V)
+        if V.shape[0] <= V.shape[1]:
+            if np.min(np.linalg.norm(V - x, axis=1)) <= tol:
+                return True
+            continue
+        try:
+            eq = ConvexHull(V).equations
+        except Exception:  # flat piece: compare to its vertices' box
+            if np.all(x >= V.min(0) - tol) and np.all(x <= V.max(0) + tol):
+                return True
+            continue
+        if np.all(eq[:, :-1] @ x + eq[:, -1] <= tol):
+            return True
+    return False
+
+
+def test_polygon_operations_are_exact():
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        P = _hull2([tuple(p) for p in rng.normal(size=(9, 2))])
+        Q = _hull2([tuple(p) for p in rng.normal(size=(6, 2)) * 0.3])
+        S = np.asarray(_mink2(P, Q))
+        ref = np.asarray(P)[:, None, :] + np.asarray(Q)[None]
+        ref = ref.reshape(-1, 2)[ConvexHull(ref.reshape(-1, 2)).vertices]
+        assert ConvexHull(S).volume == pytest.approx(ConvexHull(ref).volume, rel=1e-9)
+        lo, hi = rng.uniform(-1, 0, 2), rng.uniform(0, 1, 2)
+        C2 = _clip2(list(P), list(lo), list(hi))
+        Cg = _clip(np.asarray(P), lo, hi)
+        assert (C2 is None) == (Cg is None)
+        if C2 is not None and len(C2) > 2:
+            # clipping = the exact intersection: compare areas with a dense point test
+            pts = rng.uniform(lo, hi, size=(4000, 2))
+            eqP = ConvexHull(np.asarray(P)).equations
+            in_true = np.all(pts @ eqP[:, :2].T + eqP[:, 2] <= 0, axis=1)
+            eqC = ConvexHull(np.asarray(C2)).equations
+            in_clip = np.all(pts @ eqC[:, :2].T + eqC[:, 2] <= 1e-12, axis=1)
+            assert np.array_equal(in_true, in_clip)
+            assert ConvexHull(np.asarray(C2)).volume == pytest.approx(ConvexHull(Cg).volume, rel=1e-9)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_adversarial_residuals_inside_the_assumption_never_leave_the_reach_set(n):
+    train, val, _, rng = _system(n=n, nt=60 if n == 2 else 80, T=50)
+    tube = ReachTube(cell_size=0.5 if n == 2 else 0.7, margin=0.2, pool_points=0, min_points=20,
+                     stop_radius=np.inf).fit(None, train)
+    T = 25 if n == 2 else 6
+    for trial in range(6 if n == 2 else 2):
+        x = np.empty((T + 1, n))
+        x[0] = rng.uniform(-0.3, 0.3, n)
+        u = rng.uniform(-1, 1, (T, 1))
+        d = rng.normal(size=n)
+        for k in range(T):  # worst residual in a fixed direction: a vertex of the widened set
+            i = tube._index[int(tube._keys(x[k:k + 1])[0])]
+            Wv = tube.w_vertices_[tube.w_offsets_[i]:tube.w_offsets_[i + 1]]
+            r = Wv[np.argmax(Wv @ (d if trial % 2 == 0 else rng.normal(size=n)))]
+            M, v = tube._affine(i, u[k])
+            x[k + 1] = M @ x[k] + v + r
+        chk = tube.check_assumption(None, x, u)
+        assert chk.exact and chk.n_violations == 0 and chk.n_checked == T
+        sets = list(tube.reach_sets(x[0], u))
+        tr = tube.radius(_Dt, x[0], u, Rollout(t=None, x=np.zeros((T + 1, n)), z=None))
+        for k, pieces in enumerate(sets):
+            if pieces is None:
+                assert np.all(np.isinf(tr.radius[k:]))
+                break
+            assert _inside_union(x[k], pieces, tol=1e-9), (trial, k)
+            assert np.linalg.norm(x[k]) <= tr.radius[k] + 1e-9
+
+
+def test_monte_carlo_trajectories_with_a_clean_check_stay_inside():
+    train, val, traj, rng = _system(n=2, nt=80, T=60)
+    tube = ReachTube(cell_size=0.5, pool_points=200, stop_radius=np.inf).fit(None, train, val)
+    assert tube.needed_margin_ is not None and tube.margin_ >= tube.needed_margin_
+    assert tube.check_assumption(None, val.x[0], val.u[0]).n_violations == 0  # clean on held-out data
+    test = traj(12, 30, rng)
+    n_clean = 0
+    for i in range(test.n_trajectories):
+        chk = tube.check_assumption(None, test.x[i], test.u[i])
+        tr = tube.radius(_Dt, test.x[i, 0], test.u[i], Rollout(t=None, x=test.x[i] * 0, z=None))
+        if chk.n_violations == 0 and chk.n_unchecked == 0:
+            n_clean += 1
+            inside = np.linalg.norm(test.x[i], axis=1) <= tr.radius + 1e-9
+            assert inside.all()
+    assert n_clean >= 8
+
+
+def test_check_detects_violation_state_round_trip_and_features():
+    train, val, _, rng = _system(n=2)
+    tube = ReachTube(cell_size=0.5, margin=0.5, pool_points=0).fit(None, train)
+    x = val.x[0].copy()
+    u = val.u[0]
+    clean = tube.check_assumption(None, x, u)
+    assert clean.exact and clean.n_violations == 0
+    modelled = np.flatnonzero(tube._keys(x[:-1]) >= 0)
+    j = int(modelled[np.searchsorted(modelled, 5)])
+    j = j if tube._index.get(int(tube._keys(x[j:j + 1])[0]), -1) >= 0 else int(modelled[-1])
+    x[j + 1:] += 0.2  # a jump: the residual at step j is far outside every hull
+    chk = tube.check_assumption(None, x, u)
+    assert chk.n_violations >= 1 and chk.first_violation == j
+    meta, arrays = tube.state()
+    back = ReachTube.from_state(meta, arrays)
+    roll = Rollout(t=None, x=val.x[1], z=None)
+    np.testing.assert_array_equal(back.radius(_Dt, val.x[1, 0], val.u[1], roll).radius,
+                                  tube.radius(_Dt, val.x[1, 0], val.u[1], roll).radius)
+    F = features(np.array([[2.0, 3.0]]), np.array([[5.0]]))
+    np.testing.assert_array_equal(F, [[2, 3, 5, 10, 15, 25, 1]])
+    # the affine form equals the feature model
+    i = 0
+    M, v = tube._affine(i, np.array([0.3]))
+    xs = rng.normal(size=(4, 2))
+    np.testing.assert_allclose(xs @ M.T + v, features(xs, np.full((4, 1), 0.3)) @ tube.theta_[i], atol=1e-12)
+    assert _prune(np.array(list(itertools.product((0.0, 1.0), repeat=2)) + [[0.5, 0.5]])).shape[0] == 4
+
+
+def test_simplification_only_grows_the_polygon():
+    from koopman_uq.certify.reach import _simplify2
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 300))
+        P = _hull2([(np.cos(a) * 0.1, np.sin(a) * 0.05) for a in ang])
+        S = _simplify2(list(P), 1e-4)
+        assert len(S) < len(P)
+        eq = ConvexHull(np.asarray(S)).equations
+        assert np.all(np.asarray(P) @ eq[:, :2].T + eq[:, 2] <= 1e-12)  # contains the original
+        dist = np.max(np.asarray(S) @ eq[:, :2].T * 0 + np.min(
+            np.linalg.norm(np.asarray(S)[:, None] - np.asarray(P)[None], axis=2), axis=1)[:, None])
+        assert dist < 0.05  # and stays close to it
