@@ -1,0 +1,75 @@
+import json
+
+import numpy as np
+from _tube_fixtures import linear_state_model
+
+from koopman_uq.certify.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.certify.tube_utils import AssumptionCheck
+from koopman_uq.data import TrajectorySet
+from koopman_uq.evaluation import evaluate_tubes, heldout_trajectories
+
+
+class _Constant(AbstractTubeMethod):
+    """A fixed radius per step (for hand-computed coverage)."""
+
+    name = "constant"
+
+    def __init__(self, r, fail=False):
+        self.r, self.fail = np.asarray(r, float), fail
+
+    def fit(self, model, train, calibration=None):
+        return self
+
+    def radius(self, model, x0, u, rollout):
+        if self.fail:
+            raise RuntimeError("boom")
+        return TubeRadius(radius=self.r, method=self.name, guarantee=SOUND, assumption="test")
+
+    def check_assumption(self, model, x, u):
+        return AssumptionCheck(self.name, len(u), 1, 0, 0, True, "test")
+
+    def state(self):
+        return {}, {}
+
+    @classmethod
+    def from_state(cls, meta, arrays):
+        return cls(0)
+
+
+def test_heldout_trajectories_are_seeded_and_mixed():
+    a = heldout_trajectories(6, 120, seed=3)
+    b = heldout_trajectories(6, 120, seed=3)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert a.x.shape == (6, 121, 2) and a.u.shape == (6, 120, 1)
+    assert np.all(np.abs(a.x[:, 0]) <= 1)
+    assert np.all(np.abs(a.u[:3]) == 1.0)  # square waves
+    assert np.any(np.abs(np.diff(a.u[:3, :, 0], axis=1)) == 2)  # that switch
+    assert np.all(np.abs(a.u[3:]) < 1) and np.std(a.u[3:]) > 0.4  # i.i.d. uniform
+    assert not np.array_equal(heldout_trajectories(6, 120, seed=4).x, a.x)
+
+
+def test_evaluate_tubes_hand_computed():
+    # model predicts x_k = x_0; trajectories drift by known amounts
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    T = 4
+    drift = np.array([0.0, 0.1, 0.3])  # per-step displacement along x1 of three trajectories
+    x = np.zeros((3, T + 1, 2))
+    x[:, :, 0] = drift[:, None] * np.arange(T + 1)[None]
+    data = TrajectorySet(x, np.zeros((3, T, 1)), 0.01)
+    r = np.array([0.0, 0.2, 0.2, 0.35, 0.35])
+    table = evaluate_tubes(model, {"constant": _Constant(r), "broken": _Constant(r, fail=True)}, data,
+                           times=(0.01, 0.03), threshold=0.3, model_name="fixture")
+    row = table.row("constant")
+    err = np.abs(x[:, :, 0])
+    inside = err <= r
+    np.testing.assert_allclose(row.coverage_per_step, inside.mean(axis=0))
+    assert row.path_coverage == inside.all(axis=1).mean() == 1 / 3  # 0.1 * 4 > 0.35
+    ok = err > 1e-12
+    np.testing.assert_allclose(row.tightness_median, np.median((r / np.where(ok, err, 1))[ok]))
+    assert row.horizon_median == 0.02  # radius first above 0.3 at step 3
+    assert row.radius_at == {"0.01": 0.2, "0.03": 0.35}
+    assert row.check_violations == 3 and row.check_trajectories_violated == 3 and row.check_steps == 3 * T
+    assert table.row("broken").error.startswith("RuntimeError")
+    json.dumps(table.to_dict())
+    md = table.to_markdown()
+    assert "| fixture | constant | sound |" in md and "failed" in md
