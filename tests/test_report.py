@@ -12,6 +12,7 @@ from koopman_uq.experiments.reference import PAPER_TABLE_I
 from koopman_uq.io import write_json
 from koopman_uq.report import (
     certification_table,
+    evaluation_table,
     plot_phase_plane,
     render_report,
     table_one,
@@ -84,9 +85,18 @@ def run_dir(tmp_path_factory):
         "test": {"x0": [1.0, 0.0], "signal": "korda", "n_steps": T, "dt": DT, "horizons_s": [3.0, 1.0],
                  "set_times_s": [0.5, 1.0, 2.1, 2.9], "report_times_s": times},
         "models": models,
+        "evaluation_data": {"n_trajectories": 4},
         "evaluation": {"edmd-r2logr": {"0": {"status": "ok", "table": {"rows": [
-            {"method": "hull", "coverage": 1.0, "median_ratio": 2.0},
-            {"method": "conformal-path", "coverage": 0.96, "median_ratio": 4.0}]}}}},
+            {"method": "hull", "guarantee": "sound", "level": None, "path_coverage": 1.0, "coverage_min": 1.0,
+             "finite_fraction": 1.0, "tightness_median": 2.0, "tightness_max": "inf", "horizon_median": 3.0,
+             "horizon_min": 2.5, "radius_at": {"0.2": 0.1, "3": 0.1}, "check_violations": 0,
+             "check_steps": 1200, "check_exact": True, "error": None},
+            {"method": "conformal-path", "guarantee": "calibrated", "level": 0.95, "path_coverage": 0.75,
+             "coverage_min": 0.75, "finite_fraction": 1.0, "tightness_median": 4.0, "tightness_max": 9.0,
+             "horizon_median": 3.0, "horizon_min": 3.0, "radius_at": {}, "check_violations": None,
+             "error": None},
+            {"method": "reach", "error": "ValueError: 2-D only"}]}}},
+            "ae8-reconstruction": {"0": {"status": "failed", "error": "RuntimeError: no"}}},
         "stages": {"fit/ae20-koopman/seed0": {"status": "failed", "error": "RuntimeError: boom"}},
         "failures": [{"stage": "fit/ae20-koopman/seed0", "status": "failed", "error": "RuntimeError: boom"}],
     }
@@ -160,6 +170,20 @@ def test_certification_table(run_dir):
     assert hull_b[-2] == "2.51 s"
     assert rows[("AE n1=8 (paper training)", "paper-box")][t.headers.index("r(2.1s)")] == "∞"
     assert "calibrated 95%" in rows[("EDMD r^2 log r", "conformal-path")]
+
+
+def test_evaluation_table(run_dir):
+    t = evaluation_table(load(run_dir))
+    rows = {(r[0], r[1]): r for r in t.rows}
+    hull = rows[("EDMD r^2 log r", "hull")]
+    col = t.headers.index
+    assert hull[col("path coverage")] == "100.0%" and hull[col("max ratio")] == "∞"
+    assert hull[col("r(0.2s)")] == "0.100" and hull[col("r(0.5s)")] == "—"  # not reported
+    assert hull[col("horizon median (min)")] == "3.00 (2.50) s" and hull[col("check")] == "0/1200 steps"
+    assert rows[("EDMD r^2 log r", "conformal-path")][col("guarantee")] == "calibrated 95%"
+    assert rows[("EDMD r^2 log r", "reach")][2].startswith("failed: ValueError")
+    assert rows[("AE n1=8 (paper training)", "failed: RuntimeError: no")]
+    assert "4 held-out trajectories" in t.notes[0]
 
 
 def test_verdict_is_computed_from_results(run_dir):

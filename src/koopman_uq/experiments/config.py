@@ -23,7 +23,7 @@ EDMD_KERNELS = ("r2logr", "rlogr")
 TRAININGS = ("reconstruction", "koopman")
 TEST_SIGNALS = ("korda", "period")
 LIPSCHITZ_SOLVERS = ("auto", "clarabel", "scs")
-CALIBRATION_SPLITS = ("test", "validation")
+CALIBRATION_SPLITS = ("heldout", "test", "validation")
 
 
 # --- schema: section -> key -> (type, check); a dict value is a nested section ---------------------
@@ -107,6 +107,8 @@ SCHEMA: dict[str, Any] = {
         "lipschitz_solver": (str, _choices(LIPSCHITZ_SOLVERS)),
         "max_steps": (int, _positive),
         "calibration": (str, _choices(CALIBRATION_SPLITS)),
+        "calibration_trajectories": (int, _positive),
+        "calibration_seed": (int, _nonneg),
         "level": (float, lambda v: 0 < v < 1),
     },
     "evaluation": {
@@ -259,6 +261,10 @@ def _cross_checks(config: dict) -> None:
                               "shorten them or raise test.n_steps")
     if not test["horizons_s"]:
         raise ConfigError("test.horizons_s must list at least one horizon (the table's comes first)")
+    if config["evaluation"]["enabled"] and config["certify"]["calibration"] == "heldout" \
+            and config["certify"]["calibration_seed"] == config["evaluation"]["seed"]:
+        raise ConfigError(f"certify.calibration_seed = evaluation.seed = {config['evaluation']['seed']}: the "
+                          "calibration and evaluation trajectories would be the same; choose another seed")
     for section in ("edmd",):
         if config[section]["enabled"] and not config[section]["seeds"]:
             raise ConfigError(f"{section}.seeds is empty while {section}.enabled = true")

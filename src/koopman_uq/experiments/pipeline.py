@@ -353,7 +353,7 @@ class _Runner:
     def seeds_record(self) -> dict:
         c = self.config
         return {"data": c["data"]["seed"], "split": c["run"]["split_seed"],
-                "evaluation": c["evaluation"]["seed"],
+                "evaluation": c["evaluation"]["seed"], "calibration": c["certify"]["calibration_seed"],
                 "models": {s.name: list(s.seeds) for s in self.specs},
                 "certified": {s.name: list(s.certify_seeds) for s in self.specs}}
 
@@ -384,6 +384,8 @@ class _Runner:
                 for seed in spec.certify_seeds:
                     self._stage_certify(spec, seed)
             if c["evaluation"]["enabled"]:
+                if self.certificates:
+                    self._stage_evaluation_data()
                 for spec in self.specs:
                     for seed in spec.certify_seeds:
                         self._stage_evaluate(spec, seed)
@@ -411,10 +413,15 @@ class _Runner:
             _check_keywords(cls, spec.params, f"autoencoder.{spec.group}.options")
         if c["evaluation"]["enabled"] and c["evaluation"]["options"]:
             try:
-                fn = _evaluation_function()
+                from koopman_uq.evaluation import evaluate_tubes
             except ImportError:
                 return
-            _check_keywords(fn, c["evaluation"]["options"], "evaluation.options")
+            opts = set(c["evaluation"]["options"])
+            reserved = {"model", "methods", "trajectories", "times", "model_name"} & opts
+            if reserved:
+                raise ConfigError(f"evaluation.options may not set {sorted(reserved)}: the pipeline "
+                                  "sets them; remove them from the config")
+            _check_keywords(evaluate_tubes, c["evaluation"]["options"], "evaluation.options")
 
     # -- stages --
     def _stage_data(self) -> bool:
@@ -534,7 +541,7 @@ class _Runner:
             from koopman_uq.certify.certificate import certify
 
             c = self.config["certify"]
-            calibration = self.test_split if c["calibration"] == "test" else self.validation
+            calibration = self._calibration_data()
             cert = certify(model, self.train, validation=self.validation, calibration=calibration,
                            methods=c["methods"] or None, lipschitz_solver=c["lipschitz_solver"],
                            max_steps=c["max_steps"])
@@ -563,23 +570,64 @@ class _Runner:
             cert_entry["error"] = st["error"]
         self._tick(f"certify {spec.name}")
 
+    def _calibration_data(self):
+        """The trajectories that calibrate the conformal tubes (drawn once, on first use)."""
+        c = self.config["certify"]
+        if c["calibration"] == "test":
+            return self.test_split
+        if c["calibration"] == "validation":
+            return self.validation
+        if getattr(self, "calibration", None) is None:
+            from koopman_uq.evaluation import heldout_trajectories
+            from koopman_uq.systems.vanderpol import VanDerPol
+
+            self.calibration = heldout_trajectories(
+                n_trajectories=c["calibration_trajectories"], n_steps=self.config["test"]["n_steps"],
+                seed=c["calibration_seed"], system=VanDerPol(input_sign=self.config["data"]["input_sign"]))
+            self.results["calibration_data"] = {
+                "source": "koopman_uq.evaluation.heldout_trajectories", "seed": c["calibration_seed"],
+                "n_trajectories": self.calibration.n_trajectories, "n_steps": self.calibration.n_steps}
+        return self.calibration
+
+    def _stage_evaluation_data(self) -> bool:
+        """The held-out trajectories every model is evaluated on (issue 6), drawn once."""
+        with self.stages.run("evaluation_data") as st:
+            from koopman_uq.evaluation import heldout_trajectories
+            from koopman_uq.systems.vanderpol import VanDerPol
+
+            e = self.config["evaluation"]
+            self.heldout = heldout_trajectories(
+                n_trajectories=e["n_trajectories"], n_steps=self.config["test"]["n_steps"], seed=e["seed"],
+                system=VanDerPol(input_sign=self.config["data"]["input_sign"]))
+            self.results["evaluation_data"] = {
+                "source": "koopman_uq.evaluation.heldout_trajectories", "seed": e["seed"],
+                "n_trajectories": self.heldout.n_trajectories, "n_steps": self.heldout.n_steps}
+        return st["status"] == "ok"
+
     def _stage_evaluate(self, spec: ModelSpec, seed: int) -> None:
         name = f"evaluation/{spec.name}/seed{seed}"
-        if (spec.name, seed) not in self.certificates:
-            self.stages.skip(name, "no certificate for this model")
-            self.results["evaluation"].setdefault(spec.name, {})[str(seed)] = {
-                "seed": seed, "status": "skipped", "error": "no certificate"}
+        per_model = self.results["evaluation"].setdefault(spec.name, {})
+        if (spec.name, seed) not in self.certificates or getattr(self, "heldout", None) is None:
+            reason = "no certificate for this model" if (spec.name, seed) not in self.certificates \
+                else "no held-out trajectories"
+            self.stages.skip(name, reason)
+            per_model[str(seed)] = {"seed": seed, "status": "skipped", "error": reason}
             self._tick(f"evaluate {spec.name}")
             return
         model, _ = self.models[(spec.name, seed)]
         cert = self.certificates[(spec.name, seed)]
         entry: dict[str, Any] = {"seed": seed, "status": "failed"}
-        self.results["evaluation"].setdefault(spec.name, {})[str(seed)] = entry
+        per_model[str(seed)] = entry
         with self.stages.run(name) as st:
-            e = self.config["evaluation"]
-            fn = _evaluation_function()
-            table = _call_evaluation(fn, model, cert, self, e)
-            entry.update({"status": "ok", "table": jsonable(table)})
+            from koopman_uq.evaluation import evaluate_tubes
+
+            table = evaluate_tubes(model, cert.methods, self.heldout,
+                                   times=tuple(self.config["test"]["report_times_s"]), model_name=spec.label,
+                                   **self.config["evaluation"]["options"])
+            entry.update({"status": "ok", "table": _without_timings(table.to_dict())})
+            for row in table.rows:
+                if row.error:
+                    self.stages.record(f"{name}/{row.method}", "failed", row.error)
         if st["status"] != "ok":
             entry["error"] = st["error"]
         self._tick(f"evaluate {spec.name}")
@@ -715,33 +763,13 @@ def tube_summary(tr, err: np.ndarray, dt: float, report_times_s, x_true, x_hat) 
 
 # --- evaluation (issue 6) ------------------------------------------------------------------------
 
-def _evaluation_function():
-    import koopman_uq.evaluation as ev
-
-    for name in ("evaluate", "evaluate_model", "evaluate_tubes"):
-        if hasattr(ev, name):
-            return getattr(ev, name)
-    raise ImportError("koopman_uq.evaluation has no evaluate function")
-
-
-def _call_evaluation(fn, model, cert, runner: _Runner, e: dict):
-    """Call H5's evaluation with the arguments its signature asks for."""
-    sig = inspect.signature(fn)
-    available = {
-        "model": model, "certificate": cert, "cert": cert,
-        "n_trajectories": e["n_trajectories"], "seed": e["seed"], "random_state": e["seed"],
-        "train": runner.train, "validation": runner.validation, "calibration": runner.test_split,
-        "input_sign": runner.config["data"]["input_sign"],
-        "level": runner.config["certify"]["level"],
-    }
-    kwargs = {k: v for k, v in available.items() if k in sig.parameters}
-    kwargs.update(e["options"])
-    result = fn(**kwargs)
-    if hasattr(result, "to_dict"):
-        return result.to_dict()
-    if hasattr(result, "rows"):
-        return {"rows": [jsonable(r) for r in result.rows]}
-    return result
+def _without_timings(obj):
+    """``obj`` without its wall-clock fields (``time_s``), so results.json is reproducible."""
+    if isinstance(obj, dict):
+        return {k: _without_timings(v) for k, v in obj.items() if k != "time_s"}
+    if isinstance(obj, list):
+        return [_without_timings(v) for v in obj]
+    return obj
 
 
 def _check_keywords(fn, keywords: dict, where: str) -> None:

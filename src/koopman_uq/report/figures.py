@@ -227,50 +227,50 @@ def evaluation_records(results: dict) -> list[dict]:
     return out
 
 
-def _find_key(rec: dict, *fragments: str) -> str | None:
-    for k, v in rec.items():
-        if all(f in k.lower() for f in fragments) and isinstance(v, int | float) and not isinstance(v, bool):
-            return k
-    return None
-
-
 def plot_evaluation(results: dict) -> Figure | None:
-    """Coverage and median tightness ratio on held-out trajectories, per model and tube method."""
-    recs = evaluation_records(results)
+    """Path coverage and median tightness ratio on held-out trajectories, per model and tube method."""
+    from koopman_uq.report.tables import _num
+
+    recs = [r for r in evaluation_records(results) if not r.get("error")]
     if not recs:
         return None
-    cov_key = next((k for r in recs if (k := _find_key(r, "coverage"))), None)
-    ratio_key = next((k for r in recs if (k := _find_key(r, "median", "ratio"))), None)
-    ratio_key = ratio_key or next((k for r in recs if (k := _find_key(r, "ratio"))), None)
-    method_key = next((k for k in ("method", "tube", "name") if k in recs[0]), None)
-    if cov_key is None and ratio_key is None:
-        return None
-    methods = sorted({str(r.get(method_key, "")) for r in recs})
+    methods = list(dict.fromkeys(str(r.get("method")) for r in recs))
     models = list(dict.fromkeys(r["model"] for r in recs))
-    panels = [k for k in (cov_key, ratio_key) if k]
-    fig = Figure(figsize=(6.5 * len(panels), 0.45 * len(models) * max(len(methods), 1) + 1.6),
-                 layout="constrained")
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    fig = Figure(figsize=(13, 0.5 * len(models) * max(len(methods), 1) ** 0.7 + 1.8), layout="constrained")
+    axes = fig.subplots(1, 2, squeeze=False)[0]
     h = 0.8 / max(len(methods), 1)
-    for ax, key in zip(axes, panels, strict=True):
+    panels = (("path_coverage", "path coverage (all steps inside)"),
+              ("tightness_median", "median tightness ratio radius / error (log)"))
+    for ax, (key, title) in zip(axes, panels, strict=True):
         for j, meth in enumerate(methods):
             vals = []
             for mod in models:
-                v = next((r.get(key) for r in recs
-                          if r["model"] == mod and str(r.get(method_key, "")) == meth), None)
+                v = next((_num(r.get(key)) for r in recs
+                          if r["model"] == mod and str(r.get("method")) == meth), None)
                 vals.append(np.nan if v is None else float(v))
+            vals = np.array(vals)
             color = METHOD_STYLE.get(meth, (PALETTE[j % len(PALETTE)], "-"))[0]
-            ax.barh(np.arange(len(models)) + j * h, vals, height=h, color=color, label=meth)
+            y = np.arange(len(models)) + j * h
+            if key == "tightness_median":
+                vals = np.where(np.isfinite(vals), vals, np.nan)
+            ax.barh(y, vals, height=h, color=color, label=meth)
         ax.set_yticks(np.arange(len(models)) + 0.4 - h / 2, models, fontsize=8)
         ax.invert_yaxis()
-        ax.set_xlabel(key)
-        if key == ratio_key:
+        ax.set_title(title, fontsize=10)
+        if key == "tightness_median":
             ax.set_xscale("log")
-        else:
             ax.axvline(1.0, color="black", lw=0.8)
+        else:
+            ax.set_xlim(0, 1.05)
+            ax.axvline(1.0, color="black", lw=0.8)
+            level = next((r.get("level") for r in recs if r.get("level")), None)
+            if level:
+                ax.axvline(level, color="0.4", lw=0.8, ls="--")
         ax.grid(alpha=0.3, axis="x")
-    axes[0].legend(fontsize=7, loc="lower right")
-    fig.suptitle("Evaluation on held-out trajectories: coverage and tightness per tube method")
+    axes[1].legend(fontsize=7, loc="lower right")
+    n = (results.get("evaluation_data") or {}).get("n_trajectories")
+    fig.suptitle(f"Evaluation on {n} held-out trajectories: coverage and tightness per tube method "
+                 "(missing bar: no finite radius)", fontsize=11)
     return fig
 
 

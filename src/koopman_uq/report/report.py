@@ -123,7 +123,10 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += [f"- Certification (koopman_uq.certify.certify): methods {methods}, "
                 f"Lipschitz solver `{c.get('lipschitz_solver')}`, tubes precomputed for {c.get('max_steps')} "
                 f"steps; W and r_max on the training split (checked on validation); calibrated tubes "
-                f"calibrated on the `{c.get('calibration')}` split (never used for fitting)."]
+                + (f"calibrated on {c.get('calibration_trajectories')} fresh trajectories of the test's "
+                   f"length (seed {c.get('calibration_seed')}, never used for fitting or evaluation)."
+                   if c.get("calibration") == "heldout" else
+                   f"calibrated on the `{c.get('calibration')}` split.")]
     if cfg.get("evaluation", {}).get("enabled"):
         e = cfg["evaluation"]
         out += [f"- Evaluation (koopman_uq.evaluation): {e.get('n_trajectories')} held-out trajectories, "

@@ -204,27 +204,62 @@ def certification_table(results: dict) -> Table:
 
 
 def evaluation_table(results: dict) -> Table:
-    """H5's held-out evaluation, one row per (model, record), columns as the evaluation reports them."""
-    rows_in: list[tuple[str, dict]] = []
+    """H5's held-out evaluation: per model and tube method, coverage (all steps of a trajectory at once,
+    and the worst single step), tightness, certified horizon, radius at the report times, and the
+    check of the tube's assumption."""
+    times = (results.get("test") or {}).get("report_times_s", [])
+    n_traj = (results.get("evaluation_data") or {}).get("n_trajectories")
+    headers = ("model", "tube", "guarantee", "path coverage", "min step coverage", "finite", "median ratio",
+               "max ratio", "horizon median (min)") + tuple(f"r({t:g}s)" for t in times) + ("check",)
+    rows = []
     for name, per_seed in (results.get("evaluation") or {}).items():
         label = results["models"].get(name, {}).get("label", name)
         for entry in per_seed.values():
             if entry.get("status") != "ok":
-                rows_in.append((label, {"status": entry.get("status"), "error": _short(entry.get("error"))}))
+                rows.append((label, f"{entry.get('status')}: {_short(entry.get('error'))}")
+                            + ("",) * (len(headers) - 2))
                 continue
-            table = entry.get("table")
-            records = _records(table)
-            for rec in records:
-                rows_in.append((label, rec))
-    columns: list[str] = []
-    for _, rec in rows_in:
-        for k, v in rec.items():
-            if k not in columns and not isinstance(v, list | dict):
-                columns.append(k)
-    rows = tuple((label,) + tuple(_cell(rec.get(k)) for k in columns) for label, rec in rows_in)
+            for r in _records(entry.get("table")):
+                if r.get("error"):
+                    rows.append((label, r.get("method", "?"), "failed: " + _short(r["error"]))
+                                + ("",) * (len(headers) - 3))
+                    continue
+                g = str(r.get("guarantee", "")) + (f" {r['level']:.0%}" if r.get("level") is not None else "")
+                chk = "—"
+                if r.get("check_violations") is not None:
+                    chk = f"{r['check_violations']}/{r.get('check_steps')} steps"
+                    chk += "" if r.get("check_exact") else " (necessary)"
+                hmed, hmin = _num(r.get("horizon_median")), _num(r.get("horizon_min"))
+                rows.append((label, str(r.get("method", "?")), g, _pct(r.get("path_coverage")),
+                             _pct(r.get("coverage_min")), _pct(r.get("finite_fraction")),
+                             fmt(_num(r.get("tightness_median"))), fmt(_num(r.get("tightness_max"))),
+                             f"{fmt(hmed, 2)} ({fmt(hmin, 2)}) s")
+                            + tuple(fmt(_num((r.get("radius_at") or {}).get(f"{t:g}")), none="—")
+                                    for t in times)
+                            + (chk,))
+    notes = (f"On {n_traj} held-out trajectories (koopman_uq.evaluation: initial states in the data domain, "
+             "half square waves of random period and phase, half i.i.d. uniform inputs). path coverage = "
+             "fraction of trajectories inside D at every step; min step coverage = the worst step's "
+             "fraction; "
+             "finite = fraction of (trajectory, step) with a finite radius; ratio = radius / actual error; "
+             "horizon = time before the radius exceeds 1.0; r(t) = median radius; check = violations of "
+             "the tube's assumption found by its own check.",)
     return Table(name="evaluation", caption="Evaluation on held-out trajectories (coverage and tightness)",
-                 headers=("model",) + tuple(columns), rows=rows,
-                 notes=("Rows as reported by koopman_uq.evaluation; ∞ = no finite bound.",))
+                 headers=headers, rows=tuple(rows), notes=notes)
+
+
+def _num(v):
+    """A number from results.json: None, "inf" and "-inf" as H5 writes them."""
+    if v in ("inf", "Infinity"):
+        return math.inf
+    if v in ("-inf", "-Infinity"):
+        return -math.inf
+    return v
+
+
+def _pct(v) -> str:
+    v = _num(v)
+    return "—" if v is None else f"{float(v):.1%}"
 
 
 def _records(table) -> list[dict]:
@@ -237,14 +272,6 @@ def _records(table) -> list[dict]:
             return [{"method": k, **v} for k, v in table.items()]
         return [table]
     return []
-
-
-def _cell(v) -> str:
-    if v is None:
-        return "∞"
-    if isinstance(v, float | int) and not isinstance(v, bool):
-        return fmt(v)
-    return str(v)
 
 
 def _short(text, n: int = 80) -> str:
