@@ -254,3 +254,16 @@ def test_missing_or_corrupt_files_raise_model_file_error(fitted, tmp_path):
     (folder / "model.json").write_text("{not json")
     with pytest.raises(ModelFileError, match="corrupt"):
         AutoencoderKoopman.load(folder)
+
+
+def test_chunked_gradient_is_the_full_batch_gradient(small):
+    # chunking only splits the sum: a few float64 L-BFGS iterations agree to rounding
+    train, val = small
+    kw = dict(hidden=6, max_iter=5, check_every=5, dtype="float64", n_threads=1, training="koopman",
+              horizon=20, pretrain_iter=5)
+    a = AutoencoderKoopman(chunk_size=None, **kw).fit(train, val)
+    b = AutoencoderKoopman(chunk_size=150, **kw).fit(train, val)  # 2 trajectories per chunk
+    for k in a.weights_:
+        np.testing.assert_allclose(a.weights_[k], b.weights_[k], rtol=1e-7, atol=1e-9)
+    assert a.fit_info_["best_validation_loss"] == pytest.approx(b.fit_info_["best_validation_loss"],
+                                                                rel=1e-9)

@@ -80,8 +80,12 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         None (default) reports nothing.
     rho : float
         Weight of the L2 penalty ``rho * sum(W**2)`` over all weight matrices of the network.
-    max_iter : int
-        Maximum number of L-BFGS iterations.
+    max_iter : int or None
+        Maximum number of L-BFGS iterations (koopman training: of the joint phase). None: 100 for
+        reconstruction, 60 for the joint phase (each joint iteration costs about two reconstruction
+        iterations); chosen for ~30 s / ~60 s fits of n1 = N = 60 on the paper's training split on 2 CPU
+        cores. The validation loss still falls slowly at 100 iterations (see ``fit_info_["history"]``):
+        raise it for a tighter optimum.
     patience : int
         Early stopping: stop after this many validation checks without improvement (needs validation).
     check_every : int
@@ -112,6 +116,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
     subsample : int or None
         Optional, explicit: train the network on this many training trajectories (seeded choice); the
         least-squares fit still uses every training pair. None (default) uses all of them.
+    chunk_size : int or None
+        The full-batch loss and gradient are accumulated over groups of whole trajectories of about
+        this many states (exact, not mini-batching: intermediate arrays stay in cache, ~1.5-2x faster on
+        CPU); None evaluates all data at once.
     n_threads : int or None
         Torch intra-op threads during ``fit`` (restored afterwards); None leaves torch's setting.
 
@@ -132,18 +140,19 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         progress: ProgressFn | None = None,
         *,
         rho: float = 1e-7,
-        max_iter: int = 120,
+        max_iter: int | None = None,
         patience: int = 4,
         check_every: int = 5,
         min_delta: float = 1e-4,
         history_size: int = 50,
         dtype: str = "float32",
         horizon: int = 50,
-        pretrain_iter: int = 100,
+        pretrain_iter: int = 60,
         loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
         koopman_matrices: str = "lstsq",
         ridge: float = 0.0,
         subsample: int | None = None,
+        chunk_size: int | None = 16384,
         n_threads: int | None = None,
     ) -> None:
         self.hidden = hidden
@@ -165,6 +174,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.koopman_matrices = koopman_matrices
         self.ridge = ridge
         self.subsample = subsample
+        self.chunk_size = chunk_size
         self.n_threads = n_threads
 
     # --- hyperparameters ---------------------------------------------------------------------
@@ -179,8 +189,15 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             "horizon": self.horizon, "pretrain_iter": self.pretrain_iter,
             "loss_weights": list(self.loss_weights),
             "koopman_matrices": self.koopman_matrices, "ridge": self.ridge, "subsample": self.subsample,
-            "n_threads": self.n_threads,
+            "chunk_size": self.chunk_size, "n_threads": self.n_threads,
         }
+
+    @property
+    def max_iterations(self) -> int:
+        """``max_iter`` as resolved (None -> 100 for reconstruction, 60 for the joint koopman phase)."""
+        if self.max_iter is not None:
+            return int(self.max_iter)
+        return 100 if self.training == "reconstruction" else 60
 
     @property
     def n_lifted(self) -> int:
@@ -209,7 +226,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             value = getattr(self, name)
             if not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value < 0:
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
-        positive_int("max_iter", self.max_iter, "e.g. 120")
+        if self.max_iter is not None:
+            positive_int("max_iter", self.max_iter, "e.g. 100, or None for the default")
         positive_int("patience", self.patience, "the number of validation checks without improvement")
         positive_int("check_every", self.check_every, "L-BFGS iterations between validation checks")
         positive_int("history_size", self.history_size, "the L-BFGS memory, e.g. 50")
@@ -223,6 +241,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                               f"got {self.loss_weights!r}")
         if self.subsample is not None:
             positive_int("subsample", self.subsample, "or None to train on every trajectory")
+        if self.chunk_size is not None:
+            positive_int("chunk_size", self.chunk_size, "or None to evaluate the loss in one piece")
         if self.n_threads is not None:
             positive_int("n_threads", self.n_threads, "or None to keep torch's setting")
         if self.progress is not None and not callable(self.progress):
@@ -707,15 +727,15 @@ class _Trainer:
         phases = []
         if model.training == "koopman":
             params, rec = self._lbfgs(params, data, "reconstruction", int(model.pretrain_iter), 0,
-                                      int(model.pretrain_iter) + int(model.max_iter))
+                                      int(model.pretrain_iter) + model.max_iterations)
             phases.append(rec)
             params.update(self._init_koopman(params, train))
-            params, joint = self._lbfgs(params, data, "koopman", int(model.max_iter), rec["iterations"],
-                                        int(model.pretrain_iter) + int(model.max_iter))
+            params, joint = self._lbfgs(params, data, "koopman", model.max_iterations, rec["iterations"],
+                                        int(model.pretrain_iter) + model.max_iterations)
             phases.append(joint)
         else:
-            params, rec = self._lbfgs(params, data, "reconstruction", int(model.max_iter), 0,
-                                      int(model.max_iter))
+            params, rec = self._lbfgs(params, data, "reconstruction", model.max_iterations, 0,
+                                      model.max_iterations)
             phases.append(rec)
         last = phases[-1]
         info = {
@@ -761,20 +781,32 @@ class _Trainer:
         first = next(iter(p.values()))
         n_evals = 0
 
+        chunks = self._chunks(x, u)
+        val_chunks = self._chunks(*val) if val is not None else None
+
         def closure():
+            # the exact full-batch gradient, accumulated over chunks of trajectories (cache-friendly)
             nonlocal n_evals
             n_evals += 1
             opt.zero_grad()
-            loss = self._objective(self._losses(p, x, u, mode), mode)
+            total = 0.0
+            for xc, uc, frac in chunks:
+                loss = self._objective(self._losses(p, xc, uc, mode), mode) * frac
+                loss.backward()
+                total += loss.detach()
             if rho > 0:
-                loss = loss + rho * sum((w_ ** 2).sum() for w_ in weights)
-            loss.backward()
-            return loss
+                penalty = rho * sum((w_ ** 2).sum() for w_ in weights)
+                penalty.backward()
+                total += penalty.detach()
+            return total
 
-        def evaluate(xe, ue) -> tuple[float, dict[str, float]]:
+        def evaluate(parts) -> tuple[float, dict[str, float]]:
+            terms: dict[str, float] = {}
             with torch.no_grad():
-                terms = self._losses(p, xe, ue, mode)
-                return float(self._objective(terms, mode)), {k: float(v) for k, v in terms.items()}
+                for xc, uc, frac in parts:
+                    for k, v in self._losses(p, xc, uc, mode).items():
+                        terms[k] = terms.get(k, 0.0) + float(v) * frac
+            return float(self._objective(terms, mode)), terms
 
         def snapshot() -> dict[str, np.ndarray]:
             return {k: v.detach().to("cpu", torch.float64).numpy().copy() for k, v in p.items()}
@@ -782,7 +814,7 @@ class _Trainer:
         history: list[dict[str, Any]] = []
         best_val, best_iter, best = math.inf, 0, snapshot()
         if val is not None:
-            best_val, _ = evaluate(*val)
+            best_val, _ = evaluate(val_chunks)
         bad_checks, iters, stopped = 0, 0, "max_iter"
         while iters < max_iter:
             opt.param_groups[0]["max_iter"] = min(check_every, max_iter - iters)
@@ -790,13 +822,13 @@ class _Trainer:
             opt.step(closure)
             done = opt.state[first].get("n_iter", 0) - before
             iters += done
-            train_loss, train_terms = evaluate(x, u)
+            train_loss, train_terms = evaluate(chunks)
             if not math.isfinite(train_loss):
                 raise DataError(f"training diverged (loss {train_loss}) after {iters} L-BFGS iterations "
                                 f"({mode}); try dtype='float64', a larger rho or a smaller network")
             record: dict[str, Any] = {"iteration": iters, "train": train_loss, "train_terms": train_terms}
             if val is not None:
-                val_loss, val_terms = evaluate(*val)
+                val_loss, val_terms = evaluate(val_chunks)
                 record.update({"validation": val_loss, "validation_terms": val_terms})
                 if val_loss < best_val * (1.0 - float(model.min_delta)):
                     best_val, best_iter, best, bad_checks = val_loss, iters, snapshot(), 0
@@ -826,6 +858,15 @@ class _Trainer:
             "history": history,
             "time_s": time.perf_counter() - t0,
         }
+
+    def _chunks(self, x, u) -> list[tuple[Any, Any, float]]:
+        """``(x_c, u_c, fraction)`` over consecutive groups of whole trajectories of about ``chunk_size``
+        states; every loss term is a mean over equally sized per-trajectory blocks, so the
+        fraction-weighted sum of chunk losses is the full-batch loss."""
+        n_traj, per_traj = x.shape[0], x.shape[1]
+        size = self.model.chunk_size
+        per = n_traj if size is None else max(1, int(size) // per_traj)
+        return [(x[i:i + per], u[i:i + per], min(per, n_traj - i) / n_traj) for i in range(0, n_traj, per)]
 
     def _init_koopman(self, params: dict[str, np.ndarray], train: TrajectorySet) -> dict[str, np.ndarray]:
         """Initial (Phi, Gamma): least squares on the training pairs encoded by ``params``."""

@@ -1,0 +1,85 @@
+"""Training benchmark: n1 = N = 60 on the full training split of the paper's data set, both modes.
+
+Each mode runs in a fresh subprocess so that its peak memory (``ru_maxrss``, the process's resident-set
+high-water mark, which includes torch's allocations) is its own; the baseline RSS after importing torch
+and loading the data is reported beside it. Reports wall time of ``fit`` (network training + least
+squares), iterations, why training stopped, and the final (best) validation loss.
+
+    .venv/bin/python benchmarks/autoencoder_train.py [--modes reconstruction,koopman] [--threads 2]
+        [--out runs/bench/ae_train.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import resource
+import time
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _job(mode: str, hidden: int, seed: int, threads: int | None, queue) -> None:
+    import torch
+
+    from koopman_uq.models.autoencoder import AutoencoderKoopman
+    from koopman_uq.systems.datasets import paper_dataset
+
+    data = paper_dataset(seed=0)
+    train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
+    base = _rss_mib()
+    model = AutoencoderKoopman(hidden=hidden, training=mode, random_state=seed, n_threads=threads)
+    t0 = time.perf_counter()
+    model.fit(train, val)
+    wall = time.perf_counter() - t0
+    info = model.fit_info_
+    res = {
+        "mode": mode, "hidden": hidden, "lifted": model.n_lifted_, "seed": seed,
+        "n_train_states": int(train.n_trajectories * (train.n_steps + 1)), "n_train_pairs": train.n_pairs,
+        "wall_s": wall, "time_train_s": info["time_train_s"], "time_lstsq_s": info["lstsq"]["time_s"],
+        "iterations": info["iterations"], "function_evaluations": info["function_evaluations"],
+        "stopped": info["stopped"], "best_validation_loss": info["best_validation_loss"],
+        "spectral_radius": info["spectral_radius"], "condition": info["lstsq"]["condition"],
+        "rank": info["lstsq"]["rank"], "peak_rss_mib": _rss_mib(), "baseline_rss_mib": base,
+        "torch_threads": info["torch_threads"], "dtype": info["dtype"], "torch": torch.__version__,
+    }
+    if "pretraining" in info:
+        res["pretraining"] = {k: info["pretraining"][k] for k in ("iterations", "stopped", "time_s",
+                                                                   "best_validation_loss")}
+        res["koopman_vs_lstsq"] = info["koopman_vs_lstsq"]
+    queue.put(res)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--modes", default="reconstruction,koopman")
+    ap.add_argument("--hidden", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--out", default="runs/bench/ae_train.json")
+    args = ap.parse_args()
+    ctx = mp.get_context("spawn")
+    results = []
+    for mode in args.modes.split(","):
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_job, args=(mode, args.hidden, args.seed, args.threads, queue))
+        proc.start()
+        res = queue.get()
+        proc.join()
+        results.append(res)
+        print(json.dumps({k: v for k, v in res.items() if k != "koopman_vs_lstsq"}), flush=True)
+    meta = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "load_average_at_end": os.getloadavg(), "results": results}
+    from koopman_uq.io import write_json
+
+    write_json(args.out, meta)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
