@@ -22,6 +22,7 @@ import logging
 import math
 
 import numpy as np
+from scipy.ndimage import maximum_filter1d
 
 from koopman_uq.certify.base import CALIBRATED, AbstractTubeMethod, TubeRadius
 from koopman_uq.certify.tube_utils import check_level
@@ -130,20 +131,26 @@ class ConformalPathTube(_ConformalBase):
     scale_fraction : float
         Fraction of the calibration trajectories used for the per-step scale (the rest score).
     scale_quantile : float
-        The per-step scale ``sigma_k`` is this quantile of the scale part's errors at step k.
+        The per-step scale ``sigma_k`` is this quantile of the scale part's errors at step k ...
+    smooth : int
+        ... then its running maximum over ``k +- smooth`` steps (a smoother scale: fewer spikes that
+        a max-score would pick up) ...
     floor : float
-        ``sigma_k >= floor * max_k sigma_k`` (keeps near-zero early errors from dominating the score).
+        ... and at least ``floor * max_k sigma_k`` (keeps near-zero early errors from dominating the
+        score). Defaults (0.9, 25, 0.2) were chosen on EDMD calibration data from fresh trajectories
+        (seed 1), never on the evaluation trajectories.
     random_state : int
         Seed of the split.
     """
 
     name = "conformal-path"
 
-    def __init__(self, level: float = 0.95, scale_fraction: float = 0.5, scale_quantile: float = 0.5,
-                 floor: float = 0.05, random_state: int = 0):
+    def __init__(self, level: float = 0.95, scale_fraction: float = 0.5, scale_quantile: float = 0.9,
+                 smooth: int = 25, floor: float = 0.2, random_state: int = 0):
         self.level = level
         self.scale_fraction = scale_fraction
         self.scale_quantile = scale_quantile
+        self.smooth = smooth
         self.floor = floor
         self.random_state = random_state
 
@@ -160,6 +167,8 @@ class ConformalPathTube(_ConformalBase):
                             "provide more (e.g. 200)")
         order = np.random.default_rng(self.random_state).permutation(n)
         sig = np.quantile(e[order[:n_scale]], self.scale_quantile, axis=0)
+        if int(self.smooth) > 0:
+            sig = maximum_filter1d(sig, 2 * int(self.smooth) + 1, mode="nearest")
         sig = np.maximum(sig, max(float(self.floor) * float(sig.max()), 1e-12))
         self.scale_ = sig  # (T_cal+1,)
         self.sorted_scores_ = np.sort(np.max(e[order[n_scale:]] / sig, axis=1))
@@ -194,7 +203,7 @@ class ConformalPathTube(_ConformalBase):
     def state(self):
         self._check()
         return ({"name": self.name, "level": float(self.level), "scale_fraction": self.scale_fraction,
-                 "scale_quantile": self.scale_quantile, "floor": self.floor,
+                 "scale_quantile": self.scale_quantile, "smooth": int(self.smooth), "floor": self.floor,
                  "random_state": self.random_state, "n_calibration": self.n_calibration_,
                  "n_scale": self.n_scale_},
                 {"scale": self.scale_, "sorted_scores": self.sorted_scores_})
@@ -202,7 +211,7 @@ class ConformalPathTube(_ConformalBase):
     @classmethod
     def from_state(cls, meta, arrays):
         obj = cls(level=meta["level"], scale_fraction=meta["scale_fraction"],
-                  scale_quantile=meta["scale_quantile"], floor=meta["floor"],
+                  scale_quantile=meta["scale_quantile"], smooth=meta["smooth"], floor=meta["floor"],
                   random_state=meta["random_state"])
         obj.scale_ = np.asarray(arrays["scale"], dtype=float)
         obj.sorted_scores_ = np.asarray(arrays["sorted_scores"], dtype=float)
