@@ -39,7 +39,8 @@ def cli() -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: bad input gives a one-line message on stderr and a non-zero exit code."""
     try:
-        cli.main(args=argv, prog_name="koopman-uq", standalone_mode=False)
+        # with standalone_mode=False click returns (not raises) the code of a `click.exceptions.Exit`
+        rv = cli.main(args=argv, prog_name="koopman-uq", standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("koopman-uq: aborted", err=True)
         return 130
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except click.exceptions.Exit as exc:
         return exc.exit_code
-    return 0
+    return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
 
