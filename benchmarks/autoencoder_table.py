@@ -92,6 +92,9 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--no-edmd", action="store_true")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--subsample", type=int, default=None,
+                    help="train the networks on this many of the 700 training trajectories (seeded); the "
+                         "least-squares fit of [Phi Gamma] still uses all of them. Default: all")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,7 +115,8 @@ def main() -> None:
         for n1 in (int(v) for v in args.sizes.split(",")):
             for s in seeds:
                 jobs.append((f"AE{n1} {mode}", s, lambda s=s, n1=n1, mode=mode: AutoencoderKoopman(
-                    hidden=n1, training=mode, random_state=s, n_threads=args.threads)))
+                    hidden=n1, training=mode, random_state=s, n_threads=args.threads,
+                    subsample=args.subsample)))
     for group, seed, make in jobs:
         r = run_one(group, make(), train, val, test)
         r.update({"group": group, "seed": seed})
@@ -120,6 +124,7 @@ def main() -> None:
         print(f"{group} seed {seed}: 7s ME {np.round(r['7s']['ME'], 3)} MSE {np.round(r['7s']['MSE'], 4)} "
               f"rho {r['spectral_radius']:.5f} fit {r['fit_s']:.1f}s", flush=True)
         write_json(out / "results.json", {"split": {"fractions": [0.7, 0.2, 0.1], "seed": 0},
+                                          "subsample": args.subsample, "threads": args.threads,
                                           "test": "paper_test(signal='korda')", "runs": runs})
     lines = ["# Autoencoder Koopman models on the paper's test", ""]
     for h in HORIZONS:
