@@ -15,8 +15,9 @@ of R_k in every direction needed:
 - nonlinear decoder: the rows of the first layer's weight W0: the exact interval of every first-layer
   pre-activation ``W0 e`` over R_k; then interval arithmetic through the remaining layers around
   ``z_hat``, and the exact support of the last (affine) layer over that box; compared with the
-  certified Lipschitz bound ``L ||W0^+||_2 ||W0 e||_2`` and with the decoder's output range. The
-  tightest wins.
+  certified Lipschitz bound ``L ||W0^+||_2 ||W0 e||_2``, with the decoder's output range, and with
+  H4's `decoder_bounds.deviation_bound` over the same pre-activation box (zonotope relaxation of
+  tanh). The tightest wins (each is sound on its own).
 
 The radius is ``r_max`` plus that bound. Both tables are precomputed up to ``max_steps`` at fit time
 (they do not depend on the prediction for a linear decoder); beyond ``max_steps`` the radius is
@@ -218,6 +219,9 @@ class HullTube(AbstractTubeMethod):
             local[k > n_tab] = np.inf
             lip[k > n_tab] = np.inf
             bound = np.minimum(np.minimum(local, lip), rng_bound)
+            h4 = _h4_bound(dec, z[:n_tab + 1], self.lo_[:n_tab + 1], self.hi_[:n_tab + 1], self.lipschitz_)
+            if h4 is not None:  # H4's zonotope/linear relaxations: sound too, often tighter
+                bound[:n_tab + 1] = np.minimum(bound[:n_tab + 1], h4)
             radius = self.r_max_ + bound
             sat = np.flatnonzero((bound >= 0.99 * rng_bound) & (k > 0))
             if sat.size:
@@ -281,6 +285,21 @@ class HullTube(AbstractTubeMethod):
         obj.check_hi_ = np.asarray(arrays["check_hi"], dtype=float)
         obj.check_lo_ = np.asarray(arrays["check_lo"], dtype=float)
         return obj
+
+
+def _h4_bound(dec: DecoderNetwork, z_hat: np.ndarray, lo: np.ndarray, hi: np.ndarray, lipschitz: float):
+    """H4's `decoder_bounds.deviation_bound` over the exact pre-activation box (None if unavailable)."""
+    try:
+        from koopman_uq.certify.decoder_bounds import PreactivationBox, deviation_bound
+    except ImportError:
+        return None
+    try:
+        res = deviation_bound(dec, z_hat, PreactivationBox(lower=lo, upper=hi), lipschitz=lipschitz,
+                              n_directions=64)
+    except Exception as exc:  # noqa: BLE001 - an optional tightening must not break the tube
+        logger.warning("decoder_bounds failed (%s); using the interval bound", exc)
+        return None
+    return np.asarray(res.norm, dtype=float)
 
 
 def _lipschitz(dec: DecoderNetwork, solver: str) -> float:
