@@ -179,3 +179,27 @@ def test_bad_inputs():
         deviation_bound(dec, np.zeros(3), {"half_widths": 1})
     with pytest.raises(ConfigError):
         sampled_deviation(dec, np.zeros(3), PreactivationBox(-np.ones(4), np.ones(4)))
+
+
+def test_fixed_slope_linear_support_is_sound_and_beats_intervals():
+    from koopman_uq.certify.decoder_bounds import LinearSupport, linear_support_directions, slope_library
+
+    dec = random_decoder(6, (10,), 2, seed=7)
+    rng = np.random.default_rng(6)
+    T, g = 20, 8
+    z = rng.uniform(-1, 1, size=(T, 6))
+    G = rng.normal(size=(T, 6, g)) * np.geomspace(1e-3, 1.0, T)[:, None, None] / 3
+    zono = LatentZonotope(G)
+    lo, hi = preactivation_intervals(dec, zono)
+    slopes = slope_library(dec, rng.uniform(-1, 1, size=(200, 6)), n_slopes=3)
+    assert slopes.shape == (4, 10) and np.all(slopes[0] == 0)
+    D = linear_support_directions(dec, slopes, n_directions=16)  # (m, K, N)
+    values = np.abs(np.einsum("mkn,tng->tmkg", D, G)).sum(axis=3)  # exact zonotope support
+    pre = PreactivationBox(lo, hi, linear=LinearSupport(slopes, values, n_directions=16))
+    b = deviation_bound(dec, z, pre)
+    xi = np.sign(rng.uniform(-1, 1, size=(3000, T, g)))
+    assert_sound(dec, z, b, np.einsum("tng,stg->stn", G, xi))
+    # the zero slope row reproduces intervals, so it is never worse; on small sets it is tighter
+    assert np.all(b.bounds["linear-fixed"] <= b.bounds["interval"] * (1 + 1e-9) + 1e-12)
+    ratio = b.bounds["linear-fixed"][: T // 2] / b.bounds["interval"][: T // 2]
+    assert np.median(ratio) < 0.8

@@ -50,13 +50,17 @@ from koopman_uq.models.base import DecoderNetwork
 __all__ = [
     "DeviationBound",
     "LatentBox",
+    "LinearSupport",
     "LatentZonotope",
     "PreactivationBox",
     "deviation_bound",
+    "linear_support_directions",
     "output_directions",
     "preactivation_intervals",
     "sampled_deviation",
     "saturation_bound",
+    "slope_library",
+    "tanh_offsets",
     "tanh_relaxation",
 ]
 
@@ -166,16 +170,87 @@ class LatentZonotope:
 
 
 @dataclass(frozen=True)
+class LinearSupport:
+    """Support of the latent error set in fixed-slope relaxation directions (one hidden layer).
+
+    slopes : ``(m, n_1)`` slope vectors (any values are sound; include a zero row to never lose to
+        intervals; see `slope_library`). values : ``(T, m, K)`` with
+        ``values[t, j, k] = max_{e in E_t} g_jk . e`` for the directions
+        ``g_jk = W_0' diag(slopes_j) W_L' d_k`` of `linear_support_directions` (same n_directions).
+    """
+
+    slopes: np.ndarray
+    values: np.ndarray
+    n_directions: int = 16
+
+    def __post_init__(self):
+        sl = np.atleast_2d(np.asarray(self.slopes, dtype=float))
+        v = np.asarray(self.values, dtype=float)
+        if v.ndim == 2:
+            v = v[None]
+        if v.ndim != 3 or v.shape[1] != sl.shape[0] or np.any(np.isnan(v)) or not np.all(np.isfinite(sl)):
+            raise DimensionError(f"values must be (T, m, K) with m = {sl.shape[0]} slope rows, got "
+                                 f"{np.shape(self.values)} (NaN not allowed)")
+        object.__setattr__(self, "slopes", sl)
+        object.__setattr__(self, "values", v)
+
+
+def _relaxation_dirs(n: int, n_directions: int) -> np.ndarray:
+    """Output directions of the fixed-slope bound: `output_directions` plus the axes for n = 2."""
+    dirs, factor = output_directions(n, n_directions)
+    return np.concatenate([dirs, np.eye(n), -np.eye(n)]) if factor is not None else dirs
+
+
+def linear_support_directions(decoder: DecoderNetwork, slopes: np.ndarray,
+                              n_directions: int = 16) -> np.ndarray:
+    """Latent directions ``(m, K, N)``: ``W_0' diag(slopes_j) W_L' d_k`` (one hidden layer).
+
+    A caller that can evaluate the support of its latent error sets (e.g. the residual-hull tube's
+    exact support tables) evaluates it in these directions and passes the values as `LinearSupport`.
+    """
+    ws, _ = _check_decoder(decoder)
+    if len(ws) != 2:
+        raise ConfigError("fixed-slope linear supports need a decoder with exactly one hidden layer")
+    sl = np.atleast_2d(np.asarray(slopes, dtype=float))
+    dirs = _relaxation_dirs(ws[1].shape[0], n_directions)
+    gam = dirs @ ws[1]  # (K, n1)
+    return np.einsum("kj,mj,jn->mkn", gam, sl, ws[0])
+
+
+def slope_library(decoder: DecoderNetwork, z: np.ndarray, n_slopes: int = 4, random_state=0,
+                  n_iter: int = 20) -> np.ndarray:
+    """Representative first-layer slope vectors ``(n_slopes + 1, n_1)``: a zero row (intervals) and
+    k-means centres of ``tanh'(W_0 z + b_0)`` over sample latent points ``z (P, N)`` (e.g. the lifted
+    training states). Seeded; any slopes are sound, these only make the bound tight."""
+    ws, bs = _check_decoder(decoder)
+    zz = _batch(z, "z", ws[0].shape[1])
+    S = 1.0 - np.tanh(zz @ ws[0].T + bs[0]) ** 2
+    rng = np.random.default_rng(random_state)
+    k = int(min(max(n_slopes, 0), S.shape[0]))
+    if k == 0:
+        return np.zeros((1, ws[0].shape[0]))
+    cen = S[rng.choice(S.shape[0], size=k, replace=False)]
+    for _ in range(n_iter):
+        lab = np.argmin(((S[:, None, :] - cen[None]) ** 2).sum(axis=2), axis=1)
+        for j in range(k):
+            if np.any(lab == j):
+                cen[j] = S[lab == j].mean(axis=0)
+    return np.vstack([np.zeros((1, S.shape[1])), cen])
+
+
+@dataclass(frozen=True)
 class PreactivationBox:
     """The support of the latent error set in the first layer's rows: ``lower <= W_0 e <= upper``.
 
     lower, upper : ``(T, n_1)``; latent_norm : optional ``(T,)`` bound on ``max ||e||_2`` (enables
-    the Lipschitz bound).
+    the Lipschitz bound); linear : optional `LinearSupport`, the set's support in the directions of
+    `linear_support_directions` (enables the fixed-slope linear bound, one hidden layer).
     """
 
     lower: np.ndarray
     upper: np.ndarray
     latent_norm: np.ndarray | None = None
+    linear: LinearSupport | None = None
 
     def __post_init__(self):
         lo, hi = _batch(self.lower, "lower"), _batch(self.upper, "upper")
@@ -183,6 +258,9 @@ class PreactivationBox:
             raise DataError("PreactivationBox: lower and upper must have one shape and lower <= upper")
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
+        if self.linear is not None and self.linear.values.shape[0] not in (1, lo.shape[0]):
+            raise DimensionError(f"linear.values has {self.linear.values.shape[0]} points, the box "
+                                 f"{lo.shape[0]}")
         if self.latent_norm is not None:
             object.__setattr__(self, "latent_norm", np.broadcast_to(
                 np.asarray(self.latent_norm, dtype=float), (lo.shape[0],)).copy())
@@ -264,12 +342,32 @@ def _box_center_radius(lo, hi):
     return c, r
 
 
+def tanh_offsets(a, lo, hi, s):
+    """Exact range ``[c_lo, c_hi]`` of ``tanh(a+d) - tanh(a) - s d`` over ``d in [lo, hi]`` (any slope s).
+
+    The extremes lie at the interval ends or where ``tanh'(a+d) = s``, i.e. ``a + d = +-atanh(sqrt(1-s))``
+    (for ``0 < s < 1``; for other slopes the function is monotone). Arrays broadcast; ``lo <= hi``
+    finite. Rounded outward by a few ulps of the quantities involved.
+    """
+    a, lo, hi, s = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (a, lo, hi, s)))
+    ta = np.tanh(a)
+    cands = [np.tanh(a + lo) - ta - s * lo, np.tanh(a + hi) - ta - s * hi]
+    root = np.arctanh(np.sqrt(np.clip(1.0 - s, 0.0, 1.0 - 1e-16)))
+    has_root = (s > 0.0) & (s < 1.0)
+    for y in (root, -root):
+        d = y - a
+        inside = has_root & (d > lo) & (d < hi)
+        cands.append(np.where(inside, np.tanh(y) - ta - s * d, cands[0]))
+    c = np.stack(cands)
+    err = 8.0 * 2.0**-53 * (1.0 + np.abs(s * lo) + np.abs(s * hi) + np.abs(a))
+    return c.min(axis=0) - err, c.max(axis=0) + err
+
+
 def tanh_relaxation(a: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     """Slope ``s`` and offsets with ``tanh(a+d) - tanh(a) - s d in [c_lo, c_hi]`` for d in [lo, hi].
 
     All arrays broadcast; ``lo <= hi`` finite. ``s`` is the chord slope (the derivative at the
-    midpoint for intervals too narrow to difference); the offsets are the exact extremes over the
-    interval ends and the interior points where ``tanh' = s``, rounded outward.
+    midpoint for intervals too narrow to difference); the offsets are exact (`tanh_offsets`).
     """
     a, lo, hi = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (a, lo, hi)))
     ta = np.tanh(a)
@@ -280,18 +378,8 @@ def tanh_relaxation(a: np.ndarray, lo: np.ndarray, hi: np.ndarray):
         chord = (ghi - glo) / np.where(narrow, 1.0, width)
     mid = 1.0 - np.tanh(a + (lo + hi) / 2) ** 2
     s = np.clip(np.where(narrow, mid, chord), 1e-300, 1.0)
-    cands = [glo - s * lo, ghi - s * hi]
-    root = np.arctanh(np.sqrt(np.clip(1.0 - s, 0.0, 1.0 - 1e-16)))
-    for y in (root, -root):
-        d = y - a
-        inside = (d > lo) & (d < hi)
-        val = np.tanh(y) - ta - s * d
-        cands.append(np.where(inside, val, cands[0]))
-    c = np.stack(cands)
-    c_lo, c_hi = c.min(axis=0), c.max(axis=0)
-    # rounding: each candidate is a few float ops on O(1 + |s d|) quantities
-    err = 8.0 * 2.0**-53 * (1.0 + np.abs(s * lo) + np.abs(s * hi) + np.abs(a))
-    return s, c_lo - err, c_hi + err
+    c_lo, c_hi = tanh_offsets(a, lo, hi, s)
+    return s, c_lo, c_hi
 
 
 # --------------------------------------------------------------------------------------------------
@@ -304,7 +392,8 @@ class DeviationBound:
 
     norm : ``(T,)`` the smallest sound bound.
     per_output : ``(T, n)`` sound bounds on each output coordinate's deviation.
-    bounds : name -> ``(T,)``: "interval", "linear", "lipschitz", "saturation", "combined" (the ones
+    bounds : name -> ``(T,)``: "interval", "linear", "linear-fixed" (PreactivationBox with a
+        LinearSupport), "lipschitz", "saturation", "combined" (the ones
         that apply; ``inf`` where a bound does not exist, e.g. "linear" over an unbounded set).
     best : ``(T,)`` the name of the smallest single bound ("combined" may be smaller still).
     saturated : ``(T,)`` True where ``norm`` is within 1% of the saturation bound (the bound then
@@ -455,6 +544,25 @@ def _linear(decoder, ws, bs, z, es, a_hat, lo, hi, dirs):
     return out
 
 
+def _fixed_slope(decoder, ws, a_hat, lo, hi, lin: LinearSupport, dirs_all: np.ndarray) -> np.ndarray:
+    """``(T, K)``: ``min_j [h_E(g_jk) + sum_i max(gamma_ik c_lo, gamma_ik c_hi)]`` (see LinearSupport)."""
+    T = a_hat.shape[0]
+    vals = np.broadcast_to(lin.values, (T,) + lin.values.shape[1:])
+    out = np.full((T, dirs_all.shape[0]), np.inf)
+    finite = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+    idx = np.flatnonzero(finite)
+    if idx.size == 0 or decoder.activation != "tanh":
+        return out
+    gam = dirs_all @ ws[1]  # (K, n1)
+    best = np.full((idx.size, gam.shape[0]), np.inf)
+    for j in range(lin.slopes.shape[0]):
+        c_lo, c_hi = tanh_offsets(a_hat[idx], lo[idx], hi[idx], lin.slopes[j][None])  # (T1, n1)
+        off = np.maximum(c_lo[:, None, :] * gam[None], c_hi[:, None, :] * gam[None]).sum(axis=2)
+        best = np.minimum(best, vals[idx, j, :] + off)
+    out[idx] = best
+    return out
+
+
 def _latent_norm(es) -> np.ndarray | None:
     if isinstance(es, LatentBox):
         return np.sqrt(np.sum(np.maximum(np.abs(es.lower), np.abs(es.upper)) ** 2, axis=1))
@@ -479,7 +587,8 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
         entry for all points), or a `koopman_uq.sets` Box/Zonotope.
     lipschitz : a certified Lipschitz constant of the decoder (e.g. ``lipschitz_certificate(...).value``)
         for the Lipschitz bound; None skips it.
-    n_directions : output directions for 2-D outputs (factor ``1/cos(pi/K)``).
+    n_directions : output directions for 2-D outputs (factor ``1/cos(pi/K)``); a PreactivationBox
+        with a LinearSupport uses the support's own ``n_directions``.
     n_samples : if > 0, sample that many errors per point (box corners / zonotope vertices and
         uniform points) for an attained lower bound; not available for a PreactivationBox.
 
@@ -502,6 +611,8 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
                                                         else es.generators.shape[1]) != N:
         raise DimensionError(f"the error set must live in the latent space of dimension {N}")
     n = ws[-1].shape[0]
+    if isinstance(es, PreactivationBox) and es.linear is not None:
+        n_directions = es.linear.n_directions  # the supports were evaluated in its directions
     dirs, factor = output_directions(n, n_directions)
     axes = np.concatenate([np.eye(n), -np.eye(n)])
     scale = float(np.abs(ws[-1]).sum())
@@ -515,6 +626,13 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
         a_hat = z @ ws[0].T + bs[0]
         supports["interval"] = _interval(decoder, ws, bs, a_hat, lo, hi, alld @ ws[-1])
         supports["linear"] = _linear(decoder, ws, bs, z, es, a_hat, lo, hi, alld)
+        if isinstance(es, PreactivationBox) and es.linear is not None:
+            if len(ws) != 2:
+                raise ConfigError("a LinearSupport needs a decoder with exactly one hidden layer")
+            if es.linear.values.shape[2] != alld.shape[0]:
+                raise DimensionError(f"LinearSupport has {es.linear.values.shape[2]} directions; "
+                                     f"n_directions={es.linear.n_directions} gives {alld.shape[0]}")
+            supports["linear-fixed"] = _fixed_slope(decoder, ws, a_hat, lo, hi, es.linear, alld)
         supports["saturation"] = _interval(decoder, ws, bs, a_hat, np.full_like(lo, -np.inf),
                                            np.full_like(hi, np.inf), alld @ ws[-1])
     rnorm = _latent_norm(es)
