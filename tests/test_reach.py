@@ -166,3 +166,22 @@ def test_simplification_only_grows_the_polygon():
         dist = np.max(np.asarray(S) @ eq[:, :2].T * 0 + np.min(
             np.linalg.norm(np.asarray(S)[:, None] - np.asarray(P)[None], axis=2), axis=1)[:, None])
         assert dist < 0.05  # and stays close to it
+
+
+def test_reanchored_tube_restarts_at_measurements_and_covers():
+    from _tube_fixtures import linear_state_model
+
+    from koopman_uq.certify.reach import piecewise_prediction
+
+    train, val, traj, rng = _system(n=2, nt=80, T=60)
+    tube = ReachTube(cell_size=0.5, pool_points=200).fit(None, train, val)
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    test = traj(4, 40, rng)
+    for i in range(4):
+        x, u = test.x[i], test.u[i]
+        tr = tube.radius_reanchored(model, x, u, every=10)
+        x_hat = piecewise_prediction(model, x, u, 10)
+        np.testing.assert_allclose(x_hat[[0, 10, 20, 30]], x[[0, 10, 20, 30]])
+        assert tr.radius[10] == pytest.approx(0.0, abs=1e-12) and tr.method == "reach@10"
+        if tube.check_assumption(None, x, u).n_violations == 0:
+            assert np.all(np.linalg.norm(x - x_hat, axis=1) <= tr.radius + 1e-9)

@@ -172,7 +172,7 @@ def _jsonable(obj):
 def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], trajectories: TrajectorySet,
                    *, times: Sequence[float] = REPORT_TIMES, threshold: float = HORIZON_THRESHOLD,
                    model_name: str | None = None, progress: Callable[[int, int, str], None] | None = None,
-                   description: str = "") -> EvaluationTable:
+                   description: str = "", reanchor_steps: int | None = None) -> EvaluationTable:
     """Evaluate fitted tube methods along every trajectory of ``trajectories``.
 
     Parameters
@@ -182,6 +182,9 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
     trajectories : TrajectorySet, x ``(B, T+1, n)``, u ``(B, T, m)``.
     times : report times in seconds for ``radius_at``.
     progress : optional ``progress(n_done, n_total, message)``.
+    reanchor_steps : if set, methods with ``radius_reanchored`` (the reach tube) get an extra row
+        ``"<name>@<steps>"``: the state is measured every that many steps and prediction and tube
+        restart there (receding-horizon use; errors are measured against that piecewise prediction).
     """
     t_all = time.perf_counter()
     if not isinstance(methods, Mapping):
@@ -222,10 +225,39 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
             error = f"{type(exc).__name__}: {exc}"
         rows.append(_summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times,
                                dt, tuple(warn), time.perf_counter() - t0, error))
+        if reanchor_steps and hasattr(method, "radius_reanchored"):
+            rows.append(_reanchored_row(model, name, method, X, U, int(reanchor_steps), checks, times, dt,
+                                        threshold))
     return EvaluationTable(model=model_name or getattr(model, "kind", type(model).__name__),
                            rows=tuple(rows), n_trajectories=B, n_steps=T, dt=dt, threshold=float(threshold),
                            times=tuple(float(t) for t in times), description=description,
                            time_s=time.perf_counter() - t_all)
+
+
+def _reanchored_row(model, name, method, X, U, every, checks, times, dt, threshold) -> TubeEvaluation:
+    from koopman_uq.certify.reach import piecewise_prediction
+
+    t0 = time.perf_counter()
+    B, T = U.shape[0], U.shape[1]
+    radii = np.full((B, T + 1), np.inf)
+    err = np.zeros((B, T + 1))
+    horizons = np.zeros(B)
+    warn: list[str] = []
+    label = f"{name}@{every}"
+    guarantee, assumption, error = "sound", "", None
+    try:
+        for i in range(B):
+            tr = method.radius_reanchored(model, X[i], U[i], every)
+            radii[i] = tr.radius
+            err[i] = np.linalg.norm(X[i] - piecewise_prediction(model, X[i], U[i], every), axis=-1)
+            horizons[i] = tr.horizon(dt, threshold)
+            guarantee, assumption = tr.guarantee, tr.assumption
+            warn.extend(w for w in tr.warnings if w not in warn and len(warn) < 5)
+    except Exception as exc:  # noqa: BLE001
+        logger.warning("re-anchored evaluation of %s failed: %s", name, exc)
+        error = f"{type(exc).__name__}: {exc}"
+    return _summarise(label, guarantee, None, assumption, radii, err, horizons, checks, times, dt,
+                      tuple(warn), time.perf_counter() - t0, error)
 
 
 def _summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times, dt, warnings,

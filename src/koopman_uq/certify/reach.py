@@ -50,6 +50,21 @@ def _assumption(margin: float) -> str:
             f"training-residual hull plus a box of {margin:.4g} x the residuals' per-coordinate range")
 
 
+class _Roll:
+    def __init__(self, x):
+        self.x = x
+
+
+def piecewise_prediction(model, x_true: np.ndarray, u: np.ndarray, every: int) -> np.ndarray:
+    """Predictions restarted from the measured state every ``every`` steps, ``(T+1, n)``."""
+    T = u.shape[0]
+    out = np.empty((T + 1, x_true.shape[1]))
+    for a in range(0, T, every):
+        b = min(a + every, T)
+        out[a:b + 1] = model.predict(x_true[a], u[a:b]).x
+    return out
+
+
 def features(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``phi(x, u) = [x, u, x (x) u, u^2, 1]`` for ``x (P, n)``, ``u (P, m)``; returns ``(P, n+m+nm+m+1)``."""
     P = x.shape[0]
@@ -436,6 +451,33 @@ class ReachTube(AbstractTubeMethod):
             warnings.append("margin not validated on held-out data")
         return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
                           assumption=_assumption(self.margin_), warnings=tuple(warnings))
+
+    def radius_reanchored(self, model, x_true: np.ndarray, u: np.ndarray, every: int) -> TubeRadius:
+        """Receding-horizon use: every ``every`` steps the state is measured (``x_true[j*every]``),
+        the model re-lifts it and predicts on, and the reach set restarts from it.
+
+        Returns the radius around that piecewise prediction (``(T+1,)``); compare it with
+        `piecewise_prediction`. Sound under the same assumption plus exact measurements.
+        """
+        self._check()
+        x_true = np.asarray(x_true, dtype=float)
+        u = np.asarray(u, dtype=float)
+        every = int(every)
+        if every < 1:
+            raise ConfigError(f"every must be >= 1 step, got {every}")
+        T = u.shape[0]
+        x_hat = piecewise_prediction(model, x_true, u, every)
+        radius = np.full(T + 1, np.inf)
+        warnings = []
+        for a in range(0, T, every):
+            b = min(a + every, T)
+            seg = self.radius(model, x_true[a], u[a:b], _Roll(x_hat[a:b + 1]))
+            radius[a:b + 1] = seg.radius  # the segment's end is the next anchor (radius 0 there)
+            warnings.extend(w for w in seg.warnings if w not in warnings and len(warnings) < 3)
+        radius[T] = seg.radius[-1]
+        return TubeRadius(radius=radius, method=f"{self.name}@{every}", guarantee=SOUND,
+                          assumption=_assumption(self.margin_) + f"; the state is measured exactly every "
+                          f"{every} steps and the prediction restarts there", warnings=tuple(warnings))
 
     # --- assumption check --------------------------------------------------------------------------
 
