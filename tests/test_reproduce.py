@@ -71,16 +71,20 @@ def test_same_config_same_numbers(quick_run, tmp_path):
     out, _ = quick_run
     cfg = tmp_path / "subset.toml"
     cfg.write_text("[quick.autoencoder.koopman]\nenabled = false\n[quick.evaluation]\nenabled = false\n"
-                   "[quick.edmd]\nkernels = ['rlogr']\n")
+                   "[quick.edmd]\nkernels = ['rlogr']\nseeds = [0]\n[quick.autoencoder.reconstruction]\n"
+                   "seeds = [0]\n")
     config = load_config(cfg, quick=True)
     again = run_reproduction(config, tmp_path / "again")
     first, second = _results(out), _results(again.path)
     assert set(second["models"]) == {"edmd-rlogr", "ae8-reconstruction"}
-    for name in second["models"]:
-        assert second["models"][name] == first["models"][name], name
+    # the same numbers for the same (model, seed): fit, metrics, spectral radius, and the whole
+    # certification (Lipschitz SDP, W, invariant set, every tube's radius at every step, coverage)
+    for name in ("edmd-rlogr", "ae8-reconstruction"):
+        assert second["models"][name]["seeds"]["0"] == first["models"][name]["seeds"]["0"], name
+        assert second["models"][name]["certification"] == first["models"][name]["certification"], name
     assert second["data"] == first["data"] and second["test"] == first["test"]
     with np.load(out / "arrays.npz") as a, np.load(again.path / "arrays.npz") as b:
-        np.testing.assert_array_equal(a["pred/ae8-reconstruction/seed1"], b["pred/ae8-reconstruction/seed1"])
+        np.testing.assert_array_equal(a["pred/ae8-reconstruction/seed0"], b["pred/ae8-reconstruction/seed0"])
 
 
 def _tiny_config(**certify):
@@ -94,23 +98,21 @@ def _tiny_config(**certify):
 
 
 def test_failing_stage_is_recorded_and_the_run_goes_on(tmp_path):
-    c = _tiny_config(methods=["no-such-method"])
-    c["edmd"]["kernels"] = ["r2logr", "rlogr"]
-    res = run_reproduction(c, tmp_path / "run")
-    assert not res.ok
-    stages = {f["stage"] for f in res.failures}
+    out = tmp_path / "run"
+    cfg = _write(tmp_path, "[quick.certify]\nmethods = ['no-such-method']\n[quick.autoencoder]\n"
+                           "enabled = false\n[quick.edmd]\nseeds = [0]\n"
+                           "[quick.evaluation]\nenabled = false\n")
+    rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--config", str(cfg)])
+    assert rc == 1  # some stage failed
+    results = _results(out)
+    stages = {f["stage"] for f in results["failures"]}
     assert stages == {"certify/edmd-r2logr/seed0", "certify/edmd-rlogr/seed0"}
-    results = _results(res.path)
     assert results["models"]["edmd-rlogr"]["seeds"]["0"]["status"] == "ok"  # the run went on
     cert = results["models"]["edmd-r2logr"]["certification"]["0"]
     assert cert["status"] == "failed" and "no-such-method" in cert["error"]
-    report = (res.path / "report.md").read_text()
+    report = (out / "report.md").read_text()
     assert "certify/edmd-r2logr/seed0" in report and "2 stage(s) failed" in report
-    rc = main(["reproduce", "--quick", "--out", str(tmp_path / "cli"), "--no-progress", "--config",
-               str(_write(tmp_path, "[quick.certify]\nmethods = ['no-such-method']\n"
-                                    "[quick.autoencoder]\nenabled = false\n[quick.edmd]\nseeds = [0]\n"
-                                    "kernels = ['r2logr']\n[quick.evaluation]\nenabled = false\n"))])
-    assert rc == 1
+    assert json.loads((out / "manifest.json").read_text())["complete"] is True
 
 
 def _write(tmp_path, text):
