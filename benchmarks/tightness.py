@@ -7,7 +7,7 @@ test trajectory and on held-out fresh trajectories. Prints Markdown tables.
 
     .venv/bin/python benchmarks/tightness.py [--models edmd,ae20,ae60,ae100] [--n-eval 50]
         [--n-cal 200] [--methods hull,reach,conformal-step,conformal-path] [--model-dir DIR]
-        [--json OUT.json]
+        [--json OUT.json] [--reanchor 50]
 
 ``--model-dir DIR`` loads ``DIR/<name>`` (a folder written by ``koopman-uq fit``) instead of training.
 """
@@ -49,6 +49,7 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=700)
     ap.add_argument("--model-dir", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--reanchor", type=int, default=50, help="re-anchored reach row every N steps (0: off)")
     args = ap.parse_args()
 
     data = paper_dataset(seed=0)
@@ -72,7 +73,8 @@ def main() -> None:
         print(f"\n## {name}: model fit {t_fit:.1f} s; tube fits "
               + ", ".join(f"{k} {v:.1f} s" for k, v in fit_times.items()), flush=True)
         for label, trajs in (("paper test", test), (f"{args.n_eval} held-out", fresh)):
-            table = evaluate_tubes(model, methods, trajs, model_name=name, description=label)
+            table = evaluate_tubes(model, methods, trajs, model_name=name, description=label,
+                                   reanchor_steps=args.reanchor or None)
             print(f"\n### {name} on the {label} ({table.time_s:.1f} s)\n")
             print(table.to_markdown(), flush=True)
             for r in table.rows:
