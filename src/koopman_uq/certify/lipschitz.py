@@ -483,14 +483,17 @@ def trivial_bound(decoder: DecoderNetwork) -> float:
 def _jacobians(decoder: DecoderNetwork, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Outputs ``(B, n)`` and Jacobians ``(B, n, N)`` at points ``z (B, N)``."""
     s = z
-    J = None
+    slopes = []
     for W, b in zip(decoder.weights[:-1], decoder.biases[:-1], strict=True):
-        pre = s @ W.T + b
-        s, ds = _act(decoder.activation, pre)
-        J = ds[:, :, None] * (W[None] if J is None else W @ J)
+        s, ds = _act(decoder.activation, s @ W.T + b)
+        slopes.append(ds)
     WL = decoder.weights[-1]
     out = s @ WL.T + decoder.biases[-1]
-    return out, (WL[None] if J is None else WL @ J)
+    # reverse mode: the output side is narrow (n rows), so J = W_L D_L W_{L-1} ... costs O(B n N n1)
+    J = np.broadcast_to(WL, (z.shape[0],) + WL.shape)
+    for W, ds in zip(decoder.weights[-2::-1], slopes[::-1], strict=True):
+        J = (J * ds[:, None, :]) @ W
+    return out, J
 
 
 def sampled_lower_bound(decoder: DecoderNetwork, n_samples: int = 2000, random_state=0) -> float:
@@ -538,13 +541,11 @@ def sampled_lower_bound(decoder: DecoderNetwork, n_samples: int = 2000, random_s
         best = max(best, float(np.max(sv[:, 0])))
         # move in the direction that increases the top singular value (finite differences)
         eps = 1e-3 * scale
-        grad = np.zeros_like(top)
         base = sv[:, 0]
-        for k in range(min(N, 64)):
-            e = np.zeros(N)
-            e[k] = eps
-            _, Jk = _jacobians(decoder, top + e)
-            grad[:, k] = (np.linalg.norm(Jk, 2, axis=(1, 2)) - base) / eps
+        # forward differences in every coordinate, all points at once: (n_top * N, N)
+        shifted = (top[:, None, :] + eps * np.eye(N)[None]).reshape(-1, N)
+        _, Jk = _jacobians(decoder, shifted)
+        grad = (np.linalg.svd(Jk, compute_uv=False)[:, 0].reshape(top.shape[0], N) - base[:, None]) / eps
         gn = np.linalg.norm(grad, axis=1, keepdims=True)
         top = top + 0.1 * scale * grad / np.maximum(gn, 1e-300)
     return float(best * (1.0 - 1e-12))
