@@ -189,3 +189,15 @@ def test_paper_edmd_row_over_seeds(kernel):
     # single draw, so the mean must lie within a factor TOL of them
     tol = {"r2logr": 3.0, "rlogr": 6.0}[kernel]
     assert np.all(mean < tol * paper) and np.all(mean > paper / tol), (kernel, mean)
+
+
+def test_shifted_projection_equals_the_explicit_targets():
+    from koopman_uq.models.edmd import _project_shifted
+
+    rng = np.random.default_rng(11)
+    nt, T, N = 4, 5, 3
+    Zfull = rng.normal(size=(nt, T + 1, N))  # lifted states of 4 trajectories
+    Z = Zfull[:, :-1].reshape(-1, N)
+    basis = rng.normal(size=(nt * T, 6))
+    explicit = basis.T @ Zfull[:, 1:].reshape(-1, N)
+    np.testing.assert_allclose(_project_shifted(basis, Z, Zfull[:, -1], T), explicit, rtol=1e-13, atol=1e-13)

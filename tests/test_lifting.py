@@ -79,3 +79,14 @@ def test_bad_arguments():
     lift = RBFLift().fit(np.zeros((1, 2)))
     with pytest.raises(DimensionError):
         lift.transform(np.zeros((5, 3)))
+
+
+def test_transform_into_a_column_block():
+    lift = RBFLift(n_centers=7).fit(np.zeros((1, 2)))
+    x = np.random.default_rng(1).uniform(-1, 1, (50, 2))
+    big = np.full((50, 12), 7.0)
+    assert lift.transform(x, out=big[:, :9]) is not None
+    np.testing.assert_array_equal(big[:, :9], lift.transform(x))
+    np.testing.assert_array_equal(big[:, 9:], 7.0)  # the other columns are untouched
+    with pytest.raises(DimensionError, match="out"):
+        lift.transform(x, out=np.empty((50, 8)))

@@ -69,21 +69,33 @@ class QRFactor:
     def n_features(self) -> int:
         return self.r.shape[0]
 
+    def project(self, targets: np.ndarray) -> np.ndarray:
+        """``basis' @ targets``, ``(p, q)`` for targets ``(M, q)``: the data-dependent half of ``Q'Y``
+        (finish with `solve_projected`). Callers with structured targets may form it themselves."""
+        Y = np.asarray(targets, dtype=float)
+        M = self.basis.shape[0]
+        if Y.ndim != 2 or Y.shape[0] != M:
+            raise DimensionError(f"targets must be (M, q) with M = {M}, got {np.shape(targets)}")
+        return self.basis.T @ Y
+
     def solve(self, targets: np.ndarray, n_leading: int | None = None) -> LstsqResult:
         """Least-squares coefficients ``(k, q)`` for ``targets (M, q)`` (or ``(M,)``) on the first
         ``k = n_leading`` (default: all) feature columns."""
         Y = np.asarray(targets, dtype=float)
         squeeze = Y.ndim == 1
-        if squeeze:
-            Y = Y[:, None]
+        res = self.solve_projected(self.project(Y[:, None] if squeeze else Y), n_leading)
+        return LstsqResult(res.coef[:, 0], res.condition, res.rank, res.ridge, res.method) if squeeze else res
+
+    def solve_projected(self, projected: np.ndarray, n_leading: int | None = None) -> LstsqResult:
+        """Coefficients from ``projected = basis' @ targets`` (see `project`); as `solve`."""
+        QtY = np.asarray(projected, dtype=float)
         M, p = self.basis.shape
-        if Y.ndim != 2 or Y.shape[0] != M:
-            raise DimensionError(f"targets must be (M, q) with M = {M}, got {np.shape(targets)}")
+        if QtY.ndim != 2 or QtY.shape[0] != p:
+            raise DimensionError(f"projected targets must be ({p}, q), got {QtY.shape}")
         k = p if n_leading is None else int(n_leading)
         if not 1 <= k <= p:
             raise DimensionError(f"n_leading must be in 1..{p}, got {n_leading}")
         # the ridge rows have zero targets, so Q'Y only involves the data rows
-        QtY = self.basis.T @ Y
         if not np.all(np.isfinite(QtY)):
             raise DataError("least-squares targets contain NaN or Inf; remove or repair those samples")
         if self.method == "cholqr2":
@@ -102,8 +114,7 @@ class QRFactor:
             # truncated at the same relative tolerance that defined `rank` (numpy's default rcond,
             # eps * k, would keep directions below it and return a solution of higher rank)
             coef_s = np.linalg.lstsq(Rk, QtY[:k], rcond=max(M, p) * np.finfo(float).eps)[0]
-        coef = coef_s / self.scale[:k, None]
-        return LstsqResult(coef[:, 0] if squeeze else coef, cond, rank, self.ridge, self.method)
+        return LstsqResult(coef_s / self.scale[:k, None], cond, rank, self.ridge, self.method)
 
 
 def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,

@@ -113,8 +113,12 @@ class RBFLift:
             raise ConfigError(f"domain bounds need finite low <= high, got low={low}, high={high}")
         return low, high
 
-    def transform(self, x: np.ndarray) -> np.ndarray:
-        """Lifted states ``(..., N)`` of states ``(..., n)``; each state is lifted once."""
+    def transform(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Lifted states ``(..., N)`` of states ``(..., n)``; each state is lifted once.
+
+        ``out``, optional: a float64 array ``(M, N)`` (M = number of states; any row stride, unit
+        column stride, e.g. a column block of a larger matrix) to write the result into; returned.
+        """
         if not hasattr(self, "centers_"):
             raise NotFittedError("this RBFLift is not fitted yet; call fit() first")
         x = np.asarray(x, dtype=float)
@@ -125,7 +129,14 @@ class RBFLift:
         c = self.centers_
         K = c.shape[0]
         off = n if self.include_state else 0
-        out = np.empty((flat.shape[0], off + K))
+        if out is None:
+            out = np.empty((flat.shape[0], off + K))
+            shaped = True
+        else:
+            if out.shape != (flat.shape[0], off + K) or out.dtype != np.float64 or out.strides[1] != 8:
+                raise DimensionError(f"out must be a float64 array of shape {(flat.shape[0], off + K)} "
+                                     f"with unit column stride, got {out.dtype} {out.shape}")
+            shaped = False
         if off:
             out[:, :n] = flat
         tmp = np.empty((_BLOCK_ROWS, K))
@@ -150,7 +161,7 @@ class RBFLift:
                 np.sqrt(r2, out=r2)
                 r2 *= t
             r2 *= 0.5
-        return out.reshape(x.shape[:-1] + (off + K,))
+        return out.reshape(x.shape[:-1] + (off + K,)) if shaped else out
 
     def fit_transform(self, x: np.ndarray) -> np.ndarray:
         return self.fit(x).transform(x)

@@ -24,6 +24,19 @@ FORMAT_VERSION = 1
 ARRAYS_FILE = "edmd.npz"
 
 
+def _project_shifted(basis: np.ndarray, Z: np.ndarray, z_last: np.ndarray, T: int) -> np.ndarray:
+    """``basis' @ Y`` for the targets ``Y[r] = Z[r + 1]`` within each trajectory of ``T`` pairs and
+    ``Y[r] = z_last[i]`` at the last pair ``r = i T + T - 1`` of trajectory ``i``, without forming
+    ``Y`` (``basis (P, p)``, ``Z (P, N)``, ``z_last (n_traj, N)``; returns ``(p, N)``)."""
+    P = Z.shape[0]
+    out = basis[:-1].T @ Z[1:]
+    last = np.arange(T - 1, P, T)  # the seams: there the shifted row belongs to the next trajectory
+    wrong = np.zeros_like(z_last)
+    wrong[:-1] = Z[last[:-1] + 1]
+    out += basis[last].T @ (z_last - wrong)
+    return out
+
+
 class EDMD(AbstractKoopmanModel):
     """EDMD with a thin-plate RBF dictionary (N = n + n_centers lifted states).
 
@@ -102,17 +115,20 @@ class EDMD(AbstractKoopmanModel):
         lift = RBFLift(n_centers=int(self.n_centers), kernel=self.kernel, domain=self.domain,
                        include_state=True, random_state=self.random_state).fit(data.x)
         t0 = time.perf_counter()
-        Z = lift.transform(data.x)  # (n_traj, T+1, N): every state lifted once
+        T = data.n_steps
+        # every state is lifted once, straight into the feature matrix [z_k, u_k] (P, N+m); the
+        # targets z_{k+1} are the next rows of that matrix, except at the last step of each
+        # trajectory, whose target is the lift of the trajectory's final state (z_last)
         features = np.empty((data.n_pairs, N + m))
-        features.reshape(data.n_trajectories, data.n_steps, N + m)[..., :N] = Z[:, :-1]
+        lift.transform(data.x[:, :-1].reshape(-1, n), out=features[:, :N])
         features[:, N:] = data.u.reshape(-1, m)
-        targets = Z[:, 1:].reshape(-1, N)
+        z_last = lift.transform(data.x[:, -1])  # (n_traj, N)
         t_lift = time.perf_counter() - t0
         t0 = time.perf_counter()
         factor = qr_factor(features, ridge=float(self.ridge), method=self.lstsq_method)
         t_factor = time.perf_counter() - t0
         t0 = time.perf_counter()
-        AB = factor.solve(targets).coef  # (N+m, N)
+        AB = factor.solve_projected(_project_shifted(factor.basis, features[:, :N], z_last, T)).coef
         # C on the leading N columns (z_k alone) of the same factorisation; the state is lifted
         # first, so the targets are those columns and the solution is [I 0] up to rounding
         C = factor.solve(features[:, :n], n_leading=N).coef.T
