@@ -12,7 +12,9 @@ The error sets (all offsets relative to ``z_hat``, batched over t):
 - `LatentZonotope` ``e = c + G xi, ||xi||_inf <= 1``;
 - `PreactivationBox`: only the support of the set in the directions of the first layer's rows is
   known, i.e. the interval ``lo <= W_0 e <= hi`` of every first-layer pre-activation (what the
-  residual-hull tube computes exactly), optionally with a bound on ``||e||_2``.
+  residual-hull tube computes exactly), optionally with a bound on ``||e||_2`` and with a
+  `LinearSupport`: the set's support in the fixed directions ``W_0' diag(s_j) W_L' d_k`` of
+  `linear_support_directions` for a few slope vectors ``s_j`` (`slope_library`).
 
 The bounds, each sound on its own (`deviation_bound` reports all and their minimum):
 
@@ -25,6 +27,10 @@ The bounds, each sound on its own (`deviation_bound` reports all and their minim
   at the ends or where ``tanh' = s`` (closed form, ``a + d = +-atanh(sqrt(1 - s))``), so
   ``g in [c_lo, c_hi]`` exactly. The deviation is then the zonotope ``W_L diag(s) W_0 E + W_L box``;
   unlike intervals it keeps the correlation between neurons that share the latent error.
+- ``linear-fixed`` (PreactivationBox with a LinearSupport, one hidden layer): for any fixed slope
+  vector s, ``d' dx = (W_L' d)' (s * W_0 e) + sum_i (W_L' d)_i g_i`` with ``g_i`` the exact range of
+  ``tanh(a_i + d_i) - tanh(a_i) - s_i d_i`` over the neuron's interval; the first term's maximum is
+  the given support value. The minimum over the slope vectors (a zero row reproduces intervals).
 - ``lipschitz``: ``L * max ||e||_2`` for a given certified Lipschitz constant ``L``.
 - ``saturation``: the activation's range: ``s_L in [-1, 1]`` for tanh, so the deviation lies in
   ``W_L ([-1, 1] - s_L(z_hat))``, whatever the error set (finite even for unbounded sets).

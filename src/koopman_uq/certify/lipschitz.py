@@ -219,7 +219,7 @@ class _LMI:
             self.C[self.off[l]:self.off[l + 1], j0:j0 + self.sizes[l + 1]] = w[l].T
         WL = w[-1]
         self.WLtWL = WL.T @ WL
-        self.max_inner = max(max(m.shape[0] for m in w), 2)
+        self.max_inner = self.n + w[-1].shape[0]  # longest sum in forming any entry of M
 
     def matrix(self, rho: float, lam: np.ndarray, absolute: bool = False) -> np.ndarray:
         """``M(rho, lam)`` (or, with ``absolute``, the same sum with every term in absolute value)."""
