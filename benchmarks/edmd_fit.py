@@ -19,7 +19,10 @@ What is compared (one process, one data set, the same dictionary for all three):
 - predictions: each method's A, B, C run through the same linear rollout on the paper's test (7 s, Korda's
   square wave, x0 = [-0.1, -0.5]), lifting x0 once; the maximum state difference to koopman-uq is printed
   and checked against 1e-6;
-- time: median of ``--repeats`` runs (wall clock, ``time.perf_counter``); peak memory: one extra run per
+- time: median of ``--repeats`` runs, the methods interleaved within each repeat (so a busy machine
+  slows them alike), as wall clock (``time.perf_counter``) and as process CPU time (``time.process_time``,
+  all threads; with ``--threads 1`` it is the compute time on one otherwise idle core); ``--threads``
+  caps the BLAS/OpenMP threads of every method alike (threadpoolctl); peak memory: one extra run per
   method under ``tracemalloc`` (numpy reports its buffers to it), so the timed runs carry no tracing cost.
 
 pykoopman's ``regression`` package imports ``lightning`` for its neural regressor (NNDMD), which EDMDc
@@ -74,13 +77,10 @@ def rollout(A, B, C, z0, u):
     return np.array(out)
 
 
-def timed(fn, repeats):
-    times, result = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times, result
+def timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    result = fn()
+    return time.perf_counter() - w0, time.process_time() - c0, result
 
 
 def peak_mib(fn):
@@ -99,7 +99,12 @@ def main(argv=None) -> int:
     p.add_argument("--trajectories", type=int, default=1000)
     p.add_argument("--json", dest="json_path", default=None)
     p.add_argument("--skip-pykoopman", action="store_true")
+    p.add_argument("--threads", type=int, default=None, help="cap BLAS/OpenMP threads (threadpoolctl)")
     args = p.parse_args(argv)
+    if args.threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(args.threads)
 
     data = paper_dataset(seed=args.seed, n_trajectories=args.trajectories)
     test = paper_test(n_steps=700)
@@ -168,42 +173,59 @@ def main(argv=None) -> int:
 
     z0 = lift.transform(test.x[0, 0])
     u_test = test.u[0]
-    ref = None
-    for name, (end_to_end, regression) in contenders.items():
-        t_e2e, all_e2e, (A, B, C) = timed(end_to_end, args.repeats)
-        t_reg, all_reg, (A2, B2, C2) = timed(regression, args.repeats)
+    runs = {name: {"e2e": [], "e2e_cpu": [], "reg": [], "reg_cpu": []} for name in contenders}
+    fitted = {}
+    for _ in range(args.repeats):
+        for name, (end_to_end, _) in contenders.items():
+            w, c, abc = timed(end_to_end)
+            runs[name]["e2e"].append(w)
+            runs[name]["e2e_cpu"].append(c)
+            fitted[name] = abc
+        for name, (_, regression) in contenders.items():
+            w, c, abc = timed(regression)
+            runs[name]["reg"].append(w)
+            runs[name]["reg_cpu"].append(c)
+            fitted[name + " (regression only)"] = abc
+    ref = rollout(*fitted["koopman-uq"], z0, u_test)
+    med = statistics.median
+    for name, (end_to_end, _) in contenders.items():
         mem = peak_mib(end_to_end)
-        pred = rollout(A, B, C, z0, u_test)
-        pred_reg = rollout(A2, B2, C2, z0, u_test)
-        if ref is None:
-            ref = pred
+        A = fitted[name][0]
+        pred = rollout(*fitted[name], z0, u_test)
+        pred_reg = rollout(*fitted[name + " (regression only)"], z0, u_test)
+        r = runs[name]
         results[name] = {
-            "end_to_end_s": t_e2e, "end_to_end_all_s": all_e2e,
-            "regression_s": t_reg, "regression_all_s": all_reg,
-            "peak_mib": mem,
+            "end_to_end_s": med(r["e2e"]), "end_to_end_cpu_s": med(r["e2e_cpu"]),
+            "regression_s": med(r["reg"]), "regression_cpu_s": med(r["reg_cpu"]),
+            "runs": r, "peak_mib": mem,
             "max_pred_diff_vs_ours": float(np.abs(pred - ref).max()),
             "max_pred_diff_vs_ours_regression_only": float(np.abs(pred_reg - ref).max()),
             "max_error_vs_truth": float(np.abs(pred - test.x[0]).max()),
             "spectral_radius": float(np.max(np.abs(np.linalg.eigvals(A)))),
         }
-        print(f"{name:>16}: end to end {t_e2e:7.3f} s, regression only {t_reg:7.3f} s, peak "
-              f"{mem:7.1f} MiB, max |x_hat - x_hat_ours| = {results[name]['max_pred_diff_vs_ours']:.2e}",
-              flush=True)
+        x = results[name]
+        print(f"{name:>16}: end to end {x['end_to_end_s']:7.3f} s wall / {x['end_to_end_cpu_s']:7.3f} s CPU; "
+              f"regression only {x['regression_s']:7.3f} s wall / {x['regression_cpu_s']:7.3f} s CPU; "
+              f"peak {mem:6.1f} MiB; spectral radius {x['spectral_radius']:.6f}; "
+              f"max |x_hat - x_hat_ours| = {x['max_pred_diff_vs_ours']:.2e}, "
+              f"max |x_hat - x| = {x['max_error_vs_truth']:.3f}", flush=True)
 
     ours_t = results["koopman-uq"]
     print("\nratios (time / koopman-uq time):")
     ok = True
     for name in contenders:
         r = results[name]
-        print(f"{name:>16}: end to end {r['end_to_end_s'] / ours_t['end_to_end_s']:6.2f}x, "
-              f"regression only {r['regression_s'] / ours_t['regression_s']:6.2f}x")
+        print(f"{name:>16}: end to end {r['end_to_end_s'] / ours_t['end_to_end_s']:6.2f}x wall, "
+              f"{r['end_to_end_cpu_s'] / ours_t['end_to_end_cpu_s']:6.2f}x CPU; regression only "
+              f"{r['regression_s'] / ours_t['regression_s']:6.2f}x wall, "
+              f"{r['regression_cpu_s'] / ours_t['regression_cpu_s']:6.2f}x CPU")
         ok &= r["max_pred_diff_vs_ours"] <= 1e-6
     results["conditions"] = {
         "n_pairs": int(X1.shape[0]), "n_lifted": N, "repeats": args.repeats,
         "cond_scaled_features": ours_model.fit_info_["condition"],
         "lstsq_method": ours_model.fit_info_["lstsq_method"],
         "load_average_before": load_before, "load_average_after": os.getloadavg(),
-        "cpu_count": os.cpu_count(), "numpy": np.__version__,
+        "cpu_count": os.cpu_count(), "numpy": np.__version__, "threads_cap": args.threads,
         "blas_threads": _blas_threads(),
     }
     results["same_predictions_1e-6"] = bool(ok)
