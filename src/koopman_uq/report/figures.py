@@ -109,7 +109,7 @@ def plot_phase_plane(results: dict, arrays, which: str = "sound") -> Figure:
     n = max(len(models), 1)
     cols = min(n, 4)
     rows = int(np.ceil(n / cols))
-    fig = Figure(figsize=(4.4 * cols, 5.0 * rows + 0.8), layout="constrained")
+    fig = Figure(figsize=(max(4.4 * cols, 10.0), 5.0 * rows + 0.8), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False)
     extent = float(max(np.ptp(x[:, 0]), np.ptp(x[:, 1])))
     center = 0.5 * (x.min(axis=0) + x.max(axis=0))
@@ -183,7 +183,7 @@ def plot_radius_vs_error(results: dict) -> Figure:
     n = max(len(models), 1)
     cols = min(n, 4)
     rows = int(np.ceil(n / cols))
-    fig = Figure(figsize=(4.6 * cols, 3.6 * rows + 0.8), layout="constrained")
+    fig = Figure(figsize=(max(4.6 * cols, 9.0), 3.6 * rows + 0.8), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
     for ax in axes.flat[n:]:
         ax.set_axis_off()
@@ -203,6 +203,9 @@ def plot_radius_vs_error(results: dict) -> Figure:
             ax.semilogy(t[: r.size], np.where(np.isfinite(r), r, np.nan), color=color, ls=ls, lw=1.3,
                         label=lbl)
         ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
+        positive = err[1:][np.isfinite(err[1:]) & (err[1:] > 0)]
+        if positive.size:  # the error at k = 0 may be ~1e-16 (exact reconstruction): not the axis limit
+            ax.set_ylim(bottom=10.0 ** np.floor(np.log10(np.percentile(positive, 2)) - 0.5))
         ax.set_title(m["label"], fontsize=10)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("||x - x_hat||, radius of D")
