@@ -355,7 +355,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.A_, self.B_ = A, B
         info["koopman_matrices"] = "lstsq" if self.training == "reconstruction" else self.koopman_matrices
         info["lstsq"] = {"condition": ls.condition, "rank": ls.rank, "ridge": ls.ridge,
-                         "n_pairs": data.n_pairs, "time_s": time_ls}
+                         "method": ls.method, "n_pairs": data.n_pairs, "time_s": time_ls}
+        info["condition"] = ls.condition  # the same top-level keys as EDMD's fit_info_
+        info["lstsq_method"] = ls.method
         info["spectral_radius"] = self.spectral_radius
         info["reconstruction_max_error_train"] = float(np.max(np.linalg.norm(
             self.decode(self.lift(data.states)) - data.states, axis=-1)))
@@ -363,6 +365,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             w_val = self.residuals(validation)
             info["one_step_residual_rms_validation"] = float(np.sqrt(np.mean(w_val ** 2)))
         info["time_total_s"] = time.perf_counter() - t_start
+        info["fit_time_s"] = info["time_total_s"]
         self.fit_info_ = info
         logger.info("autoencoder (%s) fitted in %.1f s: %s iterations, spectral radius %.6f, cond %.3g",
                     self.training, info["time_total_s"], info["iterations"], info["spectral_radius"],
@@ -381,7 +384,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.A_, self.B_, ls = self._least_squares(data)
         info = dict(getattr(self, "fit_info_", {}))
         info["lstsq"] = {"condition": ls.condition, "rank": ls.rank, "ridge": ls.ridge,
-                         "n_pairs": data.n_pairs, "time_s": time.perf_counter() - t0}
+                         "method": ls.method, "n_pairs": data.n_pairs, "time_s": time.perf_counter() - t0}
+        info["condition"] = ls.condition
+        info["lstsq_method"] = ls.method
         info["koopman_matrices"] = "lstsq"
         info["spectral_radius"] = self.spectral_radius
         self.fit_info_ = info
@@ -703,8 +708,9 @@ class _Trainer:
             zk = z[:, 0:n_win * H:H]  # (B, n_win, N)
             gu = (u[:, :n_win * H] @ Gamma.T).reshape(u.shape[0], n_win, H, self.N)
             preds = []
-            for j in range(H):
-                zk = zk @ Phi.T + gu[:, :, j]
+            # unbind once: indexing gu[:, :, j] in the loop would make backward cost O(H^2)
+            for gu_j in gu.unbind(dim=2):
+                zk = zk @ Phi.T + gu_j
                 preds.append(zk)
             zp = torch.stack(preds, dim=2)  # (B, n_win, H, N)
             target = x[:, 1:n_win * H + 1].reshape(x.shape[0], n_win, H, self.n)
