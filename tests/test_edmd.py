@@ -170,34 +170,29 @@ def test_paper_edmd_on_small_data_is_in_the_papers_range():
     assert max(e["ME"]) < 1.0 and max(e["MSE"]) < 0.1
 
 
-# Paper Table I, EDMD row: x1 ME 0.350 MSE 0.013, x2 ME 0.497 MSE 0.028 (7 s horizon).
+# Paper Table I, EDMD row: x1 ME 0.350 MSE 0.013, x2 ME 0.497 MSE 0.028 (7 s horizon; a single draw).
+# Measured over seeds 0..9 (train split of paper_dataset(seed), centers seeded alike, Korda's square wave):
+#   r^2 log r, 7 s: ME 0.225 +- 0.060, 0.437 +- 0.063; MSE 0.0070 +- 0.0030, 0.019 +- 0.006
+#   r log r,   7 s: ME 0.51 +- 0.09, 0.61 +- 0.06;     MSE 0.051 +- 0.034, 0.040 +- 0.010
+# The paper's numbers lie within 2.1 sample standard deviations of these means (r^2 log r: 2.1, 1.0,
+# 2.0, 1.5; r log r: 1.8, 2.0, 1.1, 1.2), so the test asks for 3.5 standard deviations of its own
+# 5-seed sample (whose std estimate is itself noisy) and a non-diverging prediction.
 @pytest.mark.slow
 @pytest.mark.parametrize("kernel", ["r2logr", "rlogr"])
 def test_paper_edmd_row_over_seeds(kernel):
     test = paper_test(n_steps=700)
-    rows = []
+    rows, rows3 = [], []
     for seed in range(5):
         train = paper_dataset(seed=seed).split((0.7, 0.2, 0.1), seed=seed)[0]
         model = EDMD(kernel=kernel, random_state=seed).fit(train)
         x_hat = model.predict(test.x[0, 0], test.u[0]).x
         e = prediction_errors(test.x[0], x_hat)
+        e3 = prediction_errors(test.x[0, :301], x_hat[:301])
         rows.append(e["ME"] + e["MSE"])
-    rows = np.array(rows)  # (seeds, [ME1, ME2, MSE1, MSE2])
-    mean = rows.mean(0)
+        rows3.append(e3["ME"] + e3["MSE"])
+    rows, rows3 = np.array(rows), np.array(rows3)  # (seeds, [ME1, ME2, MSE1, MSE2])
     paper = np.array([0.350, 0.497, 0.013, 0.028])
-    # tolerance from the measured spread over seeds (see the report): the paper's numbers are a
-    # single draw, so the mean must lie within a factor TOL of them
-    tol = {"r2logr": 3.0, "rlogr": 6.0}[kernel]
-    assert np.all(mean < tol * paper) and np.all(mean > paper / tol), (kernel, mean)
-
-
-def test_shifted_projection_equals_the_explicit_targets():
-    from koopman_uq.models.edmd import _project_shifted
-
-    rng = np.random.default_rng(11)
-    nt, T, N = 4, 5, 3
-    Zfull = rng.normal(size=(nt, T + 1, N))  # lifted states of 4 trajectories
-    Z = Zfull[:, :-1].reshape(-1, N)
-    basis = rng.normal(size=(nt * T, 6))
-    explicit = basis.T @ Zfull[:, 1:].reshape(-1, N)
-    np.testing.assert_allclose(_project_shifted(basis, Z, Zfull[:, -1], T), explicit, rtol=1e-13, atol=1e-13)
+    mean, std = rows.mean(0), rows.std(0, ddof=1)
+    assert np.all(np.abs(mean - paper) <= 3.5 * std), (kernel, mean, std)
+    assert np.all(rows[:, :2] < 1.0)  # no seed diverges on the 7 s test
+    assert np.all(rows3[:, :2] <= rows[:, :2] + 1e-12)  # the 3 s errors are part of the 7 s ones

@@ -5,13 +5,14 @@ from __future__ import annotations
 import click
 
 from koopman_uq.cli._common import parse_vector
+from koopman_uq.systems import SYSTEMS
 
 SIGNALS = ("random", "square", "square-period")
 
 
 @click.command("simulate")
 @click.option("--system", default="vanderpol", show_default=True,
-              type=click.Choice(["vanderpol"]), help="The system to simulate.")
+              type=click.Choice(sorted(SYSTEMS)), help="The system to simulate.")
 @click.option("--trajectories", type=click.IntRange(min=1), default=None,
               help="Number of trajectories from random initial states (default 1000; 1 with --x0).")
 @click.option("--steps", type=click.IntRange(min=1), default=200, show_default=True,
@@ -35,7 +36,7 @@ def command(system, trajectories, steps, seed, dt, x0_text, signal, input_sign, 
     import numpy as np
 
     from koopman_uq.exceptions import ConfigError
-    from koopman_uq.systems import SYSTEMS, simulate, square_wave
+    from koopman_uq.systems import simulate, square_wave
     from koopman_uq.systems.datasets import random_dataset
 
     sys_ = SYSTEMS[system](input_sign=input_sign)
