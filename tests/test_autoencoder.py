@@ -267,3 +267,11 @@ def test_chunked_gradient_is_the_full_batch_gradient(small):
         np.testing.assert_allclose(a.weights_[k], b.weights_[k], rtol=1e-7, atol=1e-9)
     assert a.fit_info_["best_validation_loss"] == pytest.approx(b.fit_info_["best_validation_loss"],
                                                                 rel=1e-9)
+
+
+def test_subsample_trains_the_network_on_fewer_trajectories_but_fits_on_all(small):
+    train, _ = small
+    model = AutoencoderKoopman(hidden=4, max_iter=5, subsample=5, n_threads=1).fit(train)
+    assert model.fit_info_["n_train_trajectories"] == 5
+    assert model.fit_info_["lstsq"]["n_pairs"] == train.n_pairs
+    assert model.get_params()["subsample"] == 5

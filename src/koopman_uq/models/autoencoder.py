@@ -15,11 +15,15 @@ L-BFGS (strong Wolfe line search) and early stopping on the validation split. Th
 scaled conjugate gradient, another full-batch second-order-flavoured method; L-BFGS is its closest
 analogue in PyTorch.
 
-``training="koopman"`` trains encoder, decoder and a free linear model (Phi, Gamma) together, in the
-style of Lusch, Kutz & Brunton (2018): reconstruction + one-step latent linearity + multi-step prediction
-in state space (through the decoder) over windows of ``horizon`` steps cut from the training trajectories;
-afterwards Phi and Gamma are re-fitted by least squares on the final encoder (``koopman_matrices``),
-so that ``A_``/``B_`` are the least-squares model of the lifted data, exactly as for the paper's model.
+``training="koopman"`` first trains the reconstruction network (``pretrain_iter`` iterations), then
+initialises a free linear model (Phi, Gamma) by least squares on its encoder and trains encoder, decoder
+and (Phi, Gamma) together, in the style of Lusch, Kutz & Brunton (2018): reconstruction + one-step latent
+linearity + multi-step prediction in state space (through the decoder) over windows of ``horizon`` steps
+cut back to back from the training trajectories. Afterwards Phi and Gamma are re-fitted by least squares
+on the final encoder (``koopman_matrices="lstsq"``, default), so that ``A_``/``B_`` are the least-squares
+model of the lifted data exactly as for the paper's model (the residual analysis of the certificates
+assumes that); the jointly trained matrices are kept as ``Phi_trained_``/``Gamma_trained_`` and the
+difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
 
 Training runs in torch (``dtype`` float32 by default: see `AutoencoderKoopman`); the fitted model is
 stored and evaluated in numpy float64, so `lift`, `decode`, `decoder_network` and saved files do not need
@@ -750,6 +754,7 @@ class _Trainer:
             "device": str(self.device),
             "torch_version": torch.__version__,
             "torch_threads": torch.get_num_threads(),
+            "deterministic": self.device.type == "cpu",  # CUDA kernels are not forced deterministic
             "iterations": sum(ph["iterations"] for ph in phases),
             "function_evaluations": sum(ph["function_evaluations"] for ph in phases),
             "stopped": last["stopped"],
