@@ -404,8 +404,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         targets = z[:, 1:].reshape(-1, N)
         res = lstsq(features, targets, ridge=float(self.ridge))
         if res.rank < N + m:
-            logger.warning("encoded pairs are rank deficient (rank %d < %d): minimum-norm [Phi Gamma]",
-                           res.rank, N + m)
+            # usual for tanh features of a 2-D state (cond 1e10..1e13): the truncated minimum-norm
+            # solution is the intended one; the rank is recorded in fit_info_["lstsq"]
+            logger.info("encoded pairs are rank deficient (rank %d < %d): minimum-norm [Phi Gamma]",
+                        res.rank, N + m)
         return res.coef[:N].T.copy(), res.coef[N:].T.copy(), res
 
     def _compare_koopman(self, A, B, data, validation) -> dict[str, Any]:
