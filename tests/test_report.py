@@ -233,4 +233,4 @@ def test_write_everything_and_report_links(run_dir):
         assert (run_dir / link).is_file(), link
     assert "fit/ae20-koopman/seed0" in text and "RuntimeError: boom" in text
     assert "r^2 log r" in text and "L-BFGS" in text and "r_max" in text
-    assert "| data | ok | 1.2 |" in text or "| data | ok | 1.3 |" in text
+    assert "| data | ok | 1.2 |  |" in text or "| data | ok | 1.3 |  |" in text

@@ -119,10 +119,12 @@ class _Stages:
     on_done: Callable[[str, str, float, str | None], None] | None = None
     status: dict[str, dict] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
+    cpu_timings: dict[str, float] = field(default_factory=dict)  # process CPU time, all threads
 
     @contextlib.contextmanager
     def run(self, name: str):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         entry: dict[str, Any] = {"status": "ok", "error": None}
         self.status[name] = entry
         try:
@@ -135,6 +137,7 @@ class _Stages:
         finally:
             dt = time.perf_counter() - t0
             self.timings[name] = round(dt, 3)
+            self.cpu_timings[name] = round(time.process_time() - c0, 3)
             if self.on_done is not None:
                 self.on_done(name, entry["status"], dt, entry["error"])
 
@@ -209,6 +212,14 @@ def environment() -> dict:
     if "torch" in sys.modules:
         env["torch_threads"] = sys.modules["torch"].get_num_threads()
     return env
+
+
+def _load() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (how busy the machine was: timings depend on it)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def _git_revision() -> dict:
@@ -294,6 +305,7 @@ def run_reproduction(config: dict, out: str | os.PathLike, progress: Progress | 
     partial.mkdir()
     t_start = time.perf_counter()
     started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    load_start = _load()
     try:
         stages = _Stages(on_done=on_stage)
         manifest = {"tool": RUN_MARKER, "complete": False, "started_utc": started, "command": command,
@@ -308,6 +320,8 @@ def run_reproduction(config: dict, out: str | os.PathLike, progress: Progress | 
             "seeds": runner.seeds_record(),
             "stages": stages.status,
             "timings_s": stages.timings,
+            "cpu_timings_s": stages.cpu_timings,
+            "load_average": {"start": load_start, "end": _load()},
             "fit_info": runner.fit_info,
             "failures": stages.failures,
             "wall_s": round(time.perf_counter() - t_start, 3),
@@ -338,6 +352,9 @@ class _Runner:
         self.results: dict[str, Any] = {}
         self.models: dict[tuple[str, int], Any] = {}
         self.certificates: dict[tuple[str, int], Any] = {}
+        self.heldout = None
+        self.calibration = None
+        self.t_start = time.perf_counter()
         self._done = 0
         n_fit = sum(len(s.seeds) for s in self.specs)
         n_cert = sum(len(s.certify_seeds) for s in self.specs)
@@ -380,15 +397,17 @@ class _Runner:
                 for seed in spec.seeds:
                     self._stage_fit(spec, seed)
                 self._summarise(spec)
+            evaluate = c["evaluation"]["enabled"]
+            if evaluate and any(s.certify_seeds for s in self.specs):
+                self._stage_evaluation_data()
+            # certify and evaluate one model at a time, then let its certificate go: a residual-hull
+            # tube holds every training residual (140 000 x N floats at the paper's size)
             for spec in self.specs:
                 for seed in spec.certify_seeds:
                     self._stage_certify(spec, seed)
-            if c["evaluation"]["enabled"]:
-                if self.certificates:
-                    self._stage_evaluation_data()
-                for spec in self.specs:
-                    for seed in spec.certify_seeds:
+                    if evaluate:
                         self._stage_evaluate(spec, seed)
+                    self.certificates.pop((spec.name, seed), None)
         else:
             for spec in self.specs:
                 self.stages.skip(f"fit/{spec.name}", "data or test trajectory unavailable")
@@ -577,7 +596,7 @@ class _Runner:
             return self.test_split
         if c["calibration"] == "validation":
             return self.validation
-        if getattr(self, "calibration", None) is None:
+        if self.calibration is None:
             from koopman_uq.evaluation import heldout_trajectories
             from koopman_uq.systems.vanderpol import VanDerPol
 
@@ -607,7 +626,7 @@ class _Runner:
     def _stage_evaluate(self, spec: ModelSpec, seed: int) -> None:
         name = f"evaluation/{spec.name}/seed{seed}"
         per_model = self.results["evaluation"].setdefault(spec.name, {})
-        if (spec.name, seed) not in self.certificates or getattr(self, "heldout", None) is None:
+        if (spec.name, seed) not in self.certificates or self.heldout is None:
             reason = "no certificate for this model" if (spec.name, seed) not in self.certificates \
                 else "no held-out trajectories"
             self.stages.skip(name, reason)
@@ -654,7 +673,8 @@ class _Runner:
             write_json(self.folder / "manifest.json", jsonable({
                 **json.loads((self.folder / "manifest.json").read_text(encoding="utf-8")),
                 "stages": self.stages.status, "timings_s": self.stages.timings,
-                "seeds": self.seeds_record()}))
+                "cpu_timings_s": self.stages.cpu_timings, "load_average": {"start": None, "end": _load()},
+                "seeds": self.seeds_record(), "wall_s": round(time.perf_counter() - self.t_start, 3)}))
             write_report(self.folder)
         self._tick("tables, figures, report")
 

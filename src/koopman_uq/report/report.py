@@ -145,12 +145,21 @@ def render_report(run_dir: str | os.PathLike) -> str:
             + (f", torch threads {env['torch_threads']}" if env.get("torch_threads") else "") + ".", ""]
     timings = manifest.get("timings_s", {})
     if timings:
-        out += ["Time per stage (wall clock, seconds):", "", "| stage | status | time [s] |", "|---|---|---|"]
+        cpu = manifest.get("cpu_timings_s", {})
+        load = (manifest.get("load_average") or {}).get("end")
+        out += ["Time per stage: wall clock, and CPU time of this process (all threads; on a machine shared "
+                "with other work the wall time grows, the CPU time much less)"
+                + (f"; load average (1, 5, 15 min) at the end: {load}" if load else "") + ".", "",
+                "| stage | status | wall [s] | CPU [s] |", "|---|---|---|---|"]
         status = manifest.get("stages", {})
         for k, sec in timings.items():
-            out.append(f"| {k} | {status.get(k, {}).get('status', '?')} | {sec:.1f} |")
+            c = cpu.get(k)
+            out.append(f"| {k} | {status.get(k, {}).get('status', '?')} | {sec:.1f} | "
+                       + ("" if c is None else f"{c:.1f}") + " |")
         total = sum(timings.values())
-        out += [f"| **total of the stages above** | | **{total:.1f}** |", ""]
+        total_cpu = sum(cpu.values()) if cpu else None
+        out += [f"| **total of the stages above** | | **{total:.1f}** | "
+                + ("" if total_cpu is None else f"**{total_cpu:.1f}**") + " |", ""]
     out += ["<details><summary>Resolved configuration (config.toml)</summary>", "", "```toml",
             config_toml.rstrip(), "```", "", "</details>", ""]
 
