@@ -90,6 +90,16 @@ def test_solvers_agree():
     assert min(vals.values()) >= vals["barrier"] * (1 - 1e-7)
 
 
+def test_barrier_reaches_the_optimum_at_moderate_size():
+    # long-step path following must end centred: compare with SCS on an LMI of dim 100
+    dec = random_decoder(50, (50,), seed=9)
+    bar = lipschitz_certificate(dec, solver="barrier", n_samples=100)
+    scs = lipschitz_certificate(dec, solver="scs", n_samples=100)
+    assert bar.solver_status == "converged"
+    assert bar.value <= scs.value * (1 + 1e-7)
+    assert bar.value == pytest.approx(scs.sdp_value, rel=2e-5)
+
+
 def test_bad_multipliers_are_repaired_not_trusted():
     dec = random_decoder(5, (7,), seed=4)
     lmi = lip._LMI([np.asarray(w) for w in dec.weights], 0.0, 1.0)

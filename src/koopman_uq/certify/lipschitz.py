@@ -387,12 +387,16 @@ def _solve_cvxpy(lmi: _LMI, solver: str, options: dict) -> tuple[np.ndarray, flo
     return yv[1:], float(yv[0]), status, info
 
 
-def _solve_barrier(lmi: _LMI, tol: float = 1e-8,
-                   max_newton: int = 600) -> tuple[np.ndarray, float, str, dict]:
-    """Log-det barrier method for min rho s.t. M(rho, lam) < 0, lam > 0 (Newton, backtracking).
+def _solve_barrier(lmi: _LMI, tol: float = 1e-8, max_newton: int = 1500,
+                   mu: float = 4.0) -> tuple[np.ndarray, float, str, dict]:
+    """Log-det barrier method for min rho s.t. M(rho, lam) < 0, lam > 0: path following with a
+    tangent predictor after each increase of t and damped Newton correctors.
 
     Each neuron's term is ``U_j K U_j'`` with ``U_j = [c_j, e_j]``, so the Hessian of ``-log det(-M)``
-    is ``H_ij = tr(K G_ij K G_ji)`` with ``G = U' (-M)^-1 U``: O(dim^3) per Newton step.
+    is ``H_ij = tr(K G_ij K G_ji)`` with ``G = U' (-M)^-1 U``: O(dim^3) per Newton step. The
+    barrier is self-concordant, so the damped step ``1 / (1 + sqrt(decrement))`` is feasible and
+    decreasing; a longer step is tried first. Status "converged" means the last centring met its
+    tolerance and the duality-gap bound ``(dim + n) / t`` is below ``tol * rho``.
     """
     N, n, dim = lmi.N, lmi.n, lmi.dim
     K = lmi.K
@@ -402,69 +406,97 @@ def _solve_barrier(lmi: _LMI, tol: float = 1e-8,
     t = m / rho
     newton = 0
 
-    def phase(rho, lam, t):
-        M = lmi.matrix(rho, lam)
-        try:
-            R = np.linalg.cholesky(-M)
-        except np.linalg.LinAlgError:
-            return None
+    def value(rho, lam, t):
         if np.any(lam <= 0):
             return None
-        logdet = 2.0 * np.sum(np.log(np.diag(R)))
-        return t * rho - logdet - np.sum(np.log(lam)), R
+        try:
+            R = np.linalg.cholesky(-lmi.matrix(rho, lam))
+        except np.linalg.LinAlgError:
+            return None
+        return t * rho - 2.0 * np.sum(np.log(np.diag(R))) - np.sum(np.log(lam)), R
 
-    cur = phase(rho, lam, t)
+    def system(R, lam, t):
+        Rinv = np.linalg.solve(R, np.eye(dim))  # R^-1, so S = (-M)^-1 = R^-T R^-1
+        S = Rinv.T @ Rinv
+        SC = S @ C
+        Gcc = C.T @ SC
+        Gcd = SC[N:, :].T
+        Gdd = S[N:, N:]
+        A = np.stack([np.stack([Gcc, Gcd]), np.stack([Gcd.T, Gdd])])  # (2, 2, n, n)
+        B = np.einsum("pq,qrij,rs->psij", K, A, K)
+        H = np.einsum("psij,psij->ij", B, A)
+        g_lam = K[0, 0] * np.diag(Gcc) + 2 * K[0, 1] * np.diag(Gcd) + K[1, 1] * np.diag(Gdd)
+        Yc, Yd = SC[:N, :], S[:N, N:]
+        h_rl = -(K[0, 0] * np.sum(Yc * Yc, 0) + 2 * K[0, 1] * np.sum(Yc * Yd, 0)
+                 + K[1, 1] * np.sum(Yd * Yd, 0))
+        grad = np.concatenate([[t - np.trace(S[:N, :N])], g_lam - 1.0 / lam])
+        Hf = np.empty((n + 1, n + 1))
+        Hf[0, 0], Hf[0, 1:], Hf[1:, 0] = np.sum(S[:N, :N] ** 2), h_rl, h_rl
+        Hf[1:, 1:] = H + np.diag(1.0 / lam**2)
+        return grad, Hf
+
+    def solve(Hf, rhs):
+        try:
+            Lh = np.linalg.cholesky(Hf)
+            return np.linalg.solve(Lh.T, np.linalg.solve(Lh, rhs))
+        except np.linalg.LinAlgError:
+            return np.linalg.lstsq(Hf, rhs, rcond=None)[0]
+
+    cur = value(rho, lam, t)
     if cur is None:
         raise CertificationError("the analytic feasible start of the LipSDP barrier method is not "
                                  "strictly feasible: the decoder weights are degenerate")
-    status = "max_newton"
+    status, centred, stages = "max_newton", False, 0
     while newton < max_newton:
-        for _ in range(60):
+        centred = False
+        while newton < max_newton:  # centring at this t
             f, R = cur
-            Rinv = np.linalg.solve(R, np.eye(dim))  # R^-1, so S = R^-T R^-1
-            S = Rinv.T @ Rinv
-            SC = S @ C
-            Gcc = C.T @ SC
-            Gcd = SC[N:, :].T
-            Gdd = S[N:, N:]
-            A = np.stack([np.stack([Gcc, Gcd]), np.stack([Gcd.T, Gdd])])  # (2, 2, n, n)
-            B = np.einsum("pq,qrij,rs->psij", K, A, K)
-            H = np.einsum("psij,psij->ij", B, A)
-            g_lam = K[0, 0] * np.diag(Gcc) + 2 * K[0, 1] * np.diag(Gcd) + K[1, 1] * np.diag(Gdd)
-            Yc, Yd = SC[:N, :], S[:N, N:]
-            h_rl = -(K[0, 0] * np.sum(Yc * Yc, 0) + 2 * K[0, 1] * np.sum(Yc * Yd, 0)
-                     + K[1, 1] * np.sum(Yd * Yd, 0))
-            h_rr = np.sum(S[:N, :N] ** 2)
-            grad = np.concatenate([[t - np.trace(S[:N, :N])], g_lam - 1.0 / lam])
-            Hf = np.empty((n + 1, n + 1))
-            Hf[0, 0], Hf[0, 1:], Hf[1:, 0] = h_rr, h_rl, h_rl
-            Hf[1:, 1:] = H + np.diag(1.0 / lam**2)
-            try:
-                Lh = np.linalg.cholesky(Hf)
-                dy = -np.linalg.solve(Lh.T, np.linalg.solve(Lh, grad))
-            except np.linalg.LinAlgError:
-                dy = -np.linalg.lstsq(Hf, grad, rcond=None)[0]
+            grad, Hf = system(R, lam, t)
+            dy = -solve(Hf, grad)
             dec = float(-grad @ dy)
             newton += 1
-            if dec / 2 <= 1e-9 or newton >= max_newton:
+            if dec / 2 <= 1e-9:
+                centred = True
                 break
-            # Inside the quadratic-convergence region (Newton decrement < 0.1) a full step is feasible
-            # and decreasing in exact arithmetic; Armijo's test would only see rounding noise there.
-            s = 1.0
-            while s > 1e-10:
-                nxt = phase(rho + s * dy[0], lam + s * dy[1:], t)
+            damped = 1.0 / (1.0 + np.sqrt(max(dec, 0.0)))
+            s, nxt = 1.0, None
+            while s >= damped * 0.99:  # a long step if it is feasible and decreases f
+                nxt = value(rho + s * dy[0], lam + s * dy[1:], t)
                 if nxt is not None and (nxt[0] <= f - 0.25 * s * dec or (dec < 0.1 and s == 1.0)):
                     break
-                s *= 0.5
-            else:
-                break
+                nxt, s = None, s * 0.5
+            if nxt is None:
+                s = damped
+                nxt = value(rho + s * dy[0], lam + s * dy[1:], t)
+                if nxt is None:  # infeasible only through rounding: stop centring here
+                    break
             rho, lam, cur = rho + s * dy[0], lam + s * dy[1:], nxt
-        if m / t <= tol * max(rho, 1e-300):
+            if dec < 1e-6:  # f's rounding noise; the point is centred to working accuracy
+                centred = True
+                break
+        if centred and m / t <= tol * max(rho, 1e-300):
             status = "converged"
             break
-        t *= 8.0
-        cur = phase(rho, lam, t)
-    return lam, float(rho), status, {"newton_steps": newton, "duality_gap_bound": m / t}
+        if not centred:
+            status = "not_centred"
+            break
+        # predictor: the central path's tangent dy/dt = -H^-1 e_rho, scaled to the new t
+        t_new = t * mu
+        e0 = np.zeros(n + 1)
+        e0[0] = 1.0
+        tangent = -solve(Hf, e0) * (t_new - t)
+        t = t_new
+        stages += 1
+        base = value(rho, lam, t)
+        s = 1.0
+        while s > 1e-3:
+            trial = value(rho + s * tangent[0], lam + s * tangent[1:], t)
+            if trial is not None and trial[0] < base[0]:
+                rho, lam, base = rho + s * tangent[0], lam + s * tangent[1:], trial
+                break
+            s *= 0.5
+        cur = base
+    return lam, float(rho), status, {"newton_steps": newton, "stages": stages, "duality_gap_bound": m / t}
 
 
 # --------------------------------------------------------------------------------------------------
