@@ -1,9 +1,9 @@
 """Tube tightness benchmark: every tube method on EDMD and the autoencoders, paper setup.
 
 Trains the models on the paper's data set (train split of ``split((0.7, 0.2, 0.1), seed=0)``), fits
-the tube methods (residual sets on the train split; the reach margin is validated on the validation
-split; conformal tubes calibrated on 200 separate fresh trajectories), then evaluates on the paper's
-test trajectory and on held-out fresh trajectories. Prints Markdown tables.
+the tube methods (residual sets and cell models on the train split; the reach margins and the
+conformal tubes from 200 separate fresh trajectories, seed 1), then evaluates on the paper's test
+trajectory and on fresh held-out trajectories (seed 2). Prints Markdown tables.
 
     .venv/bin/python benchmarks/tightness.py [--models edmd,ae20,ae60,ae100] [--n-eval 50]
         [--n-cal 200] [--methods hull,reach,conformal-step,conformal-path] [--model-dir DIR]
@@ -67,7 +67,7 @@ def main() -> None:
             t1 = time.perf_counter()
             cls = tube_method_class(mname)
             kw = {"max_steps": args.max_steps} if mname == "hull" else {}
-            calib = val if mname == "reach" else cal  # reach: margin on the validation split
+            calib = cal  # held-out trajectories (seed 1): conformal scores and the reach margins
             methods[mname] = cls(**kw).fit(model, train, calib)
             fit_times[mname] = time.perf_counter() - t1
         print(f"\n## {name}: model fit {t_fit:.1f} s; tube fits "

@@ -143,7 +143,7 @@ def test_check_detects_violation_state_round_trip_and_features():
     np.testing.assert_array_equal(back.radius(_Dt, val.x[1, 0], val.u[1], roll).radius,
                                   tube.radius(_Dt, val.x[1, 0], val.u[1], roll).radius)
     F = features(np.array([[2.0, 3.0]]), np.array([[5.0]]))
-    np.testing.assert_array_equal(F, [[2, 3, 5, 10, 15, 25, 1]])
+    np.testing.assert_array_equal(F, [[2, 3, 10, 15, 5, 25, 1]])  # x, x u, u, u^2, 1
     # the affine form equals the feature model
     i = 0
     M, v = tube._affine(i, np.array([0.3]))

@@ -18,8 +18,11 @@ convex hull (an over-approximation, the only one). The radius is the farthest ve
 set from the prediction ``x_hat_k`` (exact for a union of polytopes). Once the reach set touches a
 cell without a model (outside the data), the radius is infinite.
 
-The margin is chosen on held-out data (the ``calibration`` set passed to ``fit``): the smallest
-margin with a clean check there, times a safety factor. Never on the test data.
+The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
+per cell, the smallest margin with a clean check there, times a safety factor, and at least a common
+base. Held-out data should exercise the inputs the tube will see: margins validated only on i.i.d.
+random inputs failed at 3 of 700 steps of the square-wave test; validated on fresh trajectories with
+square waves and random inputs, the check was clean on the test and on other held-out trajectories.
 """
 
 from __future__ import annotations
@@ -42,12 +45,14 @@ logger = logging.getLogger(__name__)
 
 _CACHE: OrderedDict = OrderedDict()
 _CACHE_SIZE = 128
+_MARGIN_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
 
 
 def _assumption(margin: float) -> str:
     return ("the initial state is x0, and whenever the true state x_k lies in a grid cell c the true "
             "one-step residual x_{k+1} - f_c(x_k, u_k) of that cell's affine model lies in the cell's "
-            f"training-residual hull plus a box of {margin:.4g} x the residuals' per-coordinate range")
+            "training-residual hull plus a box of m_c x the residuals' per-coordinate range (m_c >= "
+            f"{margin:.4g}: the cell's margin)")
 
 
 class _Roll:
@@ -65,11 +70,17 @@ def piecewise_prediction(model, x_true: np.ndarray, u: np.ndarray, every: int) -
     return out
 
 
-def features(x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``phi(x, u) = [x, u, x (x) u, u^2, 1]`` for ``x (P, n)``, ``u (P, m)``; returns ``(P, n+m+nm+m+1)``."""
+def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2) -> np.ndarray:
+    """``phi(x, u) = [x, x (x) u, .., x (x) u^dx, u, .., u^du, 1]`` (powers elementwise per input),
+    affine in x for a fixed u. ``x (P, n)``, ``u (P, m)``; returns ``(P, n (1 + m dx) + m du + 1)``."""
     P = x.shape[0]
-    xu = (x[:, :, None] * u[:, None, :]).reshape(P, -1)
-    return np.concatenate([x, u, xu, u**2, np.ones((P, 1))], axis=1)
+    cols = [x]
+    for j in range(1, int(x_degree) + 1):
+        cols.append((x[:, :, None] * (u**j)[:, None, :]).reshape(P, -1))
+    for j in range(1, int(u_degree) + 1):
+        cols.append(u**j)
+    cols.append(np.ones((P, 1)))
+    return np.concatenate(cols, axis=1)
 
 
 def _prune(P: np.ndarray) -> np.ndarray:
@@ -116,11 +127,18 @@ class ReachTube(AbstractTubeMethod):
     cell_size : float
         Edge of the grid cells (same in every coordinate, in state units).
     margin : float or "auto"
-        Facet push-out as a multiple of each cell's residual-hull diameter. "auto": the smallest
-        margin with a clean check on the ``calibration`` data of ``fit`` times ``safety``, at least
-        ``min_margin`` (without calibration data: ``default_margin``, flagged as not validated).
+        Half-widths of the box added to each cell's residual hull, as a multiple of the residuals'
+        per-coordinate range. "auto": chosen so the check is clean on the ``calibration`` data of
+        ``fit``, times ``safety`` (see ``margin_mode``), at least ``min_margin``; without calibration
+        data ``default_margin``, flagged as not validated.
+    margin_mode : "cell" or "global"
+        "cell": every cell with held-out data gets ``safety`` x its own smallest clean margin, all
+        cells at least ``safety`` x the 90th percentile of those; "global": one margin for all.
     min_points : int
         Pairs a cell needs to get a model (fewer: the cell is unmodelled).
+    x_degree, u_degree : int
+        Features of the cell model: x times powers of u up to ``x_degree``, powers of u up to
+        ``u_degree`` (the model stays affine in x for a known input).
     pool_points : int
         A cell with fewer pairs fits its model and hull on the cell grown by half a cell, then one
         cell, on every side, until this many pairs are in (0: never).
@@ -135,19 +153,23 @@ class ReachTube(AbstractTubeMethod):
     guarantee = SOUND
 
     def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 2.0,
-                 min_margin: float = 0.05, default_margin: float = 1.0, min_points: int = 30,
+                 min_margin: float = 0.05, default_margin: float = 1.0, margin_mode: str = "cell",
+                 min_points: int = 30,
                  pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
-                 simplify_tol: float = 1e-6):
+                 simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
         self.min_margin = min_margin
         self.default_margin = default_margin
+        self.margin_mode = margin_mode
         self.min_points = min_points
         self.pool_points = pool_points
         self.stop_radius = stop_radius
         self.max_pieces = max_pieces
         self.simplify_tol = simplify_tol
+        self.x_degree = x_degree
+        self.u_degree = u_degree
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -167,7 +189,7 @@ class ReachTube(AbstractTubeMethod):
         keys = self._keys(p.x)
         order = np.argsort(keys, kind="stable")
         uniq, start, counts = np.unique(keys[order], return_index=True, return_counts=True)
-        F_all = features(p.x, p.u)
+        F_all = features(p.x, p.u, self.x_degree, self.u_degree)
         n_feat = F_all.shape[1]
         need = max(int(self.min_points), 2 * n_feat, n + 2)
         cells, thetas, hull_v, spreads = [], [], [], []
@@ -198,19 +220,25 @@ class ReachTube(AbstractTubeMethod):
         self._index = {int(k): i for i, k in enumerate(self.cells_)}
         # --- margin -------------------------------------------------------------------------------
         self.needed_margin_ = None
+        if self.margin_mode not in ("cell", "global"):
+            raise ConfigError(f"margin_mode must be 'cell' or 'global', got {self.margin_mode!r}")
         if self.margin == "auto":
             if calibration is not None:
-                self.margin_, self.needed_margin_, n_held = self._auto_margin(calibration.pairs())
-                self.margin_source_ = (f"auto: {self.safety:g} x the smallest margin with a clean check "
-                                       f"on {n_held} held-out pairs ({self.needed_margin_:.4g}), "
-                                       f"at least {self.min_margin:g}")
+                self.margin_, self.cell_margin_, self.needed_margin_, n_held = \
+                    self._auto_margin(calibration.pairs())
+                self.margin_source_ = (f"auto ({self.margin_mode}): clean check on {n_held} held-out pairs "
+                                       f"(largest needed {self.needed_margin_:.4g}) x {self.safety:g}; "
+                                       f"base {self.margin_:.4g}, largest cell margin "
+                                       f"{float(self.cell_margin_.max()):.4g}")
             else:
                 self.margin_ = float(self.default_margin)
+                self.cell_margin_ = np.full(len(cells), self.margin_)
                 self.margin_source_ = "default (NOT validated: no held-out data was given to fit)"
         else:
             self.margin_ = float(self.margin)
             if not self.margin_ >= 0:
                 raise ConfigError(f"margin must be >= 0 or 'auto', got {self.margin}")
+            self.cell_margin_ = np.full(len(cells), self.margin_)
             self.margin_source_ = "user"
         self._build_vertices()
         self.fit_time_s_ = time.perf_counter() - t0
@@ -218,57 +246,84 @@ class ReachTube(AbstractTubeMethod):
                     self.margin_source_, self.fit_time_s_)
         return self
 
-    def _widened(self, margin: float):
-        """Vertex lists and H-representations of ``W_c = H_c (+) margin * spread_c * [-1, 1]^n``."""
+    def _widened_cell(self, i: int, margin: float):
+        """Vertices and facets ``(V, A, b)`` of ``W_c = H_c (+) margin * spread_c * [-1, 1]^n``."""
         n = self.n_states_
         corners = np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
-        verts, A_all, b_all = [], [], []
-        for i in range(self.cells_.size):
-            Hv = self.hull_v_[self.hull_offsets_[i]:self.hull_offsets_[i + 1]]
-            V = _prune((Hv[:, None, :] + (margin * self.spread_[i]) * corners[None]).reshape(-1, n))
-            A, b = _hull_hrep(V)
-            if A is None:  # margin 0 on a thin hull: fall back to the hull itself
-                A, b = _hull_hrep(Hv)
-            verts.append(V)
-            A_all.append(A)
-            b_all.append(b)
-        return verts, A_all, b_all
+        Hv = self.hull_v_[self.hull_offsets_[i]:self.hull_offsets_[i + 1]]
+        V = _prune((Hv[:, None, :] + (margin * self.spread_[i]) * corners[None]).reshape(-1, n))
+        A, b = _hull_hrep(V)
+        if A is None:  # margin 0 on a thin hull: fall back to the hull itself
+            A, b = _hull_hrep(Hv)
+        return V, A, b
+
+    def _widened(self, margin):
+        """Vertex lists and H-representations of every cell's ``W_c`` (``margin``: scalar or ``(C,)``)."""
+        margins = np.broadcast_to(np.asarray(margin, dtype=float), (self.cells_.size,))
+        out = [self._widened_cell(i, margins[i]) for i in range(self.cells_.size)]
+        return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out]
 
     def _build_vertices(self):
-        verts, self._A, self._b = self._widened(self.margin_)
+        verts, self._A, self._b = self._widened(self.cell_margin_)
         self.w_offsets_ = np.concatenate([[0], np.cumsum([v.shape[0] for v in verts])])
         self.w_vertices_ = np.concatenate(verts)
 
-    def _auto_margin(self, pairs):
-        """Smallest margin on a geometric grid with no held-out violation, times ``safety``."""
+    def _heldout_residuals(self, pairs):
         keys = self._keys(pairs.x)
-        ci = np.array([self._index.get(int(k), -1) for k in keys])
+        ci = np.array([self._index.get(int(k), -1) for k in keys], dtype=np.int64)
         ok = ci >= 0
-        F = features(pairs.x[ok], pairs.u[ok])
+        F = features(pairs.x[ok], pairs.u[ok], self.x_degree, self.u_degree)
         ci = ci[ok]
-        r = pairs.x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[ci])
-        grid = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
+        return ci, pairs.x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[ci])
 
-        def clean(m):
-            _, A_all, b_all = self._widened(m)
-            return all(not np.any(r[ci == i] @ A_all[i].T - b_all[i] > 1e-12 * (1 + np.abs(b_all[i])))
-                       for i in np.unique(ci))
+    @staticmethod
+    def _smallest_clean(clean) -> float | None:
+        """Smallest margin on a geometric grid for which ``clean(m)`` holds (it is monotone: W_c grows
+        with the margin), by bisection; None if not even the largest is clean."""
+        grid = _MARGIN_GRID
+        if not clean(grid[-1]):
+            return None
+        a, b = -1, grid.size - 1
+        while b - a > 1:
+            mid = (a + b) // 2
+            if clean(grid[mid]):
+                b = mid
+            else:
+                a = mid
+        return float(grid[b])
 
-        # W_c grows with the margin, so cleanliness is monotone: bisect on the grid
-        found = None
-        if clean(grid[-1]):
-            a, b = -1, grid.size - 1  # clean(grid[b]) holds, grid[a] is not known clean
-            while b - a > 1:
-                mid = (a + b) // 2
-                if clean(grid[mid]):
-                    b = mid
-                else:
-                    a = mid
-            found = float(grid[b])
-        if found is None:
-            raise DataError("no margin up to 1000 x the residual spread gives a clean check on the "
-                            "held-out data: the per-cell models do not describe it; use smaller cells")
-        return max(float(self.min_margin), float(self.safety) * found), found, int(ok.sum())
+    def _auto_margin(self, pairs):
+        """Global mode: ``safety`` x the smallest margin with no held-out violation. Cell mode: per cell,
+        ``safety`` x its own smallest clean margin, at least a base of ``safety`` x the 90th percentile
+        of those over the cells with held-out data (cells without held-out data get the base).
+        Both are at least ``min_margin`` and make the held-out check clean."""
+        ci, r = self._heldout_residuals(pairs)
+        tol = 1e-12
+
+        def clean_cell(i, m):
+            _, A, b = self._widened_cell(i, m)
+            return not np.any(r[ci == i] @ A.T - b > tol * (1 + np.abs(b)))
+
+        cells = np.unique(ci)
+        safety, floor = float(self.safety), float(self.min_margin)
+        if self.margin_mode == "global":
+            found = self._smallest_clean(lambda m: all(clean_cell(i, m) for i in cells))
+            if found is None:
+                raise DataError("no margin up to 1000 x the residual spread gives a clean check on the "
+                                "held-out data: the cell models do not describe it; use smaller cells")
+            base = max(floor, safety * found)
+            return base, np.full(self.cells_.size, base), found, int(ci.size)
+        need = np.zeros(self.cells_.size)
+        for i in cells:
+            f = self._smallest_clean(lambda m, i=i: clean_cell(i, m))
+            need[i] = np.inf if f is None else f
+        if not np.all(np.isfinite(need)):
+            bad = int(np.sum(~np.isfinite(need)))
+            raise DataError(f"{bad} cells have held-out residuals beyond 1000 x their spread: the cell "
+                            "models do not describe the held-out data; use smaller cells")
+        base = max(floor, safety * float(np.quantile(need[cells], 0.9))) if cells.size else floor
+        per_cell = np.maximum(base, safety * need)
+        return base, per_cell, float(need.max()), int(ci.size)
 
     def _pooled(self, x: np.ndarray, key: int, idx: np.ndarray) -> np.ndarray:
         """Pairs within the cell grown by half-cell steps (at most one cell each side) until
@@ -298,7 +353,7 @@ class ReachTube(AbstractTubeMethod):
         keys = self._keys(x)
         ci = np.array([self._index.get(int(k), -1) for k in keys], dtype=np.int64)
         excess = np.full(x.shape[0], np.nan)
-        F = features(x, u)
+        F = features(x, u, self.x_degree, self.u_degree)
         for i in np.unique(ci[ci >= 0]):
             sel = ci == i
             r = x_next[sel] - F[sel] @ self.theta_[i]
@@ -316,9 +371,15 @@ class ReachTube(AbstractTubeMethod):
         n, m = self.n_states_, self.n_inputs_
         th = self.theta_[i]
         M = th[:n].T.copy()
-        xu = th[n + m:n + m + n * m].reshape(n, m, n)  # feature x_a u_j -> row a*m + j
-        M += np.einsum("ajb,j->ba", xu, u)
-        v = th[n:n + m].T @ u + th[n + m + n * m:n + 2 * m + n * m].T @ (u**2) + th[-1]
+        o = n
+        for j in range(1, int(self.x_degree) + 1):
+            blk = th[o:o + n * m].reshape(n, m, n)  # feature x_a u_i^j -> row a*m + i
+            M += np.einsum("aib,i->ba", blk, u**j)
+            o += n * m
+        v = th[-1].copy()
+        for j in range(1, int(self.u_degree) + 1):
+            v += th[o:o + m].T @ (u**j)
+            o += m
         return M, v
 
     def reach_sets(self, x0: np.ndarray, u: np.ndarray):
@@ -428,6 +489,7 @@ class ReachTube(AbstractTubeMethod):
         if getattr(self, "_fp", None) is None:
             h = hashlib.sha1()
             for a in (self.theta_, self.hull_v_, self.spread_, self.grid_lo_,
+                      np.asarray(self.cell_margin_),
                       np.array([self.margin_, float(self.cell_size), float(self.stop_radius),
                                 float(self.simplify_tol), float(self.max_pieces)])):
                 h.update(np.ascontiguousarray(a).tobytes())
@@ -500,14 +562,17 @@ class ReachTube(AbstractTubeMethod):
         self._check()
         meta = {"name": self.name, "cell_size": float(self.cell_size), "margin": self.margin,
                 "safety": self.safety, "min_margin": self.min_margin, "default_margin": self.default_margin,
+                "margin_mode": self.margin_mode,
                 "min_points": int(self.min_points), "pool_points": int(self.pool_points),
                 "stop_radius": float(self.stop_radius),
                 "max_pieces": int(self.max_pieces), "simplify_tol": float(self.simplify_tol),
+                "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
                 "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
                 "fit_time_s": self.fit_time_s_, "assumption": _assumption(self.margin_)}
-        arrays = {"grid_lo": self.grid_lo_, "cells": self.cells_.astype(float), "theta": self.theta_,
+        arrays = {"grid_lo": self.grid_lo_, "cell_margin": self.cell_margin_,
+                  "cells": self.cells_.astype(float), "theta": self.theta_,
                     "spread": self.spread_, "hull_offsets": self.hull_offsets_.astype(float),
                   "hull_vertices": self.hull_v_}
         return meta, arrays
@@ -516,9 +581,11 @@ class ReachTube(AbstractTubeMethod):
     def from_state(cls, meta, arrays):
         obj = cls(cell_size=meta["cell_size"], margin=meta["margin"], safety=meta["safety"],
                   min_margin=meta["min_margin"], default_margin=meta["default_margin"],
+                  margin_mode=meta["margin_mode"],
                   min_points=meta["min_points"], pool_points=meta["pool_points"],
                   stop_radius=meta["stop_radius"],
-                  max_pieces=meta["max_pieces"], simplify_tol=meta["simplify_tol"])
+                  max_pieces=meta["max_pieces"], simplify_tol=meta["simplify_tol"],
+                  x_degree=meta["x_degree"], u_degree=meta["u_degree"])
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
@@ -530,6 +597,7 @@ class ReachTube(AbstractTubeMethod):
         obj.cells_ = np.asarray(arrays["cells"]).astype(np.int64)
         obj.theta_ = np.asarray(arrays["theta"], dtype=float)
         obj.spread_ = np.asarray(arrays["spread"], dtype=float)
+        obj.cell_margin_ = np.asarray(arrays["cell_margin"], dtype=float)
         obj.hull_offsets_ = np.asarray(arrays["hull_offsets"]).astype(np.int64)
         obj.hull_v_ = np.asarray(arrays["hull_vertices"], dtype=float)
         obj._index = {int(k): i for i, k in enumerate(obj.cells_)}
