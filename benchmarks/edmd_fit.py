@@ -194,7 +194,10 @@ def main(argv=None) -> int:
         pred = rollout(*fitted[name], z0, u_test)
         pred_reg = rollout(*fitted[name + " (regression only)"], z0, u_test)
         r = runs[name]
+        A2, B2 = fitted[name + " (regression only)"][:2]
+        resid = Y - F @ np.vstack([A2.T, B2.T])
         results[name] = {
+            "lstsq_objective": float(np.sum(resid * resid)),
             "end_to_end_s": med(r["e2e"]), "end_to_end_cpu_s": med(r["e2e_cpu"]),
             "regression_s": med(r["reg"]), "regression_cpu_s": med(r["reg_cpu"]),
             "runs": r, "peak_mib": mem,
@@ -211,6 +214,11 @@ def main(argv=None) -> int:
               f"max |x_hat - x| = {x['max_error_vs_truth']:.3f}", flush=True)
 
     ours_t = results["koopman-uq"]
+    print("\nleast-squares objective ||Z+ - [Z U][A B]'||_F^2 of the regression-only solutions (the QR/SVD "
+          "solutions minimise it):")
+    for name in contenders:
+        print(f"{name:>16}: {results[name]['lstsq_objective']:.10e} "
+              f"({results[name]['lstsq_objective'] / ours_t['lstsq_objective'] - 1:+.2e} relative to ours)")
     print("\nratios (time / koopman-uq time):")
     ok = True
     for name in contenders:
