@@ -203,3 +203,28 @@ def test_fixed_slope_linear_support_is_sound_and_beats_intervals():
     assert np.all(b.bounds["linear-fixed"] <= b.bounds["interval"] * (1 + 1e-9) + 1e-12)
     ratio = b.bounds["linear-fixed"][: T // 2] / b.bounds["interval"][: T // 2]
     assert np.median(ratio) < 0.8
+
+
+def test_preactivation_box_from_support_tables():
+    from koopman_uq.certify.decoder_bounds import (
+        preactivation_box_from_support,
+        slope_library,
+        support_directions,
+    )
+
+    dec = random_decoder(5, (7,), 2, seed=8)
+    rng = np.random.default_rng(9)
+    T, g = 6, 4
+    G = rng.normal(size=(T, 5, g)) * 0.05
+    slopes = slope_library(dec, rng.uniform(-1, 1, size=(50, 5)), n_slopes=2)
+    Dq = support_directions(dec, slopes, n_directions=8)
+    assert Dq.shape == (7 + 3 * 12, 5)
+    sup = np.abs(np.einsum("qn,tng->tqg", Dq, G)).sum(axis=2)  # symmetric zonotope: min = -max
+    box = preactivation_box_from_support(dec, sup, -sup, slopes, n_directions=8)
+    z = rng.uniform(-1, 1, size=(T, 5))
+    b = deviation_bound(dec, z, box)
+    assert "linear-fixed" in b.bounds and b.info["n_directions"] == 8
+    xi = np.sign(rng.uniform(-1, 1, size=(2000, T, g)))
+    assert_sound(dec, z, b, np.einsum("tng,stg->stn", G, xi))
+    with pytest.raises(DimensionError):
+        preactivation_box_from_support(dec, sup[:, :-1], -sup[:, :-1], slopes, n_directions=8)

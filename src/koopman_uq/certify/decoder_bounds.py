@@ -62,10 +62,12 @@ __all__ = [
     "deviation_bound",
     "linear_support_directions",
     "output_directions",
+    "preactivation_box_from_support",
     "preactivation_intervals",
     "sampled_deviation",
     "saturation_bound",
     "slope_library",
+    "support_directions",
     "tanh_offsets",
     "tanh_relaxation",
 ]
@@ -221,6 +223,38 @@ def linear_support_directions(decoder: DecoderNetwork, slopes: np.ndarray,
     dirs = _relaxation_dirs(ws[1].shape[0], n_directions)
     gam = dirs @ ws[1]  # (K, n1)
     return np.einsum("kj,mj,jn->mkn", gam, sl, ws[0])
+
+
+def support_directions(decoder: DecoderNetwork, slopes: np.ndarray | None = None,
+                       n_directions: int = 16) -> np.ndarray:
+    """Latent directions ``(q, N)`` in which a caller evaluates its error sets' support (max and min)
+    for `preactivation_box_from_support`: the first layer's ``n_1`` rows, then (with ``slopes``, one
+    hidden layer) the ``m * K`` directions of `linear_support_directions`."""
+    ws, _ = _check_decoder(decoder)
+    if slopes is None:
+        return np.array(ws[0], dtype=float)
+    D = linear_support_directions(decoder, slopes, n_directions)
+    return np.concatenate([ws[0], D.reshape(-1, D.shape[-1])])
+
+
+def preactivation_box_from_support(decoder: DecoderNetwork, hi: np.ndarray, lo: np.ndarray,
+                                   slopes: np.ndarray | None = None, n_directions: int = 16,
+                                   latent_norm: np.ndarray | None = None) -> PreactivationBox:
+    """A PreactivationBox from support tables in `support_directions` (same slopes, n_directions).
+
+    hi, lo : ``(T, q)`` max and min of ``g . e`` over the error set for each direction g.
+    """
+    ws, _ = _check_decoder(decoder)
+    n1 = ws[0].shape[0]
+    hi, lo = _batch(hi, "hi"), _batch(lo, "lo")
+    q = support_directions(decoder, slopes, n_directions).shape[0]
+    if hi.shape[1] != q or lo.shape != hi.shape:
+        raise DimensionError(f"hi and lo must be (T, {q}) for these directions, got {hi.shape}, {lo.shape}")
+    linear = None
+    if slopes is not None:
+        sl = np.atleast_2d(np.asarray(slopes, dtype=float))
+        linear = LinearSupport(sl, hi[:, n1:].reshape(hi.shape[0], sl.shape[0], -1), n_directions)
+    return PreactivationBox(lo[:, :n1], hi[:, :n1], latent_norm=latent_norm, linear=linear)
 
 
 def slope_library(decoder: DecoderNetwork, z: np.ndarray, n_slopes: int = 4, random_state=0,
