@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from koopman_uq.certify.lipschitz import single_thread_blas
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 from koopman_uq.models.base import DecoderNetwork
 
@@ -634,6 +635,11 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
 
     Returns a DeviationBound with arrays of length T.
     """
+    with single_thread_blas():  # many small products: threads only contend (see certify.lipschitz)
+        return _deviation_bound(decoder, z_hat, error_set, lipschitz, n_directions, n_samples, random_state)
+
+
+def _deviation_bound(decoder, z_hat, error_set, lipschitz, n_directions, n_samples, random_state):
     ws, bs = _check_decoder(decoder)
     es = _as_error_set(error_set)
     N = ws[0].shape[1]
@@ -665,7 +671,9 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
     else:
         a_hat = z @ ws[0].T + bs[0]
         supports["interval"] = _interval(decoder, ws, bs, a_hat, lo, hi, alld @ ws[-1])
-        supports["linear"] = _linear(decoder, ws, bs, z, es, a_hat, lo, hi, alld)
+        if not (isinstance(es, PreactivationBox) and len(ws) == 2):
+            # (over a pre-activation box with one hidden layer, intervals are already exact)
+            supports["linear"] = _linear(decoder, ws, bs, z, es, a_hat, lo, hi, alld)
         if isinstance(es, PreactivationBox) and es.linear is not None:
             if len(ws) != 2:
                 raise ConfigError("a LinearSupport needs a decoder with exactly one hidden layer")
