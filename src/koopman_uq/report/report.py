@@ -8,6 +8,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 from koopman_uq.experiments.reference import DEVIATIONS
 from koopman_uq.io import write_text
 from koopman_uq.report.tables import all_tables, certified_entry, fmt
@@ -42,6 +44,15 @@ def verdict(results: dict) -> list[str]:
             by_method.setdefault(name, []).append((m["label"], t))
     if not by_method:
         return ["No model was certified, so there is no set D to judge (see the failures below)."]
+    certified = [c for m in results.get("models", {}).values()
+                 if (c := certified_entry(m)) and c.get("status") == "ok"]
+    n_inv = sum(1 for c in certified if c.get("invariant_exists"))
+    missing = ""
+    if n_inv < len(certified):
+        missing = (": where it is missing the paper's set D (paper-mrpi) does not exist, and the finite-"
+                   "horizon tube of the paper's box W (paper-box) is what remains of its method")
+    lines.append(f"- **The paper's invariant set** R(alpha, s) exists for {n_inv} of {len(certified)} "
+                 f"certified model(s){missing}.")
     for name, items in by_method.items():
         guarantee = items[0][1].get("guarantee", "")
         kind = {"sound": "sound: a guarantee under its stated assumption",
@@ -53,6 +64,7 @@ def verdict(results: dict) -> list[str]:
         finite = [(lbl, t) for lbl, t in items if t.get("first_infinite_s") is None]
         useful = [(lbl, t["horizon_s"]) for lbl, t in items]
         ratios = [t["coverage"]["median_ratio"] for _, t in items if t["coverage"].get("median_ratio")]
+        fractions = [t["coverage"]["fraction_inside"] for _, t in items]
         s = f"- **{name}** ({kind}): "
         vacuous = [lbl for lbl, t in items if t.get("first_infinite_s") == 0.0]
         if vacuous and len(vacuous) == len(items):
@@ -65,7 +77,14 @@ def verdict(results: dict) -> list[str]:
                  f"{len(items)} certified model(s). "
         else:
             s += (f"the true state stayed inside D for {len(always)} of {len(items)} model(s); "
-                  "it left D for " + ", ".join(f"{lbl} at {tt:g} s" for lbl, tt in left) + ". ")
+                  "it left D for " + ", ".join(f"{lbl} at {tt:g} s" for lbl, tt in left) + " (inside at "
+                  f"{min(fractions):.1%} to {max(fractions):.1%} of the steps). ")
+            if guarantee == "calibrated":
+                s += "A calibrated set promises coverage only on average over trajectories (per step or " \
+                     "path-wise at its level), so exits on a single trajectory are not a contradiction. "
+            elif guarantee == "sound":
+                s += "**A sound set was left: its stated assumption must have been violated on this " \
+                     "trajectory** (see its assumption check in the evaluation). "
         if len(finite) < len(items):
             s += (f"D is unbounded (no finite radius) somewhere on the horizon for "
                   f"{len(items) - len(finite)} model(s). ")
@@ -77,6 +96,20 @@ def verdict(results: dict) -> list[str]:
         span = fmt(min(hs), 2) + (f" to {fmt(max(hs), 2)}" if max(hs) != min(hs) else "")
         s += f"The radius stays below 1.0 for {span} s."
         lines.append(s)
+    sound = {name: items for name, items in by_method.items() if items[0][1].get("guarantee") == "sound"}
+    if sound:
+        best = max(sound, key=lambda n: (np.median([t["horizon_s"] for _, t in sound[n]]), n))
+        med = float(np.median([t["horizon_s"] for _, t in sound[best]]))
+        text = (f"- **In short:** the sound set that stays useful longest on this trajectory is **{best}** "
+                f"(median over models: radius below 1.0 for {fmt(med, 2)} s of {horizon:g} s)")
+        paper = by_method.get("paper-box")
+        if paper and best != "paper-box":
+            pmed = float(np.median([t["horizon_s"] for _, t in paper]))
+            r_end = [t["radius"][-1] for _, t in paper]
+            r_end = [np.inf if r is None else r for r in r_end]
+            text += (f"; the paper's box tube stays below 1.0 for {fmt(pmed, 2)} s and ends at a median "
+                     f"radius of {fmt(float(np.median(r_end)))}")
+        lines.append(text + ".")
     return lines
 
 
