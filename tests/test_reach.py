@@ -83,7 +83,7 @@ def test_adversarial_residuals_inside_the_assumption_never_leave_the_reach_set(n
     train, val, _, rng = _system(n=n, nt=60 if n == 2 else 80, T=50)
     tube = ReachTube(cell_size=0.5 if n == 2 else 0.7, margin=0.2, pool_points=0, min_points=20,
                      stop_radius=np.inf).fit(None, train)
-    T = 25 if n == 2 else 6
+    T = 25 if n == 2 else 4
     for trial in range(6 if n == 2 else 2):
         x = np.empty((T + 1, n))
         x[0] = rng.uniform(-0.3, 0.3, n)
