@@ -229,7 +229,8 @@ def render_report(run_dir: str | os.PathLike) -> str:
 
     # deviations
     out += ["## Deviations from the paper, and why", ""]
-    out += [f"{i}. **{title}.** {text}" for i, (title, text) in enumerate(DEVIATIONS, 1)]
+    devs = list(DEVIATIONS) + config_deviations(cfg)
+    out += [f"{i}. **{title}.** {text}" for i, (title, text) in enumerate(devs, 1)]
     notes = _engineer_notes(results)
     if notes:
         out += ["", "Notes reported by the certification and tube methods in this run:", ""]
@@ -254,6 +255,38 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["", "Skipped stages: " + "; ".join(f"{k} ({s.get('error')})" for k, s in skipped) + "."]
     out.append("")
     return "\n".join(out)
+
+
+def config_deviations(cfg: dict) -> list[tuple[str, str]]:
+    """Deviations that follow from this run's configuration (computed from config.json)."""
+    out: list[tuple[str, str]] = []
+    if not cfg:
+        return out
+    c = cfg.get("certify", {})
+    if c.get("calibration") == "heldout":
+        out.append(("Calibration trajectories",
+                    f"The conformal tubes need calibration trajectories as long as the test "
+                    f"({cfg['test']['n_steps']} steps) while the data set's are {cfg['data']['n_steps']} "
+                    f"steps: {c.get('calibration_trajectories')} fresh trajectories (seed "
+                    f"{c.get('calibration_seed')}) are simulated for calibration, distinct from the "
+                    f"{cfg['evaluation']['n_trajectories']} evaluation trajectories (seed "
+                    f"{cfg['evaluation']['seed']})."))
+    a = cfg.get("autoencoder", {})
+    if a.get("enabled"):
+        seeds = {t: a[t]["seeds"] for t in ("reconstruction", "koopman") if a[t]["enabled"]}
+        if any(len(v) < 3 for v in seeds.values()):
+            out.append(("Seeds", "Seeds per training mode: " + ", ".join(f"{t} {v}" for t, v in seeds.items())
+                        + " (fewer than the 3 of the full design, to keep the default run within its "
+                          "time budget on 2 cores; set autoencoder.<mode>.seeds to run more)."))
+        for t in ("reconstruction", "koopman"):
+            opts = a[t].get("options") or {}
+            if opts:
+                kw = ", ".join(f"{k} = {v}" for k, v in opts.items())
+                sub = (". `subsample` trains the network on that many training trajectories (seeded); the "
+                       "least squares for Phi, Gamma still use every training pair." if "subsample" in opts
+                       else ".")
+                out.append((f"Autoencoder options ({t})", f"Non-default training keywords: {kw}{sub}"))
+    return out
 
 
 def _engineer_notes(results: dict) -> list[str]:
