@@ -234,3 +234,18 @@ def test_write_everything_and_report_links(run_dir):
     assert "fit/ae20-koopman/seed0" in text and "RuntimeError: boom" in text
     assert "r^2 log r" in text and "L-BFGS" in text and "r_max" in text
     assert "| data | ok | 1.2 |  |" in text or "| data | ok | 1.3 |  |" in text
+
+
+def test_config_deviations_follow_the_configuration():
+    from koopman_uq.experiments import load_config
+    from koopman_uq.report.report import config_deviations
+
+    c = load_config()
+    titles = [t for t, _ in config_deviations(c)]
+    assert "Calibration trajectories" in titles
+    c["autoencoder"]["koopman"]["seeds"] = [0]
+    c["autoencoder"]["reconstruction"]["options"] = {"subsample": 150}
+    notes = dict(config_deviations(c))
+    assert "koopman [0]" in notes["Seeds"]
+    assert "subsample = 150" in notes["Autoencoder options (reconstruction)"]
+    assert "every training pair" in notes["Autoencoder options (reconstruction)"]
