@@ -62,6 +62,7 @@ _WEIGHT_KEYS = ("encoder.0.weight", "encoder.1.weight", "decoder.0.weight", "dec
 _KOOPMAN_KEYS = ("koopman.Phi", "koopman.Gamma")
 
 ProgressFn = Callable[[int, int, str], None]
+_BAD_LOSS = 1e30  # returned to L-BFGS for trial points whose loss overflowed
 
 
 class AutoencoderKoopman(AbstractKoopmanModel):
@@ -759,6 +760,7 @@ class _Trainer:
             "deterministic": self.device.type == "cpu",  # CUDA kernels are not forced deterministic
             "iterations": sum(ph["iterations"] for ph in phases),
             "function_evaluations": sum(ph["function_evaluations"] for ph in phases),
+            "nonfinite_evaluations": sum(ph["nonfinite_evaluations"] for ph in phases),
             "stopped": last["stopped"],
             "best_iteration": last["best_iteration"],
             "best_validation_loss": last["best_validation_loss"],
@@ -793,6 +795,7 @@ class _Trainer:
                                 tolerance_grad=1e-12, tolerance_change=1e-14)
         first = next(iter(p.values()))
         n_evals = 0
+        n_nonfinite = 0
 
         chunks = self._chunks(x, u)
         val_chunks = self._chunks(*val) if val is not None else None
@@ -811,6 +814,14 @@ class _Trainer:
                 penalty = rho * sum((w_ ** 2).sum() for w_ in weights)
                 penalty.backward()
                 total += penalty.detach()
+            if not torch.isfinite(total):
+                # a line-search trial point where the multi-step rollout overflowed: report a huge finite
+                # loss with zero gradient, so the strong Wolfe search brackets and shrinks the step
+                # (a NaN would poison its interpolation and be accepted)
+                nonlocal n_nonfinite
+                n_nonfinite += 1
+                opt.zero_grad()
+                return torch.tensor(_BAD_LOSS, dtype=torch.float64)
             return total
 
         def evaluate(parts) -> tuple[float, dict[str, float]]:
@@ -836,9 +847,12 @@ class _Trainer:
             done = opt.state[first].get("n_iter", 0) - before
             iters += done
             train_loss, train_terms = evaluate(chunks)
-            if not math.isfinite(train_loss):
-                raise DataError(f"training diverged (loss {train_loss}) after {iters} L-BFGS iterations "
-                                f"({mode}); try dtype='float64', a larger rho or a smaller network")
+            if not math.isfinite(train_loss) or train_loss >= _BAD_LOSS:
+                # the line search accepted a non-finite point: stop this run at the last good weights
+                logger.warning("L-BFGS (%s) reached a non-finite loss after %d iterations; stopping at the "
+                               "best weights so far", mode, iters)
+                stopped = "nonfinite"
+                break  # `best` holds the best-validation (or, without validation, the last good) weights
             record: dict[str, Any] = {"iteration": iters, "train": train_loss, "train_terms": train_terms}
             if val is not None:
                 val_loss, val_terms = evaluate(val_chunks)
@@ -865,6 +879,7 @@ class _Trainer:
             "mode": mode,
             "iterations": iters,
             "function_evaluations": n_evals,
+            "nonfinite_evaluations": n_nonfinite,
             "stopped": stopped,
             "best_iteration": best_iter,
             "best_validation_loss": best_val if val is not None else None,
