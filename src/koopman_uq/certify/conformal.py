@@ -137,8 +137,8 @@ class ConformalPathTube(_ConformalBase):
         a max-score would pick up) ...
     floor : float
         ... and at least ``floor * max_k sigma_k`` (keeps near-zero early errors from dominating the
-        score). Defaults (0.9, 25, 0.2) were chosen on EDMD calibration data from fresh trajectories
-        (seed 1), never on the evaluation trajectories.
+        score). Defaults (0.9, 25, 0.2) were chosen by comparing variants for EDMD (calibration:
+        fresh trajectories seed 1, compared on fresh seed 3); report coverage on other seeds.
     random_state : int
         Seed of the split.
     """
