@@ -41,7 +41,8 @@ def _job(mode: str, hidden: int, seed: int, threads: int | None, queue) -> None:
     res = {
         "mode": mode, "hidden": hidden, "lifted": model.n_lifted_, "seed": seed,
         "n_train_states": int(train.n_trajectories * (train.n_steps + 1)), "n_train_pairs": train.n_pairs,
-        "wall_s": wall, "cpu_s": cpu, "load_average": os.getloadavg(), "time_train_s": info["time_train_s"], "time_lstsq_s": info["lstsq"]["time_s"],
+        "wall_s": wall, "cpu_s": cpu, "load_average": os.getloadavg(),
+        "time_train_s": info["time_train_s"], "time_lstsq_s": info["lstsq"]["time_s"],
         "iterations": info["iterations"], "function_evaluations": info["function_evaluations"],
         "stopped": info["stopped"], "best_validation_loss": info["best_validation_loss"],
         "spectral_radius": info["spectral_radius"], "condition": info["lstsq"]["condition"],
