@@ -337,6 +337,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             torch.use_deterministic_algorithms(old_det)
             torch.set_num_threads(old_threads)
 
+        for stale in ("Phi_trained_", "Gamma_trained_"):  # from an earlier koopman fit of this instance
+            self.__dict__.pop(stale, None)
         self.weights_ = {k: params[k] for k in _NET_KEYS}
         self.x_min_ = x_min
         self.x_max_ = x_max
