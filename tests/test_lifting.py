@@ -88,5 +88,9 @@ def test_transform_into_a_column_block():
     assert lift.transform(x, out=big[:, :9]) is not None
     np.testing.assert_array_equal(big[:, :9], lift.transform(x))
     np.testing.assert_array_equal(big[:, 9:], 7.0)  # the other columns are untouched
+    fbig = np.asfortranarray(np.full((50, 12), 7.0))
+    lift.transform(x, out=fbig[:, 1:10])
+    np.testing.assert_array_equal(fbig[:, 1:10], lift.transform(x))
+    np.testing.assert_array_equal(fbig[:, [0, 10, 11]], 7.0)
     with pytest.raises(DimensionError, match="out"):
         lift.transform(x, out=np.empty((50, 8)))

@@ -129,3 +129,13 @@ def test_rank_deficient_solution_has_the_reported_rank():
     ref = np.linalg.lstsq(F, Y, rcond=None)[0]
     np.testing.assert_allclose(res.coef, ref, rtol=1e-6, atol=1e-8)
     assert np.linalg.norm(res.coef) < 10 * np.linalg.norm(ref)
+
+
+def test_fortran_and_c_ordered_features_give_the_same_solution():
+    rng = np.random.default_rng(8)
+    F = rng.normal(size=(3000, 9)) * np.logspace(0, 3, 9)
+    Y = rng.normal(size=(3000, 2))
+    c = lstsq(F, Y, method="cholqr2")
+    f = lstsq(np.asfortranarray(F), Y, method="cholqr2")
+    assert c.method == f.method == "cholqr2"
+    np.testing.assert_allclose(f.coef, c.coef, rtol=1e-12, atol=1e-15)

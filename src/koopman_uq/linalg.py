@@ -200,9 +200,14 @@ def _cholqr2(F: np.ndarray, ridge: float) -> QRFactor | None:
     sv1 = np.linalg.svd(R1, compute_uv=False)
     if not (np.all(np.isfinite(sv1)) and sv1[-1] > 0 and sv1[0] <= CHOLQR2_MAX_COND * sv1[-1]):
         return None
-    # Q1 = Fs R1^-1 = F (R1 diag(s))^-1, by a triangular solve on F's transposed view:
-    # Q1' = (R1 diag(s))^-T F' (BLAS-3 trsm, backward stable row by row; F itself is not copied)
-    Q1 = dtrsm(1.0, R1 * s[None, :], F.T, side=0, lower=0, trans_a=1, diag=0, overwrite_b=0).T
+    # Q1 = Fs R1^-1 = F (R1 diag(s))^-1 by a BLAS-3 triangular solve (backward stable row by row),
+    # right-sided on a Fortran-ordered F (the faster kernel), else left-sided on the transposed view
+    # Q1' = (R1 diag(s))^-T F'; F itself is never modified
+    R1s = R1 * s[None, :]
+    if F.flags.f_contiguous:
+        Q1 = dtrsm(1.0, R1s, F, side=1, lower=0, trans_a=0, diag=0, overwrite_b=0)
+    else:
+        Q1 = dtrsm(1.0, R1s, F.T, side=0, lower=0, trans_a=1, diag=0, overwrite_b=0).T
     G2 = Q1.T @ Q1
     if ridge > 0:  # the ridge rows of Q1 (their targets are zero, so only G2 needs them)
         Q1_ridge = scipy.linalg.solve_triangular(R1, np.sqrt(ridge) * np.diag(1.0 / s), trans="T",

@@ -116,8 +116,8 @@ class RBFLift:
     def transform(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Lifted states ``(..., N)`` of states ``(..., n)``; each state is lifted once.
 
-        ``out``, optional: a float64 array ``(M, N)`` (M = number of states; any row stride, unit
-        column stride, e.g. a column block of a larger matrix) to write the result into; returned.
+        ``out``, optional: a float64 array ``(M, N)`` (M = number of states; any strides, e.g. a
+        column block of a larger C- or Fortran-ordered matrix) to write the result into; returned.
         """
         if not hasattr(self, "centers_"):
             raise NotFittedError("this RBFLift is not fitted yet; call fit() first")
@@ -133,13 +133,14 @@ class RBFLift:
             out = np.empty((flat.shape[0], off + K))
             shaped = True
         else:
-            if out.shape != (flat.shape[0], off + K) or out.dtype != np.float64 or out.strides[1] != 8:
-                raise DimensionError(f"out must be a float64 array of shape {(flat.shape[0], off + K)} "
-                                     f"with unit column stride, got {out.dtype} {out.shape}")
+            if out.shape != (flat.shape[0], off + K) or out.dtype != np.float64:
+                raise DimensionError(f"out must be a float64 array of shape {(flat.shape[0], off + K)}, "
+                                     f"got {out.dtype} {out.shape}")
             shaped = False
         if off:
             out[:, :n] = flat
-        tmp = np.empty((_BLOCK_ROWS, K))
+        # the scratch block follows out's layout, so the in-place ufuncs below stream both alike
+        tmp = np.empty((_BLOCK_ROWS, K), order="F" if out.strides[0] < out.strides[1] else "C")
         for start in range(0, flat.shape[0], _BLOCK_ROWS):
             xb = flat[start:start + _BLOCK_ROWS]
             r2 = out[start:start + xb.shape[0], off:]

@@ -119,7 +119,7 @@ class EDMD(AbstractKoopmanModel):
         # every state is lifted once, straight into the feature matrix [z_k, u_k] (P, N+m); the
         # targets z_{k+1} are the next rows of that matrix, except at the last step of each
         # trajectory, whose target is the lift of the trajectory's final state (z_last)
-        features = np.empty((data.n_pairs, N + m))
+        features = np.empty((data.n_pairs, N + m), order="F")  # Fortran order: faster Cholesky-QR2
         lift.transform(data.x[:, :-1].reshape(-1, n), out=features[:, :N])
         features[:, N:] = data.u.reshape(-1, m)
         z_last = lift.transform(data.x[:, -1])  # (n_traj, N)
