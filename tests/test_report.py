@@ -191,6 +191,10 @@ def test_verdict_is_computed_from_results(run_dir):
     assert "AE n1=8 (paper training) at 2.51 s" in text
     assert "stayed inside D for 1 of 2 model(s)" in text
     assert "calibrated" in text and "unbounded" in text
+    assert "**hull** on the 4 held-out trajectories: path coverage 100.0% over 1 model(s); its assumption " \
+           "check found 0 violating step(s)" in text
+    assert "exists for 0 of 2 certified model(s)" in text
+    assert "useful longest on this trajectory is **hull**" in text  # hull 0.1/0.25 < 1 all along
 
 
 def _panel_texts(fig):

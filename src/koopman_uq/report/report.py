@@ -96,6 +96,18 @@ def verdict(results: dict) -> list[str]:
         span = fmt(min(hs), 2) + (f" to {fmt(max(hs), 2)}" if max(hs) != min(hs) else "")
         s += f"The radius stays below 1.0 for {span} s."
         lines.append(s)
+    held = _heldout_by_method(results)
+    for name, recs in held.items():
+        cov = [r["path_coverage"] for r in recs if isinstance(r.get("path_coverage"), int | float)]
+        viol = [r["check_violations"] for r in recs if isinstance(r.get("check_violations"), int)]
+        if not cov:
+            continue
+        text = (f"- **{name}** on the {results.get('evaluation_data', {}).get('n_trajectories')} held-out "
+                f"trajectories: path coverage {min(cov):.1%}" + (f" to {max(cov):.1%}" if max(cov) != min(cov)
+                                                                 else "") + f" over {len(cov)} model(s)")
+        if viol:
+            text += f"; its assumption check found {sum(viol)} violating step(s) in total"
+        lines.append(text + ".")
     sound = {name: items for name, items in by_method.items() if items[0][1].get("guarantee") == "sound"}
     if sound:
         best = max(sound, key=lambda n: (np.median([t["horizon_s"] for _, t in sound[n]]), n))
@@ -255,6 +267,20 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["", "Skipped stages: " + "; ".join(f"{k} ({s.get('error')})" for k, s in skipped) + "."]
     out.append("")
     return "\n".join(out)
+
+
+def _heldout_by_method(results: dict) -> dict[str, list[dict]]:
+    from koopman_uq.report.tables import _records
+
+    out: dict[str, list[dict]] = {}
+    for per_seed in (results.get("evaluation") or {}).values():
+        for entry in per_seed.values():
+            if entry.get("status") != "ok":
+                continue
+            for r in _records(entry.get("table")):
+                if not r.get("error") and r.get("method"):
+                    out.setdefault(str(r["method"]), []).append(r)
+    return out
 
 
 def config_deviations(cfg: dict) -> list[tuple[str, str]]:
