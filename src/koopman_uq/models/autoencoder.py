@@ -107,6 +107,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
     pretrain_iter : int
         Koopman training: L-BFGS iterations of reconstruction-only pretraining (early-stopped like the
         paper's model) before the joint training of up to ``max_iter`` iterations.
+    init_ridge : float
+        Koopman training: Tikhonov weight of the least-squares fit that initialises (Phi, Gamma) for the
+        joint phase (keeps the initial multi-step rollouts finite).
     horizon : int
         Koopman training: prediction window length in steps (windows are cut back to back from each
         training trajectory, so every state after the first is a prediction target once).
@@ -153,6 +156,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         dtype: str = "float32",
         horizon: int = 50,
         pretrain_iter: int = 60,
+        init_ridge: float = 1e-8,
         loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
         koopman_matrices: str = "lstsq",
         ridge: float = 0.0,
@@ -175,6 +179,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.dtype = dtype
         self.horizon = horizon
         self.pretrain_iter = pretrain_iter
+        self.init_ridge = init_ridge
         self.loss_weights = loss_weights
         self.koopman_matrices = koopman_matrices
         self.ridge = ridge
@@ -191,7 +196,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             "random_state": self.random_state, "device": self.device, "rho": self.rho,
             "max_iter": self.max_iter, "patience": self.patience, "check_every": self.check_every,
             "min_delta": self.min_delta, "history_size": self.history_size, "dtype": self.dtype,
-            "horizon": self.horizon, "pretrain_iter": self.pretrain_iter,
+            "horizon": self.horizon, "pretrain_iter": self.pretrain_iter, "init_ridge": self.init_ridge,
             "loss_weights": list(self.loss_weights),
             "koopman_matrices": self.koopman_matrices, "ridge": self.ridge, "subsample": self.subsample,
             "chunk_size": self.chunk_size, "n_threads": self.n_threads,
@@ -227,7 +232,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         if isinstance(self.random_state, bool) or not isinstance(self.random_state, (int, np.integer)) \
                 or self.random_state < 0:
             raise ConfigError(f"random_state must be a non-negative integer seed, got {self.random_state!r}")
-        for name in ("rho", "min_delta", "ridge"):
+        for name in ("rho", "min_delta", "ridge", "init_ridge"):
             value = getattr(self, name)
             if not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value < 0:
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -801,6 +806,13 @@ class _Trainer:
 
         chunks = self._chunks(x, u)
         val_chunks = self._chunks(*val) if val is not None else None
+        # L-BFGS's stopping tests are absolute (tolerance_change on losses and directional
+        # derivatives): optimise the objective divided by its initial value, so that they act relative
+        # to it (unscaled, the joint phase starting near 1e-4 stopped after one iteration)
+        with torch.no_grad():
+            init_loss = sum(float(self._objective(self._losses(p, xc, uc, mode), mode)) * frac
+                            for xc, uc, frac in chunks)
+        loss_scale = 1.0 / init_loss if math.isfinite(init_loss) and init_loss > 0 else 1.0
 
         def closure():
             # the exact full-batch gradient, accumulated over chunks of trajectories (cache-friendly)
@@ -809,11 +821,11 @@ class _Trainer:
             opt.zero_grad()
             total = 0.0
             for xc, uc, frac in chunks:
-                loss = self._objective(self._losses(p, xc, uc, mode), mode) * frac
+                loss = self._objective(self._losses(p, xc, uc, mode), mode) * (frac * loss_scale)
                 loss.backward()
                 total += loss.detach()
             if rho > 0:
-                penalty = rho * sum((w_ ** 2).sum() for w_ in weights)
+                penalty = (rho * loss_scale) * sum((w_ ** 2).sum() for w_ in weights)
                 penalty.backward()
                 total += penalty.detach()
             if not torch.isfinite(total):
@@ -844,9 +856,10 @@ class _Trainer:
         bad_checks, iters, stopped = 0, 0, "max_iter"
         while iters < max_iter:
             opt.param_groups[0]["max_iter"] = min(check_every, max_iter - iters)
-            before = opt.state[first].get("n_iter", 0)
+            before, evals_before = opt.state[first].get("n_iter", 0), n_evals
             opt.step(closure)
             done = opt.state[first].get("n_iter", 0) - before
+            step_evals = n_evals - evals_before
             iters += done
             train_loss, train_terms = evaluate(chunks)
             if not math.isfinite(train_loss) or train_loss >= _BAD_LOSS:
@@ -873,7 +886,9 @@ class _Trainer:
                 stopped = "early_stopping"
                 break
             if done < opt.param_groups[0]["max_iter"]:
-                stopped = "converged"  # L-BFGS stopped on its tolerances
+                # L-BFGS stopped early: on its tolerances, or its line searches used up max_eval
+                stopped = "line_search_stalled" if step_evals >= opt.param_groups[0]["max_eval"] \
+                    else "converged"
                 break
         if model.progress is not None and iters < max_iter:  # the run ended early: say so at its end
             model.progress(offset + max_iter, n_total, f"{mode} {stopped}")
@@ -882,6 +897,7 @@ class _Trainer:
             "iterations": iters,
             "function_evaluations": n_evals,
             "nonfinite_evaluations": n_nonfinite,
+            "loss_scale": loss_scale,
             "stopped": stopped,
             "best_iteration": best_iter,
             "best_validation_loss": best_val if val is not None else None,
@@ -905,5 +921,8 @@ class _Trainer:
         z = np.tanh(h @ params["encoder.1.weight"].T + params["encoder.1.bias"])
         N = self.N
         feats = np.concatenate([z[:, :-1], train.u], axis=-1).reshape(-1, N + self.m)
-        coef = lstsq(feats, z[:, 1:].reshape(-1, N)).coef
+        # Tikhonov-regularised: the plain fit is rank deficient (cond 1e10..1e13) and its eigenvalues in
+        # the barely excited directions are arbitrary (seen: spectral radius 2.7), which makes the
+        # multi-step loss overflow; the ridge puts them near 0 and leaves the fit itself unchanged
+        coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(self.model.init_ridge)).coef
         return {"koopman.Phi": coef[:N].T.copy(), "koopman.Gamma": coef[N:].T.copy()}
