@@ -401,6 +401,7 @@ class ReachTube(AbstractTubeMethod):
         wlist = {}
         yield [np.asarray(V, dtype=float) for V in pieces.values()]
         shape = np.asarray(self.grid_shape_)
+        eps = 1e-9 * h
         for k in range(u.shape[0]):
             new: dict[int, list[np.ndarray]] = {}
             for key, V in pieces.items():
@@ -422,11 +423,14 @@ class ReachTube(AbstractTubeMethod):
                 hi_i = np.floor((ymax - self.grid_lo_) / h).astype(np.int64)
                 for idx in itertools.product(*(range(a, b + 1) for a, b in zip(lo_i, hi_i, strict=True))):
                     idx = np.asarray(idx)
-                    box_lo = self.grid_lo_ + idx * h
+                    # the clip box is the closed cell grown by a hair: a state that `_keys` puts
+                    # in this cell despite rounding at the cell's edge stays in its piece
+                    box_lo = self.grid_lo_ + idx * h - eps
+                    box_hi = box_lo + h + 2 * eps
                     if two:
-                        C = _clip2(Y, box_lo.tolist(), (box_lo + h).tolist(), ymin, ymax)
+                        C = _clip2(Y, box_lo.tolist(), box_hi.tolist(), ymin, ymax)
                     else:
-                        C = _clip(Y, box_lo, box_lo + h)
+                        C = _clip(Y, box_lo, box_hi)
                     if C is None:
                         continue
                     if np.any(idx < 0) or np.any(idx >= shape):
