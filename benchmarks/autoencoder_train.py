@@ -49,6 +49,13 @@ def _job(mode: str, hidden: int, seed: int, threads: int | None, queue) -> None:
         "rank": info["lstsq"]["rank"], "peak_rss_mib": _rss_mib(), "baseline_rss_mib": base,
         "torch_threads": info["torch_threads"], "dtype": info["dtype"], "torch": torch.__version__,
     }
+    from koopman_uq.metrics import prediction_errors
+    from koopman_uq.systems.datasets import paper_test
+
+    test = paper_test(signal="korda", n_steps=700)
+    roll = model.predict(test.x[0, 0], test.u[0])
+    res["paper_test"] = {f"{k // 100}s": prediction_errors(test.x[0, :k + 1], roll.x[:k + 1])
+                         for k in (300, 700)}
     if "pretraining" in info:
         res["pretraining"] = {k: info["pretraining"][k] for k in ("iterations", "stopped", "time_s",
                                                                    "best_validation_loss")}
