@@ -96,6 +96,9 @@ def test_kernels_and_seeds_change_the_model():
     np.testing.assert_array_equal(a.lift_.centers_, c.lift_.centers_)
     assert not np.allclose(a.A_, c.A_)
     np.testing.assert_array_equal(EDMD(n_centers=10).fit(data).A_, a.A_)  # deterministic
+    one = EDMD(n_centers=10, n_threads=1).fit(data)  # a thread cap changes at most the rounding
+    np.testing.assert_allclose(one.A_, a.A_, rtol=1e-9, atol=1e-12)
+    assert one.fit_info_["blas_threads"] == 1
 
 
 def test_save_load_roundtrip_and_dispatch(tmp_path):
@@ -146,7 +149,8 @@ def test_bad_input():
     data = paper_dataset(n_trajectories=2, n_steps=20)
     with pytest.raises(DataError, match="fewer"):
         EDMD(n_centers=100).fit(data)  # 40 pairs < 103 features
-    for bad in ({"kernel": "gauss"}, {"n_centers": 0}, {"ridge": -1.0}, {"lstsq_method": "normal"}):
+    for bad in ({"kernel": "gauss"}, {"n_centers": 0}, {"ridge": -1.0}, {"lstsq_method": "normal"},
+                {"n_threads": 0}):
         with pytest.raises(ConfigError):
             EDMD(**bad).fit(data)
     with pytest.raises(NotFittedError):

@@ -57,6 +57,10 @@ class EDMD(AbstractKoopmanModel):
     lstsq_method : {"auto", "householder", "cholqr2"}
         QR factorisation of the least-squares problem (see `koopman_uq.linalg`); every choice is
         numerically sound, "auto" is the fastest one that is.
+    n_threads : int or None
+        Cap on the BLAS threads during ``fit`` (threadpoolctl; restored afterwards). None (default)
+        leaves the setting alone. On a machine shared with other busy processes, 1 avoids the
+        threads' spin-waiting and is often several times faster.
 
     Learned attributes: ``A_ (N, N)``, ``B_ (N, m)``, ``C_ (n, N)``, ``lift_`` (the fitted `RBFLift`),
     ``n_states_``, ``n_inputs_``, ``n_lifted_``, ``dt_``, ``state_names_``, ``input_names_`` and
@@ -67,20 +71,23 @@ class EDMD(AbstractKoopmanModel):
     kind = "edmd"
 
     def __init__(self, n_centers: int = 100, kernel: str = "r2logr", ridge: float = 0.0,
-                 random_state: int = 0, domain="unit", lstsq_method: str = "auto"):
+                 random_state: int = 0, domain="unit", lstsq_method: str = "auto",
+                 n_threads: int | None = None):
         self.n_centers = n_centers
         self.kernel = kernel
         self.ridge = ridge
         self.random_state = random_state
         self.domain = domain
         self.lstsq_method = lstsq_method
+        self.n_threads = n_threads
 
     def get_params(self) -> dict:
         domain = self.domain
         if not isinstance(domain, str):
             domain = [np.asarray(b, dtype=float).tolist() for b in domain]
         return {"n_centers": self.n_centers, "kernel": self.kernel, "ridge": self.ridge,
-                "random_state": self.random_state, "domain": domain, "lstsq_method": self.lstsq_method}
+                "random_state": self.random_state, "domain": domain, "lstsq_method": self.lstsq_method,
+                "n_threads": self.n_threads}
 
     def _check_params(self) -> None:
         if self.kernel not in KERNELS:
@@ -93,6 +100,9 @@ class EDMD(AbstractKoopmanModel):
         K = self.n_centers
         if isinstance(K, bool) or not isinstance(K, int | np.integer) or K < 1:
             raise ConfigError(f"n_centers must be a positive integer, got {K!r}")
+        t = self.n_threads
+        if t is not None and (isinstance(t, bool) or not isinstance(t, int | np.integer) or t < 1):
+            raise ConfigError(f"n_threads must be None or a positive integer, got {t!r}")
 
     def fit(self, data: TrajectorySet, validation: TrajectorySet | None = None) -> EDMD:
         """Fit on the one-step pairs of ``data`` (pairs within trajectories only).
@@ -100,8 +110,17 @@ class EDMD(AbstractKoopmanModel):
         ``validation``, if given, is only evaluated (one-step residual RMS in ``fit_info_``): EDMD has
         no iterative training to stop early.
         """
-        t_start = time.perf_counter()
         self._check_params()
+        if self.n_threads is None:
+            return self._fit(data, validation)
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=int(self.n_threads), user_api="blas"):
+            return self._fit(data, validation)
+
+    def _fit(self, data: TrajectorySet, validation: TrajectorySet | None) -> EDMD:
+        t_start = time.perf_counter()
+        c_start = time.process_time()
         if not isinstance(data, TrajectorySet):
             raise DataError(f"data must be a TrajectorySet, got {type(data).__name__}")
         n, m = data.n_states, data.n_inputs
@@ -158,6 +177,8 @@ class EDMD(AbstractKoopmanModel):
             Wv = self.residuals(validation)
             info["residual_rms_validation"] = float(np.sqrt(np.mean(Wv * Wv)))
         info["fit_time_s"] = time.perf_counter() - t_start
+        info["fit_cpu_time_s"] = time.process_time() - c_start
+        info["blas_threads"] = self.n_threads
         self.fit_info_ = info
         return self
 
