@@ -47,7 +47,7 @@ def test_user_file_merges_key_by_key(tmp_path):
     c = load_config(p)
     assert c["edmd"]["seeds"] == [5] and c["edmd"]["n_centers"] == 100
     assert c["autoencoder"]["koopman"]["enabled"] is False
-    assert c["autoencoder"]["koopman"]["seeds"] == [0, 1, 2]
+    assert c["autoencoder"]["koopman"]["seeds"] == load_config()["autoencoder"]["koopman"]["seeds"]
     assert all(s.group != "koopman" for s in model_specs(c))
 
 
