@@ -215,6 +215,8 @@ def render_report(run_dir: str | os.PathLike) -> str:
         text = md.read_text(encoding="utf-8") if md.is_file() else table.to_markdown()
         out += [text, f"(also as [`tables/{table.name}.tex`](tables/{table.name}.tex))", ""]
 
+    out += fit_diagnostics(results)
+
     # figures
     figs = sorted((run_dir / "figures").glob("*.png")) if (run_dir / "figures").is_dir() else []
     if figs:
@@ -267,6 +269,30 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["", "Skipped stages: " + "; ".join(f"{k} ({s.get('error')})" for k, s in skipped) + "."]
     out.append("")
     return "\n".join(out)
+
+
+def fit_diagnostics(results: dict) -> list[str]:
+    """A table of what the fits report about themselves (from results.json, per model and seed)."""
+    rows = []
+    for m in results.get("models", {}).values():
+        for seed, e in m.get("seeds", {}).items():
+            if e.get("status") != "ok":
+                rows.append(f"| {m['label']} | {seed} | failed: {str(e.get('error'))[:60]} | | | | |")
+                continue
+            f = e.get("fit") or {}
+            ls = f.get("lstsq") if isinstance(f.get("lstsq"), dict) else f
+            stop = f.get("stopped")
+            iters = f.get("iterations")
+            stopped = (stop or "—") + (f" after {iters} it." if iters else "")
+            loss = fmt(f.get("best_validation_loss"), 3, none="—")
+            cond = fmt(ls.get("condition"), 3, none="—")
+            rows.append(f"| {m['label']} | {seed} | {stopped} | {loss} | {cond} | {ls.get('rank', '—')} "
+                        f"| {fmt(e.get('spectral_radius'), 6)} |")
+    if not rows:
+        return []
+    return ["Fit diagnostics (as the models report them):", "",
+            "| model | seed | training stopped | best validation loss | cond. of the least squares | rank "
+            "| spectral radius of A |", "|---|---|---|---|---|---|---|", *rows, ""]
 
 
 def _heldout_by_method(results: dict) -> dict[str, list[dict]]:
