@@ -46,7 +46,8 @@ def main(argv=None) -> int:
         stats = {"mean": r.mean(0), "std": r.std(0, ddof=1), "min": r.min(0), "max": r.max(0)}
         out[case] = {k: v.tolist() for k, v in stats.items()} | {"per_seed": r.tolist()}
         for k, v in stats.items():
-            print(f"{case if k == 'mean' else '':>22}  {k:>5} {v[0]:8.3f} {v[1]:8.3f} {v[2]:8.4f} {v[3]:8.4f}")
+            label = case if k == "mean" else ""
+            print(f"{label:>22}  {k:>5} {v[0]:8.3f} {v[1]:8.3f} {v[2]:8.4f} {v[3]:8.4f}")
     if args.json_path:
         with open(args.json_path, "w", encoding="utf-8") as fh:
             json.dump({"paper": PAPER, "seeds": args.seeds, "cases": out}, fh, indent=1)

@@ -1,8 +1,9 @@
 """Extended dynamic mode decomposition with control (Korda & Mezic 2018), the paper's baseline.
 
 Lifting ``z = [x; pi_1(x) .. pi_K(x)]`` with thin-plate RBFs; ``[A B]`` by least squares on the lifted
-pairs ``[z_k; u_k] -> z_{k+1}`` and ``C`` by least squares ``z_k -> x_k``; prediction lifts ``x0`` once
-and iterates ``z+ = A z + B u``, ``x_hat = C z``.
+pairs ``[z_k; u_k] -> z_{k+1}`` and ``C`` by least squares ``z_k -> x_k`` over the same pairs' states
+(k < T; one QR factorisation serves both); prediction lifts ``x0`` once and iterates
+``z+ = A z + B u``, ``x_hat = C z``.
 """
 
 from __future__ import annotations
