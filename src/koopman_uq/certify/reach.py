@@ -44,7 +44,7 @@ from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFit
 logger = logging.getLogger(__name__)
 
 _CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 128
+_CACHE_STEPS = 200_000  # bound on the cached steps in all (a step holds ~30 vertices: ~100 MB at most)
 _MARGIN_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
 
 
@@ -457,9 +457,9 @@ class ReachTube(AbstractTubeMethod):
         """Per step, the vertices of the convex hull of the whole reach set (its farthest point from
         any x_hat is one of them), or None once propagation stopped; and the stop message.
 
-        The reach set does not depend on the Koopman model, so results are cached (a bounded LRU
-        keyed by this tube's fitted state, x0 and u): several models evaluated on the same
-        trajectories propagate once.
+        The reach set does not depend on the Koopman model, so results are cached (an LRU keyed by
+        this tube's fitted state, x0 and u; at most 200 000 steps in all): several models evaluated
+        on the same trajectories propagate once.
         """
         x0 = np.asarray(x0, dtype=float)
         u = np.asarray(u, dtype=float)
@@ -485,8 +485,9 @@ class ReachTube(AbstractTubeMethod):
                 break
         result = (out, message)
         _CACHE[key] = result
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
+        total = sum(len(v[0]) for v in _CACHE.values())
+        while total > _CACHE_STEPS and len(_CACHE) > 1:
+            total -= len(_CACHE.popitem(last=False)[1][0])
         return result
 
     def _fingerprint(self) -> str:
