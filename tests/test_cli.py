@@ -12,6 +12,16 @@ from koopman_uq.models import load_model
 from koopman_uq.systems import paper_dataset, paper_test, square_wave
 
 
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    # single-threaded BLAS: on a shared, busy machine multi-threaded BLAS spin-waits and runs
+    # these small problems several times slower (results are the same up to rounding)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def run(*args):
     """Run `koopman-uq ARGS` through koopman_uq.cli.main; returns (exit code, stdout, stderr)."""
     with CliRunner().isolation() as streams:
@@ -233,8 +243,15 @@ def test_bad_options_and_model_folders(files, tmp_path):
 
 def test_fit_autoencoder_through_the_cli(files, tmp_path):
     pytest.importorskip("koopman_uq.models.autoencoder")
-    rc, out, err = run("fit", "--data", files / "data.npz", "--model", "autoencoder", "--hidden", 4,
-                       "--max-iter", 3, "--no-progress", "--out", tmp_path / "ae")
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the BLAS fixture: a busy shared machine makes torch threads spin
+    try:
+        rc, out, err = run("fit", "--data", files / "data.npz", "--model", "autoencoder", "--hidden", 4,
+                           "--max-iter", 3, "--no-progress", "--out", tmp_path / "ae")
+    finally:
+        torch.set_num_threads(threads)
     assert rc == 0, err
     model = load_model(tmp_path / "ae")
     assert model.kind == "autoencoder" and model.n_lifted_ == 4

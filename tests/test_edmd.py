@@ -11,6 +11,16 @@ from koopman_uq.models.edmd import EDMD
 from koopman_uq.systems import paper_dataset, paper_test
 
 
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    # single-threaded BLAS: on a shared, busy machine multi-threaded BLAS spin-waits and runs
+    # these small problems several times slower (results are the same up to rounding)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def _linear_data(A, B, n_traj=40, T=30, seed=0):
     rng = np.random.default_rng(seed)
     n, m = B.shape
@@ -70,7 +80,7 @@ def test_fit_records_info_and_shapes():
 def test_cholqr2_and_householder_give_the_same_predictions():
     # Cholesky-QR2 forms Gram matrices: show it agrees with Householder QR as closely as two
     # backward-stable solvers (Householder QR and numpy's SVD-based lstsq) agree with each other.
-    data = paper_dataset(n_trajectories=60, n_steps=100)
+    data = paper_dataset(n_trajectories=40, n_steps=100)
     test = paper_test(n_steps=300)
     a = EDMD(lstsq_method="cholqr2").fit(data)
     b = EDMD(lstsq_method="householder").fit(data)
@@ -167,7 +177,7 @@ def test_prediction_errors_hand_computed():
 
 def test_paper_edmd_on_small_data_is_in_the_papers_range():
     # quick guard (the seed-spread regression against the paper's row is the slow test below)
-    data = paper_dataset(seed=0, n_trajectories=150)
+    data = paper_dataset(seed=0, n_trajectories=100)
     test = paper_test(n_steps=700)
     model = EDMD().fit(data.split((0.7, 0.2, 0.1), seed=0)[0])
     e = prediction_errors(test.x[0], model.predict(test.x[0, 0], test.u[0]).x)

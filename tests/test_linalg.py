@@ -5,6 +5,16 @@ from koopman_uq.exceptions import DataError
 from koopman_uq.linalg import lstsq
 
 
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    # single-threaded BLAS: on a shared, busy machine multi-threaded BLAS spin-waits and runs
+    # these small problems several times slower (results are the same up to rounding)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def test_matches_numpy_lstsq_on_ill_conditioned_data():
     rng = np.random.default_rng(0)
     F = rng.normal(size=(500, 8))
