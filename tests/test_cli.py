@@ -46,7 +46,7 @@ def files(tmp_path_factory):
     assert run("simulate", "--x0", "-0.1,-0.5", "--signal", "square", "--steps", 120,
                "--out", d / "traj.npz")[0] == 0
     rc, out, err = run("fit", "--data", d / "data.npz", "--model", "edmd", "--centers", 10, "--seed", 1,
-                       "--split-seed", 2, "--out", d / "model")
+                       "--split-seed", 2, "--threads", 1, "--out", d / "model")
     assert rc == 0, err
     assert out.count("\n") == 1 and "fitted edmd" in out and "N = 12" in out
     return d
@@ -76,6 +76,7 @@ def test_fit_records_the_split_and_model(files):
     assert model.fit_info_["split"] == {"fractions": [0.7, 0.2, 0.1], "seed": 2}
     meta = json.loads((files / "model" / "model.json").read_text())
     assert meta["fit_info"]["split"]["seed"] == 2 and meta["hyperparameters"]["random_state"] == 1
+    assert meta["hyperparameters"]["n_threads"] == 1
     train = TrajectorySet.load(files / "data.npz").split((0.7, 0.2, 0.1), seed=2)[0]
     assert model.fit_info_["n_pairs"] == train.n_pairs
 

@@ -40,10 +40,13 @@ _AE_ONLY = ("hidden", "lifted", "training", "device", "max_iter")
 @click.option("--device", default=None, help="Autoencoder: torch device for training (default cpu).")
 @click.option("--max-iter", type=click.IntRange(min=1), default=None,
               help="Autoencoder: maximum L-BFGS iterations.")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="Cap the BLAS (EDMD) / torch (autoencoder) threads of the fit; on a machine busy "
+                   "with other work, 1 is often much faster. Default: leave the library settings.")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Progress bar on stderr (autoencoder).")
 def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, hidden, lifted,
-            training, device, max_iter, progress) -> None:
+            training, device, max_iter, threads, progress) -> None:
     """Fit MODEL on the training split of DATA (validation split for early stopping); write OUT."""
     from koopman_uq.data import TrajectorySet
     from koopman_uq.exceptions import ConfigError
@@ -62,11 +65,12 @@ def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, 
     bar = None
     if kind == "edmd":
         model = model_class("edmd")(n_centers=100 if centers is None else centers,
-                                    kernel=kernel or "r2logr", ridge=ridge, random_state=seed)
+                                    kernel=kernel or "r2logr", ridge=ridge, random_state=seed,
+                                    n_threads=threads)
     else:
         params = {"hidden": 60 if hidden is None else hidden, "lifted": lifted,
                   "training": training or "reconstruction", "random_state": seed,
-                  "device": device or "cpu", "ridge": ridge}
+                  "device": device or "cpu", "ridge": ridge, "n_threads": threads}
         if max_iter is not None:
             params["max_iter"] = max_iter
         if progress:
