@@ -25,6 +25,12 @@ model of the lifted data exactly as for the paper's model (the residual analysis
 assumes that); the jointly trained matrices are kept as ``Phi_trained_``/``Gamma_trained_`` and the
 difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
 
+Measured limitation (benchmarks/autoencoder_table.py, paper's data, 3 seeds): the joint L-BFGS phase
+stops ("converged": the float32 objective no longer changes) after 2-4 iterations, so the koopman variant
+is essentially the reconstruction model after ``pretrain_iter`` iterations; it does not beat EDMD or the
+reconstruction model at n1 = 60 on the paper's 7 s test. A better optimiser for the joint phase (float64,
+Adam, a different initialisation of (Phi, Gamma)) is open work.
+
 Training runs in torch (``dtype`` float32 by default: see `AutoencoderKoopman`); the fitted model is
 stored and evaluated in numpy float64, so `lift`, `decode`, `decoder_network` and saved files do not need
 torch and agree to rounding.
