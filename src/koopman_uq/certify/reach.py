@@ -139,6 +139,9 @@ class ReachTube(AbstractTubeMethod):
     x_degree, u_degree : int
         Features of the cell model: x times powers of u up to ``x_degree``, powers of u up to
         ``u_degree`` (the model stays affine in x for a known input).
+    min_own_points : int or None
+        With pooling, a cell needs only this many pairs of its own (its pooled neighbourhood must
+        still hold ``min_points``); None: ``min_points``.
     pool_points : int
         A cell with fewer pairs fits its model and hull on the cell grown by half a cell, then one
         cell, on every side, until this many pairs are in (0: never).
@@ -156,7 +159,8 @@ class ReachTube(AbstractTubeMethod):
                  min_margin: float = 0.05, default_margin: float = 1.0, margin_mode: str = "cell",
                  min_points: int = 30,
                  pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
-                 simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2):
+                 simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2,
+                 min_own_points: int | None = 1):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
@@ -169,6 +173,7 @@ class ReachTube(AbstractTubeMethod):
         self.max_pieces = max_pieces
         self.simplify_tol = simplify_tol
         self.x_degree = x_degree
+        self.min_own_points = min_own_points
         self.u_degree = u_degree
 
     # --- fitting -----------------------------------------------------------------------------------
@@ -193,12 +198,15 @@ class ReachTube(AbstractTubeMethod):
         n_feat = F_all.shape[1]
         need = max(int(self.min_points), 2 * n_feat, n + 2)
         cells, thetas, hull_v, spreads = [], [], [], []
+        own_min = need if self.min_own_points is None else max(1, int(self.min_own_points))
         for key, s0, c in zip(uniq, start, counts, strict=True):
-            if c < need:
+            if c < min(need, own_min) if self.pool_points else c < need:
                 continue
             idx = order[s0:s0 + c]
             if c < int(self.pool_points):
                 idx = self._pooled(p.x, key, idx)
+                if idx.size < need:
+                    continue
             F = F_all[idx]
             theta = np.linalg.lstsq(F, p.x_next[idx], rcond=None)[0]  # small, well-posed per cell
             r = p.x_next[idx] - F @ theta
@@ -572,6 +580,7 @@ class ReachTube(AbstractTubeMethod):
                 "stop_radius": float(self.stop_radius),
                 "max_pieces": int(self.max_pieces), "simplify_tol": float(self.simplify_tol),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
+                "min_own_points": self.min_own_points,
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
                 "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
@@ -590,7 +599,8 @@ class ReachTube(AbstractTubeMethod):
                   min_points=meta["min_points"], pool_points=meta["pool_points"],
                   stop_radius=meta["stop_radius"],
                   max_pieces=meta["max_pieces"], simplify_tol=meta["simplify_tol"],
-                  x_degree=meta["x_degree"], u_degree=meta["u_degree"])
+                  x_degree=meta["x_degree"], u_degree=meta["u_degree"],
+                  min_own_points=meta.get("min_own_points", 1))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
