@@ -107,6 +107,10 @@ def verdict(results: dict) -> list[str]:
                                                                  else "") + f" over {len(cov)} model(s)")
         if viol:
             text += f"; its assumption check found {sum(viol)} violating step(s) in total"
+        guarantee = next((r.get("guarantee") for r in recs if r.get("guarantee")), "")
+        if guarantee == "sound" and min(cov) < 1.0:
+            text += (". **The true state left this sound set on some held-out trajectories: its assumption "
+                     "did not hold there** (the guarantee is conditional on it)")
         lines.append(text + ".")
     sound = {name: items for name, items in by_method.items() if items[0][1].get("guarantee") == "sound"}
     if sound:
