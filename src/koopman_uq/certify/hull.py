@@ -32,12 +32,12 @@ import time
 import numpy as np
 
 from koopman_uq.certify.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.certify.setd import reconstruction_error
 from koopman_uq.certify.tube_utils import (
     AssumptionCheck,
     directions,
     max_products,
     norm_bound_from_support,
-    reconstruction_error,
 )
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.models.base import _ACTIVATIONS, DecoderNetwork

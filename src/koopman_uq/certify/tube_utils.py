@@ -114,18 +114,6 @@ def max_products(G: np.ndarray, W: np.ndarray, *, chunk: int = 16384, fast: bool
     return hi, lo
 
 
-def reconstruction_error(model, data) -> float:
-    """``r_max = max ||x - decode(lift(x))||_2`` over the states of ``data`` (H3's if available)."""
-    try:
-        from koopman_uq.certify.setd import reconstruction_error as r_max_h3
-    except ImportError:
-        r_max_h3 = None
-    if r_max_h3 is not None:
-        return float(r_max_h3(model, data))
-    x = data.states
-    return float(np.max(np.linalg.norm(x - model.decode(model.lift(x)), axis=1)))
-
-
 def check_level(level: float) -> float:
     level = float(level)
     if not 0.0 < level < 1.0:
