@@ -8,13 +8,15 @@ the initial state once and iterates the linear model; it never re-lifts.
 from __future__ import annotations
 
 import abc
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from koopman_uq.data import TrajectorySet
-from koopman_uq.exceptions import DimensionError, NotFittedError
+from koopman_uq.exceptions import DimensionError, ModelFileError, NotFittedError
+from koopman_uq.io import atomic_write, write_json
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,97 @@ class AbstractKoopmanModel(abc.ABC):
         zx = self.lift(data.x)  # (n_traj, T+1, N): lift every state once
         w = zx[:, 1:] - zx[:, :-1] @ self.A_.T - data.u @ self.B_.T
         return w.reshape(-1, self.n_lifted_)
+
+    # --- model folders: the parts every model kind shares --------------------------------------
+
+    def _write_folder(self, directory: str | Path, format_version: int, arrays: dict[str, dict],
+                      **extra) -> Path:
+        """Write each ``arrays[file] = {name: array}`` as an atomic .npz, then ``model.json`` (kind,
+        format version, hyperparameters, shapes, names, fit_info, ``extra``) last, so a folder with
+        a model.json is complete."""
+        self.check_fitted()
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        for file, named in arrays.items():
+            def write(p: Path, named=named) -> None:
+                with open(p, "wb") as fh:
+                    np.savez(fh, **named)
+
+            atomic_write(directory / file, write)
+        meta = {
+            "kind": self.kind,
+            "format_version": format_version,
+            "hyperparameters": self.get_params(),
+            "n_states": self.n_states_,
+            "n_inputs": self.n_inputs_,
+            "n_lifted": self.n_lifted_,
+            "dt": self.dt_,
+            "state_names": list(self.state_names_),
+            "input_names": list(self.input_names_),
+            **extra,
+            "fit_info": self.fit_info_,
+        }
+        write_json(directory / "model.json", meta)
+        return directory
+
+    @classmethod
+    def _read_meta(cls, directory: str | Path, format_version: int) -> dict:
+        """``model.json`` of a folder written for this kind and format version (ModelFileError else)."""
+        meta_path = Path(directory) / "model.json"
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            kind, version = meta["kind"], meta["format_version"]
+        except FileNotFoundError:
+            raise ModelFileError(f"{meta_path} not found: is {directory} a model folder written by "
+                                 "`koopman-uq fit`?") from None
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError, KeyError, TypeError) as exc:
+            raise ModelFileError(f"{meta_path} is corrupt ({type(exc).__name__}: {exc}); "
+                                 "re-run `koopman-uq fit`") from exc
+        if kind != cls.kind:
+            raise ModelFileError(f"{meta_path} holds a {kind!r} model, not {cls.kind!r}; "
+                                 "use koopman_uq.models.load_model")
+        if version != format_version:
+            raise ModelFileError(f"{meta_path} has format_version {version!r}; this koopman-uq reads "
+                                 f"version {format_version}: re-run `koopman-uq fit`")
+        return meta
+
+    def _restore_common(self, meta: dict, directory: str | Path) -> None:
+        """Set the shape, name, dt and fit_info attributes from ``model.json`` (validated)."""
+        try:
+            n, m, N = int(meta["n_states"]), int(meta["n_inputs"]), int(meta["n_lifted"])
+            dt = float(meta["dt"])
+            state_names = tuple(str(s) for s in meta["state_names"])
+            input_names = tuple(str(s) for s in meta["input_names"])
+            fit_info = dict(meta["fit_info"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"{Path(directory) / 'model.json'} lacks or garbles a field "
+                                 f"({type(exc).__name__}: {exc}); re-run `koopman-uq fit`") from exc
+        if not (np.isfinite(dt) and dt > 0) or len(state_names) != n or len(input_names) != m:
+            raise ModelFileError(f"{Path(directory) / 'model.json'}: dt or the state/input names do not "
+                                 "fit the model's shapes")
+        self.n_states_, self.n_inputs_, self.n_lifted_ = n, m, N
+        self.dt_ = dt
+        self.state_names_, self.input_names_ = state_names, input_names
+        self.fit_info_ = fit_info
+
+    @staticmethod
+    def _read_arrays(path: Path, shapes: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
+        """Arrays of the given names and shapes from an .npz (no pickle), all finite."""
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                arrays = {k: np.asarray(f[k], dtype=float) for k in shapes}
+        except FileNotFoundError:
+            raise ModelFileError(f"{path} not found; the model folder is incomplete") from None
+        except (KeyError, ValueError, OSError, EOFError) as exc:
+            raise ModelFileError(f"{path} is not a readable .npz with arrays {sorted(shapes)} "
+                                 f"({exc})") from exc
+        for name, shape in shapes.items():
+            if arrays[name].shape != shape:
+                raise ModelFileError(f"{path}: {name} should have shape {shape}, "
+                                     f"got {arrays[name].shape}")
+            if not np.all(np.isfinite(arrays[name])):
+                raise ModelFileError(f"{path}: the stored array {name} contains NaN or Inf")
+        return arrays
 
     @property
     def spectral_radius(self) -> float:

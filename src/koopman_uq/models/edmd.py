@@ -8,7 +8,6 @@ pairs ``[z_k; u_k] -> z_{k+1}`` and ``C`` by least squares ``z_k -> x_k`` over t
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -16,7 +15,6 @@ import numpy as np
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError
-from koopman_uq.io import atomic_write, write_json
 from koopman_uq.lifting.rbf import KERNELS, RBFLift
 from koopman_uq.linalg import LSTSQ_METHODS, qr_factor
 from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
@@ -215,89 +213,32 @@ class EDMD(AbstractKoopmanModel):
         """Write ``edmd.npz`` (A, B, C, centers) and ``model.json`` (kind, format version,
         hyperparameters, shapes, names, fit_info), each atomically, ``model.json`` last."""
         self.check_fitted()
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-
-        def write_npz(p: Path) -> None:
-            with open(p, "wb") as fh:
-                np.savez(fh, A=self.A_, B=self.B_, C=self.C_, centers=self.lift_.centers_)
-
-        atomic_write(directory / ARRAYS_FILE, write_npz)
-        meta = {
-            "kind": self.kind,
-            "format_version": FORMAT_VERSION,
-            "hyperparameters": self.get_params(),
-            "n_states": self.n_states_,
-            "n_inputs": self.n_inputs_,
-            "n_lifted": self.n_lifted_,
-            "dt": self.dt_,
-            "state_names": list(self.state_names_),
-            "input_names": list(self.input_names_),
-            "lifting": {"type": "thin-plate RBF", "kernel": self.kernel, "include_state": True,
-                        "n_centers": int(self.lift_.centers_.shape[0])},
-            "files": {"arrays": ARRAYS_FILE},
-            "fit_info": self.fit_info_,
-        }
-        write_json(directory / "model.json", meta)
-        return directory
+        arrays = {"A": self.A_, "B": self.B_, "C": self.C_, "centers": self.lift_.centers_}
+        lifting = {"type": "thin-plate RBF", "kernel": self.kernel, "include_state": True,
+                   "n_centers": int(self.lift_.centers_.shape[0])}
+        return self._write_folder(directory, FORMAT_VERSION, {ARRAYS_FILE: arrays}, lifting=lifting,
+                                  files={"arrays": ARRAYS_FILE})
 
     @classmethod
     def load(cls, directory: str | Path) -> EDMD:
         """Read a model folder written by `save` (no pickle). Missing/corrupt files -> ModelFileError."""
         directory = Path(directory)
-        meta_path = directory / "model.json"
+        meta = cls._read_meta(directory, FORMAT_VERSION)
         try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ModelFileError(f"{meta_path} not found: is {directory} a model folder written by "
-                                 "`koopman-uq fit`?") from None
-        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
-            raise ModelFileError(f"{meta_path} is corrupt ({exc}); re-run `koopman-uq fit`") from exc
-        try:
-            if meta["kind"] != cls.kind:
-                raise ModelFileError(f"{meta_path} holds a {meta['kind']!r} model, not {cls.kind!r}; "
-                                     "use koopman_uq.models.load_model")
-            if meta["format_version"] != FORMAT_VERSION:
-                raise ModelFileError(f"{meta_path} has format_version {meta['format_version']!r}; this "
-                                     f"koopman-uq reads version {FORMAT_VERSION}: re-run `koopman-uq fit`")
             hp = dict(meta["hyperparameters"])
             if not isinstance(hp["domain"], str):
                 hp["domain"] = tuple(hp["domain"])
             model = cls(**hp)
             model._check_params()
-            n, m, N = int(meta["n_states"]), int(meta["n_inputs"]), int(meta["n_lifted"])
-            dt = float(meta["dt"])
-            state_names = tuple(str(s) for s in meta["state_names"])
-            input_names = tuple(str(s) for s in meta["input_names"])
             arrays_file = meta["files"]["arrays"]
-            fit_info = dict(meta["fit_info"])
-        except ModelFileError:
-            raise
         except (KeyError, TypeError, ValueError, ConfigError) as exc:
-            raise ModelFileError(f"{meta_path} lacks or garbles a field ({type(exc).__name__}: {exc}); "
-                                 "re-run `koopman-uq fit`") from exc
-        arr_path = directory / arrays_file
-        try:
-            with np.load(arr_path, allow_pickle=False) as f:
-                A, B, C, centers = (np.asarray(f[k], dtype=float) for k in ("A", "B", "C", "centers"))
-        except FileNotFoundError:
-            raise ModelFileError(f"{arr_path} not found; the model folder is incomplete") from None
-        except (KeyError, ValueError, OSError, EOFError) as exc:
-            raise ModelFileError(f"{arr_path} is not a readable .npz with arrays A, B, C, centers "
-                                 f"({exc})") from exc
-        K = N - n
-        checks = {"A": (A, (N, N)), "B": (B, (N, m)), "C": (C, (n, N)), "centers": (centers, (K, n))}
-        for name, (arr, shape) in checks.items():
-            if arr.shape != shape:
-                raise ModelFileError(f"{arr_path}: {name} should have shape {shape}, got {arr.shape}")
-        if not all(np.all(np.isfinite(a)) for a in (A, B, C, centers)):
-            raise ModelFileError(f"{arr_path}: the stored arrays contain NaN or Inf")
-        if not (np.isfinite(dt) and dt > 0) or len(state_names) != n or len(input_names) != m:
-            raise ModelFileError(f"{meta_path}: dt or the state/input names do not fit the arrays")
-        model.lift_ = RBFLift(kernel=model.kernel, centers=centers, include_state=True).fit(np.zeros((1, n)))
-        model.A_, model.B_, model.C_ = A, B, C
-        model.n_states_, model.n_inputs_, model.n_lifted_ = n, m, N
-        model.dt_ = dt
-        model.state_names_, model.input_names_ = state_names, input_names
-        model.fit_info_ = fit_info
+            raise ModelFileError(f"{directory / 'model.json'} lacks or garbles a field "
+                                 f"({type(exc).__name__}: {exc}); re-run `koopman-uq fit`") from exc
+        model._restore_common(meta, directory)
+        n, m, N = model.n_states_, model.n_inputs_, model.n_lifted_
+        f = cls._read_arrays(directory / arrays_file,
+                             {"A": (N, N), "B": (N, m), "C": (n, N), "centers": (N - n, n)})
+        model.lift_ = RBFLift(kernel=model.kernel, centers=f["centers"], include_state=True).fit(
+            np.zeros((1, n)))
+        model.A_, model.B_, model.C_ = f["A"], f["B"], f["C"]
         return model
