@@ -15,21 +15,31 @@ L-BFGS (strong Wolfe line search) and early stopping on the validation split. Th
 scaled conjugate gradient, another full-batch second-order-flavoured method; L-BFGS is its closest
 analogue in PyTorch.
 
-``training="koopman"`` first trains the reconstruction network (``pretrain_iter`` iterations), then
-initialises a free linear model (Phi, Gamma) by least squares on its encoder and trains encoder, decoder
-and (Phi, Gamma) together, in the style of Lusch, Kutz & Brunton (2018): reconstruction + one-step latent
-linearity + multi-step prediction in state space (through the decoder) over windows of ``horizon`` steps
-cut back to back from the training trajectories. Afterwards Phi and Gamma are re-fitted by least squares
-on the final encoder (``koopman_matrices="lstsq"``, default), so that ``A_``/``B_`` are the least-squares
-model of the lifted data exactly as for the paper's model (the residual analysis of the certificates
-assumes that); the jointly trained matrices are kept as ``Phi_trained_``/``Gamma_trained_`` and the
-difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
+``training="koopman"`` first trains the reconstruction network (``pretrain_iter`` L-BFGS iterations),
+then trains encoder and decoder for linear predictability in the style of Lusch, Kutz & Brunton (2018)
+and Otto & Rowley (2019): Adam (seeded, deterministic on CPU, float64) on mini-batches of prediction
+windows of ``horizon`` steps cut from the training trajectories, for up to ``max_iter`` epochs with a
+geometrically decaying learning rate, on reconstruction + one-step latent linearity + multi-step
+prediction in state space through the decoder. Inside the loss (Phi, Gamma) are the regularised least
+squares on the batch's encoded pairs, differentiable in the encoder (``joint_linear="lstsq"``; free
+trained matrices, ``"free"``, diverged: see `AutoencoderKoopman`). After every epoch the model that `fit`
+would return (Phi, Gamma by the final least squares on every training pair) is validated by its
+multi-step window error on the validation split; the best epoch (epoch 0 = the pretrained network
+included) is kept, with ``patience`` epochs of early stopping. Afterwards Phi and Gamma are re-fitted by
+least squares on the final encoder (``koopman_matrices="lstsq"``, default), so that ``A_``/``B_`` are the
+least-squares model of the lifted data exactly as for the paper's model (the residual analysis of the
+certificates assumes that); the matrices of the joint loss (on all training windows) are kept as
+``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
+``joint_optimizer="lbfgs"`` keeps the earlier full-batch L-BFGS joint phase with free (Phi, Gamma).
 
-Measured limitation (benchmarks/autoencoder_table.py, paper's data, 3 seeds): the joint L-BFGS phase
-stops ("converged": the float32 objective no longer changes) after 2-4 iterations, so the koopman variant
-is essentially the reconstruction model after ``pretrain_iter`` iterations; it does not beat EDMD or the
-reconstruction model at n1 = 60 on the paper's 7 s test. A better optimiser for the joint phase (float64,
-Adam, a different initialisation of (Phi, Gamma)) is open work.
+Measured (n1 = N = 60, paper's data, networks on a 150-trajectory subsample, 2 loaded CPU cores): the
+final truncated least squares on the tanh features (cond ~1e12, numerical rank 44-55) predicts 50-step
+validation windows ~6x better than any ridge-regularised fit (MSE 6.7e-5 vs 4e-4 normalised at relative
+ridge 1e-12): its accuracy lives in barely excited directions, and any Adam step on free matrices (or a
+float32 rounding of Phi, which moved its spectral radius from 1.0000 to 1.46) destroys it. The Adam
+phase trains stably, but lowers the validation window error of the returned model only by ~0.4 %, and the
+paper's 7 s test error stays within the seed-to-seed spread of the reconstruction model: the koopman
+variant does not beat the reconstruction model or EDMD (numbers in the H7 report / issue 3).
 
 Training runs in torch (``dtype`` float32 by default: see `AutoencoderKoopman`); the fitted model is
 stored and evaluated in numpy float64, so `lift`, `decode`, `decoder_network` and saved files do not need
@@ -59,6 +69,7 @@ logger = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 TRAINING_MODES = ("reconstruction", "koopman")
 KOOPMAN_MATRICES = ("lstsq", "trained")
+JOINT_OPTIMIZERS = ("adam", "lbfgs")
 DTYPES = ("float32", "float64")
 
 # Network parameter names (also the safetensors keys); weights are (out, in), as in torch.
@@ -92,9 +103,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
     rho : float
         Weight of the L2 penalty ``rho * sum(W**2)`` over all weight matrices of the network.
     max_iter : int or None
-        Maximum number of L-BFGS iterations (koopman training: of the joint phase). None: 100 for
-        reconstruction, 60 for the joint phase (each joint iteration costs about two reconstruction
-        iterations); chosen for ~30 s / ~60 s fits of n1 = N = 60 on the paper's training split on 2 CPU
+        Maximum number of L-BFGS iterations (koopman training: Adam epochs of the joint phase, or its
+        L-BFGS iterations with ``joint_optimizer="lbfgs"``). None: 100 for reconstruction, 60 for the
+        joint phase; chosen for ~30 s fits of n1 = N = 60 on the paper's training split on 2 CPU
         cores. The validation loss still falls slowly at 100 iterations (see ``fit_info_["history"]``):
         raise it for a tighter optimum.
     patience : int
@@ -113,9 +124,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
     pretrain_iter : int
         Koopman training: L-BFGS iterations of reconstruction-only pretraining (early-stopped like the
         paper's model) before the joint training of up to ``max_iter`` iterations.
-    init_ridge : float
-        Koopman training: Tikhonov weight of the least-squares fit that initialises (Phi, Gamma) for the
-        joint phase (keeps the initial multi-step rollouts finite).
+    init_ridge : float or None
+        Koopman training: Tikhonov weight of the least-squares fit (on every training pair) that
+        initialises (Phi, Gamma) for the joint phase; None (default): ``ridge``, i.e. the same fit as the
+        final refit.
     horizon : int
         Koopman training: prediction window length in steps (windows are cut back to back from each
         training trajectory, so every state after the first is a prediction target once).
@@ -136,6 +148,30 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         CPU); None evaluates all data at once.
     n_threads : int or None
         Torch intra-op threads during ``fit`` (restored afterwards); None leaves torch's setting.
+    joint_optimizer : {"adam", "lbfgs"}
+        Koopman training: the joint phase by Adam on seeded mini-batches of prediction windows (default)
+        or by full-batch L-BFGS (the earlier method; it stopped after 2-4 iterations on the paper's data).
+    learning_rate, lr_decay : float
+        Adam: initial learning rate, decayed geometrically to ``lr_decay * learning_rate`` at the last
+        epoch.
+    batch_size : int
+        Adam: prediction windows per step.
+    window_stride : int or None
+        Adam: training windows of ``horizon`` steps start every ``window_stride`` steps of every training
+        trajectory; None: ``horizon // 2``.
+    joint_linear : {"lstsq", "free"}
+        Adam: (Phi, Gamma) inside the joint loss are the regularised least-squares fit on the batch's
+        encoded pairs, differentiable in the encoder (Otto & Rowley 2019; default), or free parameters
+        trained by Adam at ``koopman_lr_factor * learning_rate``. Measured: free matrices started from
+        the least-squares fit diverge after one epoch even at ``learning_rate=1e-5`` (the truncated
+        least-squares Phi of tanh features is extremely sensitive to the encoder).
+    joint_patience : int
+        Adam: early stopping after this many epochs without improvement of the validation error (the
+        first epochs often raise it before it falls below the pretrained network's).
+    joint_ridge : float
+        Adam, ``joint_linear="lstsq"``: Tikhonov weight relative to the mean squared feature column norm.
+    koopman_lr_factor : float
+        Adam, ``joint_linear="free"``: learning-rate factor of (Phi, Gamma).
 
     Learned attributes: ``A_ (N, N)``, ``B_ (N, m)``, ``weights_`` (dict of float64 arrays, keys as in
     the safetensors file), ``x_min_``, ``x_max_`` (n,) (the normalisation), ``Phi_trained_``,
@@ -162,13 +198,22 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         dtype: str = "float32",
         horizon: int = 50,
         pretrain_iter: int = 60,
-        init_ridge: float = 1e-8,
+        init_ridge: float | None = None,
         loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
         koopman_matrices: str = "lstsq",
         ridge: float = 0.0,
         subsample: int | None = None,
         chunk_size: int | None = 16384,
         n_threads: int | None = None,
+        joint_optimizer: str = "adam",
+        learning_rate: float = 3e-4,
+        lr_decay: float = 0.1,
+        batch_size: int = 512,
+        window_stride: int | None = None,
+        koopman_lr_factor: float = 0.01,
+        joint_linear: str = "lstsq",
+        joint_ridge: float = 1e-12,
+        joint_patience: int = 10,
     ) -> None:
         self.hidden = hidden
         self.lifted = lifted
@@ -192,6 +237,15 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.subsample = subsample
         self.chunk_size = chunk_size
         self.n_threads = n_threads
+        self.joint_optimizer = joint_optimizer
+        self.learning_rate = learning_rate
+        self.lr_decay = lr_decay
+        self.batch_size = batch_size
+        self.window_stride = window_stride
+        self.koopman_lr_factor = koopman_lr_factor
+        self.joint_linear = joint_linear
+        self.joint_ridge = joint_ridge
+        self.joint_patience = joint_patience
 
     # --- hyperparameters ---------------------------------------------------------------------
 
@@ -206,11 +260,16 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             "loss_weights": list(self.loss_weights),
             "koopman_matrices": self.koopman_matrices, "ridge": self.ridge, "subsample": self.subsample,
             "chunk_size": self.chunk_size, "n_threads": self.n_threads,
+            "joint_optimizer": self.joint_optimizer, "learning_rate": self.learning_rate,
+            "lr_decay": self.lr_decay, "batch_size": self.batch_size, "window_stride": self.window_stride,
+            "koopman_lr_factor": self.koopman_lr_factor, "joint_linear": self.joint_linear,
+            "joint_ridge": self.joint_ridge, "joint_patience": self.joint_patience,
         }
 
     @property
     def max_iterations(self) -> int:
-        """``max_iter`` as resolved (None -> 100 for reconstruction, 60 for the joint koopman phase)."""
+        """``max_iter`` as resolved (None -> 100 for reconstruction; for the joint koopman phase 60 Adam
+        epochs, or 60 L-BFGS iterations with ``joint_optimizer="lbfgs"``)."""
         if self.max_iter is not None:
             return int(self.max_iter)
         return 100 if self.training == "reconstruction" else 60
@@ -238,8 +297,15 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         if isinstance(self.random_state, bool) or not isinstance(self.random_state, (int, np.integer)) \
                 or self.random_state < 0:
             raise ConfigError(f"random_state must be a non-negative integer seed, got {self.random_state!r}")
-        for name in ("rho", "min_delta", "ridge", "init_ridge"):
+        if self.joint_optimizer not in JOINT_OPTIMIZERS:
+            raise ConfigError(f"joint_optimizer must be one of {JOINT_OPTIMIZERS}, "
+                              f"got {self.joint_optimizer!r}")
+        if self.joint_linear not in ("lstsq", "free"):
+            raise ConfigError(f"joint_linear must be 'lstsq' or 'free', got {self.joint_linear!r}")
+        for name in ("rho", "min_delta", "ridge", "init_ridge", "joint_ridge"):
             value = getattr(self, name)
+            if name == "init_ridge" and value is None:
+                continue
             if not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value < 0:
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.max_iter is not None:
@@ -249,6 +315,16 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         positive_int("history_size", self.history_size, "the L-BFGS memory, e.g. 50")
         positive_int("horizon", self.horizon, "the prediction window in steps, e.g. 50")
         positive_int("pretrain_iter", self.pretrain_iter, "reconstruction iterations before joint training")
+        positive_int("batch_size", self.batch_size, "prediction windows per Adam step, e.g. 512")
+        positive_int("joint_patience", self.joint_patience, "Adam epochs without improvement, e.g. 10")
+        if self.window_stride is not None:
+            positive_int("window_stride", self.window_stride, "or None for horizon // 2")
+        for name, value in (("learning_rate", self.learning_rate), ("lr_decay", self.lr_decay),
+                            ("koopman_lr_factor", self.koopman_lr_factor)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) \
+                    or not math.isfinite(value) or value <= 0 or (name == "lr_decay" and value > 1):
+                bound = " and <= 1" if name == "lr_decay" else ""
+                raise ConfigError(f"{name} must be a finite number > 0{bound}, got {value!r}")
         lw = tuple(self.loss_weights)
         if len(lw) != 3 or not all(isinstance(w, (int, float)) and math.isfinite(w) and w >= 0 for w in lw) \
                 or lw[0] == 0 and lw[2] == 0:
@@ -343,7 +419,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             if device.type == "cpu":
                 torch.use_deterministic_algorithms(True)
             trainer = _Trainer(self, device, x_min, x_max, data.n_states, data.n_inputs)
-            params, train_info = trainer.run(net_data, validation)
+            params, train_info = trainer.run(net_data, validation, data)
         finally:
             torch.use_deterministic_algorithms(old_det)
             torch.set_num_threads(old_threads)
@@ -743,7 +819,8 @@ class _Trainer:
         w = dict(zip(("reconstruction", "linearity", "prediction"), self.model.loss_weights, strict=True))
         return sum(w[k] * v for k, v in terms.items())
 
-    def run(self, train: TrajectorySet, validation: TrajectorySet | None):
+    def run(self, train: TrajectorySet, validation: TrajectorySet | None,
+            ls_data: TrajectorySet | None = None):
         import torch
 
         model = self.model
@@ -755,17 +832,28 @@ class _Trainer:
             params, rec = self._lbfgs(params, data, "reconstruction", int(model.pretrain_iter), 0,
                                       int(model.pretrain_iter) + model.max_iterations)
             phases.append(rec)
-            params.update(self._init_koopman(params, train))
-            params, joint = self._lbfgs(params, data, "koopman", model.max_iterations, rec["iterations"],
-                                        int(model.pretrain_iter) + model.max_iterations)
+            # the same least squares as the final refit (every training pair, even with subsample): on a
+            # subsample the truncated fit let in barely excited directions with |eigenvalue| ~ 5
+            ls_data = train if ls_data is None else ls_data
+            params.update(self._init_koopman(params, ls_data))
+            if model.joint_optimizer == "adam":
+                params, joint = self._adam_joint(params, train, validation, ls_data, rec["iterations"],
+                                                 int(model.pretrain_iter) + model.max_iterations)
+            else:
+                n_total = int(model.pretrain_iter) + model.max_iterations
+                params, joint = self._lbfgs(params, data, "koopman", model.max_iterations,
+                                            rec["iterations"], n_total)
             phases.append(joint)
         else:
             params, rec = self._lbfgs(params, data, "reconstruction", model.max_iterations, 0,
                                       model.max_iterations)
             phases.append(rec)
         last = phases[-1]
+        optimizer = "L-BFGS (torch, strong Wolfe), full batch"
+        if model.training == "koopman" and model.joint_optimizer == "adam":
+            optimizer += "; joint phase: Adam on mini-batches of prediction windows"
         info = {
-            "optimizer": "L-BFGS (torch, strong Wolfe), full batch",
+            "optimizer": optimizer,
             "dtype": model.dtype,
             "device": str(self.device),
             "torch_version": torch.__version__,
@@ -785,6 +873,7 @@ class _Trainer:
         }
         if model.training == "koopman":
             info["pretraining"] = phases[0]
+            info["joint"] = {k: v for k, v in last.items() if k != "history"}
         return params, info
 
     def _lbfgs(self, init: dict[str, np.ndarray], data, mode: str, max_iter: int, offset: int,
@@ -930,5 +1019,230 @@ class _Trainer:
         # Tikhonov-regularised: the plain fit is rank deficient (cond 1e10..1e13) and its eigenvalues in
         # the barely excited directions are arbitrary (seen: spectral radius 2.7), which makes the
         # multi-step loss overflow; the ridge puts them near 0 and leaves the fit itself unchanged
-        coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(self.model.init_ridge)).coef
+        ridge = self.model.ridge if self.model.init_ridge is None else self.model.init_ridge
+        coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(ridge)).coef
         return {"koopman.Phi": coef[:N].T.copy(), "koopman.Gamma": coef[N:].T.copy()}
+
+    def _windows(self, ts: TrajectorySet, stride: int):
+        """Prediction windows ``x (W, H+1, n)`` (normalised), ``u (W, H, m)`` cut from every trajectory of
+        ``ts`` at starts 0, stride, 2 stride, ... (whole windows only), as torch tensors."""
+        import torch
+
+        H = int(self.model.horizon)
+        starts = np.arange(0, ts.n_steps - H + 1, stride)
+        xn = (ts.x - self.center) / self.scale
+        xw = np.stack([xn[:, s:s + H + 1] for s in starts], axis=1).reshape(-1, H + 1, self.n)
+        uw = np.stack([ts.u[:, s:s + H] for s in starts], axis=1).reshape(-1, H, self.m)
+        return (torch.tensor(xw, dtype=self.tdtype, device=self.device),
+                torch.tensor(uw, dtype=self.tdtype, device=self.device))
+
+    def _window_losses(self, p, xw, uw) -> dict[str, Any]:
+        """Reconstruction, one-step latent linearity and multi-step prediction (through the decoder,
+        normalised units) on windows ``xw (W, H+1, n)``, ``uw (W, H, m)``; each prediction starts from
+        the encoded first state of its window."""
+        import torch
+
+        z = self._encode(p, xw)  # (W, H+1, N)
+        Phi, Gamma = p["koopman.Phi"], p["koopman.Gamma"]
+        gu = uw @ Gamma.T
+        zk, preds = z[:, 0], []
+        for gu_j in gu.unbind(dim=1):
+            zk = zk @ Phi.T + gu_j
+            preds.append(zk)
+        zp = torch.stack(preds, dim=1)  # (W, H, N)
+        return {
+            "reconstruction": ((self._decode(p, z) - xw) ** 2).mean(),
+            "linearity": ((z[:, 1:] - z[:, :-1] @ Phi.T - gu) ** 2).mean(),
+            "prediction": ((self._decode(p, zp) - xw[:, 1:]) ** 2).mean(),
+        }
+
+    def _refit_window_mse(self, params: dict[str, np.ndarray], ls_data: TrajectorySet,
+                          validation: TrajectorySet) -> float:
+        """The validation window MSE (normalised units, back-to-back windows of ``horizon``) of the model
+        that `fit` will return with these network weights: (Phi, Gamma) by the same least squares as
+        the final refit (`koopman_uq.linalg.lstsq`, ``ridge``) on every pair of ``ls_data``."""
+        def enc(x):
+            h = np.tanh(((x - self.center) / self.scale) @ params["encoder.0.weight"].T
+                        + params["encoder.0.bias"])
+            return np.tanh(h @ params["encoder.1.weight"].T + params["encoder.1.bias"])
+
+        def dec(z):
+            return np.tanh(z @ params["decoder.0.weight"].T + params["decoder.0.bias"]) \
+                @ params["decoder.1.weight"].T
+
+        N, m = self.N, self.m
+        z = enc(ls_data.x)
+        feats = np.concatenate([z[:, :-1], ls_data.u], axis=-1).reshape(-1, N + m)
+        coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(self.model.ridge)).coef
+        A, B = coef[:N].T, coef[N:].T
+        H = int(self.model.horizon)
+        n_win = validation.n_steps // H
+        xn = (validation.x - self.center) / self.scale
+        zk = enc(validation.x[:, 0:n_win * H:H])
+        err = 0.0
+        with np.errstate(over="ignore", invalid="ignore"):
+            for j in range(1, H + 1):
+                zk = zk @ A.T + validation.u[:, j - 1:n_win * H:H][:, :n_win] @ B.T
+                err += float(np.sum((dec(zk) - xn[:, j:n_win * H + 1:H][:, :n_win]) ** 2))
+        out = err / (validation.n_trajectories * n_win * H * self.n)
+        return out if math.isfinite(out) else math.inf
+
+    def _adam_joint(self, init: dict[str, np.ndarray], train: TrajectorySet,
+                    validation: TrajectorySet | None, ls_data: TrajectorySet, offset: int, n_total: int):
+        """Joint phase with Adam: up to ``max_iter`` epochs over seeded mini-batches of prediction
+        windows, learning rate decayed geometrically to ``lr_decay * learning_rate`` at the last epoch,
+        objective ``w_rec * reconstruction + w_lin * linearity + w_pred * prediction + rho * sum W^2``.
+        Early stopping on the multi-step prediction error of the validation windows (``patience``
+        epochs without a relative improvement of ``min_delta``), keeping the best weights."""
+        import torch
+
+        model = self.model
+        t0 = time.perf_counter()
+        H = int(model.horizon)
+        stride = int(model.window_stride) if model.window_stride is not None else max(1, H // 2)
+        xw, uw = self._windows(train, stride)
+        val_w = self._windows(validation, H) if validation is not None else None  # back to back
+        # float64 whatever ``dtype``: the least-squares Phi of the tanh features is so ill-conditioned
+        # (eigenvector condition ~1e6+) that rounding it to float32 moved its spectral radius from 1.0000
+        # to 1.46 and made every 50-step rollout diverge (measured, n1 = N = 60, paper's data)
+        tdtype = torch.float64
+        xw, uw = xw.to(tdtype), uw.to(tdtype)
+        if val_w is not None:
+            val_w = (val_w[0].to(tdtype), val_w[1].to(tdtype))
+        p = {k: torch.tensor(v, dtype=tdtype, device=self.device, requires_grad=True)
+             for k, v in init.items()}
+        weights = [p[k] for k in _WEIGHT_KEYS]
+        wts = dict(zip(("reconstruction", "linearity", "prediction"), model.loss_weights, strict=True))
+        rho = float(model.rho)
+        n_epochs = model.max_iterations
+        lr = float(model.learning_rate)
+        net = [v for k, v in p.items() if k not in _KOOPMAN_KEYS]
+        lin = [p[k] for k in _KOOPMAN_KEYS]
+        ls_mode = model.joint_linear == "lstsq"
+        groups = [{"params": net, "lr": lr}]
+        if not ls_mode:
+            groups.append({"params": lin, "lr": lr * float(model.koopman_lr_factor)})
+        else:
+            for v in lin:
+                v.requires_grad_(False)
+        opt = torch.optim.Adam(groups)
+        N, m = self.N, self.m
+        ridge_rel = float(model.joint_ridge)
+
+        def ls_fit(wx, wu):
+            """(Phi, Gamma) by Tikhonov-regularised least squares on the encoded pairs of the windows,
+            differentiable in the encoder (Otto & Rowley 2019): QR of the augmented data matrix
+            ``[F; sqrt(lam) I]`` with ``lam = joint_ridge * mean squared feature`` (no normal equations)."""
+            z = self._encode(p, wx)
+            F = torch.cat([z[:, :-1], wu], dim=-1).reshape(-1, N + m)
+            Y = z[:, 1:].reshape(-1, N)
+            lam = ridge_rel * (F ** 2).sum() / (N + m)
+            eye = torch.eye(N + m, dtype=F.dtype, device=F.device)
+            Q, R = torch.linalg.qr(torch.cat([F, torch.sqrt(lam) * eye], dim=0))
+            C = torch.linalg.solve_triangular(R, Q[:F.shape[0]].T @ Y, upper=True)
+            return C[:N].T, C[N:].T
+
+        def refresh_linear() -> None:
+            # the stored (Phi, Gamma) = the regularised least squares on every training window
+            if ls_mode:
+                with torch.no_grad():
+                    Phi, Gamma = ls_fit(xw, uw)
+                    p["koopman.Phi"].copy_(Phi)
+                    p["koopman.Gamma"].copy_(Gamma)
+        gamma = float(model.lr_decay) ** (1.0 / max(1, n_epochs - 1))
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
+        rng = np.random.default_rng([int(model.random_state), 1])  # own stream, independent of the init
+        n_win, bs = xw.shape[0], int(model.batch_size)
+
+        def evaluate(wx, wu) -> dict[str, float]:
+            with torch.no_grad():
+                out: dict[str, float] = {}
+                for i in range(0, wx.shape[0], 4096):
+                    frac = min(4096, wx.shape[0] - i) / wx.shape[0]
+                    for k, v in self._window_losses(p, wx[i:i + 4096], wu[i:i + 4096]).items():
+                        out[k] = out.get(k, 0.0) + float(v) * frac
+            return out
+
+        def snapshot() -> dict[str, np.ndarray]:
+            return {k: v.detach().to("cpu", torch.float64).numpy().copy() for k, v in p.items()}
+
+        refresh_linear()
+        init_radius = float(np.max(np.abs(np.linalg.eigvals(p["koopman.Phi"].detach().cpu().numpy()))))
+        best, best_epoch = snapshot(), 0
+        best_val = self._refit_window_mse(best, ls_data, validation) if val_w is not None else math.inf
+        initial_val = best_val
+        history: list[dict[str, Any]] = []
+        bad, epoch, stopped, n_steps, n_nonfinite = 0, 0, "max_iter", 0, 0
+        while epoch < n_epochs:
+            order = torch.as_tensor(rng.permutation(n_win), device=self.device)
+            train_sum, seen = 0.0, 0
+            for i in range(0, n_win, bs):
+                idx = order[i:i + bs]
+                q = p
+                if ls_mode:
+                    Phi, Gamma = ls_fit(xw[idx], uw[idx])
+                    q = {**p, "koopman.Phi": Phi, "koopman.Gamma": Gamma}
+                terms = self._window_losses(q, xw[idx], uw[idx])
+                loss = sum(wts[k] * v for k, v in terms.items() if wts[k] > 0)
+                if rho > 0:
+                    loss = loss + rho * sum((w_ ** 2).sum() for w_ in weights)
+                if not torch.isfinite(loss):
+                    n_nonfinite += 1  # a diverging batch: skip its step
+                    continue
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                n_steps += 1
+                train_sum += float(loss.detach()) * idx.shape[0]
+                seen += idx.shape[0]
+            sched.step()
+            epoch += 1
+            refresh_linear()
+            record: dict[str, Any] = {"iteration": epoch, "train": train_sum / max(seen, 1),
+                                      "lr": float(opt.param_groups[0]["lr"])}
+            if val_w is not None:
+                now = snapshot()
+                val_refit = self._refit_window_mse(now, ls_data, validation)
+                record.update({"validation": val_refit, "validation_terms": evaluate(*val_w)})
+                if val_refit < best_val * (1.0 - float(model.min_delta)):
+                    best_val, best_epoch, best, bad = val_refit, epoch, now, 0
+                else:
+                    bad += 1
+            else:
+                best_epoch, best = epoch, snapshot()
+            history.append(record)
+            if model.progress is not None:
+                msg = f"koopman train {record['train']:.3e}" + (
+                    f" val {best_val:.3e}" if val_w is not None else "")
+                model.progress(offset + epoch, n_total, msg)
+            if seen == 0:
+                stopped = "nonfinite"
+                break
+            if val_w is not None and bad >= int(model.joint_patience):
+                stopped = "early_stopping"
+                break
+        if model.progress is not None and epoch < n_epochs:
+            model.progress(offset + n_epochs, n_total, f"koopman {stopped}")
+        if history:
+            history[-1]["train_terms"] = evaluate(xw, uw)  # at the last weights, over all windows
+        return best, {
+            "mode": "koopman",
+            "optimizer": "adam",
+            "iterations": epoch,
+            "epochs": epoch,
+            "adam_steps": n_steps,
+            "function_evaluations": n_steps,
+            "nonfinite_evaluations": n_nonfinite,
+            "n_windows": int(n_win),
+            "spectral_radius_init": init_radius,
+            "window_stride": stride,
+            "stopped": stopped,
+            "best_iteration": best_epoch,
+            "best_validation_loss": best_val if val_w is not None else None,
+            "initial_validation_loss": initial_val if val_w is not None else None,
+            "validation_metric": "multi-step prediction MSE (normalised units) over back-to-back validation "
+                                 "windows of the least-squares refit on every training pair (the returned "
+                                 "model); validation_terms: the losses with the trained (Phi, Gamma)",
+            "history": history,
+            "time_s": time.perf_counter() - t0,
+        }
