@@ -727,7 +727,8 @@ class _Trainer:
     Reconstruction training is one L-BFGS run. Koopman training is two: the reconstruction run (up to
     ``pretrain_iter`` iterations; a random network makes the joint objective collapse to a near-constant
     latent state that satisfies linearity trivially), then (Phi, Gamma) initialised by least squares on
-    the pretrained encoder and the joint run (up to ``max_iter`` iterations).
+    the pretrained encoder (every training pair, the final refit's least squares) and the joint run (up
+    to ``max_iter`` Adam epochs, `_adam_joint`, or L-BFGS iterations with ``joint_optimizer="lbfgs"``).
     """
 
     def __init__(self, model: AutoencoderKoopman, device, x_min, x_max, n: int, m: int) -> None:
