@@ -32,14 +32,19 @@ certificates assumes that); the matrices of the joint loss (on all training wind
 ``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
 ``joint_optimizer="lbfgs"`` keeps the earlier full-batch L-BFGS joint phase with free (Phi, Gamma).
 
-Measured (n1 = N = 60, paper's data, networks on a 150-trajectory subsample, 2 loaded CPU cores): the
-final truncated least squares on the tanh features (cond ~1e12, numerical rank 44-55) predicts 50-step
-validation windows ~6x better than any ridge-regularised fit (MSE 6.7e-5 vs 4e-4 normalised at relative
-ridge 1e-12): its accuracy lives in barely excited directions, and any Adam step on free matrices (or a
-float32 rounding of Phi, which moved its spectral radius from 1.0000 to 1.46) destroys it. The Adam
-phase trains stably, but lowers the validation window error of the returned model only by ~0.4 %, and the
-paper's 7 s test error stays within the seed-to-seed spread of the reconstruction model: the koopman
-variant does not beat the reconstruction model or EDMD (numbers in the H7 report / issue 3).
+Measured (paper's data, split (0.7, 0.2, 0.1) seed 0, seed 0, 2 loaded CPU cores; H7): the final
+truncated least squares on the tanh features (cond ~1e12, numerical rank 44-55) predicts 50-step
+validation windows ~6x better than a ridge-regularised fit (relative ridge 1e-12): its accuracy lives in
+barely excited directions, and any Adam step on free matrices (or a float32 rounding of Phi, which moved
+its spectral radius from 1.0000 to 1.46) destroys it; hence float64 and the in-loop least squares. On
+the full training split the Adam phase lowers the 50-step validation window MSE (normalised) of the
+returned model: n1 = N = 20 from 4.9e-4 (pretrained, 60 iterations; reconstruction model after 100: 5.8e-4)
+to 2.0e-4 (60 epochs, 81 s) or 1.6e-4 (``window_stride=5``, 30 epochs); n1 = N = 60 from 7.0e-5
+(reconstruction model after 100 iterations: 6.3e-5) to 4.9e-5 (``window_stride=5``, 30 epochs, 773 s on
+the loaded machine). On the single 7 s paper test this did not translate into a uniform gain (n1 = 60:
+ME 0.310 / 0.389 vs 0.286 / 0.521 for the reconstruction model; n1 = 20: 0.363 / 0.668 vs 0.313 / 0.613),
+and at n1 = 60 the refitted Phi had spectral radius 1.00015. On a 150-trajectory subsample the phase
+improved the validation error by only ~0.4 %.
 
 Training runs in torch (``dtype`` float32 by default: see `AutoencoderKoopman`); the fitted model is
 stored and evaluated in numpy float64, so `lift`, `decode`, `decoder_network` and saved files do not need
