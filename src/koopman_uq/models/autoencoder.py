@@ -53,7 +53,6 @@ torch and agree to rounding.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -65,7 +64,7 @@ import numpy as np
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError, NotFittedError
-from koopman_uq.io import atomic_write, write_json
+from koopman_uq.io import atomic_write
 from koopman_uq.linalg import lstsq
 from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
 
@@ -617,29 +616,11 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             tensors["koopman.Gamma"] = np.ascontiguousarray(self.Gamma_trained_, dtype=np.float64)
         atomic_write(directory / "weights.safetensors",
                      lambda p: save_file(tensors, p, metadata={"format_version": str(FORMAT_VERSION)}))
-
-        def write_npz(p: Path) -> None:
-            with open(p, "wb") as fh:
-                np.savez(fh, A=self.A_, B=self.B_)
-
-        atomic_write(directory / "koopman.npz", write_npz)
-        meta = {
-            "kind": self.kind,
-            "format_version": FORMAT_VERSION,
-            "hyperparameters": self.get_params(),
-            "n_states": self.n_states_,
-            "n_inputs": self.n_inputs_,
-            "n_lifted": self.n_lifted_,
-            "dt": self.dt_,
-            "state_names": list(self.state_names_),
-            "input_names": list(self.input_names_),
-            "normalisation": {"method": "minmax [-1, 1]", "x_min": self.x_min_.tolist(),
-                              "x_max": self.x_max_.tolist()},
-            "files": {"weights": "weights.safetensors", "koopman": "koopman.npz"},
-            "fit_info": self.fit_info_,
-        }
-        write_json(directory / "model.json", meta)
-        return directory
+        normalisation = {"method": "minmax [-1, 1]", "x_min": self.x_min_.tolist(),
+                         "x_max": self.x_max_.tolist()}
+        return self._write_folder(directory, FORMAT_VERSION, {"koopman.npz": {"A": self.A_, "B": self.B_}},
+                                  normalisation=normalisation,
+                                  files={"weights": "weights.safetensors", "koopman": "koopman.npz"})
 
     @classmethod
     def load(cls, directory: str | Path) -> AutoencoderKoopman:
@@ -648,55 +629,30 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         from safetensors.numpy import load_file
 
         directory = Path(directory)
-        meta_path = directory / "model.json"
+        meta = cls._read_meta(directory, FORMAT_VERSION)
         try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ModelFileError(f"{meta_path} not found: is {directory} a model folder written by "
-                                 "`koopman-uq fit`?") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ModelFileError(f"{meta_path} is corrupt ({exc}); re-run `koopman-uq fit`") from exc
-        try:
-            if meta["kind"] != cls.kind:
-                raise ModelFileError(f"{meta_path} holds a {meta['kind']!r} model, not {cls.kind!r}; "
-                                     "use koopman_uq.models.load_model")
-            if meta["format_version"] != FORMAT_VERSION:
-                raise ModelFileError(f"{meta_path} has format_version {meta['format_version']!r}; this "
-                                     f"koopman-uq reads version {FORMAT_VERSION}: re-run `koopman-uq fit`")
             hp = dict(meta["hyperparameters"])
             hp["loss_weights"] = tuple(hp["loss_weights"])
             hp["device"] = "cpu"  # a loaded model evaluates in numpy; re-training picks its own device
             model = cls(**hp)
-            n, m, N = int(meta["n_states"]), int(meta["n_inputs"]), int(meta["n_lifted"])
             norm = meta["normalisation"]
             x_min = np.asarray(norm["x_min"], dtype=float)
             x_max = np.asarray(norm["x_max"], dtype=float)
             files = meta["files"]
-            dt = float(meta["dt"])
-            state_names = tuple(meta["state_names"])
-            input_names = tuple(meta["input_names"])
-            fit_info = meta["fit_info"]
-        except ModelFileError:
-            raise
+            n1 = int(hp["hidden"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise ModelFileError(f"{meta_path} lacks or garbles a field ({type(exc).__name__}: {exc}); "
-                                 "re-run `koopman-uq fit`") from exc
+            raise ModelFileError(f"{directory / 'model.json'} lacks or garbles a field "
+                                 f"({type(exc).__name__}: {exc}); re-run `koopman-uq fit`") from exc
+        model._restore_common(meta, directory)
+        n, m, N = model.n_states_, model.n_inputs_, model.n_lifted_
         w_path = directory / files["weights"]
-        k_path = directory / files["koopman"]
         try:
             tensors = load_file(w_path)
         except FileNotFoundError:
             raise ModelFileError(f"{w_path} not found; the model folder is incomplete") from None
         except (SafetensorError, OSError, ValueError) as exc:
             raise ModelFileError(f"{w_path} is not a readable safetensors file ({exc})") from exc
-        try:
-            with np.load(k_path, allow_pickle=False) as f:
-                A, B = np.asarray(f["A"], dtype=float), np.asarray(f["B"], dtype=float)
-        except FileNotFoundError:
-            raise ModelFileError(f"{k_path} not found; the model folder is incomplete") from None
-        except (KeyError, ValueError, OSError, EOFError) as exc:
-            raise ModelFileError(f"{k_path} is not a readable .npz with arrays A and B ({exc})") from exc
-        n1 = int(hp["hidden"])
+        AB = cls._read_arrays(directory / files["koopman"], {"A": (N, N), "B": (N, m)})
         expected = {"encoder.0.weight": (n1, n), "encoder.0.bias": (n1,), "encoder.1.weight": (N, n1),
                     "encoder.1.bias": (N,), "decoder.0.weight": (n1, N), "decoder.0.bias": (n1,),
                     "decoder.1.weight": (n, n1)}
@@ -706,11 +662,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             if key not in tensors or tensors[key].shape != shape:
                 got = tensors[key].shape if key in tensors else "missing"
                 raise ModelFileError(f"{w_path}: tensor {key!r} should have shape {shape}, got {got}")
-        checks = {"A": (A, (N, N)), "B": (B, (N, m)), "x_min": (x_min, (n,)), "x_max": (x_max, (n,))}
-        for name, (arr, shape) in checks.items():
-            if arr.shape != shape:
-                raise ModelFileError(f"{directory}: {name} should have shape {shape}, got {arr.shape}")
-        arrays = [A, B, x_min, x_max, *tensors.values()]
+        if x_min.shape != (n,) or x_max.shape != (n,):
+            raise ModelFileError(f"{directory}: the normalisation range should have shape ({n},)")
+        arrays = [x_min, x_max, *tensors.values()]
         if not all(np.all(np.isfinite(a)) for a in arrays) or np.any(x_max <= x_min):
             raise ModelFileError(f"{directory}: the stored arrays contain NaN/Inf or an empty range")
         model.weights_ = {k: np.asarray(tensors[k], dtype=float) for k in _NET_KEYS}
@@ -718,11 +672,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             model.Phi_trained_ = np.asarray(tensors["koopman.Phi"], dtype=float)
             model.Gamma_trained_ = np.asarray(tensors["koopman.Gamma"], dtype=float)
         model.x_min_, model.x_max_ = x_min, x_max
-        model.n_states_, model.n_inputs_, model.n_lifted_ = n, m, N
-        model.dt_ = dt
-        model.state_names_, model.input_names_ = state_names, input_names
-        model.fit_info_ = fit_info
-        model.A_, model.B_ = A, B
+        model.A_, model.B_ = AB["A"], AB["B"]
         return model
 
 
