@@ -127,18 +127,8 @@ class Zonotope(AbstractSet):
         directions, each improved by ascent ``d <- v / ||v||`` (every ``v`` is in the set)."""
         if self.n_generators <= EXACT_VERTEX_LIMIT:
             return self._vertex_max()
-        rng = np.random.default_rng(random_state)
-        D = unit_directions(self.dim, n_random, rng)
-        best = float(np.linalg.norm(self.center))
-        for _ in range(n_ascent):
-            V = self.vertex(D)
-            nv = np.linalg.norm(V, axis=1)
-            best = max(best, float(nv.max()))
-            keep = nv > 0
-            if not np.any(keep):
-                break
-            D = V[keep] / nv[keep, None]
-        return best
+        return _ascent_norm_lower(self, n_random, n_ascent, random_state,
+                                  float(np.linalg.norm(self.center)))
 
     def _vertex_max(self) -> float:
         """Exact maximum of the (convex) norm over the vertices: all sign patterns."""
@@ -148,6 +138,21 @@ class Zonotope(AbstractSet):
         signs = np.array(list(itertools.product((-1.0, 1.0), repeat=q)))
         V = self.center + signs @ self.generators.T
         return float(np.linalg.norm(V, axis=1).max())
+
+
+def _ascent_norm_lower(zonotope, n_random: int, n_ascent: int, random_state: int, best: float) -> float:
+    """Largest norm of vertices found from the signed axes and random directions, each improved by
+    ascent ``d <- v / ||v||`` (every vertex lies in the set, so this is a lower bound)."""
+    D = unit_directions(zonotope.dim, n_random, np.random.default_rng(random_state))
+    for _ in range(n_ascent):
+        V = zonotope.vertex(D)
+        nv = np.linalg.norm(V, axis=1)
+        best = max(best, float(nv.max()))
+        keep = nv > 0
+        if not np.any(keep):
+            break
+        D = V[keep] / nv[keep, None]
+    return best
 
 
 def _zonotope_norm_upper(center: np.ndarray, G: np.ndarray) -> float:
@@ -284,15 +289,4 @@ class PowerSumZonotope(AbstractSet):
 
     def norm2_lower(self, n_random: int = 32, n_ascent: int = 3, random_state: int = 0) -> float:
         """Largest norm of streamed vertices (signed axes + random directions, ascent steps)."""
-        rng = np.random.default_rng(random_state)
-        D = unit_directions(self.dim, n_random, rng)
-        best = 0.0
-        for _ in range(max(1, n_ascent)):
-            V = self.vertex(D)
-            nv = np.linalg.norm(V, axis=1)
-            best = max(best, float(nv.max()))
-            keep = nv > 0
-            if not np.any(keep):
-                break
-            D = V[keep] / nv[keep, None]
-        return best
+        return _ascent_norm_lower(self, n_random, max(1, n_ascent), random_state, 0.0)
