@@ -1,4 +1,4 @@
-"""Small models for the tube tests: a linear lifted model with a chosen lifting and decoder."""
+"""Small models and decoders for the certification tests (tubes, Lipschitz bounds, decoder bounds)."""
 
 from __future__ import annotations
 
@@ -69,3 +69,16 @@ def random_tanh_decoder(rng, N, n1, n, scale=1.0):
     b0 = rng.normal(size=n1) * 0.3
     W1 = rng.normal(size=(n, n1)) / np.sqrt(n1)
     return DecoderNetwork(weights=(W0, W1), biases=(b0, np.zeros(n)), activation="tanh")
+
+
+def random_decoder(N, hidden, n_out=2, seed=0, out_scale=3.0):
+    """A tanh decoder ``N -> hidden... -> n_out`` with seeded weights of realistic scale."""
+    rng = np.random.default_rng(seed)
+    ws, bs, prev = [], [], N
+    for h in hidden:
+        ws.append(rng.normal(size=(h, prev)) * 1.5 / np.sqrt(prev))
+        bs.append(rng.normal(size=h) * 0.5)
+        prev = h
+    ws.append(rng.normal(size=(n_out, prev)) * out_scale / np.sqrt(prev))
+    bs.append(rng.normal(size=n_out))
+    return DecoderNetwork(tuple(ws), tuple(bs))

@@ -2,6 +2,7 @@ import itertools
 
 import numpy as np
 import pytest
+from _tube_fixtures import random_decoder
 
 from koopman_uq.certify.decoder_bounds import (
     LatentBox,
@@ -17,18 +18,6 @@ from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 from koopman_uq.models.base import DecoderNetwork
 
 SOUND = ("interval", "linear", "lipschitz", "saturation", "combined")
-
-
-def random_decoder(N, hidden, n_out=2, seed=0):
-    rng = np.random.default_rng(seed)
-    ws, bs, prev = [], [], N
-    for h in hidden:
-        ws.append(rng.normal(size=(h, prev)) * 1.5 / np.sqrt(prev))
-        bs.append(rng.normal(size=h) * 0.5)
-        prev = h
-    ws.append(rng.normal(size=(n_out, prev)) * 3.0 / np.sqrt(prev))
-    bs.append(rng.normal(size=n_out))
-    return DecoderNetwork(tuple(ws), tuple(bs))
 
 
 def samples_in_box(rng, lo, hi, n):

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from _tube_fixtures import random_decoder
 
 import koopman_uq.certify.lipschitz as lip
 from koopman_uq.certify.lipschitz import (
@@ -13,18 +14,6 @@ from koopman_uq.certify.lipschitz import (
 )
 from koopman_uq.exceptions import CertificationError, ConfigError
 from koopman_uq.models.base import DecoderNetwork
-
-
-def random_decoder(N, hidden, n_out=2, seed=0, out_scale=3.0):
-    rng = np.random.default_rng(seed)
-    ws, bs, prev = [], [], N
-    for h in hidden:
-        ws.append(rng.normal(size=(h, prev)) * 1.5 / np.sqrt(prev))
-        bs.append(rng.normal(size=h) * 0.5)
-        prev = h
-    ws.append(rng.normal(size=(n_out, prev)) * out_scale / np.sqrt(prev))
-    bs.append(rng.normal(size=n_out))
-    return DecoderNetwork(tuple(ws), tuple(bs))
 
 
 def max_sampled_ratio(dec, rng, n=4000):
