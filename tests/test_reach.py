@@ -185,3 +185,22 @@ def test_reanchored_tube_restarts_at_measurements_and_covers():
         assert tr.radius[10] == pytest.approx(0.0, abs=1e-12) and tr.method == "reach@10"
         if tube.check_assumption(None, x, u).n_violations == 0:
             assert np.all(np.linalg.norm(x - x_hat, axis=1) <= tr.radius + 1e-9)
+
+
+def test_a_repeated_fit_is_reused_and_changed_options_or_data_refit():
+    train, val, traj, rng = _system(n=2, nt=60, T=40)
+    first = ReachTube(cell_size=0.5, pool_points=0).fit(None, train, val)
+    again = ReachTube(cell_size=0.5, pool_points=0).fit("another model", train, val)
+    m1, a1 = first.state()
+    m2, a2 = again.state()
+    for k in a1:
+        np.testing.assert_array_equal(a1[k], a2[k])
+    assert m1["margin_value"] == m2["margin_value"]
+    x0, u = val.x[0, 0], val.u[0]
+    roll = type("R", (), {"x": val.x[0]})()
+    np.testing.assert_array_equal(first.radius(None, x0, u, roll).radius,
+                                  again.radius(None, x0, u, roll).radius)
+    safer = ReachTube(cell_size=0.5, pool_points=0, safety=4.0).fit(None, train, val)
+    assert safer.margin_ > first.margin_
+    other = ReachTube(cell_size=0.5, pool_points=0).fit(None, traj(60, 40, rng), val)
+    assert not np.array_equal(other.state()[1]["theta"], a1["theta"])
