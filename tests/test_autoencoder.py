@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 from koopman_uq.data import TrajectorySet  # noqa: E402
 from koopman_uq.exceptions import ConfigError, DimensionError, ModelFileError, NotFittedError  # noqa: E402
 from koopman_uq.models import load_model  # noqa: E402
-from koopman_uq.models.autoencoder import AutoencoderKoopman  # noqa: E402
+from koopman_uq.models.autoencoder import STABILITY_TOL, AutoencoderKoopman  # noqa: E402
 
 
 def _vdp_rk4(x, u, dt):
@@ -144,20 +144,28 @@ def test_predict_lifts_once_and_iterates_the_linear_model(fitted, small):
 
 def test_koopman_training_never_predicts_worse_than_its_pretrained_network(fitted, fitted_koopman, small):
     # Both start from the same reconstruction run (same seed, 150 iterations, same early stopping); the
-    # joint phase keeps an epoch only if the returned model (least-squares refit) predicts the validation
-    # windows (20 steps, normalised units) better, so it cannot end worse than the reconstruction model.
+    # joint phase keeps an epoch only if the returned model (least-squares refit) predicts the full
+    # validation trajectories (60 steps, normalised units) better, or if it is stable (spectral radius
+    # <= 1 + 1e-3) where the reconstruction model is not: it never ends worse in the same stability class.
     _, val = small
     info = fitted_koopman.fit_info_
     assert info["pretraining"]["iterations"] == fitted.fit_info_["iterations"]
     assert set(info["history"][-1]["train_terms"]) == {"reconstruction", "linearity", "prediction"}
-    mse_recon = fitted._window_mse(val, fitted.A_, fitted.B_, horizon=20)
-    mse_koopman = fitted_koopman._window_mse(val, fitted_koopman.A_, fitted_koopman.B_, horizon=20)
+    assert info["joint"]["validation_horizon"] == val.n_steps
+    mse_recon = fitted._window_mse(val, fitted.A_, fitted.B_, horizon=val.n_steps)
+    mse_koopman = fitted_koopman._window_mse(val, fitted_koopman.A_, fitted_koopman.B_, horizon=val.n_steps)
     assert info["joint"]["initial_validation_loss"] == pytest.approx(mse_recon, rel=1e-9)
-    assert mse_koopman <= mse_recon * (1 + 1e-9)
+    assert info["joint"]["spectral_radius_init"] == pytest.approx(fitted.spectral_radius, rel=1e-9)
+    tol = 1 + STABILITY_TOL
+    if (fitted_koopman.spectral_radius <= tol) == (fitted.spectral_radius <= tol):
+        assert mse_koopman <= mse_recon * (1 + 1e-9)
+    else:
+        assert fitted_koopman.spectral_radius <= tol < fitted.spectral_radius
     cmp = info["koopman_vs_lstsq"]
     assert cmp["window_mse_train_lstsq"] == pytest.approx(
         fitted_koopman._window_mse(small[0], fitted_koopman.A_, fitted_koopman.B_), rel=1e-12)
-    assert cmp["window_mse_validation_lstsq"] == pytest.approx(mse_koopman, rel=1e-12)
+    assert cmp["window_mse_validation_lstsq"] == pytest.approx(
+        fitted_koopman._window_mse(val, fitted_koopman.A_, fitted_koopman.B_, horizon=20), rel=1e-12)
     assert cmp["rel_diff_Phi"] > 0
 
 
@@ -295,12 +303,51 @@ def test_adam_joint_phase_validates_the_returned_model_and_never_ends_worse(smal
     joint = a.fit_info_["joint"]
     assert joint["optimizer"] == "adam" and joint["adam_steps"] > 0
     assert joint["best_validation_loss"] <= joint["initial_validation_loss"]
-    assert a._window_mse(val, a.A_, a.B_, horizon=20) == pytest.approx(joint["best_validation_loss"],
-                                                                        rel=1e-9)
-    vals = [h["validation"] for h in a.fit_info_["history"]]
-    lowest = min([joint["initial_validation_loss"], *vals])
-    assert lowest <= joint["best_validation_loss"] <= lowest * (1 + a.min_delta)  # min_delta: improvement
+    assert a._window_mse(val, a.A_, a.B_, horizon=val.n_steps) == pytest.approx(
+        joint["best_validation_loss"], rel=1e-9)
+    # the kept epoch is the best of those whose refitted Phi is stable (if any is), and its radius is
+    # that of the returned model
+    hist = [(joint["initial_validation_loss"], joint["spectral_radius_init"])] + [
+        (h["validation"], h["spectral_radius"]) for h in a.fit_info_["history"]]
+    tol = 1 + STABILITY_TOL
+    pool = [v for v, r in hist if r <= tol] or [v for v, _ in hist]
+    lowest = min(pool)
+    assert lowest <= joint["best_validation_loss"] <= lowest / (1 - a.min_delta)  # min_delta: improvement
+    assert joint["spectral_radius_best"] == pytest.approx(a.spectral_radius, rel=1e-9)
+    assert a.fit_info_["stable"] == (a.spectral_radius <= tol)
     b = AutoencoderKoopman(**kw).fit(train, val)
     for k in a.weights_:
         np.testing.assert_array_equal(a.weights_[k], b.weights_[k])
     np.testing.assert_array_equal(a.Phi_trained_, b.Phi_trained_)
+
+
+@pytest.mark.parametrize("radii, kept", [
+    ((1.0, 1.01, 0.999, 1.0), 2),      # epoch 1 validates best but is unstable: the best stable one, 2
+    ((1.2, 1.01, 1.05, 1.3), 1),       # nothing stable: the best validation error
+    ((1.2, 1.3, 1.0005, 1.2), 2),      # the pretrained network unstable: the only stable epoch
+])
+def test_joint_phase_prefers_the_best_epoch_with_a_stable_refit(small, monkeypatch, caplog, radii, kept):
+    # Scripted (validation error, spectral radius) per validated epoch (epoch 0 = the pretrained network);
+    # the kept weights must be those validated at the selected epoch.
+    from koopman_uq.models import autoencoder as ae
+
+    errors = (1.0, 0.5, 0.8, 0.9)
+    seen: list[dict] = []
+
+    def scripted(self, params, ls_data, validation, horizon):
+        seen.append({k: v.copy() for k, v in params.items()})
+        i = len(seen) - 1
+        return errors[i], radii[i]
+
+    monkeypatch.setattr(ae._Trainer, "_refit_window_mse", scripted)
+    train, val = small
+    with caplog.at_level("WARNING", logger="koopman_uq.models.autoencoder"):
+        model = AutoencoderKoopman(hidden=4, training="koopman", horizon=10, pretrain_iter=5, max_iter=3,
+                                   joint_patience=5, batch_size=32, n_threads=1).fit(train, val)
+    joint = model.fit_info_["joint"]
+    assert len(seen) == 4 and joint["best_iteration"] == kept
+    assert joint["best_validation_loss"] == errors[kept] and joint["spectral_radius_best"] == radii[kept]
+    for k in model.weights_:
+        np.testing.assert_array_equal(model.weights_[k], seen[kept][k])
+    # epoch 1 has the lowest error: passing it over for a stable epoch is logged
+    assert ("keeping the best stable epoch" in caplog.text) == (kept != 1)

@@ -74,6 +74,7 @@ FORMAT_VERSION = 1
 TRAINING_MODES = ("reconstruction", "koopman")
 KOOPMAN_MATRICES = ("lstsq", "trained")
 JOINT_OPTIMIZERS = ("adam", "lbfgs")
+STABILITY_TOL = 1e-3  # koopman training prefers epochs whose refitted Phi has spectral radius <= 1 + this
 DTYPES = ("float32", "float64")
 
 # Network parameter names (also the safetensors keys); weights are (out, in), as in torch.
@@ -132,9 +133,14 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         Koopman training: Tikhonov weight of the least-squares fit (on every training pair) that
         initialises (Phi, Gamma) for the joint phase; None (default): ``ridge``, i.e. the same fit as the
         final refit.
-    horizon : int
-        Koopman training: prediction window length in steps (windows are cut back to back from each
-        training trajectory, so every state after the first is a prediction target once).
+    horizon : int or sequence of int
+        Koopman training: prediction window length in steps. A non-decreasing sequence such as
+        ``(50, 100, 200)`` is a curriculum: the Adam epochs are split into equal stages, one per horizon
+        (each stage restarts the early-stopping count). The L-BFGS joint phase uses the last horizon.
+    validation_horizon : int or None
+        Koopman training: length of the validation rollouts (back-to-back windows of the validation
+        trajectories, each started from the encoded true state) whose error selects the epoch; None
+        (default): the full length of the validation trajectories, i.e. one rollout per trajectory.
     loss_weights : (float, float, float)
         Koopman training: weights of (reconstruction, one-step latent linearity, multi-step prediction).
     koopman_matrices : {"lstsq", "trained"}
@@ -200,7 +206,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         min_delta: float = 1e-4,
         history_size: int = 50,
         dtype: str = "float32",
-        horizon: int = 50,
+        horizon: int | tuple[int, ...] = 50,
+        validation_horizon: int | None = None,
         pretrain_iter: int = 60,
         init_ridge: float | None = None,
         loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
@@ -232,7 +239,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.min_delta = min_delta
         self.history_size = history_size
         self.dtype = dtype
-        self.horizon = horizon
+        self.horizon = tuple(horizon) if isinstance(horizon, (list, tuple)) else horizon
+        self.validation_horizon = validation_horizon
         self.pretrain_iter = pretrain_iter
         self.init_ridge = init_ridge
         self.loss_weights = loss_weights
@@ -260,7 +268,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             "random_state": self.random_state, "device": self.device, "rho": self.rho,
             "max_iter": self.max_iter, "patience": self.patience, "check_every": self.check_every,
             "min_delta": self.min_delta, "history_size": self.history_size, "dtype": self.dtype,
-            "horizon": self.horizon, "pretrain_iter": self.pretrain_iter, "init_ridge": self.init_ridge,
+            "horizon": list(self.horizon) if isinstance(self.horizon, tuple) else self.horizon,
+            "validation_horizon": self.validation_horizon, "pretrain_iter": self.pretrain_iter,
+            "init_ridge": self.init_ridge,
             "loss_weights": list(self.loss_weights),
             "koopman_matrices": self.koopman_matrices, "ridge": self.ridge, "subsample": self.subsample,
             "chunk_size": self.chunk_size, "n_threads": self.n_threads,
@@ -277,6 +287,11 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         if self.max_iter is not None:
             return int(self.max_iter)
         return 100 if self.training == "reconstruction" else 60
+
+    @property
+    def horizons(self) -> tuple[int, ...]:
+        """``horizon`` as a tuple: the curriculum stages (one entry for a single horizon)."""
+        return self.horizon if isinstance(self.horizon, tuple) else (int(self.horizon),)
 
     @property
     def n_lifted(self) -> int:
@@ -317,7 +332,19 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         positive_int("patience", self.patience, "the number of validation checks without improvement")
         positive_int("check_every", self.check_every, "L-BFGS iterations between validation checks")
         positive_int("history_size", self.history_size, "the L-BFGS memory, e.g. 50")
-        positive_int("horizon", self.horizon, "the prediction window in steps, e.g. 50")
+        if isinstance(self.horizon, tuple):
+            if not self.horizon:
+                raise ConfigError("horizon must be an integer >= 1 or a non-empty sequence of them, got ()")
+            for h in self.horizon:
+                positive_int("horizon", h, "the prediction window in steps, e.g. 50 or (50, 100, 200)")
+            if list(self.horizon) != sorted(self.horizon):
+                raise ConfigError(f"a horizon curriculum must be non-decreasing, got {self.horizon!r}; "
+                                  "e.g. (50, 100, 200)")
+        else:
+            positive_int("horizon", self.horizon, "the prediction window in steps, e.g. 50")
+        if self.validation_horizon is not None:
+            positive_int("validation_horizon", self.validation_horizon,
+                         "or None for the full validation trajectories")
         positive_int("pretrain_iter", self.pretrain_iter, "reconstruction iterations before joint training")
         positive_int("batch_size", self.batch_size, "prediction windows per Adam step, e.g. 512")
         positive_int("joint_patience", self.joint_patience, "Adam epochs without improvement, e.g. 10")
@@ -393,10 +420,18 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                 raise DimensionError(f"validation has n={validation.n_states}, m={validation.n_inputs} but "
                                      f"the training data n={data.n_states}, m={data.n_inputs}")
         if self.training == "koopman":
-            shortest = min(data.n_steps, validation.n_steps if validation is not None else data.n_steps)
-            if self.horizon > shortest:
-                raise ConfigError(f"horizon={self.horizon} exceeds the {shortest} steps of the (training or "
-                                  "validation) trajectories; choose horizon <= the trajectory length")
+            if max(self.horizons) > data.n_steps:
+                raise ConfigError(f"horizon={self.horizon} exceeds the {data.n_steps} steps of the training "
+                                  "trajectories; choose horizon <= the trajectory length")
+            if validation is not None and (self.validation_horizon or 0) > validation.n_steps:
+                raise ConfigError(f"validation_horizon={self.validation_horizon} exceeds the "
+                                  f"{validation.n_steps} steps of the validation trajectories; choose it <= "
+                                  "their length, or None for the full length")
+            if validation is not None and self.joint_optimizer == "lbfgs" \
+                    and max(self.horizons) > validation.n_steps:
+                raise ConfigError(f"horizon={self.horizon} exceeds the {validation.n_steps} steps of the "
+                                  "validation trajectories (the L-BFGS joint phase validates on the "
+                                  "training loss); choose horizon <= their length")
         device = self._torch_device()
         t_start = time.perf_counter()
 
@@ -457,6 +492,13 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         info["condition"] = ls.condition  # the same top-level keys as EDMD's fit_info_
         info["lstsq_method"] = ls.method
         info["spectral_radius"] = self.spectral_radius
+        if self.training == "koopman":
+            info["stable"] = bool(info["spectral_radius"] <= 1.0 + STABILITY_TOL)
+            if not info["stable"]:
+                # fit() never raises for it: the certificates check stability themselves
+                logger.warning("koopman training: the returned least-squares Phi has spectral radius %.6f > "
+                               "1 + %g (no validated epoch was within the tolerance, or no validation "
+                               "split); long rollouts may diverge", info["spectral_radius"], STABILITY_TOL)
         info["reconstruction_max_error_train"] = float(np.max(np.linalg.norm(
             self.decode(self.lift(data.states)) - data.states, axis=-1)))
         if validation is not None:
@@ -524,8 +566,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
     def _window_mse(self, ts: TrajectorySet, A: np.ndarray, B: np.ndarray,
                     horizon: int | None = None) -> float:
         """Mean squared multi-step error (normalised units) over back-to-back windows of ``horizon``
-        steps (default ``self.horizon``), each started from the lifted true state."""
-        H = int(self.horizon if horizon is None else horizon)
+        steps (default: the last training horizon), each started from the lifted true state."""
+        H = int(self.horizons[-1] if horizon is None else horizon)
         n_win = ts.n_steps // H
         scale = (self.x_max_ - self.x_min_) / 2
         z = self._lift(ts.x[:, 0:n_win * H:H])  # (n_traj, n_win, N)
@@ -745,7 +787,7 @@ class _Trainer:
         import torch
 
         w_rec, w_lin, w_pred = self.model.loss_weights
-        H = int(self.model.horizon)
+        H = self.model.horizons[-1]
         z = self._encode(p, x)  # (B, T+1, N)
         Phi, Gamma = p["koopman.Phi"], p["koopman.Gamma"]
         out = {}
@@ -979,12 +1021,13 @@ class _Trainer:
         coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(ridge)).coef
         return {"koopman.Phi": coef[:N].T.copy(), "koopman.Gamma": coef[N:].T.copy()}
 
-    def _windows(self, ts: TrajectorySet, stride: int):
-        """Prediction windows ``x (W, H+1, n)`` (normalised), ``u (W, H, m)`` cut from every trajectory of
-        ``ts`` at starts 0, stride, 2 stride, ... (whole windows only), as torch tensors."""
+    def _windows(self, ts: TrajectorySet, horizon: int, stride: int):
+        """Prediction windows ``x (W, H+1, n)`` (normalised), ``u (W, H, m)`` of ``horizon`` steps cut
+        from every trajectory of ``ts`` at starts 0, stride, 2 stride, ... (whole windows only), as
+        torch tensors."""
         import torch
 
-        H = int(self.model.horizon)
+        H = int(horizon)
         starts = np.arange(0, ts.n_steps - H + 1, stride)
         xn = (ts.x - self.center) / self.scale
         xw = np.stack([xn[:, s:s + H + 1] for s in starts], axis=1).reshape(-1, H + 1, self.n)
@@ -992,17 +1035,19 @@ class _Trainer:
         return (torch.tensor(xw, dtype=self.tdtype, device=self.device),
                 torch.tensor(uw, dtype=self.tdtype, device=self.device))
 
-    def _window_losses(self, p, xw, uw) -> dict[str, Any]:
+    def _window_losses(self, p, xw, uw, z=None, Phi=None, Gamma=None) -> dict[str, Any]:
         """Reconstruction, one-step latent linearity and multi-step prediction (through the decoder,
         normalised units) on windows ``xw (W, H+1, n)``, ``uw (W, H, m)``; each prediction starts from
-        the encoded first state of its window."""
+        the encoded first state of its window. ``z (W, H+1, N)``: the encoded windows if already
+        computed; ``Phi, Gamma``: the linear model (default: ``p``'s)."""
         import torch
 
-        z = self._encode(p, xw)  # (W, H+1, N)
-        Phi, Gamma = p["koopman.Phi"], p["koopman.Gamma"]
+        z = self._encode(p, xw) if z is None else z
+        Phi = p["koopman.Phi"] if Phi is None else Phi
+        Gamma = p["koopman.Gamma"] if Gamma is None else Gamma
         gu = uw @ Gamma.T
         zk, preds = z[:, 0], []
-        for gu_j in gu.unbind(dim=1):
+        for gu_j in gu.unbind(dim=1):  # unbind once: indexing in the loop makes backward O(H^2)
             zk = zk @ Phi.T + gu_j
             preds.append(zk)
         zp = torch.stack(preds, dim=1)  # (W, H, N)
@@ -1013,10 +1058,11 @@ class _Trainer:
         }
 
     def _refit_window_mse(self, params: dict[str, np.ndarray], ls_data: TrajectorySet,
-                          validation: TrajectorySet) -> float:
-        """The validation window MSE (normalised units, back-to-back windows of ``horizon``) of the model
-        that `fit` will return with these network weights: (Phi, Gamma) by the same least squares as
-        the final refit (`koopman_uq.linalg.lstsq`, ``ridge``) on every pair of ``ls_data``."""
+                          validation: TrajectorySet, horizon: int) -> tuple[float, float]:
+        """``(mse, rho)`` of the model that `fit` will return with these network weights, (Phi, Gamma)
+        by the same least squares as the final refit (`koopman_uq.linalg.lstsq`, ``ridge``) on every
+        pair of ``ls_data``: ``mse`` is its multi-step error (normalised units) over back-to-back
+        validation windows of ``horizon`` steps, ``rho`` the spectral radius of its Phi."""
         def enc(x):
             h = np.tanh(((x - self.center) / self.scale) @ params["encoder.0.weight"].T
                         + params["encoder.0.bias"])
@@ -1031,7 +1077,8 @@ class _Trainer:
         feats = np.concatenate([z[:, :-1], ls_data.u], axis=-1).reshape(-1, N + m)
         coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(self.model.ridge)).coef
         A, B = coef[:N].T, coef[N:].T
-        H = int(self.model.horizon)
+        rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+        H = int(horizon)
         n_win = validation.n_steps // H
         xn = (validation.x - self.center) / self.scale
         zk = enc(validation.x[:, 0:n_win * H:H])
@@ -1041,36 +1088,43 @@ class _Trainer:
                 zk = zk @ A.T + validation.u[:, j - 1:n_win * H:H][:, :n_win] @ B.T
                 err += float(np.sum((dec(zk) - xn[:, j:n_win * H + 1:H][:, :n_win]) ** 2))
         out = err / (validation.n_trajectories * n_win * H * self.n)
-        return out if math.isfinite(out) else math.inf
+        return (out if math.isfinite(out) else math.inf), rho
 
     def _adam_joint(self, init: dict[str, np.ndarray], train: TrajectorySet,
                     validation: TrajectorySet | None, ls_data: TrajectorySet, offset: int, n_total: int):
         """Joint phase with Adam: up to ``max_iter`` epochs over seeded mini-batches of prediction
-        windows, learning rate decayed geometrically to ``lr_decay * learning_rate`` at the last epoch,
-        objective ``w_rec * reconstruction + w_lin * linearity + w_pred * prediction + rho * sum W^2``.
-        Early stopping on the multi-step prediction error of the validation windows (``patience``
-        epochs without a relative improvement of ``min_delta``), keeping the best weights."""
+        windows (one stage per curriculum horizon), learning rate decayed geometrically to
+        ``lr_decay * learning_rate`` at the last epoch, objective
+        ``w_rec * reconstruction + w_lin * linearity + w_pred * prediction + rho * sum W^2``.
+
+        Epoch selection (epoch 0 = the pretrained network is a candidate): every epoch the model that
+        `fit` returns (least squares on every pair of ``ls_data``) is validated by its rollout error
+        over ``validation_horizon`` and its spectral radius; the kept epoch is the best by
+        ``(spectral radius > 1 + STABILITY_TOL, validation error)``, i.e. the best epoch whose refitted
+        Phi is stable within the tolerance if there is one. Early stopping: ``joint_patience`` epochs
+        without a relative improvement of ``min_delta`` end the stage (the last stage: the run)."""
         import torch
 
         model = self.model
         t0 = time.perf_counter()
-        H = int(model.horizon)
-        stride = int(model.window_stride) if model.window_stride is not None else max(1, H // 2)
-        xw, uw = self._windows(train, stride)
-        val_w = self._windows(validation, H) if validation is not None else None  # back to back
+        horizons = model.horizons
+        n_epochs = model.max_iterations
+        # epochs per curriculum stage: equal shares, the remainder to the last stages
+        shares = [n_epochs // len(horizons) + (1 if i >= len(horizons) - n_epochs % len(horizons) else 0)
+                  for i in range(len(horizons))]
+        val_h = None
+        if validation is not None:
+            val_h = int(model.validation_horizon) if model.validation_horizon is not None \
+                else validation.n_steps
         # float64 whatever ``dtype``: the least-squares Phi of the tanh features is so ill-conditioned
         # (eigenvector condition ~1e6+) that rounding it to float32 moved its spectral radius from 1.0000
         # to 1.46 and made every 50-step rollout diverge (measured, n1 = N = 60, paper's data)
         tdtype = torch.float64
-        xw, uw = xw.to(tdtype), uw.to(tdtype)
-        if val_w is not None:
-            val_w = (val_w[0].to(tdtype), val_w[1].to(tdtype))
         p = {k: torch.tensor(v, dtype=tdtype, device=self.device, requires_grad=True)
              for k, v in init.items()}
         weights = [p[k] for k in _WEIGHT_KEYS]
         wts = dict(zip(("reconstruction", "linearity", "prediction"), model.loss_weights, strict=True))
         rho = float(model.rho)
-        n_epochs = model.max_iterations
         lr = float(model.learning_rate)
         net = [v for k, v in p.items() if k not in _KOOPMAN_KEYS]
         lin = [p[k] for k in _KOOPMAN_KEYS]
@@ -1084,12 +1138,12 @@ class _Trainer:
         opt = torch.optim.Adam(groups)
         N, m = self.N, self.m
         ridge_rel = float(model.joint_ridge)
+        tol = 1.0 + STABILITY_TOL
 
-        def ls_fit(wx, wu):
-            """(Phi, Gamma) by Tikhonov-regularised least squares on the encoded pairs of the windows,
+        def ls_from(z, wu):
+            """(Phi, Gamma) by Tikhonov-regularised least squares on the encoded pairs ``z`` of windows,
             differentiable in the encoder (Otto & Rowley 2019): QR of the augmented data matrix
             ``[F; sqrt(lam) I]`` with ``lam = joint_ridge * mean squared feature`` (no normal equations)."""
-            z = self._encode(p, wx)
             F = torch.cat([z[:, :-1], wu], dim=-1).reshape(-1, N + m)
             Y = z[:, 1:].reshape(-1, N)
             lam = ridge_rel * (F ** 2).sum() / (N + m)
@@ -1098,89 +1152,114 @@ class _Trainer:
             C = torch.linalg.solve_triangular(R, Q[:F.shape[0]].T @ Y, upper=True)
             return C[:N].T, C[N:].T
 
-        def refresh_linear() -> None:
-            # the stored (Phi, Gamma) = the regularised least squares on every training window
-            if ls_mode:
-                with torch.no_grad():
-                    Phi, Gamma = ls_fit(xw, uw)
-                    p["koopman.Phi"].copy_(Phi)
-                    p["koopman.Gamma"].copy_(Gamma)
         gamma = float(model.lr_decay) ** (1.0 / max(1, n_epochs - 1))
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
         rng = np.random.default_rng([int(model.random_state), 1])  # own stream, independent of the init
-        n_win, bs = xw.shape[0], int(model.batch_size)
-
-        def evaluate(wx, wu) -> dict[str, float]:
-            with torch.no_grad():
-                out: dict[str, float] = {}
-                for i in range(0, wx.shape[0], 4096):
-                    frac = min(4096, wx.shape[0] - i) / wx.shape[0]
-                    for k, v in self._window_losses(p, wx[i:i + 4096], wu[i:i + 4096]).items():
-                        out[k] = out.get(k, 0.0) + float(v) * frac
-            return out
+        bs = int(model.batch_size)
 
         def snapshot() -> dict[str, np.ndarray]:
             return {k: v.detach().to("cpu", torch.float64).numpy().copy() for k, v in p.items()}
 
-        refresh_linear()
-        init_radius = float(np.max(np.abs(np.linalg.eigvals(p["koopman.Phi"].detach().cpu().numpy()))))
+        def score(val: float, radius: float) -> tuple[bool, float]:
+            return (not radius <= tol, val)  # stable first (NaN radius counts as unstable), then error
+
         best, best_epoch = snapshot(), 0
-        best_val = self._refit_window_mse(best, ls_data, validation) if val_w is not None else math.inf
-        initial_val = best_val
+        initial_val, init_radius = (self._refit_window_mse(best, ls_data, validation, val_h)
+                                    if validation is not None else (math.inf, math.nan))
+        best_val, best_radius = initial_val, init_radius
+        best_any = (initial_val, 0, init_radius)  # the best validation error whatever the radius
         history: list[dict[str, Any]] = []
-        bad, epoch, stopped, n_steps, n_nonfinite = 0, 0, "max_iter", 0, 0
-        while epoch < n_epochs:
-            order = torch.as_tensor(rng.permutation(n_win), device=self.device)
-            train_sum, seen = 0.0, 0
-            for i in range(0, n_win, bs):
-                idx = order[i:i + bs]
-                q = p
-                if ls_mode:
-                    Phi, Gamma = ls_fit(xw[idx], uw[idx])
-                    q = {**p, "koopman.Phi": Phi, "koopman.Gamma": Gamma}
-                terms = self._window_losses(q, xw[idx], uw[idx])
-                loss = sum(wts[k] * v for k, v in terms.items() if wts[k] > 0)
-                if rho > 0:
-                    loss = loss + rho * sum((w_ ** 2).sum() for w_ in weights)
-                if not torch.isfinite(loss):
-                    n_nonfinite += 1  # a diverging batch: skip its step
-                    continue
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                n_steps += 1
-                train_sum += float(loss.detach()) * idx.shape[0]
-                seen += idx.shape[0]
-            sched.step()
-            epoch += 1
-            refresh_linear()
-            record: dict[str, Any] = {"iteration": epoch, "train": train_sum / max(seen, 1),
-                                      "lr": float(opt.param_groups[0]["lr"])}
-            if val_w is not None:
-                now = snapshot()
-                val_refit = self._refit_window_mse(now, ls_data, validation)
-                record.update({"validation": val_refit, "validation_terms": evaluate(*val_w)})
-                if val_refit < best_val * (1.0 - float(model.min_delta)):
-                    best_val, best_epoch, best, bad = val_refit, epoch, now, 0
+        epoch, stopped, n_steps, n_nonfinite = 0, "max_iter", 0, 0
+        stages = []
+        for H, n_stage in zip(horizons, shares, strict=True):
+            if n_stage == 0:
+                continue
+            stride = int(model.window_stride) if model.window_stride is not None else max(1, H // 2)
+            xw, uw = self._windows(train, H, stride)
+            xw, uw = xw.to(tdtype), uw.to(tdtype)
+            n_win, bad, stage_stop, stage_start = xw.shape[0], 0, "max_iter", epoch
+            for _ in range(n_stage):
+                order = torch.as_tensor(rng.permutation(n_win), device=self.device)
+                train_sum, seen = 0.0, 0
+                for i in range(0, n_win, bs):
+                    idx = order[i:i + bs]
+                    xb, ub = xw[idx], uw[idx]
+                    z = self._encode(p, xb)
+                    Phi, Gamma = ls_from(z, ub) if ls_mode else (p["koopman.Phi"], p["koopman.Gamma"])
+                    terms = self._window_losses(p, xb, ub, z=z, Phi=Phi, Gamma=Gamma)
+                    loss = sum(wts[k] * v for k, v in terms.items() if wts[k] > 0)
+                    if rho > 0:
+                        loss = loss + rho * sum((w_ ** 2).sum() for w_ in weights)
+                    if not torch.isfinite(loss):
+                        n_nonfinite += 1  # a diverging batch: skip its step
+                        continue
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    n_steps += 1
+                    train_sum += float(loss.detach()) * idx.shape[0]
+                    seen += idx.shape[0]
+                sched.step()
+                epoch += 1
+                record: dict[str, Any] = {"iteration": epoch, "horizon": int(H),
+                                          "train": train_sum / max(seen, 1),
+                                          "lr": float(opt.param_groups[0]["lr"])}
+                if validation is not None:
+                    now = snapshot()
+                    val_refit, radius = self._refit_window_mse(now, ls_data, validation, val_h)
+                    record.update({"validation": val_refit, "spectral_radius": radius})
+                    if val_refit < best_any[0]:
+                        best_any = (val_refit, epoch, radius)
+                    s_now, s_best = score(val_refit, radius), score(best_val, best_radius)
+                    if s_now[0] < s_best[0] or (s_now[0] == s_best[0]
+                                                and val_refit < best_val * (1.0 - float(model.min_delta))):
+                        best_val, best_radius, best_epoch, best, bad = val_refit, radius, epoch, now, 0
+                    else:
+                        bad += 1
                 else:
-                    bad += 1
-            else:
-                best_epoch, best = epoch, snapshot()
-            history.append(record)
-            if model.progress is not None:
-                msg = f"koopman train {record['train']:.3e}" + (
-                    f" val {best_val:.3e}" if val_w is not None else "")
-                model.progress(offset + epoch, n_total, msg)
-            if seen == 0:
-                stopped = "nonfinite"
-                break
-            if val_w is not None and bad >= int(model.joint_patience):
-                stopped = "early_stopping"
+                    best_epoch, best = epoch, snapshot()
+                history.append(record)
+                if model.progress is not None:
+                    msg = f"koopman H={H} train {record['train']:.3e}" + (
+                        f" val {best_val:.3e}" if validation is not None else "")
+                    model.progress(offset + epoch, n_total, msg)
+                if seen == 0:
+                    stage_stop = "nonfinite"
+                    break
+                if validation is not None and bad >= int(model.joint_patience):
+                    stage_stop = "early_stopping"
+                    break
+            stages.append({"horizon": int(H), "window_stride": stride, "n_windows": int(n_win),
+                           "epochs": epoch - stage_start, "stopped": stage_stop})
+            stopped = stage_stop
+            if stage_stop == "nonfinite":
                 break
         if model.progress is not None and epoch < n_epochs:
             model.progress(offset + n_epochs, n_total, f"koopman {stopped}")
-        if history:
-            history[-1]["train_terms"] = evaluate(xw, uw)  # at the last weights, over all windows
+        # the kept weights; their (Phi, Gamma) of the joint loss: the regularised least squares on every
+        # training window of the last stage (free mode: the trained matrices)
+        with torch.no_grad():
+            for k, v in best.items():
+                p[k].copy_(torch.as_tensor(v, dtype=tdtype))
+            if ls_mode:
+                z = self._encode(p, xw)
+                Phi, Gamma = ls_from(z, uw)
+                p["koopman.Phi"].copy_(Phi)
+                p["koopman.Gamma"].copy_(Gamma)
+            best = snapshot()
+            if history:
+                terms = {}
+                for i in range(0, xw.shape[0], 4096):
+                    frac = min(4096, xw.shape[0] - i) / xw.shape[0]
+                    for k, v in self._window_losses(p, xw[i:i + 4096], uw[i:i + 4096]).items():
+                        terms[k] = terms.get(k, 0.0) + float(v) * frac
+                history[-1]["train_terms"] = terms  # at the kept weights, over the last stage's windows
+        if validation is not None and best_radius <= tol and best_any[1] != best_epoch \
+                and best_any[0] < best_val:
+            logger.warning("koopman training: epoch %d validates better (%.3e) but its least-squares Phi has "
+                           "spectral radius %.6f > 1 + %g; keeping the best stable epoch %d (%.3e, radius "
+                           "%.6f)", best_any[1], best_any[0], best_any[2], STABILITY_TOL, best_epoch,
+                           best_val, best_radius)
         return best, {
             "mode": "koopman",
             "optimizer": "adam",
@@ -1189,16 +1268,21 @@ class _Trainer:
             "adam_steps": n_steps,
             "function_evaluations": n_steps,
             "nonfinite_evaluations": n_nonfinite,
-            "n_windows": int(n_win),
-            "spectral_radius_init": init_radius,
-            "window_stride": stride,
+            "horizons": [int(h) for h in horizons],
+            "stages": stages,
+            "validation_horizon": val_h,
             "stopped": stopped,
             "best_iteration": best_epoch,
-            "best_validation_loss": best_val if val_w is not None else None,
-            "initial_validation_loss": initial_val if val_w is not None else None,
-            "validation_metric": "multi-step prediction MSE (normalised units) over back-to-back validation "
-                                 "windows of the least-squares refit on every training pair (the returned "
-                                 "model); validation_terms: the losses with the trained (Phi, Gamma)",
+            "best_validation_loss": best_val if validation is not None else None,
+            "initial_validation_loss": initial_val if validation is not None else None,
+            "spectral_radius_init": init_radius,
+            "spectral_radius_best": best_radius,
+            "stability_tolerance": STABILITY_TOL,
+            "best_unrestricted": {"iteration": best_any[1], "validation_loss": best_any[0],
+                                  "spectral_radius": best_any[2]} if validation is not None else None,
+            "validation_metric": "multi-step prediction MSE (normalised units) of the least-squares refit on "
+                                 "every training pair (the returned model) over back-to-back validation "
+                                 "windows of validation_horizon steps, each from the encoded true state",
             "history": history,
             "time_s": time.perf_counter() - t0,
         }
