@@ -6,6 +6,7 @@ from scipy.spatial import ConvexHull
 
 from koopman_uq.certify.reach import ReachTube, _clip, _clip2, _hull2, _mink2, _prune, features
 from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import DataError
 from koopman_uq.models.base import Rollout
 
 
@@ -110,8 +111,9 @@ def test_adversarial_residuals_inside_the_assumption_never_leave_the_reach_set(n
 def test_monte_carlo_trajectories_with_a_clean_check_stay_inside():
     train, val, traj, rng = _system(n=2, nt=80, T=60)
     tube = ReachTube(cell_size=0.5, pool_points=200, stop_radius=np.inf).fit(None, train, val)
-    assert tube.needed_margin_ is not None and tube.margin_ >= tube.needed_margin_
-    assert tube.check_assumption(None, val.x[0], val.u[0]).n_violations == 0  # clean on held-out data
+    assert tube.needed_margin_ is not None and tube.cell_margin_.max() >= tube.needed_margin_
+    for i in range(val.n_trajectories):  # clean on the held-out data that chose the margins
+        assert tube.check_assumption(None, val.x[i], val.u[i]).n_violations == 0
     test = traj(12, 30, rng)
     n_clean = 0
     for i in range(test.n_trajectories):
@@ -204,3 +206,31 @@ def test_a_repeated_fit_is_reused_and_changed_options_or_data_refit():
     assert safer.margin_ > first.margin_
     other = ReachTube(cell_size=0.5, pool_points=0).fit(None, traj(60, 40, rng), val)
     assert not np.array_equal(other.state()[1]["theta"], a1["theta"])
+
+
+def test_cells_without_held_out_support_are_left_unmodelled():
+    train, val, traj, rng = _system(n=2, nt=80, T=60)
+    right = val.x[:, 0, 0] > 0.3  # held-out data start only on the right: the left is not validated
+    held = TrajectorySet(val.x[right], val.u[right], val.dt)
+    every = ReachTube(cell_size=0.5, pool_points=200, validate_points=0).fit(None, train, held)
+    some = ReachTube(cell_size=0.5, pool_points=200, validate_points=40).fit(None, train, held)
+    assert 0 < some.cells_.size < every.cells_.size
+    assert set(some.cells_.tolist()) < set(every.cells_.tolist())
+    p = held.pairs()
+    keys = some._keys(p.x)
+    h = some.cell_size
+    for key in some.cells_:  # every kept cell has enough held-out pairs in or next to it ...
+        idx = np.asarray(np.unravel_index(key, some.grid_shape_))
+        lo = some.grid_lo_ + idx * h
+        near = np.all((p.x >= lo - h) & (p.x < lo + 2 * h), axis=1)
+        assert near.sum() >= 40
+    i = some._index  # ... and its margin makes the check clean on the cell's own held-out pairs
+    ci, excess = some._residual_excess(p.x, p.u, p.x_next)
+    assert np.all(excess[ci >= 0] <= 1e-12) and np.all(np.isin(keys[ci >= 0], list(i)))
+    dropped = np.setdiff1d(every.cells_, some.cells_)
+    x_left = train.x[0]
+    chk = some.check_assumption(None, x_left, train.u[0])  # a step in a dropped cell is unchecked
+    in_dropped = np.isin(some._keys(x_left[:-1]), dropped)
+    assert chk.n_unchecked >= int(in_dropped.sum())
+    with pytest.raises(DataError, match="held-out"):
+        ReachTube(cell_size=0.5, pool_points=200, validate_points=10**7).fit(None, train, held)

@@ -19,10 +19,27 @@ set from the prediction ``x_hat_k`` (exact for a union of polytopes). Once the r
 cell without a model (outside the data), the radius is infinite.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
-per cell, the smallest margin with a clean check there, times a safety factor, and at least a common
-base. Held-out data should exercise the inputs the tube will see: margins validated only on i.i.d.
-random inputs failed at 3 of 700 steps of the square-wave test; validated on fresh trajectories with
-square waves and random inputs, the check was clean on the test and on other held-out trajectories.
+per cell, the smallest margin with a clean check on the held-out pairs in the cell, times a safety
+factor, and at least a common base. A cell with fewer than ``validate_points`` held-out pairs is
+validated on the held-out pairs of the cell grown by one cell on every side (under its own model), and
+left unmodelled when even those are too few: an unvalidated cell never carries a model. Held-out data
+should exercise the inputs the tube will see. Measured on the paper's data (EDMD seed 0, cell 0.1,
+calibration 1000 fresh trajectories with square-wave and random inputs, seed 2024):
+
+====================================  ==========  =======  ==========================================
+margins                               test r(7s)  horizon  violations: 50 / 200 / 1000 / 2000 traj.
+====================================  ==========  =======  ==========================================
+200 cal., validate_points 0, safety 2   0.43        7 s      12 / 10 / 102 / -
+1000 cal., validate_points 20, 1.5    0.72        7 s      0 / 0 / 0 / 19
+1000 cal., 20, safety 1.75            0.87        4.8 s    0 / 0 / 0 / 15
+1000 cal., 20, 1.5, grown 1/4 cell    0.99 (2 s)  2.1 s    0 / 0 / 0 / 0
+====================================  ==========  =======  ==========================================
+
+(35k, 140k, 700k and 1.4M checked steps; seeds 12345, 777, 4242, 99; "grown 1/4 cell":
+``validate_grow=0.25``.) The default is the second row. Its 19 violations on the 2000 trajectories lie in one cell at the edge of the data (x1 ~ 1.1), on
+two of 2000 trajectories, where the true state passes a corner that no training or calibration pair
+reached. The check reports them; validating every cell on its grown neighbourhood removes them but
+costs the horizon.
 """
 
 from __future__ import annotations
@@ -148,6 +165,11 @@ class ReachTube(AbstractTubeMethod):
     pool_points : int
         A cell with fewer pairs fits its model and hull on the cell grown by half a cell, then one
         cell, on every side, until this many pairs are in (0: never).
+    validate_points : int
+        With ``margin="auto"``: a cell with fewer held-out pairs of its own has its margin validated
+        on the held-out pairs in the cell grown by one cell on every side (under its own model); a cell
+        with fewer there too is left unmodelled (0: every cell keeps a model, unvalidated cells get
+        the base margin).
     stop_radius : float
         Propagation stops (radius infinite from there) once the reach set's bounding-box diagonal
         passes this value (state units).
@@ -158,12 +180,12 @@ class ReachTube(AbstractTubeMethod):
     name = "reach"
     guarantee = SOUND
 
-    def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 2.0,
+    def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 1.5,
                  min_margin: float = 0.05, default_margin: float = 1.0, margin_mode: str = "cell",
                  min_points: int = 30,
                  pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
                  simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2,
-                 min_own_points: int | None = 1):
+                 min_own_points: int | None = 1, validate_points: int = 20, validate_grow: float = 0.0):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
@@ -178,6 +200,8 @@ class ReachTube(AbstractTubeMethod):
         self.x_degree = x_degree
         self.min_own_points = min_own_points
         self.u_degree = u_degree
+        self.validate_points = validate_points
+        self.validate_grow = validate_grow
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -270,12 +294,16 @@ class ReachTube(AbstractTubeMethod):
             raise ConfigError(f"margin_mode must be 'cell' or 'global', got {self.margin_mode!r}")
         if self.margin == "auto":
             if calibration is not None:
-                self.margin_, self.cell_margin_, self.needed_margin_, n_held = \
+                self.margin_, self.cell_margin_, self.needed_margin_, n_held, keep = \
                     self._auto_margin(calibration.pairs())
+                dropped = int(keep.size - keep.sum())
+                self._keep_cells(keep)
                 self.margin_source_ = (f"auto ({self.margin_mode}): clean check on {n_held} held-out pairs "
                                        f"(largest needed {self.needed_margin_:.4g}) x {self.safety:g}; "
                                        f"base {self.margin_:.4g}, largest cell margin "
-                                       f"{float(self.cell_margin_.max()):.4g}")
+                                       f"{float(self.cell_margin_.max()):.4g}; {dropped} cells without "
+                                       f"{self.validate_points} held-out pairs in or next to them left "
+                                       "unmodelled")
             else:
                 self.margin_ = float(self.default_margin)
                 self.cell_margin_ = np.full(len(cells), self.margin_)
@@ -311,6 +339,18 @@ class ReachTube(AbstractTubeMethod):
         verts, self._A, self._b = self._widened(self.cell_margin_)
         self.w_offsets_ = np.concatenate([[0], np.cumsum([v.shape[0] for v in verts])])
         self.w_vertices_ = np.concatenate(verts)
+
+    def _keep_cells(self, keep: np.ndarray) -> None:
+        """Leave the cells where ``keep`` is False unmodelled (the tube stops where it reaches them)."""
+        if keep.all():
+            return
+        sizes = np.diff(self.hull_offsets_)
+        rows = np.repeat(keep, sizes)
+        self.cells_, self.theta_, self.spread_ = self.cells_[keep], self.theta_[keep], self.spread_[keep]
+        self.cell_margin_ = self.cell_margin_[keep]
+        self.hull_v_ = self.hull_v_[rows]
+        self.hull_offsets_ = np.concatenate([[0], np.cumsum(sizes[keep])])
+        self._index = {int(k): i for i, k in enumerate(self.cells_)}
 
     def _heldout_residuals(self, pairs):
         keys = self._keys(pairs.x)
@@ -356,18 +396,53 @@ class ReachTube(AbstractTubeMethod):
                 raise DataError("no margin up to 1000 x the residual spread gives a clean check on the "
                                 "held-out data: the cell models do not describe it; use smaller cells")
             base = max(floor, safety * found)
-            return base, np.full(self.cells_.size, base), found, int(ci.size)
-        need = np.zeros(self.cells_.size)
-        for i in cells:
-            f = self._smallest_clean(lambda m, i=i: clean_cell(i, m))
-            need[i] = np.inf if f is None else f
-        if not np.all(np.isfinite(need)):
-            bad = int(np.sum(~np.isfinite(need)))
-            raise DataError(f"{bad} cells have held-out residuals beyond 1000 x their spread: the cell "
-                            "models do not describe the held-out data; use smaller cells")
-        base = max(floor, safety * float(np.quantile(need[cells], 0.9))) if cells.size else floor
-        per_cell = np.maximum(base, safety * need)
-        return base, per_cell, float(need.max()), int(ci.size)
+            return base, np.full(self.cells_.size, base), found, int(ci.size), np.ones(self.cells_.size, bool)
+        # every cell is validated on the held-out pairs in it grown by `validate_grow` cells on every
+        # side, under its own model (the grown part tests the model near the cell's edges); a cell with
+        # fewer than `validate_points` there is validated on the cell grown by one cell, or left
+        # unmodelled if even that has too few
+        need = np.full(self.cells_.size, np.inf)
+        supported = np.zeros(self.cells_.size, dtype=bool)
+        h, n = float(self.cell_size), self.n_states_
+        hkeys = self._keys(pairs.x)
+        order = np.argsort(hkeys, kind="stable")
+        uniq, first, count = np.unique(hkeys[order], return_index=True, return_counts=True)
+        where = {int(k): order[a:a + c] for k, a, c in zip(uniq, first, count, strict=True) if k >= 0}
+        offsets = np.array(list(itertools.product((-1, 0, 1), repeat=n)))
+        shape = np.asarray(self.grid_shape_)
+        grows = sorted({float(self.validate_grow), 1.0})
+        for i in range(self.cells_.size):
+            idx0 = np.asarray(np.unravel_index(self.cells_[i], self.grid_shape_))
+            nb = idx0 + offsets
+            nb = nb[np.all((nb >= 0) & (nb < shape), axis=1)]
+            cand = [where.get(int(k)) for k in np.ravel_multi_index(tuple(nb.T), self.grid_shape_)]
+            cand = np.concatenate([c for c in cand if c is not None] or [np.empty(0, np.int64)])
+            lo = self.grid_lo_ + idx0 * h
+            for g in grows:
+                sel = cand[np.all((pairs.x[cand] >= lo - g * h) & (pairs.x[cand] < lo + (1 + g) * h), axis=1)]
+                if sel.size >= max(1, int(self.validate_points)):
+                    break
+            if sel.size < max(1, int(self.validate_points)):
+                continue
+            F = features(pairs.x[sel], pairs.u[sel], self.x_degree, self.u_degree)
+            rs = pairs.x_next[sel] - F @ self.theta_[i]
+
+            def clean_here(m, i=i, rs=rs):
+                _, A, b = self._widened_cell(i, m)
+                return not np.any(rs @ A.T - b > tol * (1 + np.abs(b)))
+
+            f = self._smallest_clean(clean_here)
+            if f is not None:
+                need[i], supported[i] = f, True
+        keep = supported & np.isfinite(need)
+        if not keep.any():
+            raise DataError("no grid cell has a held-out residual set that a margin up to 1000 x the "
+                            f"residual spread covers, with >= {self.validate_points} held-out pairs in or "
+                            "next to it: give more held-out data or use larger cells")
+        ok = np.intersect1d(cells, np.flatnonzero(keep))
+        base = max(floor, safety * float(np.quantile(need[ok], 0.9))) if ok.size else floor
+        per_cell = np.maximum(base, safety * np.where(keep, need, 0.0))
+        return base, per_cell, float(need[keep].max()), int(ci.size), keep
 
     def _pooled(self, x: np.ndarray, key: int, idx: np.ndarray) -> np.ndarray:
         """Pairs within the cell grown by half-cell steps (at most one cell each side) until
@@ -616,7 +691,8 @@ class ReachTube(AbstractTubeMethod):
                 "stop_radius": float(self.stop_radius),
                 "max_pieces": int(self.max_pieces), "simplify_tol": float(self.simplify_tol),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
-                "min_own_points": self.min_own_points,
+                "min_own_points": self.min_own_points, "validate_points": int(self.validate_points),
+                "validate_grow": float(self.validate_grow),
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
                 "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
@@ -636,7 +712,9 @@ class ReachTube(AbstractTubeMethod):
                   stop_radius=meta["stop_radius"],
                   max_pieces=meta["max_pieces"], simplify_tol=meta["simplify_tol"],
                   x_degree=meta["x_degree"], u_degree=meta["u_degree"],
-                  min_own_points=meta.get("min_own_points", 1))
+                  min_own_points=meta.get("min_own_points", 1),
+                  validate_points=meta.get("validate_points", 0),
+                  validate_grow=meta.get("validate_grow", 0.0))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
