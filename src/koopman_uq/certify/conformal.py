@@ -6,9 +6,11 @@ trajectories that were not used to fit the model, and use the conformal quantile
 
 - "conformal-step": one quantile per step. Guarantee: for every step k separately,
   ``P(e_k <= r_k) >= level`` (marginal over the new trajectory and the calibration draw).
-- "conformal-path": the calibration set is split in two: the first part gives a per-step scale
-  ``sigma_k`` (a quantile of its errors), the second the scores ``max_k e_k / sigma_k``. Guarantee:
-  ``P(e_k <= q sigma_k for ALL k <= T_cal) >= level`` (simultaneous over the horizon).
+- "conformal-path": the calibration set is split in two: the first part fits a scale ``s_k`` that
+  depends only on what is known before the trajectory is observed (by default it grows where the
+  model's prediction and the inputs run far from the training data), the second gives the scores
+  ``max_k e_k / s_k``. Guarantee: ``P(e_k <= q s_k for ALL k <= T_cal) >= level`` (simultaneous over
+  the horizon). ``scale="constant"`` keeps the earlier per-step scale.
 
 Assumption of both: the new trajectory (initial state and input sequence, hence its errors) and the
 calibration trajectories are exchangeable, e.g. drawn i.i.d. from the same distribution. This is a
@@ -23,6 +25,8 @@ import math
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
+from scipy.signal import lfilter
+from scipy.spatial import cKDTree
 
 from koopman_uq.certify.base import CALIBRATED, AbstractTubeMethod, TubeRadius
 from koopman_uq.certify.tube_utils import check_level
@@ -124,57 +128,191 @@ class ConformalStepTube(_ConformalBase):
 class ConformalPathTube(_ConformalBase):
     """Path-wise split-conformal tube: simultaneous coverage over the whole horizon.
 
+    The calibration trajectories are split once: the *scale part* fits a scale
+    ``s_k(x0, u)`` (k = 0..T_cal), the *score part* gives the scores ``max_k e_k / s_k`` and the
+    radius is ``q s_k`` with q their conformal quantile. The scale reads only what is known before the
+    trajectory is observed: the model's prediction ``x_hat`` and the inputs u (through the
+    distance feature below), the scale part, and the training data; never the true states of the
+    trajectory it is applied to. That is what keeps the construction a valid split-conformal one.
+
+    Scales (``scale``):
+
+    - ``"distance"`` (default; locally weighted): ``s_k = max(c_k p_k, floor)`` with
+      ``p_k = exp(beta (phi_k - m_k))``, ``phi_k = log(eps + sum_{j<k} memory^(k-1-j) d_j)`` and
+      ``d_j`` the mean distance of ``(x_hat_j, u_j)`` to its ``n_neighbors`` nearest points of a
+      reference set (the training pairs ``(x, u)``, at most ``max_reference`` of them drawn at random,
+      each coordinate standardised; the scale part's own pairs when no training data is given).
+      Predictions that run through regions with little training data get a wider tube. ``m_k`` is the
+      mean of ``phi_k`` over the scale part, ``beta`` the least-squares slope of ``log e_k`` on
+      ``phi_k`` (per-step centred, steps >= 1) over the scale part, ``c_k`` the ``scale_quantile``
+      of ``e_k / p_k`` over the scale part at step k, then its running maximum over ``k +- smooth``
+      steps; ``floor = floor * max_k median(c_k p_k)`` (median over the scale part).
+    - ``"constant"`` (the earlier tube): ``p_k = 1``; the same ``c_k`` and floor.
+
     Parameters
     ----------
     level : float
         Default coverage level.
+    scale : {"distance", "constant"}
     scale_fraction : float
-        Fraction of the calibration trajectories used for the per-step scale (the rest score).
-    scale_quantile : float
-        The per-step scale ``sigma_k`` is this quantile of the scale part's errors at step k ...
-    smooth : int
-        ... then its running maximum over ``k +- smooth`` steps (a smoother scale: fewer spikes that
-        a max-score would pick up) ...
-    floor : float
-        ... and at least ``floor * max_k sigma_k`` (keeps near-zero early errors from dominating the
-        score). Defaults (0.9, 25, 0.2) were chosen by comparing variants for EDMD (calibration:
-        fresh trajectories seed 1, compared on fresh seed 3); report coverage on other seeds.
+        Fraction of the calibration trajectories used for the scale (the rest score).
+    scale_quantile, smooth, floor : float, int, float
+        Per-step profile ``c_k`` (see above). Defaults (0.9, 25, 0.2) and ``memory``,
+        ``n_neighbors``, ``max_reference`` were chosen by comparing variants on development
+        trajectories (calibration and test draws with seeds 31 and 32, 8 models of the paper's run),
+        never on the trajectories the benchmark reports.
+    memory : float in [0, 1)
+        Forgetting factor of the accumulated distance (0.95: about 20 steps).
+    n_neighbors : int
+        Neighbours averaged in the distance.
+    max_reference : int
+        At most this many reference pairs (drawn with ``random_state``).
     random_state : int
-        Seed of the split.
+        Seed of the split and of the reference subsample.
     """
 
     name = "conformal-path"
+    SCALES = ("distance", "constant")
 
-    def __init__(self, level: float = 0.95, scale_fraction: float = 0.5, scale_quantile: float = 0.9,
-                 smooth: int = 25, floor: float = 0.2, random_state: int = 0):
+    def __init__(self, level: float = 0.95, scale: str = "distance", scale_fraction: float = 0.5,
+                 scale_quantile: float = 0.9, smooth: int = 25, floor: float = 0.2, memory: float = 0.95,
+                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0):
         self.level = level
+        self.scale = scale
         self.scale_fraction = scale_fraction
         self.scale_quantile = scale_quantile
         self.smooth = smooth
         self.floor = floor
+        self.memory = memory
+        self.n_neighbors = n_neighbors
+        self.max_reference = max_reference
         self.random_state = random_state
 
-    def fit(self, model, train, calibration=None):
-        """Split ``calibration`` into scale and score parts and compute the scores."""
+    # --- options --------------------------------------------------------------------------------
+
+    def _check_options(self) -> None:
         check_level(self.level)
+        if self.scale not in self.SCALES:
+            raise ConfigError(f"scale must be one of {self.SCALES}, got {self.scale!r}")
         if not 0.0 < self.scale_fraction < 1.0:
             raise ConfigError(f"scale_fraction must be in (0, 1), got {self.scale_fraction}")
-        e = self._errors(model, calibration)
+        if not 0.0 < self.scale_quantile <= 1.0:
+            raise ConfigError(f"scale_quantile must be in (0, 1], got {self.scale_quantile}")
+        if int(self.smooth) != self.smooth or self.smooth < 0:
+            raise ConfigError(f"smooth must be an integer >= 0 (steps), got {self.smooth}")
+        if not 0.0 <= self.floor < 1.0:
+            raise ConfigError(f"floor must be in [0, 1), got {self.floor}")
+        if not 0.0 <= self.memory < 1.0:
+            raise ConfigError(f"memory must be in [0, 1) (forgetting factor), got {self.memory}")
+        if int(self.n_neighbors) != self.n_neighbors or self.n_neighbors < 1:
+            raise ConfigError(f"n_neighbors must be an integer >= 1, got {self.n_neighbors}")
+        if int(self.max_reference) != self.max_reference or self.max_reference < self.n_neighbors:
+            raise ConfigError(f"max_reference must be an integer >= n_neighbors ({self.n_neighbors}), "
+                              f"got {self.max_reference}")
+
+    # --- the distance feature -------------------------------------------------------------------
+
+    def _set_reference(self, points: np.ndarray, rng) -> None:
+        if points.shape[0] > int(self.max_reference):
+            points = points[np.sort(rng.choice(points.shape[0], int(self.max_reference), replace=False))]
+        if points.shape[0] < int(self.n_neighbors):
+            raise DataError(f"the distance scale needs at least n_neighbors={self.n_neighbors} reference "
+                            f"pairs, got {points.shape[0]}; pass training data or lower n_neighbors")
+        self.reference_ = np.asarray(points, dtype=float)  # (R, n+m), raw units
+        self.reference_center_ = self.reference_.mean(axis=0)
+        sd = self.reference_.std(axis=0)
+        self.reference_scale_ = np.where(sd > 0, sd, 1.0)
+
+    def _tree(self):
+        tree = getattr(self, "_kdtree", None)
+        if tree is None:
+            tree = cKDTree((self.reference_ - self.reference_center_) / self.reference_scale_)
+            self._kdtree = tree
+        return tree
+
+    def _distances(self, x_hat: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Mean distance of ``(x_hat_k, u_k)``, k < T, to the nearest reference pairs: x_hat
+        ``(B, T+1, n)``, u ``(B, T, m)`` -> ``(B, T)``."""
+        T = u.shape[-2]
+        q = np.concatenate([x_hat[:, :T], u], axis=-1)
+        q = (q - self.reference_center_) / self.reference_scale_
+        k = int(self.n_neighbors)
+        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k)
+        dist = dist.reshape(q.shape[0], T, k) if k > 1 else dist.reshape(q.shape[0], T, 1)
+        return dist.mean(axis=-1)
+
+    def _log_feature(self, d: np.ndarray) -> np.ndarray:
+        """``phi_k = log(eps + sum_{j<k} memory^(k-1-j) d_j)``, d ``(B, T)`` -> ``(B, T+1)``."""
+        acc = lfilter([1.0], [1.0, -float(self.memory)], d, axis=-1)
+        acc = np.concatenate([np.zeros(d.shape[:-1] + (1,)), acc], axis=-1)
+        return np.log(np.maximum(acc, 0.0) + self.eps_)
+
+    def _relative_scale(self, phi: np.ndarray) -> np.ndarray:
+        """``p_k`` for phi ``(B, K)`` with K <= T_cal+1."""
+        K = phi.shape[-1]
+        return np.exp(self.beta_ * (phi - self.feature_mean_[:K]))
+
+    # --- estimator ------------------------------------------------------------------------------
+
+    def fit(self, model, train, calibration=None):
+        """Split ``calibration`` into scale and score parts, fit the scale, compute the scores.
+
+        ``train`` (the model's training TrajectorySet, or None) supplies the reference pairs of the
+        distance scale; it is never scored.
+        """
+        self._check_options()
+        self._kdtree = None
+        x_hat, e = self._rollouts(model, calibration)
         n = e.shape[0]
         n_scale = int(round(self.scale_fraction * n))
         if n_scale < 1 or n - n_scale < 1:
             raise DataError(f"{n} calibration trajectories cannot be split into scale and score parts; "
                             "provide more (e.g. 200)")
-        order = np.random.default_rng(self.random_state).permutation(n)
-        sig = np.quantile(e[order[:n_scale]], self.scale_quantile, axis=0)
+        rng = np.random.default_rng(self.random_state)
+        order = rng.permutation(n)
+        a, b = order[:n_scale], order[n_scale:]
+        if self.scale == "distance":
+            if train is not None and train.n_states == x_hat.shape[-1] \
+                    and train.n_inputs == calibration.n_inputs:
+                pr = train.pairs()
+                ref, self.reference_source_ = np.concatenate([pr.x, pr.u], axis=1), "training pairs"
+            else:
+                xs, us = calibration.x[a, :-1], calibration.u[a]
+                ref = np.concatenate([xs, us], axis=-1).reshape(-1, xs.shape[-1] + us.shape[-1])
+                self.reference_source_ = "scale-part pairs"
+            self._set_reference(ref, rng)
+            d = self._distances(x_hat, calibration.u)
+            med = float(np.median(d[a]))
+            # eps: 1e-3 of the typical accumulated distance, so that log stays finite at k = 0
+            self.eps_ = max(1e-3 * med / (1.0 - float(self.memory)), 1e-12)
+            phi = self._log_feature(d)
+            self.feature_mean_ = phi[a].mean(axis=0)
+            self.beta_ = _log_slope(e[a, 1:], phi[a, 1:] - self.feature_mean_[1:])
+            p = self._relative_scale(phi)
+        else:
+            self.beta_, self.eps_ = 0.0, 1.0
+            self.feature_mean_ = np.zeros(e.shape[1])
+            p = np.ones_like(e)
+        c = np.quantile(e[a] / p[a], self.scale_quantile, axis=0)
         if int(self.smooth) > 0:
-            sig = maximum_filter1d(sig, 2 * int(self.smooth) + 1, mode="nearest")
-        sig = np.maximum(sig, max(float(self.floor) * float(sig.max()), 1e-12))
-        self.scale_ = sig  # (T_cal+1,)
-        self.sorted_scores_ = np.sort(np.max(e[order[n_scale:]] / sig, axis=1))
+            c = maximum_filter1d(c, 2 * int(self.smooth) + 1, mode="nearest")
+        self.scale_ = c  # (T_cal+1,)
+        self.floor_value_ = max(float(self.floor) * float(np.max(np.median(c * p[a], axis=0))), 1e-12)
+        s = np.maximum(c * p[b], self.floor_value_)
+        self.sorted_scores_ = np.sort(np.max(e[b] / s, axis=1))
         self.n_calibration_ = int(n - n_scale)
         self.n_scale_ = int(n_scale)
         return self
+
+    def _rollouts(self, model, calibration):
+        if calibration is None:
+            raise DataError("conformal tubes need held-out calibration trajectories: pass "
+                            "calibration=TrajectorySet (not the training data)")
+        roll = model.predict(calibration.x[:, 0], calibration.u)
+        e = np.linalg.norm(calibration.x - roll.x, axis=-1)
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(roll.x))):
+            raise DataError("the model's predictions on the calibration data are not finite")
+        return np.asarray(roll.x, dtype=float), e
 
     def quantile(self, level: float | None = None) -> float:
         """The conformal multiplier q at ``level`` (inf if the score set is too small)."""
@@ -182,41 +320,104 @@ class ConformalPathTube(_ConformalBase):
         rank = conformal_rank(self.n_calibration_, self.level if level is None else level)
         return float(self.sorted_scores_[rank - 1]) if rank <= self.n_calibration_ else float("inf")
 
+    def scale_along(self, model, x0, u, rollout=None) -> np.ndarray:
+        """The scale ``s_k`` (k = 0..min(T, T_cal)) of one prediction, from ``x0 (n,)``, ``u (T, m)``
+        and the model's prediction (``rollout``, or ``model.predict(x0, u)`` when None) only."""
+        self._check()
+        u = np.asarray(u, dtype=float)
+        T = int(u.shape[-2])
+        K = min(T, self.scale_.size - 1) + 1
+        if self.scale == "constant":
+            return np.maximum(self.scale_[:K], self.floor_value_)
+        x_hat = np.asarray((model.predict(x0, u) if rollout is None else rollout).x, dtype=float)
+        if x_hat.shape != (T + 1, self.reference_.shape[1] - u.shape[-1]):
+            raise DimensionError(f"the prediction must be (T+1, n) = ({T + 1}, "
+                                 f"{self.reference_.shape[1] - u.shape[-1]}), got {x_hat.shape}")
+        if not np.all(np.isfinite(x_hat)):
+            raise DataError("the prediction is not finite; no calibrated radius along it")
+        phi = self._log_feature(self._distances(x_hat[None, :K], u[None, :K - 1]))[0]
+        return np.maximum(self.scale_[:K] * self._relative_scale(phi), self.floor_value_)
+
+    @property
+    def assumption(self) -> str:
+        scale = ("a per-step scale" if self.scale == "constant" else
+                 "a scale that depends only on the model's prediction, the inputs, the training data and "
+                 "a scale part of the calibration set disjoint from the scored part")
+        return _EXCHANGEABLE + f"; coverage holds for all calibrated steps at once ({scale})"
+
     def radius(self, model, x0, u, rollout, level: float | None = None) -> TubeRadius:
-        """``q sigma_k`` for k = 0..T, ``(T+1,)`` (inf beyond the calibration horizon)."""
+        """``q s_k`` for k = 0..T, ``(T+1,)`` (inf beyond the calibration horizon)."""
         self._check()
         level = check_level(self.level if level is None else level)
         T = int(np.asarray(u).shape[-2])
         q = self.quantile(level)
+        s = self.scale_along(model, x0, u, rollout)
         r = np.full(T + 1, np.inf)
-        k = min(T, self.scale_.size - 1)
-        r[:k + 1] = q * self.scale_[:k + 1]
+        k = s.size - 1
+        r[:k + 1] = q * s
         warnings = []
         if not np.isfinite(q):
             warnings.append(f"{self.n_calibration_} scoring trajectories are too few for level {level}")
         if T > k:
             warnings.append(f"calibrated only up to step {k}; infinite beyond")
         return TubeRadius(radius=r, method=self.name, guarantee=CALIBRATED,
-                          assumption=_EXCHANGEABLE + f"; coverage holds for all steps <= {k} at once",
+                          assumption=self.assumption.replace("all calibrated steps", f"all steps <= {k}"),
                           level=level, warnings=tuple(warnings))
 
     def state(self):
         self._check()
-        return ({"name": self.name, "level": float(self.level), "scale_fraction": self.scale_fraction,
-                 "scale_quantile": self.scale_quantile, "smooth": int(self.smooth), "floor": self.floor,
-                 "random_state": self.random_state, "n_calibration": self.n_calibration_,
-                 "n_scale": self.n_scale_},
-                {"scale": self.scale_, "sorted_scores": self.sorted_scores_})
+        meta = {"name": self.name, "level": float(self.level), "scale": self.scale,
+                "scale_fraction": self.scale_fraction, "scale_quantile": self.scale_quantile,
+                "smooth": int(self.smooth), "floor": self.floor, "memory": float(self.memory),
+                "n_neighbors": int(self.n_neighbors), "max_reference": int(self.max_reference),
+                "random_state": self.random_state, "n_calibration": self.n_calibration_,
+                "n_scale": self.n_scale_, "floor_value": float(self.floor_value_), "beta": float(self.beta_),
+                "eps": float(self.eps_)}
+        arrays = {"scale": self.scale_, "sorted_scores": self.sorted_scores_}
+        if self.scale == "distance":
+            meta["reference_source"] = self.reference_source_
+            arrays.update(feature_mean=self.feature_mean_, reference=self.reference_)
+        return meta, arrays
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(level=meta["level"], scale_fraction=meta["scale_fraction"],
+        # certificates written before the distance scale: constant scale, floor folded into "scale"
+        scale = meta.get("scale", "constant")
+        obj = cls(level=meta["level"], scale=scale, scale_fraction=meta["scale_fraction"],
                   scale_quantile=meta["scale_quantile"], smooth=meta["smooth"], floor=meta["floor"],
-                  random_state=meta["random_state"])
+                  memory=meta.get("memory", 0.95), n_neighbors=meta.get("n_neighbors", 5),
+                  max_reference=meta.get("max_reference", 5000), random_state=meta["random_state"])
+        obj._check_options()
         obj.scale_ = np.asarray(arrays["scale"], dtype=float)
         obj.sorted_scores_ = np.asarray(arrays["sorted_scores"], dtype=float)
         obj.n_calibration_ = int(meta["n_calibration"])
         obj.n_scale_ = int(meta["n_scale"])
+        obj.floor_value_ = float(meta.get("floor_value", 0.0))
+        obj.beta_ = float(meta.get("beta", 0.0))
+        obj.eps_ = float(meta.get("eps", 1.0))
         if obj.scale_.ndim != 1:
             raise DimensionError("conformal-path scale must be a 1-D array")
+        if scale == "distance":
+            obj.feature_mean_ = np.asarray(arrays["feature_mean"], dtype=float)
+            ref = np.asarray(arrays["reference"], dtype=float)
+            if ref.ndim != 2 or obj.feature_mean_.shape != obj.scale_.shape:
+                raise DimensionError("conformal-path: reference must be (R, n+m) and feature_mean like scale")
+            obj.reference_source_ = meta.get("reference_source", "")
+            obj.reference_ = ref
+            obj.reference_center_ = ref.mean(axis=0)
+            sd = ref.std(axis=0)
+            obj.reference_scale_ = np.where(sd > 0, sd, 1.0)
+        else:
+            obj.feature_mean_ = np.zeros(obj.scale_.shape)
         return obj
+
+
+def _log_slope(e: np.ndarray, phi_centred: np.ndarray) -> float:
+    """Least-squares slope of per-step centred ``log e`` on per-step centred phi (both ``(B, K)``);
+    0 when phi does not vary."""
+    pos = e[e > 0]
+    tiny = 1e-12 * (float(pos.max()) if pos.size else 1.0)
+    le = np.log(np.maximum(e, tiny))
+    le = le - le.mean(axis=0)
+    den = float(np.sum(phi_centred ** 2))
+    return float(np.sum(phi_centred * le) / den) if den > 0 else 0.0
