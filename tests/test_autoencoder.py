@@ -163,7 +163,7 @@ def test_koopman_training_never_predicts_worse_than_its_pretrained_network(fitte
         assert fitted_koopman.spectral_radius <= tol < fitted.spectral_radius
     cmp = info["koopman_vs_lstsq"]
     assert cmp["window_mse_train_lstsq"] == pytest.approx(
-        fitted_koopman._window_mse(small[0], fitted_koopman.A_, fitted_koopman.B_), rel=1e-12)
+        fitted_koopman._window_mse(small[0], fitted_koopman.A_, fitted_koopman.B_, 20), rel=1e-12)
     assert cmp["window_mse_validation_lstsq"] == pytest.approx(
         fitted_koopman._window_mse(val, fitted_koopman.A_, fitted_koopman.B_, horizon=20), rel=1e-12)
     assert cmp["rel_diff_Phi"] > 0

@@ -206,9 +206,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         min_delta: float = 1e-4,
         history_size: int = 50,
         dtype: str = "float32",
-        horizon: int | tuple[int, ...] = 50,
+        horizon: int | tuple[int, ...] | None = None,
         validation_horizon: int | None = None,
-        pretrain_iter: int = 60,
+        pretrain_iter: int = 100,
         init_ridge: float | None = None,
         loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
         koopman_matrices: str = "lstsq",
@@ -217,9 +217,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         chunk_size: int | None = 16384,
         n_threads: int | None = None,
         joint_optimizer: str = "adam",
-        learning_rate: float = 3e-4,
-        lr_decay: float = 0.1,
-        batch_size: int = 512,
+        learning_rate: float = 3e-3,
+        lr_decay: float = 0.03,
+        batch_size: int = 16,
         window_stride: int | None = None,
         koopman_lr_factor: float = 0.01,
         joint_linear: str = "lstsq",
@@ -286,11 +286,13 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         epochs, or 60 L-BFGS iterations with ``joint_optimizer="lbfgs"``)."""
         if self.max_iter is not None:
             return int(self.max_iter)
-        return 100 if self.training == "reconstruction" else 60
+        return 100 if self.training == "reconstruction" else 20
 
-    @property
-    def horizons(self) -> tuple[int, ...]:
-        """``horizon`` as a tuple: the curriculum stages (one entry for a single horizon)."""
+    def horizons_for(self, n_steps: int) -> tuple[int, ...]:
+        """The curriculum stages of the joint phase for training trajectories of ``n_steps`` steps:
+        ``horizon`` as a tuple, or for ``horizon=None`` ``(n_steps // 2, n_steps)``."""
+        if self.horizon is None:
+            return tuple(sorted({max(1, int(n_steps) // 2), int(n_steps)}))
         return self.horizon if isinstance(self.horizon, tuple) else (int(self.horizon),)
 
     @property
@@ -332,7 +334,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         positive_int("patience", self.patience, "the number of validation checks without improvement")
         positive_int("check_every", self.check_every, "L-BFGS iterations between validation checks")
         positive_int("history_size", self.history_size, "the L-BFGS memory, e.g. 50")
-        if isinstance(self.horizon, tuple):
+        if self.horizon is None:
+            pass
+        elif isinstance(self.horizon, tuple):
             if not self.horizon:
                 raise ConfigError("horizon must be an integer >= 1 or a non-empty sequence of them, got ()")
             for h in self.horizon:
@@ -420,7 +424,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                 raise DimensionError(f"validation has n={validation.n_states}, m={validation.n_inputs} but "
                                      f"the training data n={data.n_states}, m={data.n_inputs}")
         if self.training == "koopman":
-            if max(self.horizons) > data.n_steps:
+            if max(self.horizons_for(data.n_steps)) > data.n_steps:
                 raise ConfigError(f"horizon={self.horizon} exceeds the {data.n_steps} steps of the training "
                                   "trajectories; choose horizon <= the trajectory length")
             if validation is not None and (self.validation_horizon or 0) > validation.n_steps:
@@ -428,7 +432,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                                   f"{validation.n_steps} steps of the validation trajectories; choose it <= "
                                   "their length, or None for the full length")
             if validation is not None and self.joint_optimizer == "lbfgs" \
-                    and max(self.horizons) > validation.n_steps:
+                    and max(self.horizons_for(data.n_steps)) > validation.n_steps:
                 raise ConfigError(f"horizon={self.horizon} exceeds the {validation.n_steps} steps of the "
                                   "validation trajectories (the L-BFGS joint phase validates on the "
                                   "training loss); choose horizon <= their length")
@@ -482,7 +486,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         if self.training == "koopman":
             self.Phi_trained_ = params["koopman.Phi"]
             self.Gamma_trained_ = params["koopman.Gamma"]
-            info["koopman_vs_lstsq"] = self._compare_koopman(A, B, data, validation)
+            info["koopman_vs_lstsq"] = self._compare_koopman(A, B, data, validation,
+                                                             self.horizons_for(data.n_steps)[-1])
             if self.koopman_matrices == "trained":
                 A, B = self.Phi_trained_.copy(), self.Gamma_trained_.copy()
         self.A_, self.B_ = A, B
@@ -546,9 +551,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                         res.rank, N + m)
         return res.coef[:N].T.copy(), res.coef[N:].T.copy(), res
 
-    def _compare_koopman(self, A, B, data, validation) -> dict[str, Any]:
+    def _compare_koopman(self, A, B, data, validation, horizon: int) -> dict[str, Any]:
         """How far the jointly trained (Phi, Gamma) are from the least-squares refit, and which predicts
-        better over the training horizon (windowed mean squared error in normalised state units)."""
+        better over the (last) training horizon (windowed mean squared error in normalised units)."""
         Phi, Gamma = self.Phi_trained_, self.Gamma_trained_
         out: dict[str, Any] = {
             "rel_diff_Phi": float(np.linalg.norm(Phi - A) / max(np.linalg.norm(A), 1e-300)),
@@ -559,15 +564,14 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         for split, ts in (("train", data), ("validation", validation)):
             if ts is None:
                 continue
-            out[f"window_mse_{split}_trained"] = self._window_mse(ts, Phi, Gamma)
-            out[f"window_mse_{split}_lstsq"] = self._window_mse(ts, A, B)
+            out[f"window_mse_{split}_trained"] = self._window_mse(ts, Phi, Gamma, horizon)
+            out[f"window_mse_{split}_lstsq"] = self._window_mse(ts, A, B, horizon)
         return out
 
-    def _window_mse(self, ts: TrajectorySet, A: np.ndarray, B: np.ndarray,
-                    horizon: int | None = None) -> float:
+    def _window_mse(self, ts: TrajectorySet, A: np.ndarray, B: np.ndarray, horizon: int) -> float:
         """Mean squared multi-step error (normalised units) over back-to-back windows of ``horizon``
-        steps (default: the last training horizon), each started from the lifted true state."""
-        H = int(self.horizons[-1] if horizon is None else horizon)
+        steps, each started from the lifted true state."""
+        H = int(horizon)
         n_win = ts.n_steps // H
         scale = (self.x_max_ - self.x_min_) / 2
         z = self._lift(ts.x[:, 0:n_win * H:H])  # (n_traj, n_win, N)
@@ -738,6 +742,7 @@ class _Trainer:
         self.scale = (x_max - x_min) / 2
         self.n, self.m = n, m
         self.n1, self.N = int(model.hidden), model.n_lifted
+        self.horizons: tuple[int, ...] = (1,)  # the koopman curriculum; set by `run` from the data
 
     # data in normalised units, as torch tensors on the device
     def _tensors(self, ts: TrajectorySet):
@@ -787,7 +792,7 @@ class _Trainer:
         import torch
 
         w_rec, w_lin, w_pred = self.model.loss_weights
-        H = self.model.horizons[-1]
+        H = self.horizons[-1]
         z = self._encode(p, x)  # (B, T+1, N)
         Phi, Gamma = p["koopman.Phi"], p["koopman.Gamma"]
         out = {}
@@ -824,6 +829,7 @@ class _Trainer:
         model = self.model
         t0 = time.perf_counter()
         data = (self._tensors(train), self._tensors(validation) if validation is not None else None)
+        self.horizons = model.horizons_for(train.n_steps)
         params = self._init_params()
         phases = []
         if model.training == "koopman":
@@ -1107,7 +1113,7 @@ class _Trainer:
 
         model = self.model
         t0 = time.perf_counter()
-        horizons = model.horizons
+        horizons = self.horizons
         n_epochs = model.max_iterations
         # epochs per curriculum stage: equal shares, the remainder to the last stages
         shares = [n_epochs // len(horizons) + (1 if i >= len(horizons) - n_epochs % len(horizons) else 0)
