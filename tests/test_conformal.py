@@ -4,7 +4,7 @@ from _tube_fixtures import linear_state_model
 
 from koopman_uq.certify.conformal import ConformalPathTube, ConformalStepTube, conformal_rank
 from koopman_uq.data import TrajectorySet
-from koopman_uq.exceptions import DataError
+from koopman_uq.exceptions import ConfigError, DataError
 
 
 def _walks(rng, nt, T, drift):
@@ -61,3 +61,127 @@ def test_labels_levels_horizon_and_round_trip():
     assert np.all(np.isinf(small.radius(model, np.zeros(2), np.zeros((5, 1)), None).radius))
     with pytest.raises(DataError, match="calibration"):
         ConformalStepTube().fit(model, cal, None)
+
+
+# --- path-wise tube with the distance-weighted scale ------------------------------------------------
+
+
+def _hetero(rng, nt, T, lo=0.0, hi=2.0):
+    """Exchangeable trajectories whose error scale grows with a constant input a_i ~ U(lo, hi):
+    random walks with step noise 0.01 (0.2 + a_i); the model predicts x_k = x_0 and ignores u."""
+    a = rng.uniform(lo, hi, (nt, 1, 1))
+    steps = rng.normal(size=(nt, T, 2)) * 0.01 * (0.2 + a)
+    x = np.concatenate([np.zeros((nt, 1, 2)), np.cumsum(steps, axis=1)], axis=1)
+    return TrajectorySet(x, np.broadcast_to(a, (nt, T, 1)).copy(), 0.01)
+
+
+def _train_near_zero_input(rng):
+    """Training pairs with small inputs: large |u| lies far from the data."""
+    x = rng.normal(size=(40, 11, 2)) * 0.05
+    return TrajectorySet(x, rng.uniform(-0.1, 0.1, (40, 10, 1)), 0.01)
+
+
+def test_conformal_rank_edge_cases():
+    assert conformal_rank(1, 0.5) == 1 and conformal_rank(9, 0.9) == 9 and conformal_rank(8, 0.9) == 9
+    assert conformal_rank(99, 0.9) == 90  # (n+1) level = 90 up to rounding: not 91
+    with pytest.raises(ConfigError):
+        conformal_rank(10, 1.0)
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(5)
+    tube = ConformalPathTube(level=0.95).fit(model, None, _walks(rng, 30, 5, 1.0))  # 15 scores < 19
+    r = tube.radius(model, np.zeros(2), np.zeros((5, 1)), None)
+    assert np.all(np.isinf(r.radius)) and any("too few" in w for w in r.warnings)
+    assert np.isfinite(tube.quantile(0.9))  # rank 15 of 15
+
+
+def test_distance_scale_coverage_and_adaptivity():
+    """Mean coverage over calibration draws sits at the level (E in [level, level + 1/(n+1)]), and
+    the scale that sees the input is tighter than the constant one on these heteroscedastic errors."""
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(3)
+    train = _train_near_zero_input(rng)
+    T, level, n_cal = 20, 0.9, 60
+    cov, med = {"distance": [], "constant": []}, {"distance": [], "constant": []}
+    for _ in range(60):
+        cal, test = _hetero(rng, n_cal, T), _hetero(rng, 150, T)
+        err = np.linalg.norm(test.x - test.x[:, :1], axis=-1)
+        for scale in cov:
+            tube = ConformalPathTube(level=level, scale=scale, smooth=2).fit(model, train, cal)
+            r = np.stack([tube.radius(model, test.x[i, 0], test.u[i], None).radius for i in range(150)])
+            cov[scale].append(np.all(err <= r, axis=1).mean())
+            med[scale].append(np.median(r[:, 1:] / err[:, 1:]))
+    n_score = n_cal // 2
+    for scale in cov:  # sampling error of the mean over 60 draws: about 0.007
+        assert level - 0.025 <= np.mean(cov[scale]) <= level + 1 / (n_score + 1) + 0.025, scale
+    assert np.mean(med["distance"]) < 0.85 * np.mean(med["constant"])
+
+
+def test_scale_reads_only_the_prediction_inputs_and_scale_part():
+    """Scores are max_k e_k / s_k with the same a-priori scale that radius() applies to a new
+    trajectory, and changing the true future of the scored trajectories changes no scale."""
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(4)
+    train, cal = _train_near_zero_input(rng), _hetero(rng, 80, 15)
+    tube = ConformalPathTube(level=0.9, random_state=7).fit(model, train, cal)
+    assert tube.reference_source_ == "training pairs" and tube.beta_ > 0
+    order = np.random.default_rng(7).permutation(80)
+    score_idx = order[tube.n_scale_:]
+    err = np.linalg.norm(cal.x - cal.x[:, :1], axis=-1)
+    s = np.stack([tube.scale_along(model, cal.x[i, 0], cal.u[i]) for i in score_idx])
+    np.testing.assert_allclose(np.sort(np.max(err[score_idx] / s, axis=1)), tube.sorted_scores_, rtol=1e-12)
+    x2 = cal.x.copy()
+    x2[score_idx, 1:] += rng.normal(size=x2[score_idx, 1:].shape)  # other true futures, same x0 and u
+    tube2 = ConformalPathTube(level=0.9, random_state=7).fit(model, train, TrajectorySet(x2, cal.u, cal.dt))
+    new = _hetero(rng, 3, 15)
+    for i in range(3):
+        np.testing.assert_array_equal(tube2.scale_along(model, new.x[i, 0], new.u[i]),
+                                      tube.scale_along(model, new.x[i, 0], new.u[i]))
+    assert not np.array_equal(tube2.sorted_scores_, tube.sorted_scores_)
+
+
+def test_distance_state_round_trip_and_old_state():
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(6)
+    train, cal, new = _train_near_zero_input(rng), _hetero(rng, 60, 12), _hetero(rng, 2, 12)
+    tube = ConformalPathTube(level=0.9).fit(model, train, cal)
+    meta, arrays = tube.state()
+    assert meta["scale"] == "distance" and arrays["reference"].shape == (400, 3)
+    back = ConformalPathTube.from_state(meta, arrays)
+    for i in range(2):
+        r = tube.radius(model, new.x[i, 0], new.u[i], None, level=0.8)
+        np.testing.assert_array_equal(back.radius(model, new.x[i, 0], new.u[i], None, level=0.8).radius,
+                                      r.radius)
+        assert "disjoint" in r.assumption and "all steps <= 12" in r.assumption
+    # a certificate written before the distance scale (no "scale" key, floor folded into "scale")
+    const = ConformalPathTube(level=0.9, scale="constant").fit(model, train, cal)
+    m0, a0 = const.state()
+    old_meta = {k: m0[k] for k in ("name", "level", "scale_fraction", "scale_quantile", "smooth", "floor",
+                                   "random_state", "n_calibration", "n_scale")}
+    old = ConformalPathTube.from_state(old_meta, {"scale": np.maximum(a0["scale"], m0["floor_value"]),
+                                                  "sorted_scores": a0["sorted_scores"]})
+    np.testing.assert_array_equal(old.radius(model, new.x[0, 0], new.u[0], None).radius,
+                                  const.radius(model, new.x[0, 0], new.u[0], None).radius)
+
+
+def test_constant_scale_is_the_earlier_tube():
+    """scale="constant": sigma = running max of the per-step 0.9-quantile, floored at 0.2 max."""
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    cal = _walks(np.random.default_rng(8), 40, 30, 1.0)
+    tube = ConformalPathTube(level=0.9, scale="constant", smooth=3).fit(model, None, cal)
+    e = np.linalg.norm(cal.x - cal.x[:, :1], axis=-1)
+    order = np.random.default_rng(0).permutation(40)
+    q90 = np.quantile(e[order[:20]], 0.9, axis=0)
+    sig = np.array([q90[max(0, k - 3):k + 4].max() for k in range(31)])
+    sig = np.maximum(sig, 0.2 * sig.max())
+    scores = np.sort(np.max(e[order[20:]] / sig, axis=1))
+    r = tube.radius(model, np.zeros(2), np.zeros((30, 1)), None).radius
+    np.testing.assert_allclose(r, scores[conformal_rank(20, 0.9) - 1] * sig, rtol=1e-12)
+
+
+def test_path_options_are_checked():
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    cal = _walks(np.random.default_rng(9), 20, 5, 1.0)
+    for bad in ({"scale": "speed"}, {"memory": 1.0}, {"n_neighbors": 0}, {"scale_fraction": 1.0},
+                {"max_reference": 2, "n_neighbors": 5}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            ConformalPathTube(**bad).fit(model, None, cal)
