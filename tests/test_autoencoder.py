@@ -216,7 +216,9 @@ def test_progress_is_reported_only_when_asked(small):
     (dict(training="koopman", horizon=500), "horizon"), (dict(joint_optimizer="sgd"), "joint_optimizer"),
     (dict(joint_linear="both"), "joint_linear"), (dict(learning_rate=0.0), "learning_rate"),
     (dict(lr_decay=2.0), "lr_decay"), (dict(batch_size=0), "batch_size"),
-    (dict(joint_ridge=-1.0), "joint_ridge"),
+    (dict(joint_ridge=-1.0), "joint_ridge"), (dict(training="koopman", horizon=(20, 10)), "non-decreasing"),
+    (dict(training="koopman", horizon=(10, 0)), "horizon"), (dict(training="koopman", horizon=()), "horizon"),
+    (dict(training="koopman", validation_horizon=61), "validation_horizon"),
 ])
 def test_bad_hyperparameters_raise_config_error(small, kwargs, match):
     with pytest.raises(ConfigError, match=match):
@@ -351,3 +353,16 @@ def test_joint_phase_prefers_the_best_epoch_with_a_stable_refit(small, monkeypat
         np.testing.assert_array_equal(model.weights_[k], seen[kept][k])
     # epoch 1 has the lowest error: passing it over for a stable epoch is logged
     assert ("keeping the best stable epoch" in caplog.text) == (kept != 1)
+
+
+def test_horizon_curriculum_runs_its_stages_in_order(small):
+    # (10, 20): the epochs split into two stages; the default (None) is (T // 2, T) of the training data
+    train, val = small
+    model = AutoencoderKoopman(hidden=4, training="koopman", horizon=(10, 20), pretrain_iter=5, max_iter=5,
+                               joint_patience=5, batch_size=32, n_threads=1).fit(train, val)
+    joint = model.fit_info_["joint"]
+    assert [(st["horizon"], st["epochs"]) for st in joint["stages"]] == [(10, 2), (20, 3)]
+    assert [h["horizon"] for h in model.fit_info_["history"]] == [10, 10, 20, 20, 20]
+    assert [st["n_windows"] for st in joint["stages"]] == [24 * 11, 24 * 5]  # strides 5 and 10 in 60 steps
+    assert AutoencoderKoopman(training="koopman").horizons_for(train.n_steps) == (30, 60)
+    assert model.get_params()["horizon"] == [10, 20]  # JSON-able; load() restores the tuple

@@ -15,21 +15,31 @@ L-BFGS (strong Wolfe line search) and early stopping on the validation split. Th
 scaled conjugate gradient, another full-batch second-order-flavoured method; L-BFGS is its closest
 analogue in PyTorch.
 
-``training="koopman"`` first trains the reconstruction network (``pretrain_iter`` L-BFGS iterations),
-then trains encoder and decoder for linear predictability in the style of Lusch, Kutz & Brunton (2018)
-and Otto & Rowley (2019): Adam (seeded, deterministic on CPU, float64) on mini-batches of prediction
-windows of ``horizon`` steps cut from the training trajectories, for up to ``max_iter`` epochs with a
+``training="koopman"`` first trains the reconstruction network (``pretrain_iter`` L-BFGS iterations; by
+default exactly the paper's model of the same seed), then trains encoder and decoder for linear
+predictability over long horizons in the style of Lusch, Kutz & Brunton (2018) and Otto & Rowley (2019):
+Adam (seeded, deterministic on CPU, float64) on mini-batches of prediction windows cut from the training
+trajectories, in a curriculum of growing horizons (default ``(T/2, T)`` for trajectories of T steps:
+(100, 200) on the paper's data, windows starting every T/4 steps), for up to ``max_iter`` epochs with a
 geometrically decaying learning rate, on reconstruction + one-step latent linearity + multi-step
 prediction in state space through the decoder. Inside the loss (Phi, Gamma) are the regularised least
 squares on the batch's encoded pairs, differentiable in the encoder (``joint_linear="lstsq"``; free
 trained matrices, ``"free"``, diverged: see `AutoencoderKoopman`). After every epoch the model that `fit`
-would return (Phi, Gamma by the final least squares on every training pair) is validated by its
-multi-step window error on the validation split; the best epoch (epoch 0 = the pretrained network
-included) is kept, with ``patience`` epochs of early stopping. Afterwards Phi and Gamma are re-fitted by
+would return (Phi, Gamma by the final least squares on every training pair) is validated by the error of
+its rollouts over the full validation trajectories (``validation_horizon``, default their length: 200
+steps on the paper's data, from each encoded x0) and by its spectral radius. The kept epoch (epoch 0 =
+the pretrained network included) is the one with the lowest validation error among those whose refitted
+Phi has spectral radius <= 1 + ``STABILITY_TOL`` (1e-3), if any: a model that validates slightly better
+over 200 steps but grows over the 700-step test and the certificates' horizons is the wrong choice, and
+the tolerance leaves admissible the radii 1 to 1 + 3e-4 that the least squares of these tanh features
+gives routinely (every fit of the table below, both modes). Passing over a better unstable epoch, or
+returning an unstable model because no epoch was stable, is logged as a warning; the radii are in
+``fit_info_`` (``spectral_radius``, ``stable``, ``joint.spectral_radius_best``, per epoch in ``history``).
+``joint_patience`` epochs without improvement end a stage. Afterwards Phi and Gamma are re-fitted by
 least squares on the final encoder (``koopman_matrices="lstsq"``, default), so that ``A_``/``B_`` are the
 least-squares model of the lifted data exactly as for the paper's model (the residual analysis of the
-certificates assumes that); the matrices of the joint loss (on all training windows) are kept as
-``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
+certificates assumes that); the matrices of the joint loss (on all windows of the last stage) are kept
+as ``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
 ``joint_optimizer="lbfgs"`` keeps the earlier full-batch L-BFGS joint phase with free (Phi, Gamma).
 
 Measured (paper's data, split (0.7, 0.2, 0.1) seed 0, seed 0, 2 loaded CPU cores; H7): the final
@@ -109,10 +119,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         Weight of the L2 penalty ``rho * sum(W**2)`` over all weight matrices of the network.
     max_iter : int or None
         Maximum number of L-BFGS iterations (koopman training: Adam epochs of the joint phase, or its
-        L-BFGS iterations with ``joint_optimizer="lbfgs"``). None: 100 for reconstruction, 60 for the
-        joint phase; chosen for ~30 s fits of n1 = N = 60 on the paper's training split on 2 CPU
-        cores. The validation loss still falls slowly at 100 iterations (see ``fit_info_["history"]``):
-        raise it for a tighter optimum.
+        L-BFGS iterations with ``joint_optimizer="lbfgs"``). None: 100 for reconstruction, 20 for the
+        joint phase. The reconstruction loss still falls at 100 iterations, but the multi-step
+        prediction of the least-squares model does not improve with it (measured in the module
+        docstring): 100 is not convergence of the reconstruction, and is kept on that measurement.
     patience : int
         Early stopping: stop after this many validation checks without improvement (needs validation).
     check_every : int
@@ -128,15 +138,20 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         are then frozen in float64, which defines the model (least squares, lift, decode, certificates).
     pretrain_iter : int
         Koopman training: L-BFGS iterations of reconstruction-only pretraining (early-stopped like the
-        paper's model) before the joint training of up to ``max_iter`` iterations.
+        paper's model) before the joint training of up to ``max_iter`` epochs. The default, 100, is the
+        reconstruction default: the pretrained network is then exactly the paper's model of the same
+        seed, which the joint phase can only replace by one that validates better (epoch 0).
     init_ridge : float or None
         Koopman training: Tikhonov weight of the least-squares fit (on every training pair) that
         initialises (Phi, Gamma) for the joint phase; None (default): ``ridge``, i.e. the same fit as the
         final refit.
-    horizon : int or sequence of int
+    horizon : int, sequence of int, or None
         Koopman training: prediction window length in steps. A non-decreasing sequence such as
         ``(50, 100, 200)`` is a curriculum: the Adam epochs are split into equal stages, one per horizon
-        (each stage restarts the early-stopping count). The L-BFGS joint phase uses the last horizon.
+        (each stage restarts the early-stopping count). None (default): ``(T // 2, T)`` for training
+        trajectories of T steps, (100, 200) on the paper's data: the half-length windows (starts every
+        T/4 steps) give the measured gain, the full-length stage fine-tunes (module docstring). The
+        L-BFGS joint phase uses the last horizon.
     validation_horizon : int or None
         Koopman training: length of the validation rollouts (back-to-back windows of the validation
         trajectories, each started from the encoded true state) whose error selects the epoch; None
@@ -165,7 +180,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         Adam: initial learning rate, decayed geometrically to ``lr_decay * learning_rate`` at the last
         epoch.
     batch_size : int
-        Adam: prediction windows per step.
+        Adam: prediction windows per step (default 16: measured better than 32 at the same cost per
+        epoch on the paper's data; the cost is the arithmetic, not the number of steps).
     window_stride : int or None
         Adam: training windows of ``horizon`` steps start every ``window_stride`` steps of every training
         trajectory; None: ``horizon // 2``.
