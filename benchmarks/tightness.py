@@ -2,11 +2,11 @@
 
 Trains the models on the paper's data set (train split of ``split((0.7, 0.2, 0.1), seed=0)``), fits
 the tube methods (residual sets and cell models on the train split; the reach margins and the
-conformal tubes from 200 separate fresh trajectories, seed 1), then evaluates on the paper's test
+conformal tubes from 1000 separate fresh trajectories, seed 1), then evaluates on the paper's test
 trajectory and on fresh held-out trajectories (seed 2). Prints Markdown tables.
 
     .venv/bin/python benchmarks/tightness.py [--models edmd,ae20,ae60,ae100] [--n-eval 50]
-        [--n-cal 200] [--methods hull,reach,conformal-step,conformal-path] [--model-dir DIR]
+        [--n-cal 1000] [--methods hull,reach,conformal-step,conformal-path] [--model-dir DIR]
         [--json OUT.json] [--reanchor 50]
 
 ``--model-dir DIR`` loads ``DIR/<name>`` (a folder written by ``koopman-uq fit``) instead of training.
@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--models", default="edmd,ae20,ae60,ae100")
     ap.add_argument("--methods", default="reach,hull,conformal-step,conformal-path")
     ap.add_argument("--n-eval", type=int, default=50)
-    ap.add_argument("--n-cal", type=int, default=200)
+    ap.add_argument("--n-cal", type=int, default=1000)
     ap.add_argument("--max-steps", type=int, default=700)
     ap.add_argument("--model-dir", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)

@@ -202,6 +202,18 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
     done = 0
     for name, method in methods.items():
         t0 = time.perf_counter()
+        if hasattr(method, "prefetch"):  # the reach tube: propagate every trajectory in parallel first
+            starts, inputs = list(X[:, 0]), list(U)
+            if reanchor_steps and hasattr(method, "radius_reanchored"):
+                every = int(reanchor_steps)
+                for i in range(B):
+                    for a in range(0, T, every):
+                        starts.append(X[i, a])
+                        inputs.append(U[i, a:min(a + every, T)])
+            try:
+                method.prefetch(starts, inputs)
+            except Exception as exc:  # noqa: BLE001 - only speed is lost: radius computes on demand
+                logger.warning("parallel propagation of %s failed (%s); computing serially", name, exc)
         radii = np.full((B, T + 1), np.inf)
         horizons = np.zeros(B)
         warn: list[str] = []

@@ -36,10 +36,10 @@ margins                               test r(7s)  horizon  violations: 50 / 200 
 ====================================  ==========  =======  ==========================================
 
 (35k, 140k, 700k and 1.4M checked steps; seeds 12345, 777, 4242, 99; "grown 1/4 cell":
-``validate_grow=0.25``.) The default is the second row. Its 19 violations on the 2000 trajectories lie in one cell at the edge of the data (x1 ~ 1.1), on
-two of 2000 trajectories, where the true state passes a corner that no training or calibration pair
-reached. The check reports them; validating every cell on its grown neighbourhood removes them but
-costs the horizon.
+``validate_grow=0.25``.) The default is the second row. Its 19 violations on the 2000 trajectories
+lie in one cell at the edge of the data (x1 ~ 1.1), on two of them, where the true state passes a
+corner that no training or calibration pair reached. The check reports them; validating every cell on
+its grown neighbourhood removes them but costs the horizon.
 """
 
 from __future__ import annotations
@@ -49,8 +49,12 @@ import inspect
 import itertools
 import logging
 import math
+import multiprocessing
+import os
+import sys
 import time
 from collections import OrderedDict
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
@@ -609,6 +613,33 @@ class ReachTube(AbstractTubeMethod):
             total -= len(_CACHE.popitem(last=False)[1][0])
         return result
 
+    def prefetch(self, starts, inputs, n_jobs: int | None = None) -> None:
+        """Propagate the reach sets of several ``(x0 (n,), u (T, m))`` in parallel processes and cache
+        them (the results of `outer_vertices` are the same; only the wall time changes).
+
+        ``n_jobs``: worker processes (None: the machine's cores; 1: no parallelism).
+        """
+        self._check()
+        jobs = [(np.asarray(x0, dtype=float), np.asarray(u, dtype=float)) for x0, u in zip(starts, inputs,
+                                                                                            strict=True)]
+        fp = self._fingerprint()
+        todo = [(x0, u) for x0, u in jobs if (fp, x0.tobytes(), u.tobytes(), u.shape) not in _CACHE]
+        workers = min(len(todo), (os.cpu_count() or 1) if n_jobs is None else int(n_jobs))
+        # fork only: spawn/forkserver re-import the caller's main module (a script without a main
+        # guard would run again in every worker)
+        if (workers <= 1 or sum(u.shape[0] for _, u in todo) > _CACHE_STEPS
+                or "fork" not in multiprocessing.get_all_start_methods() or sys.platform == "darwin"):
+            return  # serial: outer_vertices computes on demand (a cache too small would evict anyway)
+        meta, arrays = self.state()
+        ctx = multiprocessing.get_context("fork")
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                 initargs=(meta, arrays)) as pool:
+            results = pool.map(_worker_outer, todo, chunksize=max(1, len(todo) // (4 * workers)))
+            for (x0, u), result in zip(todo, results, strict=True):
+                _CACHE[(fp, x0.tobytes(), u.tobytes(), u.shape)] = result
+        while sum(len(v[0]) for v in _CACHE.values()) > _CACHE_STEPS and len(_CACHE) > 1:
+            _CACHE.popitem(last=False)
+
     def _fingerprint(self) -> str:
         if getattr(self, "_fp", None) is None:
             h = hashlib.sha1()
@@ -864,3 +895,16 @@ def _hull_hrep(r: np.ndarray):
     except (QhullError, ValueError):
         return None, None
     return eq[:, :n], -eq[:, n]
+
+
+_WORKER_TUBE: ReachTube | None = None
+
+
+def _worker_init(meta, arrays) -> None:
+    global _WORKER_TUBE
+    _WORKER_TUBE = ReachTube.from_state(meta, arrays)
+
+
+def _worker_outer(job):
+    x0, u = job
+    return _WORKER_TUBE.outer_vertices(x0, u)
