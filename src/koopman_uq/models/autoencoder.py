@@ -42,19 +42,54 @@ certificates assumes that); the matrices of the joint loss (on all windows of th
 as ``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
 ``joint_optimizer="lbfgs"`` keeps the earlier full-batch L-BFGS joint phase with free (Phi, Gamma).
 
-Measured (paper's data, split (0.7, 0.2, 0.1) seed 0, seed 0, 2 loaded CPU cores; H7): the final
-truncated least squares on the tanh features (cond ~1e12, numerical rank 44-55) predicts 50-step
-validation windows ~6x better than a ridge-regularised fit (relative ridge 1e-12): its accuracy lives in
-barely excited directions, and any Adam step on free matrices (or a float32 rounding of Phi, which moved
-its spectral radius from 1.0000 to 1.46) destroys it; hence float64 and the in-loop least squares. On
-the full training split the Adam phase lowers the 50-step validation window MSE (normalised) of the
-returned model: n1 = N = 20 from 4.9e-4 (pretrained, 60 iterations; reconstruction model after 100: 5.8e-4)
-to 2.0e-4 (60 epochs, 81 s) or 1.6e-4 (``window_stride=5``, 30 epochs); n1 = N = 60 from 7.0e-5
-(reconstruction model after 100 iterations: 6.3e-5) to 4.9e-5 (``window_stride=5``, 30 epochs, 773 s on
-the loaded machine). On the single 7 s paper test this did not translate into a uniform gain (n1 = 60:
-ME 0.310 / 0.389 vs 0.286 / 0.521 for the reconstruction model; n1 = 20: 0.363 / 0.668 vs 0.313 / 0.613),
-and at n1 = 60 the refitted Phi had spectral radius 1.00015. On a 150-trajectory subsample the phase
-improved the validation error by only ~0.4 %.
+Measured (`benchmarks/autoencoder_table.py`: paper's data, split (0.7, 0.2, 0.1) seed 0, the full
+700-trajectory training split, seeds 0, 1, 2, defaults; one thread per fit, two fits at a time on 2 cores
+that also ran other work, load 3-4: fit times about 3x those at load 1-2 with 2 threads, below). Paper's
+7 s test, mean ± std over seeds; val = MSE of the 200-step rollouts of the 200 validation trajectories
+from their x0 (in units of the training min-max half-range), the long-horizon figure that does not hinge
+on one test:
+
+    model           ME x1          ME x2          MSE x1  MSE x2  val      fit s  peak MiB
+    EDMD r2logr     0.201 ± 0.073  0.452 ± 0.078  0.006   0.019   4.29e-3    2     567
+    EDMD rlogr      0.600 ± 0.091  0.638 ± 0.063  0.076   0.045   1.40e-2    2     567
+    AE20 recon      0.341 ± 0.043  0.616 ± 0.012  0.022   0.040   1.56e-2   18     468
+    AE20 koopman    0.302 ± 0.079  0.568 ± 0.050  0.016   0.032   1.08e-2  102     545
+    AE60 recon      0.246 ± 0.023  0.474 ± 0.029  0.014   0.035   8.04e-3   98     759
+    AE60 koopman    0.244 ± 0.018  0.513 ± 0.045  0.012   0.034   6.36e-3  254     846
+    AE100 recon     0.289 ± 0.045  0.477 ± 0.056  0.018   0.038   8.58e-3  133    1108
+    AE100 koopman   0.237 ± 0.023  0.543 ± 0.036  0.013   0.037   7.77e-3  300    1187
+    paper: EDMD 0.350 / 0.497 (MSE 0.013 / 0.028), AE20 0.753 / 0.698 (0.108 / 0.081),
+           AE60 0.203 / 0.460 (0.009 / 0.026), AE100 0.255 / 0.465 (0.010 / 0.025)
+
+The prediction training lowers the validation rollout error at every size and seed (mean -31 %, -21 %,
+-9 % for n1 = 20, 60, 100; spectral radii 1 to 1 + 1.2e-4), but it does not beat EDMD (r^2 log r, val
+4.3e-3) and, on the single 7 s test, neither EDMD nor the paper's AE60 / AE100 on x2; the 7 s test is
+fragile: the same seed trained with 2 instead of 1 torch thread (float32 reductions in another order)
+gave AE60 koopman ME 0.192 / 0.452, val 5.2e-3 (`benchmarks/autoencoder_train.py`) against 0.262 / 0.565,
+val 6.4e-3 here. Idle-ish (load 1-2), 2 threads: n1 = N = 60 koopman fit 93 s (pretraining 25 s, joint
+phase 64 s), peak RSS 846 MiB; reconstruction 28 s, 752 MiB.
+
+What made the difference (n1 = N = 60, seed 0, joint phase from the seed's reconstruction model, val
+7.75e-3 to 7.77e-3 before it; single-threaded on the loaded machine): 50-step windows (the former
+defaults, batch 512, lr 3e-4) validated on 50-step windows improved those (7.0e-5 -> 6.4e-5) but not the
+test, and on the former 150-trajectory subsample its AE60 model's 200-step validation error was within
+the spread of the reconstruction models'. Full-length 200-step windows (one per trajectory, from its x0):
+val 7.3e-3 (batch 64, lr 1e-3, 30 epochs), 6.6e-3 (batch 16, lr 3e-3, 10 epochs), 6.9e-3 (the same, 30
+epochs). Curricula with windows starting mid-trajectory: (50, 100, 200) with stride 50, 30 epochs: 5.0e-3
+(273 s); (100, 200): 5.3e-3 (batch 16, 20 epochs, 147 s), 5.6e-3 (batch 32, same cost per epoch). The
+gain appears in the 100-step stage (windows from steps 0, 50, 100: presumably because more of them start
+near the limit cycle, where the test lives); the 200-step stage helps some runs (kept epochs in the
+table: 15-18 of 20 for n1 = 20, 7-17 for 60, 2-15 for 100), and validation errors jump by 10-20 % between
+epochs, which the epoch selection absorbs. Reconstruction iterations: 300 instead of 100 lower the
+reconstruction validation MSE 5-11x but not the rollout error (n1 = 20, 3 seeds: val 1.59e-2 vs 1.56e-2;
+n1 = 60 seed 0: 9.3e-3 vs 7.75e-3), so 100 stays the default although it is not convergence (the loss
+still falls at 300).
+
+Numerics (earlier measurements, still the reason for the design): the final truncated least squares on
+the tanh features (cond ~1e12, numerical rank 44-58) predicts 50-step validation windows ~6x better than
+a ridge-regularised fit (relative ridge 1e-12): its accuracy lives in barely excited directions, and any
+Adam step on free matrices (or a float32 rounding of Phi, which moved its spectral radius from 1.0000 to
+1.46) destroys it; hence float64 and the in-loop least squares.
 
 Training runs in torch (``dtype`` float32 by default: see `AutoencoderKoopman`); the fitted model is
 stored and evaluated in numpy float64, so `lift`, `decode`, `decoder_network` and saved files do not need
