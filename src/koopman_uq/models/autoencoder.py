@@ -158,6 +158,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         joint phase. The reconstruction loss still falls at 100 iterations, but the multi-step
         prediction of the least-squares model does not improve with it (measured in the module
         docstring): 100 is not convergence of the reconstruction, and is kept on that measurement.
+        Training to convergence (``max_iter=1000``: early stopping after 570 iterations for n1 = N =
+        60, seed 0, full split) took 91 s on 2 idle cores (100 iterations: 29 s; 300: 49 s), with
+        validation reconstruction loss 2.4e-7 (3.6e-6 at 100) and 7 s test ME 0.279 / 0.437
+        (0.275 / 0.535 at 100, 0.216 / 0.443 at 300): better on x2 for this seed, not across seeds.
     patience : int
         Early stopping: stop after this many validation checks without improvement (needs validation).
     check_every : int
