@@ -161,7 +161,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         Training to convergence (``max_iter=1000``: early stopping after 570 iterations for n1 = N =
         60, seed 0, full split) took 91 s on 2 idle cores (100 iterations: 29 s; 300: 49 s), with
         validation reconstruction loss 2.4e-7 (3.6e-6 at 100) and 7 s test ME 0.279 / 0.437
-        (0.275 / 0.535 at 100, 0.216 / 0.443 at 300): better on x2 for this seed, not across seeds.
+        (0.275 / 0.535 at 100, 0.216 / 0.443 at 300): one seed and one test; the 200-step validation
+        rollouts did not improve with 300 iterations (module docstring).
     patience : int
         Early stopping: stop after this many validation checks without improvement (needs validation).
     check_every : int
