@@ -20,12 +20,13 @@ tubes are labelled "calibrated", never "sound". Beyond the calibration horizon t
 Measured (paper run, 8 seed-0 models, 200 calibration trajectories; ``benchmarks/conformal.py``): the
 distance scale lowers the median tightness ratio of the path-wise tube at 95% from 4.2-5.9 (constant
 scale) to 3.1-4.7 at the same coverage. With the reproduction's 1000 calibration trajectories (seed
-2024): median ratio 3.0-4.6, path coverage 0.932-0.961 on 1000 fresh trajectories (seed 778; mean 0.948
-over the 8 models; standard error 0.007 per model, plus about 0.01 from the calibration draw). Tried on
-development draws and not adopted: the prediction's speed as scale (looser), the model's re-lift
-consistency defect or kNN training residuals as the feature (looser than the distance), combinations of
-them (no gain), a per-step smoothing window proportional to k (tighter early, looser overall), choosing
-``memory`` by cross-validation inside the scale part (tighter on average, but worse in the worst case).
+2024): median ratio 3.1-4.6 (constant scale: 3.6-5.2), path coverage 0.932-0.961 on 1000 fresh
+trajectories (seed 778; mean 0.950 over the 8 models; standard error 0.007 per model, plus about 0.01
+from the calibration draw). Tried on development draws and not adopted: the prediction's speed as scale
+(looser), the model's re-lift consistency defect or kNN training residuals as the feature (looser than
+the distance), combinations of them (no gain), a per-step smoothing window proportional to k (tighter
+early, looser overall), choosing ``memory`` by cross-validation inside the scale part (tighter on
+average, but worse in the worst case).
 """
 
 from __future__ import annotations
