@@ -305,9 +305,9 @@ class ReachTube(AbstractTubeMethod):
                 self.margin_source_ = (f"auto ({self.margin_mode}): clean check on {n_held} held-out pairs "
                                        f"(largest needed {self.needed_margin_:.4g}) x {self.safety:g}; "
                                        f"base {self.margin_:.4g}, largest cell margin "
-                                       f"{float(self.cell_margin_.max()):.4g}; {dropped} cells without "
-                                       f"{self.validate_points} held-out pairs in or next to them left "
-                                       "unmodelled")
+                                       f"{float(self.cell_margin_.max()):.4g}; {dropped} cells left "
+                                       f"unmodelled (fewer than {self.validate_points} held-out pairs in or "
+                                       "next to them, or no clean margin)")
             else:
                 self.margin_ = float(self.default_margin)
                 self.cell_margin_ = np.full(len(cells), self.margin_)
@@ -382,9 +382,12 @@ class ReachTube(AbstractTubeMethod):
 
     def _auto_margin(self, pairs):
         """Global mode: ``safety`` x the smallest margin with no held-out violation. Cell mode: per cell,
-        ``safety`` x its own smallest clean margin, at least a base of ``safety`` x the 90th percentile
-        of those over the cells with held-out data (cells without held-out data get the base).
-        Both are at least ``min_margin`` and make the held-out check clean."""
+        ``safety`` x the smallest margin that is clean on its validation pairs (see ``validate_points``),
+        at least a base of ``safety`` x the 90th percentile of those over the cells with held-out data.
+        Both are at least ``min_margin`` and make the held-out check clean. Returns (base, per-cell
+        margins, largest needed margin, number of held-out pairs, cells to keep); a cell without enough
+        validation pairs, or that no margin up to 1000 makes clean, is not kept (with
+        ``validate_points=0`` a cell without any keeps its model with the base margin)."""
         ci, r = self._heldout_residuals(pairs)
         tol = 1e-12
 
@@ -427,6 +430,8 @@ class ReachTube(AbstractTubeMethod):
                 if sel.size >= max(1, int(self.validate_points)):
                     break
             if sel.size < max(1, int(self.validate_points)):
+                if int(self.validate_points) <= 0:  # unvalidated, kept with the base margin
+                    need[i], supported[i] = 0.0, True
                 continue
             F = features(pairs.x[sel], pairs.u[sel], self.x_degree, self.u_degree)
             rs = pairs.x_next[sel] - F @ self.theta_[i]
