@@ -217,6 +217,8 @@ def test_cells_without_held_out_support_are_left_unmodelled():
     every = ReachTube(cell_size=0.5, pool_points=200, validate_points=0).fit(None, train, held)
     some = ReachTube(cell_size=0.5, pool_points=200, validate_points=40).fit(None, train, held)
     assert 0 < some.cells_.size < every.cells_.size
+    fixed = ReachTube(cell_size=0.5, pool_points=200, margin=1.0).fit(None, train)  # no validation
+    assert every.cells_.size == fixed.cells_.size  # validate_points=0: unvalidated cells keep models
     assert set(some.cells_.tolist()) < set(every.cells_.tolist())
     p = held.pairs()
     keys = some._keys(p.x)
