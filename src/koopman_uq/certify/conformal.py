@@ -54,13 +54,6 @@ def conformal_rank(n: int, level: float) -> int:
     return int(math.ceil((n + 1) * check_level(level) - 1e-12))
 
 
-def rollout_errors(model, data) -> np.ndarray:
-    """Errors ``||x_k - x_hat_k||_2`` of ``model.predict`` from every trajectory's first state,
-    ``(n_traj, T+1)``."""
-    roll = model.predict(data.x[:, 0], data.u)
-    return np.linalg.norm(data.x - roll.x, axis=-1)
-
-
 class _ConformalBase(AbstractTubeMethod):
     guarantee = CALIBRATED
 
@@ -70,14 +63,18 @@ class _ConformalBase(AbstractTubeMethod):
                                  "fit(model, train, calibration) with held-out calibration trajectories")
 
     @staticmethod
-    def _errors(model, calibration) -> np.ndarray:
+    def _rollouts(model, calibration) -> tuple[np.ndarray, np.ndarray]:
+        """The model's predictions from every calibration trajectory's first state, ``(B, T+1, n)``,
+        and their errors ``||x_k - x_hat_k||_2``, ``(B, T+1)``."""
         if calibration is None:
             raise DataError("conformal tubes need held-out calibration trajectories: pass "
                             "calibration=TrajectorySet (not the training data)")
-        e = rollout_errors(model, calibration)
-        if not np.all(np.isfinite(e)):
+        roll = model.predict(calibration.x[:, 0], calibration.u)
+        x_hat = np.asarray(roll.x, dtype=float)
+        e = np.linalg.norm(calibration.x - x_hat, axis=-1)
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(x_hat))):
             raise DataError("the model's predictions on the calibration data are not finite")
-        return e
+        return x_hat, e
 
 
 class ConformalStepTube(_ConformalBase):
@@ -97,7 +94,7 @@ class ConformalStepTube(_ConformalBase):
     def fit(self, model, train, calibration=None):
         """Score the model's errors on ``calibration`` (``train`` is not used: it is not held out)."""
         check_level(self.level)
-        e = self._errors(model, calibration)
+        _, e = self._rollouts(model, calibration)
         self.sorted_errors_ = np.sort(e, axis=0)  # (n_cal, T_cal+1)
         self.n_calibration_ = int(e.shape[0])
         return self
@@ -229,10 +226,15 @@ class ConformalPathTube(_ConformalBase):
         if points.shape[0] < int(self.n_neighbors):
             raise DataError(f"the distance scale needs at least n_neighbors={self.n_neighbors} reference "
                             f"pairs, got {points.shape[0]}; pass training data or lower n_neighbors")
-        self.reference_ = np.asarray(points, dtype=float)  # (R, n+m), raw units
+        self._use_reference(points)
+
+    def _use_reference(self, points: np.ndarray) -> None:
+        """Keep the reference pairs ``(R, n+m)`` (raw units) and their per-coordinate standardisation."""
+        self.reference_ = np.asarray(points, dtype=float)
         self.reference_center_ = self.reference_.mean(axis=0)
         sd = self.reference_.std(axis=0)
         self.reference_scale_ = np.where(sd > 0, sd, 1.0)
+        self._kdtree = None
 
     def _tree(self):
         tree = getattr(self, "_kdtree", None)
@@ -272,7 +274,6 @@ class ConformalPathTube(_ConformalBase):
         distance scale; it is never scored.
         """
         self._check_options()
-        self._kdtree = None
         x_hat, e = self._rollouts(model, calibration)
         n = e.shape[0]
         n_scale = int(round(self.scale_fraction * n))
@@ -314,16 +315,6 @@ class ConformalPathTube(_ConformalBase):
         self.n_calibration_ = int(n - n_scale)
         self.n_scale_ = int(n_scale)
         return self
-
-    def _rollouts(self, model, calibration):
-        if calibration is None:
-            raise DataError("conformal tubes need held-out calibration trajectories: pass "
-                            "calibration=TrajectorySet (not the training data)")
-        roll = model.predict(calibration.x[:, 0], calibration.u)
-        e = np.linalg.norm(calibration.x - roll.x, axis=-1)
-        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(roll.x))):
-            raise DataError("the model's predictions on the calibration data are not finite")
-        return np.asarray(roll.x, dtype=float), e
 
     def quantile(self, level: float | None = None) -> float:
         """The conformal multiplier q at ``level`` (inf if the score set is too small)."""
@@ -414,10 +405,7 @@ class ConformalPathTube(_ConformalBase):
             if ref.ndim != 2 or obj.feature_mean_.shape != obj.scale_.shape:
                 raise DimensionError("conformal-path: reference must be (R, n+m) and feature_mean like scale")
             obj.reference_source_ = meta.get("reference_source", "")
-            obj.reference_ = ref
-            obj.reference_center_ = ref.mean(axis=0)
-            sd = ref.std(axis=0)
-            obj.reference_scale_ = np.where(sd > 0, sd, 1.0)
+            obj._use_reference(ref)
         else:
             obj.feature_mean_ = np.zeros(obj.scale_.shape)
         return obj
