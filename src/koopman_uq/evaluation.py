@@ -205,11 +205,12 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
         if hasattr(method, "prefetch"):  # the reach tube: propagate every trajectory in parallel first
             starts, inputs = list(X[:, 0]), list(U)
             if reanchor_steps and hasattr(method, "radius_reanchored"):
-                every = int(reanchor_steps)
+                from koopman_uq.certify.reach import reanchor_segments
+
                 for i in range(B):
-                    for a in range(0, T, every):
+                    for a, b in reanchor_segments(T, int(reanchor_steps)):
                         starts.append(X[i, a])
-                        inputs.append(U[i, a:min(a + every, T)])
+                        inputs.append(U[i, a:b])
             try:
                 method.prefetch(starts, inputs)
             except Exception as exc:  # noqa: BLE001 - only speed is lost: radius computes on demand

@@ -84,14 +84,27 @@ class _Roll:
         self.x = x
 
 
+def reanchor_segments(n_steps: int, every: int) -> list[tuple[int, int]]:
+    """Steps ``[(a, b), ...]`` between measurements every ``every`` steps: the state is measured at
+    each ``a`` and the prediction and the tube run from there to ``b``."""
+    return [(a, min(a + every, n_steps)) for a in range(0, n_steps, every)]
+
+
 def piecewise_prediction(model, x_true: np.ndarray, u: np.ndarray, every: int) -> np.ndarray:
     """Predictions restarted from the measured state every ``every`` steps, ``(T+1, n)``."""
     T = u.shape[0]
     out = np.empty((T + 1, x_true.shape[1]))
-    for a in range(0, T, every):
-        b = min(a + every, T)
+    for a, b in reanchor_segments(T, every):
         out[a:b + 1] = model.predict(x_true[a], u[a:b]).x
     return out
+
+
+def _cache_store(key, result) -> None:
+    """Put a propagation result in the LRU cache and evict the oldest beyond ``_CACHE_STEPS`` steps."""
+    _CACHE[key] = result
+    total = sum(len(v[0]) for v in _CACHE.values())
+    while total > _CACHE_STEPS and len(_CACHE) > 1:
+        total -= len(_CACHE.popitem(last=False)[1][0])
 
 
 def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2) -> np.ndarray:
@@ -389,16 +402,10 @@ class ReachTube(AbstractTubeMethod):
         validation pairs, or that no margin up to 1000 makes clean, is not kept (with
         ``validate_points=0`` a cell without any keeps its model with the base margin)."""
         ci, r = self._heldout_residuals(pairs)
-        tol = 1e-12
-
-        def clean_cell(i, m):
-            _, A, b = self._widened_cell(i, m)
-            return not np.any(r[ci == i] @ A.T - b > tol * (1 + np.abs(b)))
-
         cells = np.unique(ci)
         safety, floor = float(self.safety), float(self.min_margin)
         if self.margin_mode == "global":
-            found = self._smallest_clean(lambda m: all(clean_cell(i, m) for i in cells))
+            found = self._smallest_clean(lambda m: all(self._clean(i, r[ci == i], m) for i in cells))
             if found is None:
                 raise DataError("no margin up to 1000 x the residual spread gives a clean check on the "
                                 "held-out data: the cell models do not describe it; use smaller cells")
@@ -435,12 +442,7 @@ class ReachTube(AbstractTubeMethod):
                 continue
             F = features(pairs.x[sel], pairs.u[sel], self.x_degree, self.u_degree)
             rs = pairs.x_next[sel] - F @ self.theta_[i]
-
-            def clean_here(m, i=i, rs=rs):
-                _, A, b = self._widened_cell(i, m)
-                return not np.any(rs @ A.T - b > tol * (1 + np.abs(b)))
-
-            f = self._smallest_clean(clean_here)
+            f = self._smallest_clean(lambda m, i=i, rs=rs: self._clean(i, rs, m))
             if f is not None:
                 need[i], supported[i] = f, True
         keep = supported & np.isfinite(need)
@@ -452,6 +454,12 @@ class ReachTube(AbstractTubeMethod):
         base = max(floor, safety * float(np.quantile(need[ok], 0.9))) if ok.size else floor
         per_cell = np.maximum(base, safety * np.where(keep, need, 0.0))
         return base, per_cell, float(need[keep].max()), int(ci.size), keep
+
+    def _clean(self, i: int, residuals: np.ndarray, margin: float) -> bool:
+        """Whether every residual ``(P, n)`` lies in cell i's set widened by ``margin`` (facets, 1e-12
+        relative tolerance)."""
+        _, A, b = self._widened_cell(i, margin)
+        return not np.any(residuals @ A.T - b > 1e-12 * (1 + np.abs(b)))
 
     def _pooled(self, x: np.ndarray, key: int, idx: np.ndarray) -> np.ndarray:
         """Pairs within the cell grown by half-cell steps (at most one cell each side) until
@@ -591,7 +599,7 @@ class ReachTube(AbstractTubeMethod):
         """
         x0 = np.asarray(x0, dtype=float)
         u = np.asarray(u, dtype=float)
-        key = (self._fingerprint(), x0.tobytes(), u.tobytes(), u.shape)
+        key = self._cache_key(x0, u)
         hit = _CACHE.get(key)
         if hit is not None:
             _CACHE.move_to_end(key)
@@ -612,11 +620,11 @@ class ReachTube(AbstractTubeMethod):
                            f"stop_radius {self.stop_radius:g})")
                 break
         result = (out, message)
-        _CACHE[key] = result
-        total = sum(len(v[0]) for v in _CACHE.values())
-        while total > _CACHE_STEPS and len(_CACHE) > 1:
-            total -= len(_CACHE.popitem(last=False)[1][0])
+        _cache_store(key, result)
         return result
+
+    def _cache_key(self, x0: np.ndarray, u: np.ndarray) -> tuple:
+        return (self._fingerprint(), x0.tobytes(), u.tobytes(), u.shape)
 
     def prefetch(self, starts, inputs, n_jobs: int | None = None) -> None:
         """Propagate the reach sets of several ``(x0 (n,), u (T, m))`` in parallel processes and cache
@@ -627,8 +635,7 @@ class ReachTube(AbstractTubeMethod):
         self._check()
         jobs = [(np.asarray(x0, dtype=float), np.asarray(u, dtype=float)) for x0, u in zip(starts, inputs,
                                                                                             strict=True)]
-        fp = self._fingerprint()
-        todo = [(x0, u) for x0, u in jobs if (fp, x0.tobytes(), u.tobytes(), u.shape) not in _CACHE]
+        todo = [(x0, u) for x0, u in jobs if self._cache_key(x0, u) not in _CACHE]
         workers = min(len(todo), (os.cpu_count() or 1) if n_jobs is None else int(n_jobs))
         # fork only: spawn/forkserver re-import the caller's main module (a script without a main
         # guard would run again in every worker)
@@ -641,9 +648,7 @@ class ReachTube(AbstractTubeMethod):
                                  initargs=(meta, arrays)) as pool:
             results = pool.map(_worker_outer, todo, chunksize=max(1, len(todo) // (4 * workers)))
             for (x0, u), result in zip(todo, results, strict=True):
-                _CACHE[(fp, x0.tobytes(), u.tobytes(), u.shape)] = result
-        while sum(len(v[0]) for v in _CACHE.values()) > _CACHE_STEPS and len(_CACHE) > 1:
-            _CACHE.popitem(last=False)
+                _cache_store(self._cache_key(x0, u), result)
 
     def _fingerprint(self) -> str:
         if getattr(self, "_fp", None) is None:
@@ -691,8 +696,7 @@ class ReachTube(AbstractTubeMethod):
         x_hat = piecewise_prediction(model, x_true, u, every)
         radius = np.full(T + 1, np.inf)
         warnings = []
-        for a in range(0, T, every):
-            b = min(a + every, T)
+        for a, b in reanchor_segments(T, every):
             seg = self.radius(model, x_true[a], u[a:b], _Roll(x_hat[a:b + 1]))
             radius[a:b + 1] = seg.radius  # the segment's end is the next anchor (radius 0 there)
             warnings.extend(w for w in seg.warnings if w not in warnings and len(warnings) < 3)
