@@ -117,6 +117,11 @@ class QRFactor:
         return LstsqResult(coef_s / self.scale[:k, None], cond, rank, self.ridge, self.method)
 
 
+def spectral_radius(A: np.ndarray) -> float:
+    """Largest eigenvalue modulus of the square matrix ``A``."""
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
 def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,
           method: str = "auto") -> LstsqResult:
     """Solve ``features @ coef ~= targets`` by a QR factorisation of the column-scaled data matrix.

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, UnstableModelError
+from koopman_uq.linalg import spectral_radius
 from koopman_uq.sets import Box, PowerSumZonotope
 
 EXISTS = "exists"
@@ -160,7 +161,7 @@ def outer_mrpi(A, half_widths, eps: float | None = None, s_max: int = 1000, thro
         eps = rel_eps * float(d.max()) if d.max() > 0 else rel_eps
     if not (np.isfinite(eps) and eps > 0):
         raise ConfigError(f"eps must be a positive number, got {eps!r}")
-    rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+    rho = spectral_radius(A)
     alphas = []
     box = np.zeros(N)  # sum_{i<s} |Phi^i| d
     P = np.eye(N)  # Phi^s

@@ -15,6 +15,7 @@ import numpy as np
 
 from koopman_uq.certify.invariant import check_half_widths, check_square
 from koopman_uq.exceptions import ConfigError
+from koopman_uq.linalg import spectral_radius
 from koopman_uq.sets import Box, PowerSumZonotope
 
 
@@ -90,7 +91,7 @@ def finite_horizon_box(A, half_widths, n_steps: int, n_random: int = 32, n_passe
         upper = np.where(np.isfinite(upper), upper, np.inf)
         lower = _streamed_lower(A, d, T, rng, n_random, n_passes)
     lower = np.minimum(lower, upper)  # rounding only; the lower bound is a norm of a point in R_k
-    rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+    rho = spectral_radius(A)
     return FiniteHorizonTube(n_steps=T, half_widths=hull, norm2_upper=upper, norm2_lower=lower,
                              spectral_radius=rho, W_half_widths=d, time_s=time.perf_counter() - t0)
 

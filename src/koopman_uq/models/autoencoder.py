@@ -110,7 +110,7 @@ import numpy as np
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError, NotFittedError
 from koopman_uq.io import atomic_write
-from koopman_uq.linalg import lstsq
+from koopman_uq.linalg import lstsq, spectral_radius
 from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
 
 logger = logging.getLogger(__name__)
@@ -614,8 +614,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         out: dict[str, Any] = {
             "rel_diff_Phi": float(np.linalg.norm(Phi - A) / max(np.linalg.norm(A), 1e-300)),
             "rel_diff_Gamma": float(np.linalg.norm(Gamma - B) / max(np.linalg.norm(B), 1e-300)),
-            "spectral_radius_trained": float(np.max(np.abs(np.linalg.eigvals(Phi)))),
-            "spectral_radius_lstsq": float(np.max(np.abs(np.linalg.eigvals(A)))),
+            "spectral_radius_trained": spectral_radius(Phi),
+            "spectral_radius_lstsq": spectral_radius(A),
         }
         for split, ts in (("train", data), ("validation", validation)):
             if ts is None:
@@ -1139,7 +1139,7 @@ class _Trainer:
         feats = np.concatenate([z[:, :-1], ls_data.u], axis=-1).reshape(-1, N + m)
         coef = lstsq(feats, z[:, 1:].reshape(-1, N), ridge=float(self.model.ridge)).coef
         A, B = coef[:N].T, coef[N:].T
-        rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+        rho = spectral_radius(A)
         H = int(horizon)
         n_win = validation.n_steps // H
         xn = (validation.x - self.center) / self.scale

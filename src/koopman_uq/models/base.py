@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from koopman_uq import linalg
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import DimensionError, ModelFileError, NotFittedError
 from koopman_uq.io import atomic_write, write_json
@@ -232,4 +233,4 @@ class AbstractKoopmanModel(abc.ABC):
     @property
     def spectral_radius(self) -> float:
         self.check_fitted()
-        return float(np.max(np.abs(np.linalg.eigvals(self.A_))))
+        return linalg.spectral_radius(self.A_)
