@@ -43,6 +43,7 @@ import types
 import numpy as np
 
 from koopman_uq.lifting import RBFLift
+from koopman_uq.linalg import spectral_radius
 from koopman_uq.models.edmd import EDMD
 from koopman_uq.systems import paper_dataset, paper_test
 
@@ -204,7 +205,7 @@ def main(argv=None) -> int:
             "max_pred_diff_vs_ours": float(np.abs(pred - ref).max()),
             "max_pred_diff_vs_ours_regression_only": float(np.abs(pred_reg - ref).max()),
             "max_error_vs_truth": float(np.abs(pred - test.x[0]).max()),
-            "spectral_radius": float(np.max(np.abs(np.linalg.eigvals(A)))),
+            "spectral_radius": spectral_radius(A),
         }
         x = results[name]
         print(f"{name:>16}: end to end {x['end_to_end_s']:7.3f} s wall / {x['end_to_end_cpu_s']:7.3f} s CPU; "
