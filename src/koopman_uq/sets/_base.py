@@ -15,21 +15,17 @@ from koopman_uq.exceptions import DataError, DimensionError
 
 def as_vector(value, name: str, n: int | None = None) -> np.ndarray:
     """A finite float vector, read-only; ``n`` fixes its length."""
-    arr = np.array(value, dtype=float)
-    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-        want = f"({n},)" if n is not None else "(n,)"
-        raise DimensionError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise DataError(f"{name} contains NaN or Inf; every entry must be finite")
-    arr.setflags(write=False)
-    return arr
+    return _finite_array(value, name, 1, n, f"({n},)" if n is not None else "(n,)")
 
 
 def as_matrix(value, name: str, rows: int | None = None) -> np.ndarray:
     """A finite float matrix, read-only; ``rows`` fixes its first dimension."""
+    return _finite_array(value, name, 2, rows, f"({rows}, p)" if rows is not None else "(n, p)")
+
+
+def _finite_array(value, name: str, ndim: int, lead: int | None, want: str) -> np.ndarray:
     arr = np.array(value, dtype=float)
-    if arr.ndim != 2 or (rows is not None and arr.shape[0] != rows):
-        want = f"({rows}, p)" if rows is not None else "(n, p)"
+    if arr.ndim != ndim or (lead is not None and arr.shape[0] != lead):
         raise DimensionError(f"{name} must have shape {want}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise DataError(f"{name} contains NaN or Inf; every entry must be finite")
