@@ -51,11 +51,11 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from koopman_uq.certify.conformal import ConformalPathTube, ConformalStepTube
     from koopman_uq.data import TrajectorySet
     from koopman_uq.evaluation import evaluate_tubes, heldout_trajectories
     from koopman_uq.models import load_model
     from koopman_uq.systems.vanderpol import VanDerPol
+    from koopman_uq.tubes.conformal import ConformalPathTube, ConformalStepTube
 
     t_all = time.perf_counter()
     config = json.loads((args.run / "config.json").read_text())

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from koopman_uq.certify.lipschitz import lipschitz_certificate
+from koopman_uq.bounds.lipschitz import lipschitz_certificate
 from koopman_uq.models.base import DecoderNetwork
 
 

@@ -19,9 +19,9 @@ import json
 import time
 from pathlib import Path
 
-from koopman_uq.certify.base import tube_method_class
 from koopman_uq.evaluation import evaluate_tubes, heldout_trajectories
 from koopman_uq.systems.datasets import paper_dataset, paper_test
+from koopman_uq.tubes.base import tube_method_class
 
 
 def build_model(name: str, train, validation, model_dir: Path | None):

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from _tube_fixtures import data_from_residuals, linear_state_model
 
-from koopman_uq.certify.base import SOUND
 from koopman_uq.certify.certificate import (
     CERTIFICATE_JSON,
     CERTIFICATE_NPZ,
@@ -13,6 +12,7 @@ from koopman_uq.certify.certificate import (
     prediction_radii,
 )
 from koopman_uq.exceptions import ConfigError, ModelFileError
+from koopman_uq.tubes.base import SOUND
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def test_certify_records_everything_and_survives_failing_methods(setup):
     assert cert.invariant.exists  # Schur-stable Phi with a small box
     assert {"paper-box", "paper-mrpi"} <= set(cert.methods)
     # every registered method is either fitted or recorded with its error
-    from koopman_uq.certify.base import TUBE_METHODS
+    from koopman_uq.tubes.base import TUBE_METHODS
 
     assert set(cert.methods) | set(cert.method_errors) == set(TUBE_METHODS)
     assert cert.default_method in cert.sound_methods()

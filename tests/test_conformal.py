@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from _tube_fixtures import linear_state_model
 
-from koopman_uq.certify.conformal import ConformalPathTube, ConformalStepTube, conformal_rank
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError
+from koopman_uq.tubes.conformal import ConformalPathTube, ConformalStepTube, conformal_rank
 
 
 def _walks(rng, nt, T, drift):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from _tube_fixtures import random_decoder
 
-from koopman_uq.certify.decoder_bounds import (
+from koopman_uq.bounds.decoder import (
     LatentBox,
     LatentZonotope,
     PreactivationBox,
@@ -13,7 +13,7 @@ from koopman_uq.certify.decoder_bounds import (
     sampled_deviation,
     tanh_relaxation,
 )
-from koopman_uq.certify.lipschitz import lipschitz_certificate
+from koopman_uq.bounds.lipschitz import lipschitz_certificate
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 from koopman_uq.models.base import DecoderNetwork
 
@@ -171,7 +171,7 @@ def test_bad_inputs():
 
 
 def test_fixed_slope_linear_support_is_sound_and_beats_intervals():
-    from koopman_uq.certify.decoder_bounds import LinearSupport, linear_support_directions, slope_library
+    from koopman_uq.bounds.decoder import LinearSupport, linear_support_directions, slope_library
 
     dec = random_decoder(6, (10,), 2, seed=7)
     rng = np.random.default_rng(6)
@@ -195,7 +195,7 @@ def test_fixed_slope_linear_support_is_sound_and_beats_intervals():
 
 
 def test_preactivation_box_from_support_tables():
-    from koopman_uq.certify.decoder_bounds import (
+    from koopman_uq.bounds.decoder import (
         preactivation_box_from_support,
         slope_library,
         support_directions,

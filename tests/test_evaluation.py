@@ -3,10 +3,10 @@ import json
 import numpy as np
 from _tube_fixtures import linear_state_model
 
-from koopman_uq.certify.base import SOUND, AbstractTubeMethod, TubeRadius
-from koopman_uq.certify.tube_utils import AssumptionCheck
 from koopman_uq.data import TrajectorySet
 from koopman_uq.evaluation import evaluate_tubes, heldout_trajectories
+from koopman_uq.tubes._common import AssumptionCheck
+from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 
 class _Constant(AbstractTubeMethod):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from _tube_fixtures import FixtureModel, data_from_residuals, linear_state_model, random_tanh_decoder
 
-from koopman_uq.certify.hull import HullTube, hull_support_table
-from koopman_uq.certify.tube_utils import directions, norm_bound_from_support
+from koopman_uq.tubes._common import directions, norm_bound_from_support
+from koopman_uq.tubes.hull import HullTube, hull_support_table
 
 
 def _small_system(seed=0, N=2):

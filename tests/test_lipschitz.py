@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from _tube_fixtures import random_decoder
 
-import koopman_uq.certify.lipschitz as lip
-from koopman_uq.certify.lipschitz import (
+import koopman_uq.bounds.lipschitz as lip
+from koopman_uq.bounds.lipschitz import (
     LipschitzCertificate,
     lipschitz_certificate,
     lipsdp_matrix,

@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 from _tube_fixtures import FixtureModel, data_from_residuals, linear_state_model
 
-from koopman_uq.certify.base import ESTIMATE, SOUND, tube_method_class
+from koopman_uq.bounds.setd import reconstruction_error
 from koopman_uq.certify.coverage import check_coverage
-from koopman_uq.certify.paper import PaperBoxTube, PaperMRPITube
-from koopman_uq.certify.setd import reconstruction_error
-from koopman_uq.certify.tubes import finite_horizon_box
+from koopman_uq.certify.finite_horizon import finite_horizon_box
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, UnstableModelError
 from koopman_uq.models.base import DecoderNetwork
 from koopman_uq.sets import Box, PowerSumZonotope
+from koopman_uq.tubes.base import ESTIMATE, SOUND, tube_method_class
+from koopman_uq.tubes.paper import PaperBoxTube, PaperMRPITube
 
 
 def test_diagonal_phi_tube_is_exact():

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from koopman_uq.certify.reach import ReachTube, _clip, _clip2, _hull2, _mink2, _prune, features
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import DataError
 from koopman_uq.models.base import Rollout
+from koopman_uq.tubes.reach import ReachTube, _clip, _clip2, _hull2, _mink2, _prune, features
 
 
 class _Dt:
@@ -157,7 +157,7 @@ def test_check_detects_violation_state_round_trip_and_features():
 
 
 def test_simplification_only_grows_the_polygon():
-    from koopman_uq.certify.reach import _simplify2
+    from koopman_uq.tubes.reach import _simplify2
 
     rng = np.random.default_rng(4)
     for _ in range(20):
@@ -175,7 +175,7 @@ def test_simplification_only_grows_the_polygon():
 def test_reanchored_tube_restarts_at_measurements_and_covers():
     from _tube_fixtures import linear_state_model
 
-    from koopman_uq.certify.reach import piecewise_prediction
+    from koopman_uq.tubes.reach import piecewise_prediction
 
     train, val, traj, rng = _system(n=2, nt=80, T=60)
     tube = ReachTube(cell_size=0.5, pool_points=200).fit(None, train, val)
@@ -241,7 +241,7 @@ def test_cells_without_held_out_support_are_left_unmodelled():
 
 
 def test_parallel_prefetch_caches_the_same_reach_sets():
-    from koopman_uq.certify import reach
+    from koopman_uq.tubes import reach
 
     train, val, traj, rng = _system(n=2, nt=80, T=60)
     tube = ReachTube(cell_size=0.5, pool_points=200, validate_points=0).fit(None, train, val)

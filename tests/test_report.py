@@ -6,7 +6,6 @@ import re
 import numpy as np
 import pytest
 
-from koopman_uq.certify.base import CALIBRATED, SOUND, TubeRadius
 from koopman_uq.experiments.pipeline import jsonable, trajectory_metrics, tube_summary
 from koopman_uq.experiments.reference import PAPER_TABLE_I
 from koopman_uq.io import write_json
@@ -21,6 +20,7 @@ from koopman_uq.report import (
     write_report,
     write_tables,
 )
+from koopman_uq.tubes.base import CALIBRATED, SOUND, TubeRadius
 
 DT = 0.01
 T = 300

@@ -205,7 +205,7 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
         if hasattr(method, "prefetch"):  # the reach tube: propagate every trajectory in parallel first
             starts, inputs = list(X[:, 0]), list(U)
             if reanchor_steps and hasattr(method, "radius_reanchored"):
-                from koopman_uq.certify.reach import reanchor_segments
+                from koopman_uq.tubes.reach import reanchor_segments
 
                 for i in range(B):
                     for a, b in reanchor_segments(T, int(reanchor_steps)):
@@ -248,7 +248,7 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
 
 
 def _reanchored_row(model, name, method, X, U, every, checks, times, dt, threshold) -> TubeEvaluation:
-    from koopman_uq.certify.reach import piecewise_prediction
+    from koopman_uq.tubes.reach import piecewise_prediction
 
     t0 = time.perf_counter()
     B, T = U.shape[0], U.shape[1]

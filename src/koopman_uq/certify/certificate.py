@@ -21,7 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from koopman_uq.certify.base import (
+from koopman_uq.bounds.setd import decoder_lipschitz, reconstruction_errors
+from koopman_uq.certify.invariant import InvariantSet, outer_mrpi
+from koopman_uq.certify.residuals import ResidualSet, residual_set
+from koopman_uq.exceptions import ConfigError, KoopmanUQError, ModelFileError
+from koopman_uq.io import atomic_write, write_json
+from koopman_uq.tubes.base import (
     CALIBRATED,
     ESTIMATE,
     SOUND,
@@ -30,11 +35,6 @@ from koopman_uq.certify.base import (
     TubeRadius,
     tube_method_class,
 )
-from koopman_uq.certify.invariant import InvariantSet, outer_mrpi
-from koopman_uq.certify.residuals import ResidualSet, residual_set
-from koopman_uq.certify.setd import decoder_lipschitz, reconstruction_errors
-from koopman_uq.exceptions import ConfigError, KoopmanUQError, ModelFileError
-from koopman_uq.io import atomic_write, write_json
 
 logger = logging.getLogger(__name__)
 

@@ -16,12 +16,12 @@ import time
 
 import numpy as np
 
-from koopman_uq.certify.base import ESTIMATE, SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.bounds.setd import decoder_lipschitz, reconstruction_error, set_d_radius
+from koopman_uq.certify.finite_horizon import finite_horizon_box
 from koopman_uq.certify.invariant import InvariantSet, outer_mrpi
 from koopman_uq.certify.residuals import ResidualSet, residual_set
-from koopman_uq.certify.setd import decoder_lipschitz, reconstruction_error, set_d_radius
-from koopman_uq.certify.tubes import finite_horizon_box
 from koopman_uq.exceptions import ConfigError, NotFittedError, UnstableModelError
+from koopman_uq.tubes.base import ESTIMATE, SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
 

@@ -33,7 +33,7 @@ def decoder_lipschitz(model, solver: str = "auto", random_state: int = 0):
 
     Raises CertificationError (from H4) when no certified value can be produced.
     """
-    from koopman_uq.certify.lipschitz import lipschitz_certificate
+    from koopman_uq.bounds.lipschitz import lipschitz_certificate
 
     return lipschitz_certificate(model.decoder_network(), solver=solver, random_state=random_state)
 

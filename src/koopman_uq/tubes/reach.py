@@ -59,9 +59,9 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from koopman_uq.certify.base import SOUND, AbstractTubeMethod, TubeRadius
-from koopman_uq.certify.tube_utils import AssumptionCheck
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
+from koopman_uq.tubes._common import AssumptionCheck
+from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
 

@@ -670,7 +670,7 @@ def _lipschitz_certificate(decoder, solver, n_samples, random_state, on_failure,
     sdp_value = float(np.sqrt(max(rho_sdp, 0.0)) * scale)
     if lower > value * (1.0 + 1e-9):
         raise CertificationError(f"sampled lower bound {lower:.12g} exceeds the certified Lipschitz bound "
-                                 f"{value:.12g}: this is a bug in koopman_uq.certify.lipschitz; please "
+                                 f"{value:.12g}: this is a bug in koopman_uq.bounds.lipschitz; please "
                                  "report it with the decoder weights")
     return LipschitzCertificate(
         value=value, sdp_value=sdp_value, trivial=triv, lower=lower, solver=chosen, status=status,

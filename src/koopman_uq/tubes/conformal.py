@@ -39,9 +39,9 @@ from scipy.ndimage import maximum_filter1d
 from scipy.signal import lfilter
 from scipy.spatial import cKDTree
 
-from koopman_uq.certify.base import CALIBRATED, AbstractTubeMethod, TubeRadius
-from koopman_uq.certify.tube_utils import check_level
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
+from koopman_uq.tubes._common import check_level
+from koopman_uq.tubes.base import CALIBRATED, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
 

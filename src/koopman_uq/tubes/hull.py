@@ -11,7 +11,7 @@ directions ``g_i = Phi^T g_{i-1}`` over the residual matrix (blocked BLAS produc
 of R_k in every direction needed:
 
 - linear decoder ``x = C z + c`` (EDMD): the directions ``C^T d`` for unit d in state space; the
-  support of ``C R_k`` in K directions bounds ``||C e||_2`` soundly (`tube_utils.norm_bound_from_support`).
+  support of ``C R_k`` in K directions bounds ``||C e||_2`` soundly (`_common.norm_bound_from_support`).
 - nonlinear decoder: the rows of the first layer's weight W0: the exact interval of every first-layer
   pre-activation ``W0 e`` over R_k; then interval arithmetic through the remaining layers around
   ``z_hat``, and the exact support of the last (affine) layer over that box; compared with the
@@ -31,16 +31,16 @@ import time
 
 import numpy as np
 
-from koopman_uq.certify.base import SOUND, AbstractTubeMethod, TubeRadius
-from koopman_uq.certify.setd import reconstruction_error
-from koopman_uq.certify.tube_utils import (
+from koopman_uq.bounds.setd import reconstruction_error
+from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
+from koopman_uq.models.base import _ACTIVATIONS, DecoderNetwork
+from koopman_uq.tubes._common import (
     AssumptionCheck,
     directions,
     max_products,
     norm_bound_from_support,
 )
-from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
-from koopman_uq.models.base import _ACTIVATIONS, DecoderNetwork
+from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
 
@@ -290,7 +290,7 @@ class HullTube(AbstractTubeMethod):
 def _h4_bound(dec: DecoderNetwork, z_hat: np.ndarray, lo: np.ndarray, hi: np.ndarray, lipschitz: float):
     """H4's `decoder_bounds.deviation_bound` over the exact pre-activation box (None if unavailable)."""
     try:
-        from koopman_uq.certify.decoder_bounds import PreactivationBox, deviation_bound
+        from koopman_uq.bounds.decoder import PreactivationBox, deviation_bound
     except ImportError:
         return None
     try:
@@ -308,7 +308,7 @@ def _lipschitz(dec: DecoderNetwork, solver: str) -> float:
     trivial = float(np.prod([np.linalg.norm(W, 2) for W in dec.weights]) *
                     max(abs(dec.slope[1]), abs(dec.slope[0])) ** dec.n_hidden_layers)
     try:
-        from koopman_uq.certify.lipschitz import lipschitz_certificate
+        from koopman_uq.bounds.lipschitz import lipschitz_certificate
     except ImportError:
         return trivial
     try:

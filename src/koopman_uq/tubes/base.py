@@ -75,12 +75,12 @@ class AbstractTubeMethod(abc.ABC):
 
 # name -> "module:Class", imported lazily. Add a line here for every new method.
 TUBE_METHODS: dict[str, str] = {}
-TUBE_METHODS["paper-box"] = "koopman_uq.certify.paper:PaperBoxTube"
-TUBE_METHODS["paper-mrpi"] = "koopman_uq.certify.paper:PaperMRPITube"
-TUBE_METHODS["hull"] = "koopman_uq.certify.hull:HullTube"
-TUBE_METHODS["reach"] = "koopman_uq.certify.reach:ReachTube"
-TUBE_METHODS["conformal-step"] = "koopman_uq.certify.conformal:ConformalStepTube"
-TUBE_METHODS["conformal-path"] = "koopman_uq.certify.conformal:ConformalPathTube"
+TUBE_METHODS["paper-box"] = "koopman_uq.tubes.paper:PaperBoxTube"
+TUBE_METHODS["paper-mrpi"] = "koopman_uq.tubes.paper:PaperMRPITube"
+TUBE_METHODS["hull"] = "koopman_uq.tubes.hull:HullTube"
+TUBE_METHODS["reach"] = "koopman_uq.tubes.reach:ReachTube"
+TUBE_METHODS["conformal-step"] = "koopman_uq.tubes.conformal:ConformalStepTube"
+TUBE_METHODS["conformal-path"] = "koopman_uq.tubes.conformal:ConformalPathTube"
 
 
 def tube_method_class(name: str) -> type[AbstractTubeMethod]:
