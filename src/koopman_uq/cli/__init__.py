@@ -10,7 +10,7 @@ import click
 from koopman_uq import __version__
 from koopman_uq.exceptions import KoopmanUQError
 
-SUBCOMMANDS = ("simulate", "fit", "certify", "predict", "reproduce")
+SUBCOMMANDS = ("simulate", "fit", "certify", "predict", "evaluate", "control", "reproduce", "sweep")
 
 
 class _LazyGroup(click.Group):
