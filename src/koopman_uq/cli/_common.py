@@ -1,4 +1,4 @@
-"""Helpers shared by the H1 subcommands (simulate, fit, predict)."""
+"""Helpers shared by the subcommands."""
 
 from __future__ import annotations
 
@@ -19,3 +19,15 @@ def parse_vector(text: str, name: str, length: int | None = None) -> np.ndarray:
         raise click.BadParameter(f"{text!r} has {values.size} entries; this needs {length}",
                                  param_hint=name)
     return values
+
+
+def engine_options(fn):
+    """``--workers N`` and ``--scheduler ADDRESS`` (`koopman_uq.engine.session`)."""
+    fn = click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                      help="Run the stages on this running Dask scheduler (its workers) instead of "
+                           "an embedded cluster.")(fn)
+    fn = click.option("--workers", type=int, default=None,
+                      help="Tasks at once: an embedded Dask LocalCluster of N single-threaded worker "
+                           "processes; 1 runs everything in this process. Default: the cores "
+                           "available.")(fn)
+    return fn

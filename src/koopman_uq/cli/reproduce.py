@@ -7,6 +7,8 @@ import time
 
 import click
 
+from koopman_uq.cli._common import engine_options
+
 
 @click.command("reproduce")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
@@ -19,7 +21,8 @@ import click
               help="The same pipeline on reduced sizes (the [quick] sections of the config): a smoke test.")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Progress bars (tqdm) on stderr.")
-def command(config_path, out, quick, progress) -> None:
+@engine_options
+def command(config_path, out, quick, progress, workers, scheduler) -> None:
     """Run data, EDMD, autoencoders, certification, test trajectory and evaluation; write the run folder
     (config.json, manifest.json, results.json, models/, figures/, tables/, report.md).
 
@@ -74,7 +77,8 @@ def command(config_path, out, quick, progress) -> None:
     t0 = time.perf_counter()
     try:
         result = run_reproduction(config, out, progress=overall, on_stage=on_stage, fit_progress=fit_progress,
-                                  command=["koopman-uq", "reproduce", *sys.argv[2:]])
+                                  command=["koopman-uq", "reproduce", *sys.argv[2:]], workers=workers,
+                                  scheduler=scheduler)
     finally:
         for bar in bars.values():
             bar.close()

@@ -1,5 +1,11 @@
 """The paper's experiment end to end (SPEC §1-2), writing the run folder of SPEC §3.
 
+The stages (data, fits, certifications, evaluations: `koopman_uq.experiments.stages`) are tasks of a
+`koopman_uq.engine` session: in this process (``workers=1``), on an embedded Dask cluster or on a
+running one; `_Graph.submit_all` is the one place that lists them and their dependencies. Files are
+written here, by the client, from the stages' outcomes, and ``results.json`` is assembled in the
+graph's order, so the run folder does not depend on the engine or on the order tasks finish in.
+
 ``run_reproduction(config, out)`` builds the whole run in a sibling folder ``<out>.partial-<pid>``
 and renames it onto ``out`` only when every stage has run and ``manifest.json`` says ``complete``;
 an interrupted run never leaves a folder that looks complete, and an existing complete run is
@@ -14,10 +20,7 @@ non-finite number (an infinite radius, a diverged error) is written as ``null``.
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import datetime as _dt
-import inspect
 import json
 import logging
 import os
@@ -26,7 +29,7 @@ import shutil
 import subprocess
 import sys
 import time
-import traceback
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,18 +37,26 @@ from typing import Any
 
 import numpy as np
 
+from koopman_uq import engine as _engine
 from koopman_uq.exceptions import ConfigError, KoopmanUQError
+from koopman_uq.experiments import stages as st
 from koopman_uq.experiments.config import TRAININGS, dumps_toml
 from koopman_uq.experiments.reference import PAPER_TABLE_I
+from koopman_uq.experiments.stages import (
+    NO_SET,
+    StageOutcome,
+    as_array,
+    certificate_summary,
+    jsonable,
+    trajectory_metrics,
+    tube_summary,
+)
 from koopman_uq.io import atomic_write, write_json, write_text
 
 logger = logging.getLogger(__name__)
 
 RUN_MARKER = "koopman-uq reproduce"  # manifest["tool"]: identifies a folder we may replace
 RESULTS_SCHEMA = 1
-# status of a tube method whose set provably does not exist for the model (UnstableModelError):
-# reported, but not a failure of the run
-NO_SET = "does not exist"
 Progress = Callable[[int, int, str], None]
 
 
@@ -108,90 +119,6 @@ class RunResult:
     failures: tuple[dict, ...]
     timings: dict[str, float]
     wall_s: float
-
-
-# --- stage bookkeeping ---------------------------------------------------------------------------
-
-@dataclass
-class _Stages:
-    """Status and timing of every stage; a failing stage is recorded, never silently dropped."""
-
-    on_done: Callable[[str, str, float, str | None], None] | None = None
-    status: dict[str, dict] = field(default_factory=dict)
-    timings: dict[str, float] = field(default_factory=dict)
-    cpu_timings: dict[str, float] = field(default_factory=dict)  # process CPU time, all threads
-
-    @contextlib.contextmanager
-    def run(self, name: str):
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        entry: dict[str, Any] = {"status": "ok", "error": None}
-        self.status[name] = entry
-        try:
-            yield entry
-        except Exception as exc:  # a failing stage must not stop the run (KeyboardInterrupt does)
-            entry["status"] = "failed"
-            entry["error"] = _describe(exc)
-            logger.warning("stage %s failed: %s", name, entry["error"])
-            logger.debug("traceback of stage %s:\n%s", name, traceback.format_exc())
-        finally:
-            dt = time.perf_counter() - t0
-            self.timings[name] = round(dt, 3)
-            self.cpu_timings[name] = round(time.process_time() - c0, 3)
-            if self.on_done is not None:
-                self.on_done(name, entry["status"], dt, entry["error"])
-
-    def record(self, name: str, status: str, error: str) -> None:
-        """The outcome of a part of another stage (e.g. one tube method of a certificate)."""
-        self.status[name] = {"status": status, "error": error}
-        if self.on_done is not None:
-            self.on_done(name, status, 0.0, error)
-
-    def skip(self, name: str, reason: str) -> None:
-        self.status[name] = {"status": "skipped", "error": reason}
-        if self.on_done is not None:
-            self.on_done(name, "skipped", 0.0, reason)
-
-    @property
-    def failures(self) -> list[dict]:
-        return [{"stage": k, **v} for k, v in self.status.items() if v["status"] == "failed"]
-
-
-def _describe(exc: BaseException) -> str:
-    if isinstance(exc, ModuleNotFoundError | ImportError):
-        return f"not available: {type(exc).__name__}: {exc}"
-    return f"{type(exc).__name__}: {exc}"
-
-
-# --- JSON helpers --------------------------------------------------------------------------------
-
-def jsonable(obj: Any) -> Any:
-    """Plain JSON types; non-finite floats become None (strict JSON has no inf/nan)."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        f = float(obj)
-        return f if np.isfinite(f) else None
-    if isinstance(obj, str) or obj is None:
-        return obj
-    if isinstance(obj, Path):
-        return str(obj)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return jsonable({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)})
-    return str(obj)
-
-
-def as_array(values) -> np.ndarray:
-    """Inverse of `jsonable` for a list of radii: None -> inf."""
-    return np.array([np.inf if v is None else v for v in values], dtype=float)
 
 
 # --- environment ---------------------------------------------------------------------------------
@@ -282,19 +209,59 @@ def _swap_into_place(partial: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+# --- stage bookkeeping ---------------------------------------------------------------------------
+
+@dataclass
+class _Ledger:
+    """Status and timing of every stage (and of the parts of stages), in the graph's order."""
+
+    status: dict[str, dict] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    cpu_timings: dict[str, float] = field(default_factory=dict)  # CPU time of the process that ran it
+
+    def add(self, outcome: StageOutcome) -> None:
+        self.status[outcome.name] = {"status": outcome.status, "error": outcome.error}
+        if outcome.status != st.SKIPPED:
+            self.timings[outcome.name] = outcome.seconds
+            self.cpu_timings[outcome.name] = outcome.cpu_seconds
+        for name, status, error in outcome.parts:
+            self.status[name] = {"status": status, "error": error}
+
+    def time(self, name: str, t0: float, c0: float) -> None:
+        self.status.setdefault(name, {"status": st.OK, "error": None})
+        self.timings[name] = round(time.perf_counter() - t0, 3)
+        self.cpu_timings[name] = round(time.process_time() - c0, 3)
+
+    @property
+    def failures(self) -> list[dict]:
+        return [{"stage": k, **v} for k, v in self.status.items() if v["status"] == st.FAILED]
+
+    def totals(self) -> dict[str, float]:
+        """Seconds per kind of stage (data, fit, certify, evaluation, ...), summed over its tasks."""
+        out: dict[str, float] = {}
+        for name, sec in self.timings.items():
+            group = name.split("/", 1)[0]
+            out[group] = round(out.get(group, 0.0) + sec, 3)
+        return out
+
+
 # --- the pipeline --------------------------------------------------------------------------------
 
 def run_reproduction(config: dict, out: str | os.PathLike, progress: Progress | None = None,
                      on_stage: Callable[[str, str, float, str | None], None] | None = None,
                      fit_progress: Callable[[str], Progress | None] | None = None,
-                     command: list[str] | None = None) -> RunResult:
+                     command: list[str] | None = None, *, workers: int | None = 1,
+                     scheduler: str | None = None, engine: _engine.Engine | None = None) -> RunResult:
     """Run the experiment of ``config`` (see `load_config`) and write the run folder ``out``.
 
     progress : ``progress(n_done, n_total, message)`` over the stages (None: silent).
-    on_stage : ``on_stage(name, status, seconds, error)`` after every stage.
+    on_stage : ``on_stage(name, status, seconds, error)`` after every stage, as it finishes.
     fit_progress : ``fit_progress(label)`` returns the ``progress`` callable handed to an
-        autoencoder's fit (None: silent).
+        autoencoder's fit (None: silent; used only when the stages run in this process).
     command : the command line, recorded in the manifest.
+    workers, scheduler : where the stages run (`koopman_uq.engine.session`): 1 (default) in this
+        process, N on an embedded cluster of N worker processes, None the cores available; or the
+        address of a running Dask scheduler. ``engine``: an open engine instead.
     """
     out = Path(out)
     _check_replaceable(out)
@@ -307,23 +274,31 @@ def run_reproduction(config: dict, out: str | os.PathLike, progress: Progress | 
     started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     load_start = _load()
     try:
-        stages = _Stages(on_done=on_stage)
         manifest = {"tool": RUN_MARKER, "complete": False, "started_utc": started, "command": command,
                     "config_name": config["run"]["name"], "environment": environment()}
         write_json(partial / "manifest.json", manifest)
         write_json(partial / "config.json", config)
         write_text(partial / "config.toml", dumps_toml(config))
-        runner = _Runner(config, partial, stages, progress, fit_progress)
-        runner.run()
+        _validate_options(config)
+        if engine is None:
+            with _engine.session(workers=workers, scheduler=scheduler) as eng:
+                graph = _Graph(config, partial, eng, progress, on_stage, fit_progress, t_start)
+                graph.run()
+        else:
+            graph = _Graph(config, partial, engine, progress, on_stage, fit_progress, t_start)
+            graph.run()
+        ledger = graph.ledger
         manifest.update({
             "environment": environment(),  # again: torch's thread count is known once it is imported
-            "seeds": runner.seeds_record(),
-            "stages": stages.status,
-            "timings_s": stages.timings,
-            "cpu_timings_s": stages.cpu_timings,
+            "engine": graph.engine_info,
+            "seeds": graph.seeds_record(),
+            "stages": ledger.status,
+            "timings_s": ledger.timings,
+            "cpu_timings_s": ledger.cpu_timings,
+            "stage_totals_s": ledger.totals(),
             "load_average": {"start": load_start, "end": _load()},
-            "fit_info": runner.fit_info,
-            "failures": stages.failures,
+            "fit_info": graph.fit_info,
+            "failures": ledger.failures,
             "wall_s": round(time.perf_counter() - t_start, 3),
             "finished_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "complete": True,
@@ -333,39 +308,103 @@ def run_reproduction(config: dict, out: str | os.PathLike, progress: Progress | 
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
-    return RunResult(path=out, ok=not stages.failures, failures=tuple(stages.failures),
-                     timings=dict(stages.timings), wall_s=time.perf_counter() - t_start)
+    return RunResult(path=out, ok=not ledger.failures, failures=tuple(ledger.failures),
+                     timings=dict(ledger.timings), wall_s=time.perf_counter() - t_start)
 
 
-class _Runner:
-    """The stages, in order; all state of one run."""
+def _validate_options(config: dict) -> None:
+    """Configuration checks against the library (fail fast, before any training)."""
+    for spec in model_specs(config):
+        if spec.kind != "autoencoder":
+            continue
+        try:
+            from koopman_uq.models import model_class
 
-    def __init__(self, config, folder: Path, stages: _Stages, progress, fit_progress):
+            cls = model_class("autoencoder")
+        except ImportError:
+            return  # recorded by the fit stage
+        st.check_keywords(cls, spec.params, f"autoencoder.{spec.group}.options")
+    e = config["evaluation"]
+    if e["enabled"] and e["options"]:
+        try:
+            from koopman_uq.evaluation import evaluate_tubes
+        except ImportError:
+            return
+        reserved = {"model", "methods", "trajectories", "times", "model_name"} & set(e["options"])
+        if reserved:
+            raise ConfigError(f"evaluation.options may not set {sorted(reserved)}: the pipeline "
+                              "sets them; remove them from the config")
+        st.check_keywords(evaluate_tubes, e["options"], "evaluation.options")
+
+
+# Tasks of the graph. Each takes the outcomes of the stages it depends on (the engine waits for them)
+# and skips itself when one of them failed.
+
+def _data_task(config):
+    return st.run_stage("data", st.data_stage, config)
+
+
+def _test_task(config):
+    return st.run_stage("test_trajectory", st.test_stage, config)
+
+
+def _heldout_task(name, config, n_trajectories, seed):
+    return st.run_stage(name, st.heldout_stage, config, n_trajectories, seed)
+
+
+def _fit_task(spec, seed, data, test, config, progress=None):
+    return st.run_stage(f"fit/{spec.name}/seed{seed}", st.fit_stage, spec, seed, data, test, config, progress,
+                        failed_record=lambda e: {"status": st.FAILED, "error": e})
+
+
+def _certify_task(spec, seed, fit, data, calibration, test, config):
+    name = f"certify/{spec.name}/seed{seed}"
+    if not fit.ok:
+        reason = "the model's fit failed"
+        return st.skipped(name, reason, record={"seed": seed, "status": st.FAILED, "error": reason})
+    return st.run_stage(name, st.certify_stage, spec, seed, fit, data, calibration, test, config,
+                        failed_record=lambda e: {"seed": seed, "status": st.FAILED, "error": e})
+
+
+def _evaluate_task(spec, seed, fit, cert, heldout, config):
+    name = f"evaluation/{spec.name}/seed{seed}"
+    if not cert.ok or not heldout.ok:
+        reason = "no certificate for this model" if not cert.ok else "no held-out trajectories"
+        return st.skipped(name, reason, record={"seed": seed, "status": st.SKIPPED, "error": reason})
+    return st.run_stage(name, st.evaluate_stage, spec, seed, fit, cert, heldout, config,
+                        failed_record=lambda e: {"seed": seed, "status": st.FAILED, "error": e})
+
+
+def _fit_cost(spec: ModelSpec) -> int:
+    """A rough relative cost of one fit: the scheduler starts the longest first (shorter tail)."""
+    if spec.kind != "autoencoder":
+        return 1
+    return int(spec.params.get("hidden", 60)) * (4 if spec.group == "koopman" else 1)
+
+
+class _Graph:
+    """The stages of one run as tasks of an engine, and the assembly of their outcomes."""
+
+    def __init__(self, config, folder: Path, eng: _engine.Engine, progress, on_stage, fit_progress,
+                 t_start: float):
         self.config = config
         self.folder = folder
-        self.stages = stages
+        self.eng = eng
+        self.engine_info = eng.describe()
         self.progress = progress
-        self.fit_progress = fit_progress
+        self.on_stage = on_stage
+        self.fit_progress = fit_progress if not eng.distributed else None
         self.specs = model_specs(config)
+        self.ledger = _Ledger()
+        self.outcomes: dict[str, StageOutcome] = {}  # without values (those are written or passed on)
         self.fit_info: dict[str, dict] = {}
         self.arrays: dict[str, np.ndarray] = {}
-        self.results: dict[str, Any] = {}
-        self.models: dict[tuple[str, int], Any] = {}
-        self.certificates: dict[tuple[str, int], Any] = {}
-        self.heldout = None
-        self.calibration = None
-        self.t_start = time.perf_counter()
+        self.t_start = t_start
         self._done = 0
         n_fit = sum(len(s.seeds) for s in self.specs)
         n_cert = sum(len(s.certify_seeds) for s in self.specs)
         n_eval = n_cert if config["evaluation"]["enabled"] else 0
         self._total = 2 + n_fit + n_cert + n_eval + 1
-
-    # progress over stages
-    def _tick(self, message: str) -> None:
-        self._done += 1
-        if self.progress is not None:
-            self.progress(min(self._done, self._total), self._total, message)
 
     def seeds_record(self) -> dict:
         c = self.config
@@ -376,431 +415,221 @@ class _Runner:
 
     def run(self) -> None:
         c = self.config
-        self.results = {
+        data, test = self.eng.submit(_data_task, c, key="data"), self.eng.submit(_test_task, c, key="test")
+        self._collect([data, test])
+        order = ["data", "test_trajectory"]
+        if self.outcomes["data"].ok and self.outcomes["test_trajectory"].ok:
+            order += self.submit_all(data, test)
+        else:
+            for spec in self.specs:
+                name = f"fit/{spec.name}"
+                self._finish(st.skipped(name, "data or test trajectory unavailable"))
+                order.append(name)
+        del data, test
+        for name in order:
+            self.ledger.add(self.outcomes[name])
+        self._save_arrays()
+        self._write_results()
+        self._render()
+
+    def submit_all(self, data, test) -> list[str]:
+        """Submit every stage after data and test, with its dependencies; collect them as they finish.
+        Returns the stage names in the graph's order (that of results.json). The one place that lists
+        the stages: a new stage is a task here plus its handling in `_finish`."""
+        c, eng = self.config, self.eng
+        order: list[str] = []
+        tasks = []
+        fits: dict[tuple[str, int], Any] = {}
+        for spec in self.specs:
+            for seed in spec.seeds:
+                name = f"fit/{spec.name}/seed{seed}"
+                progress = self.fit_progress(f"{spec.name} seed {seed}") if self.fit_progress else None
+                fits[(spec.name, seed)] = eng.submit(_fit_task, spec, seed, data, test, c, progress,
+                                                     key=name, priority=_fit_cost(spec))
+                tasks.append(fits[(spec.name, seed)])
+                order.append(name)
+        any_cert = any(s.certify_seeds for s in self.specs)
+        evaluate = c["evaluation"]["enabled"]
+        heldout = calibration = None
+        if evaluate and any_cert:
+            e = c["evaluation"]
+            heldout = eng.submit(_heldout_task, "evaluation_data", c, e["n_trajectories"], e["seed"],
+                                 key="evaluation_data", priority=1000)
+            tasks.append(heldout)
+            order.append("evaluation_data")
+        if any_cert and c["certify"]["calibration"] == "heldout":
+            cc = c["certify"]
+            calibration = eng.submit(_heldout_task, "calibration_data", c, cc["calibration_trajectories"],
+                                     cc["calibration_seed"], key="calibration_data", priority=1000)
+            tasks.append(calibration)
+            order.append("calibration_data")
+        for spec in self.specs:
+            for seed in spec.certify_seeds:
+                name = f"certify/{spec.name}/seed{seed}"
+                fit = fits[(spec.name, seed)]
+                cert = eng.submit(_certify_task, spec, seed, fit, data, calibration, test, c, key=name,
+                                  priority=2000)
+                tasks.append(cert)
+                order.append(name)
+                if evaluate:
+                    name = f"evaluation/{spec.name}/seed{seed}"
+                    tasks.append(eng.submit(_evaluate_task, spec, seed, fit, cert, heldout, c, key=name,
+                                            priority=3000))
+                    order.append(name)
+                del cert, fit
+        del fits, heldout, calibration
+        self._collect(tasks)
+        return order
+
+    def _collect(self, handles: list) -> None:
+        """Handle each outcome as its task finishes; let go of every handle once handled (a
+        certificate holds every training residual: 140 000 x N floats at the paper's size)."""
+        queue = deque(handles)
+        handles.clear()
+        for handle in self.eng.as_completed(queue):  # consumes the queue
+            outcome = handle.result()
+            del handle
+            self._finish(outcome)
+
+    def _finish(self, outcome: StageOutcome) -> None:
+        """Write what a finished stage produced (files, arrays) and keep its record."""
+        name = outcome.name
+        kind = name.split("/", 1)[0]
+        folder = None
+        if outcome.ok and kind == "data":
+            outcome.value[0].save(self.folder / "data.npz")
+        elif outcome.ok and kind == "test_trajectory":
+            test = outcome.value
+            self.arrays["test/t"] = np.arange(test.n_steps + 1) * test.dt
+            self.arrays["test/x"] = test.x[0]
+            self.arrays["test/u"] = test.u[0]
+        elif kind == "fit" and outcome.ok:
+            model, rollout = outcome.value
+            _, spec_name, seed = name.split("/")
+            folder = self.folder / "models" / f"{spec_name}-{seed}"
+            model.save(folder)
+            self.arrays[f"pred/{spec_name}/{seed}"] = np.asarray(rollout.x, dtype=float)
+            self.fit_info[f"{spec_name}/{seed}"] = outcome.info.get("fit_info")
+        elif kind == "certify" and outcome.ok:
+            _, spec_name, seed = name.split("/")
+            outcome.value.save(self.folder / "models" / f"{spec_name}-{seed}")
+        self.outcomes[name] = outcome.without_value() if kind not in ("data", "test_trajectory") else outcome
+        if self.on_stage is not None:
+            self.on_stage(name, outcome.status, outcome.seconds, outcome.error)
+            for part, status, error in outcome.parts:
+                self.on_stage(part, status, 0.0, error)
+        self._done += 1
+        if self.progress is not None:
+            self.progress(min(self._done, self._total), self._total, name)
+
+    # --- results.json, in the graph's order ---
+    def _results(self) -> dict:
+        c = self.config
+        results: dict[str, Any] = {
             "schema": RESULTS_SCHEMA,
             "config_name": c["run"]["name"],
             "notes": ["null in a number array means non-finite: an infinite radius (no bound) or a "
                       "diverged prediction"],
             "paper": {k: dict(v) for k, v in PAPER_TABLE_I.items()},
-            "data": None, "test": None, "models": {}, "evaluation": {}, "stages": {}, "failures": [],
+            "data": _record(self.outcomes.get("data")), "test": _record(self.outcomes.get("test_trajectory")),
+            "models": {}, "evaluation": {}, "stages": {}, "failures": [],
         }
-        self._validate_options()
-        data_ok = self._stage_data()
-        test_ok = self._stage_test()
         for spec in self.specs:
-            self.results["models"][spec.name] = {
+            res = results["models"][spec.name] = {
                 "kind": spec.kind, "label": spec.label, "group": spec.group, "params": spec.params,
                 "paper_row": spec.paper_row, "seeds": {}, "summary": {}, "certification": {},
             }
-        if data_ok and test_ok:
-            for spec in self.specs:
-                for seed in spec.seeds:
-                    self._stage_fit(spec, seed)
-                self._summarise(spec)
-            evaluate = c["evaluation"]["enabled"]
-            if evaluate and any(s.certify_seeds for s in self.specs):
-                self._stage_evaluation_data()
-            # certify and evaluate one model at a time, then let its certificate go: a residual-hull
-            # tube holds every training residual (140 000 x N floats at the paper's size)
-            for spec in self.specs:
-                for seed in spec.certify_seeds:
-                    self._stage_certify(spec, seed)
-                    if evaluate:
-                        self._stage_evaluate(spec, seed)
-                    self.certificates.pop((spec.name, seed), None)
-        else:
-            for spec in self.specs:
-                self.stages.skip(f"fit/{spec.name}", "data or test trajectory unavailable")
-        self._save_arrays()
-        self.results["stages"] = {k: dict(v) for k, v in self.stages.status.items()}
-        self.results["failures"] = self.stages.failures
-        write_json(self.folder / "results.json", jsonable(self.results))
-        self._stage_render()
+            for seed in spec.seeds:
+                o = self.outcomes.get(f"fit/{spec.name}/seed{seed}")
+                if o is not None:
+                    res["seeds"][str(seed)] = o.record
+            if any(f"fit/{spec.name}/seed{seed}" in self.outcomes for seed in spec.seeds):
+                res["summary"] = _summary(res["seeds"], c["test"]["horizons_s"])
+            for seed in spec.certify_seeds:
+                o = self.outcomes.get(f"certify/{spec.name}/seed{seed}")
+                if o is not None:
+                    res["certification"][str(seed)] = o.record
+                o = self.outcomes.get(f"evaluation/{spec.name}/seed{seed}")
+                if o is not None:
+                    results["evaluation"].setdefault(spec.name, {})[str(seed)] = o.record
+        for key in ("evaluation_data", "calibration_data"):
+            o = self.outcomes.get(key)
+            if o is not None and o.ok:
+                results[key] = o.record
+        results["stages"] = {k: dict(v) for k, v in self.ledger.status.items()}
+        results["failures"] = self.ledger.failures
+        return results
 
-    # -- configuration checks against the library (fail fast, before any training) --
-    def _validate_options(self) -> None:
-        c = self.config
-        for spec in self.specs:
-            if spec.kind != "autoencoder":
-                continue
-            try:
-                from koopman_uq.models import model_class
-
-                cls = model_class("autoencoder")
-            except ImportError:
-                return  # recorded by the fit stage
-            _check_keywords(cls, spec.params, f"autoencoder.{spec.group}.options")
-        if c["evaluation"]["enabled"] and c["evaluation"]["options"]:
-            try:
-                from koopman_uq.evaluation import evaluate_tubes
-            except ImportError:
-                return
-            opts = set(c["evaluation"]["options"])
-            reserved = {"model", "methods", "trajectories", "times", "model_name"} & opts
-            if reserved:
-                raise ConfigError(f"evaluation.options may not set {sorted(reserved)}: the pipeline "
-                                  "sets them; remove them from the config")
-            _check_keywords(evaluate_tubes, c["evaluation"]["options"], "evaluation.options")
-
-    # -- stages --
-    def _stage_data(self) -> bool:
-        c = self.config
-        with self.stages.run("data") as st:
-            from koopman_uq.systems.datasets import paper_dataset
-
-            d = c["data"]
-            data = paper_dataset(seed=d["seed"], n_trajectories=d["n_trajectories"], n_steps=d["n_steps"],
-                                 input_sign=d["input_sign"])
-            data.save(self.folder / "data.npz")
-            self.data = data
-            self.train, self.validation, self.test_split = data.split(
-                tuple(c["run"]["split_fractions"]), seed=c["run"]["split_seed"])
-            self.results["data"] = {
-                "file": "data.npz", "source": "koopman_uq.systems.datasets.paper_dataset",
-                "seed": d["seed"], "n_trajectories": data.n_trajectories, "n_steps": data.n_steps,
-                "dt": data.dt, "input_sign": d["input_sign"], "n_pairs": data.n_pairs,
-                "split": {"fractions": c["run"]["split_fractions"], "seed": c["run"]["split_seed"],
-                          "n_trajectories": [self.train.n_trajectories, self.validation.n_trajectories,
-                                             self.test_split.n_trajectories]},
-                "state_names": list(data.state_names), "input_names": list(data.input_names),
-            }
-        self._tick("data")
-        return st["status"] == "ok"
-
-    def _stage_test(self) -> bool:
-        c = self.config
-        with self.stages.run("test_trajectory") as st:
-            from koopman_uq.systems.datasets import paper_test
-
-            t = c["test"]
-            test = paper_test(signal=t["signal"], n_steps=t["n_steps"], input_sign=c["data"]["input_sign"])
-            self.test = test
-            self.x_true = test.x[0]
-            self.u_test = test.u[0]
-            self.t = np.arange(test.n_steps + 1) * test.dt
-            self.arrays["test/t"] = self.t
-            self.arrays["test/x"] = self.x_true
-            self.arrays["test/u"] = self.u_test
-            self.results["test"] = {
-                "x0": self.x_true[0].tolist(), "signal": t["signal"], "n_steps": test.n_steps,
-                "dt": test.dt, "horizons_s": t["horizons_s"], "set_times_s": t["set_times_s"],
-                "report_times_s": t["report_times_s"], "arrays": "arrays.npz (test/t, test/x, test/u)",
-            }
-        self._tick("test trajectory")
-        return st["status"] == "ok"
-
-    def _stage_fit(self, spec: ModelSpec, seed: int) -> None:
-        entry: dict[str, Any] = {"status": "failed"}
-        self.results["models"][spec.name]["seeds"][str(seed)] = entry
-        with self.stages.run(f"fit/{spec.name}/seed{seed}") as st:
-            from koopman_uq.models import model_class
-
-            cls = model_class(spec.kind)
-            kwargs = dict(spec.params, random_state=seed)
-            if spec.kind == "autoencoder" and self.fit_progress is not None:
-                kwargs["progress"] = self.fit_progress(f"{spec.name} seed {seed}")
-            model = cls(**kwargs)
-            model.fit(self.train, self.validation)
-            info = dict(getattr(model, "fit_info_", {}) or {})
-            info["split"] = {"fractions": list(self.config["run"]["split_fractions"]),
-                             "seed": self.config["run"]["split_seed"]}
-            info["data"] = {"file": "../../data.npz", "seed": self.config["data"]["seed"]}
-            model.fit_info_ = info
-            folder = self.folder / "models" / f"{spec.name}-seed{seed}"
-            model.save(folder)
-            self.fit_info[f"{spec.name}/seed{seed}"] = jsonable(info)
-            rollout = model.predict(self.x_true[0], self.u_test)
-            x_hat = np.asarray(rollout.x, dtype=float)
-            self.arrays[f"pred/{spec.name}/seed{seed}"] = x_hat
-            self.models[(spec.name, seed)] = (model, rollout)
-            entry.update({
-                "status": "ok", "model_dir": f"models/{spec.name}-seed{seed}",
-                "metrics": trajectory_metrics(self.x_true, x_hat, self.test.dt,
-                                              self.config["test"]["horizons_s"]),
-                "spectral_radius": float(model.spectral_radius),
-                "n_lifted": int(model.n_lifted_),
-                "fit": _deterministic_fit_info(info),
-            })
-        if st["status"] != "ok":
-            entry["error"] = st["error"]
-        self._tick(f"fit {spec.name} seed {seed}")
-
-    def _summarise(self, spec: ModelSpec) -> None:
-        res = self.results["models"][spec.name]
-        ok = [s for s in res["seeds"].values() if s["status"] == "ok"]
-        summary: dict[str, Any] = {"n_seeds": len(ok), "n_failed": len(res["seeds"]) - len(ok)}
-        for h in self.config["test"]["horizons_s"]:
-            key = _hkey(h)
-            per = {m: np.array([s["metrics"][key][m] for s in ok], dtype=float).reshape(len(ok), -1)
-                   for m in ("ME", "MSE")} if ok else {}
-            summary[key] = {}
-            for m, arr in per.items():
-                summary[key][m] = {
-                    "mean": arr.mean(axis=0).tolist(),
-                    "std": (arr.std(axis=0, ddof=1) if len(ok) > 1 else np.zeros(arr.shape[1])).tolist(),
-                    "min": arr.min(axis=0).tolist(), "max": arr.max(axis=0).tolist(),
-                }
-        if ok:
-            rho = np.array([s["spectral_radius"] for s in ok])
-            summary["spectral_radius"] = {"mean": float(rho.mean()), "min": float(rho.min()),
-                                          "max": float(rho.max())}
-        res["summary"] = summary
-
-    def _stage_certify(self, spec: ModelSpec, seed: int) -> None:
-        cert_entry: dict[str, Any] = {"seed": seed, "status": "failed"}
-        self.results["models"][spec.name]["certification"][str(seed)] = cert_entry
-        name = f"certify/{spec.name}/seed{seed}"
-        if (spec.name, seed) not in self.models:
-            cert_entry["error"] = "the model's fit failed"
-            self.stages.skip(name, "the model's fit failed")
-            self._tick(f"certify {spec.name}")
-            return
-        model, rollout = self.models[(spec.name, seed)]
-        with self.stages.run(name) as st:
-            from koopman_uq.certify.certificate import certify
-
-            c = self.config["certify"]
-            calibration = self._calibration_data()
-            cert = certify(model, self.train, validation=self.validation, calibration=calibration,
-                           methods=c["methods"] or None, lipschitz_solver=c["lipschitz_solver"],
-                           max_steps=c["max_steps"])
-            cert.save(self.folder / "models" / f"{spec.name}-seed{seed}")
-            self.certificates[(spec.name, seed)] = cert
-            cert_entry.update(certificate_summary(cert))
-            # parts of a certificate that failed without failing `certify` are failures of their own
-            if cert.lipschitz_error:
-                self.stages.record(f"lipschitz/{spec.name}/seed{seed}", "failed", cert.lipschitz_error)
-            for method, error in cert.method_errors.items():
-                if error.startswith("UnstableModelError"):
-                    # a finding, not a failure: the set does not exist for this model (e.g. the
-                    # paper's invariant set when no alpha(s) < 1); recorded and reported as such
-                    self.stages.record(f"tube/{spec.name}/seed{seed}/{method}", NO_SET, error)
-                else:
-                    self.stages.record(f"tube/{spec.name}/seed{seed}/{method}", "failed", error)
-            radii = cert.radii(model, self.x_true[0], self.u_test, rollout)
-            err = np.linalg.norm(self.x_true - np.asarray(rollout.x), axis=-1)
-            cert_entry["error_norm"] = err
-            cert_entry["methods"] = {
-                m: tube_summary(tr, err, self.test.dt, self.config["test"]["report_times_s"],
-                                self.x_true, np.asarray(rollout.x))
-                for m, tr in radii.items()}
-            cert_entry["status"] = "ok"
-        if st["status"] != "ok":
-            cert_entry["error"] = st["error"]
-        self._tick(f"certify {spec.name}")
-
-    def _calibration_data(self):
-        """The trajectories that calibrate the conformal tubes (drawn once, on first use)."""
-        c = self.config["certify"]
-        if c["calibration"] == "test":
-            return self.test_split
-        if c["calibration"] == "validation":
-            return self.validation
-        if self.calibration is None:
-            from koopman_uq.evaluation import heldout_trajectories
-            from koopman_uq.systems.vanderpol import VanDerPol
-
-            self.calibration = heldout_trajectories(
-                n_trajectories=c["calibration_trajectories"], n_steps=self.config["test"]["n_steps"],
-                seed=c["calibration_seed"], system=VanDerPol(input_sign=self.config["data"]["input_sign"]))
-            self.results["calibration_data"] = {
-                "source": "koopman_uq.evaluation.heldout_trajectories", "seed": c["calibration_seed"],
-                "n_trajectories": self.calibration.n_trajectories, "n_steps": self.calibration.n_steps}
-        return self.calibration
-
-    def _stage_evaluation_data(self) -> bool:
-        """The held-out trajectories every model is evaluated on (issue 6), drawn once."""
-        with self.stages.run("evaluation_data") as st:
-            from koopman_uq.evaluation import heldout_trajectories
-            from koopman_uq.systems.vanderpol import VanDerPol
-
-            e = self.config["evaluation"]
-            self.heldout = heldout_trajectories(
-                n_trajectories=e["n_trajectories"], n_steps=self.config["test"]["n_steps"], seed=e["seed"],
-                system=VanDerPol(input_sign=self.config["data"]["input_sign"]))
-            self.results["evaluation_data"] = {
-                "source": "koopman_uq.evaluation.heldout_trajectories", "seed": e["seed"],
-                "n_trajectories": self.heldout.n_trajectories, "n_steps": self.heldout.n_steps}
-        return st["status"] == "ok"
-
-    def _stage_evaluate(self, spec: ModelSpec, seed: int) -> None:
-        name = f"evaluation/{spec.name}/seed{seed}"
-        per_model = self.results["evaluation"].setdefault(spec.name, {})
-        if (spec.name, seed) not in self.certificates or self.heldout is None:
-            reason = "no certificate for this model" if (spec.name, seed) not in self.certificates \
-                else "no held-out trajectories"
-            self.stages.skip(name, reason)
-            per_model[str(seed)] = {"seed": seed, "status": "skipped", "error": reason}
-            self._tick(f"evaluate {spec.name}")
-            return
-        model, _ = self.models[(spec.name, seed)]
-        cert = self.certificates[(spec.name, seed)]
-        entry: dict[str, Any] = {"seed": seed, "status": "failed"}
-        per_model[str(seed)] = entry
-        with self.stages.run(name) as st:
-            from koopman_uq.evaluation import evaluate_tubes
-
-            table = evaluate_tubes(model, cert.methods, self.heldout,
-                                   times=tuple(self.config["test"]["report_times_s"]), model_name=spec.label,
-                                   **self.config["evaluation"]["options"])
-            entry.update({"status": "ok", "table": _without_timings(table.to_dict())})
-            for row in table.rows:
-                if row.error:
-                    self.stages.record(f"{name}/{row.method}", "failed", row.error)
-        if st["status"] != "ok":
-            entry["error"] = st["error"]
-        self._tick(f"evaluate {spec.name}")
+    def _write_results(self) -> None:
+        write_json(self.folder / "results.json", jsonable(self._results()))
 
     def _save_arrays(self) -> None:
+        arrays = {k: self.arrays[k] for k in sorted(self.arrays, key=_array_order(self.specs))}
+
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as fh:
-                np.savez(fh, **self.arrays)
+                np.savez(fh, **arrays)
 
         atomic_write(self.folder / "arrays.npz", write)
 
-    def _stage_render(self) -> None:
+    def _render(self) -> None:
         from koopman_uq.report import write_figures, write_report, write_tables
 
-        with self.stages.run("tables"):
-            write_tables(self.folder)
-        with self.stages.run("figures"):
-            write_figures(self.folder)
+        self._local("tables", write_tables)
+        self._local("figures", write_figures)
         # the report lists the stages, so it is rendered after the manifest knows them
-        self.results["stages"] = {k: dict(v) for k, v in self.stages.status.items()}
-        self.results["failures"] = self.stages.failures
-        write_json(self.folder / "results.json", jsonable(self.results))
-        with self.stages.run("report"):
-            write_json(self.folder / "manifest.json", jsonable({
-                **json.loads((self.folder / "manifest.json").read_text(encoding="utf-8")),
-                "stages": self.stages.status, "timings_s": self.stages.timings,
-                "cpu_timings_s": self.stages.cpu_timings, "load_average": {"start": None, "end": _load()},
-                "seeds": self.seeds_record(), "wall_s": round(time.perf_counter() - self.t_start, 3)}))
-            write_report(self.folder)
-        self._tick("tables, figures, report")
+        self._write_results()
+        write_json(self.folder / "manifest.json", jsonable({
+            **json.loads((self.folder / "manifest.json").read_text(encoding="utf-8")),
+            "engine": self.engine_info, "stages": self.ledger.status, "timings_s": self.ledger.timings,
+            "cpu_timings_s": self.ledger.cpu_timings, "stage_totals_s": self.ledger.totals(),
+            "load_average": {"start": None, "end": _load()}, "seeds": self.seeds_record(),
+            "wall_s": round(time.perf_counter() - self.t_start, 3)}))
+        self._local("report", write_report)
+        self._done += 1
+        if self.progress is not None:
+            self.progress(self._total, self._total, "tables, figures, report")
+
+    def _local(self, name: str, write: Callable[[Path], Any]) -> None:
+        """A rendering stage, run here (it reads the run folder)."""
+        outcome = st.run_stage(name, lambda: st.Produced(record=write(self.folder)))
+        self.ledger.add(outcome)
+        if self.on_stage is not None:
+            self.on_stage(name, outcome.status, outcome.seconds, outcome.error)
 
 
-# --- metrics and summaries -----------------------------------------------------------------------
-
-def _hkey(h: float) -> str:
-    return f"{h:g}s"
+def _record(outcome: StageOutcome | None):
+    return None if outcome is None or not outcome.ok else outcome.record
 
 
-def trajectory_metrics(x_true: np.ndarray, x_hat: np.ndarray, dt: float, horizons_s) -> dict:
-    """Per-state ME = max |x - x_hat| and MSE = mean (x - x_hat)^2 over steps 0..round(h/dt).
+def _array_order(specs: list[ModelSpec]):
+    """arrays.npz in the graph's order: the test, then the predictions by model and seed."""
+    rank = {f"pred/{s.name}/seed{seed}": (1, i, j)
+            for i, s in enumerate(specs) for j, seed in enumerate(s.seeds)}
+    return lambda k: rank.get(k, (0, 0, 0)) if k.startswith("pred/") else (0, 0, 0)
 
-    x_true, x_hat : (T+1, n). Returns {"7s": {"ME": [n], "MSE": [n], "n_steps": k}, ...}.
-    """
-    out = {}
+
+def _summary(seeds: dict, horizons_s) -> dict:
+    """Mean, std, min and max over the successful seeds of the per-state ME and MSE."""
+    ok = [s for s in seeds.values() if s["status"] == st.OK]
+    summary: dict[str, Any] = {"n_seeds": len(ok), "n_failed": len(seeds) - len(ok)}
     for h in horizons_s:
-        k = int(round(h / dt))
-        err = x_true[: k + 1] - x_hat[: k + 1]
-        with np.errstate(over="ignore", invalid="ignore"):
-            out[_hkey(h)] = {"ME": np.max(np.abs(err), axis=0).tolist(),
-                             "MSE": np.mean(err**2, axis=0).tolist(), "n_steps": k}
-    return out
-
-
-_VOLATILE = ("time", "thread", "version", "device", "progress")
-
-
-def _deterministic_fit_info(info: dict) -> dict:
-    """The scalar parts of fit_info_ that depend only on data, configuration and seed (no timings,
-    thread counts or versions, no loss histories: those stay in the model folder's model.json)."""
-    keep = {}
-    for k, v in info.items():
-        if any(word in k.lower() for word in _VOLATILE) or k.endswith("_s") or k in ("split", "data"):
-            continue
-        if isinstance(v, dict):
-            v = _deterministic_fit_info(v)
-        elif isinstance(v, list | tuple | np.ndarray):
-            continue
-        keep[k] = v
-    return jsonable(keep)
-
-
-def certificate_summary(cert) -> dict:
-    """The numbers of H3's Certificate for results.json (no timings, no big arrays)."""
-    lip = cert.lipschitz
-    inv = cert.invariant
-    W = cert.residual
-    return jsonable({
-        "lipschitz": None if lip is None else {
-            k: lip.get(k) for k in ("value", "lower", "trivial", "sdp_value", "solver", "status",
-                                    "certified", "max_eig", "margin", "method", "solver_status")},
-        "lipschitz_error": cert.lipschitz_error,
-        "r_max": cert.r_max, "r_max_split": cert.r_max_split, "r_max_validation": cert.r_max_validation,
-        "w_max": W.w_max, "residual_kind": W.kind, "residual_split": W.split,
-        "residual_check": None if W.check is None else W.check.to_dict(),
-        "spectral_radius": cert.spectral_radius,
-        "invariant_exists": bool(inv.exists), "invariant_status": inv.status,
-        "invariant_message": inv.message, "invariant_s": inv.s,
-        "invariant_alpha": inv.alpha if inv.exists else inv.best_alpha,
-        "invariant_best_s": inv.best_s, "invariant_norm2_upper": inv.norm2_upper,
-        "invariant_norm2_lower": inv.norm2_lower,
-        "default_method": cert.default_method,
-        "method_errors": dict(cert.method_errors),
-        "calibration": cert.splits,
-        "warnings": [],
-    })
-
-
-def tube_summary(tr, err: np.ndarray, dt: float, report_times_s, x_true, x_hat) -> dict:
-    """Radius per step, coverage and tightness of one tube on the test trajectory."""
-    radius = np.asarray(tr.radius, dtype=float)
-    n = min(radius.size, err.size)
-    r, e = radius[:n], err[:n]
-    inside = e <= r
-    viol = np.flatnonzero(~inside)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(e > 0, r / e, np.inf)
-    finite_ratio = ratio[np.isfinite(ratio)]
-    out: dict[str, Any] = {
-        "guarantee": tr.guarantee, "assumption": tr.assumption, "level": tr.level,
-        "warnings": list(tr.warnings),
-        "radius": r, "lower": None if tr.lower is None else np.asarray(tr.lower, dtype=float)[:n],
-        "radius_at": {f"{t:g}s": (float(r[int(round(t / dt))]) if int(round(t / dt)) < n else None)
-                      for t in report_times_s},
-        "horizon_s": float(tr.horizon(dt)),
-        "first_infinite_s": (float(np.flatnonzero(~np.isfinite(r))[0] * dt)
-                             if np.any(~np.isfinite(r)) else None),
-        "coverage": {
-            "fraction_inside": float(inside.mean()), "n_steps": int(n),
-            "first_violation_step": int(viol[0]) if viol.size else None,
-            "first_violation_s": float(viol[0] * dt) if viol.size else None,
-            "median_ratio": float(np.median(finite_ratio)) if finite_ratio.size else None,
-            "max_ratio": float(np.max(finite_ratio)) if finite_ratio.size else None,
-        },
-    }
-    try:  # H3's coverage check, recorded beside ours (it refuses a diverged prediction)
-        from koopman_uq.certify.coverage import check_coverage
-
-        rep = check_coverage(x_true[:n], x_hat[:n], r)
-        out["coverage_report"] = rep.summary()
-    except (ImportError, KoopmanUQError) as exc:
-        out["coverage_report"] = {"error": _describe(exc)}
-    return out
-
-
-# --- evaluation (issue 6) ------------------------------------------------------------------------
-
-def _without_timings(obj):
-    """``obj`` without its wall-clock fields (``time_s``), so results.json is reproducible."""
-    if isinstance(obj, dict):
-        return {k: _without_timings(v) for k, v in obj.items() if k != "time_s"}
-    if isinstance(obj, list):
-        return [_without_timings(v) for v in obj]
-    return obj
-
-
-def _check_keywords(fn, keywords: dict, where: str) -> None:
-    sig = inspect.signature(fn)
-    if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
-        return
-    unknown = sorted(set(keywords) - set(sig.parameters))
-    if unknown:
-        raise ConfigError(f"{where}: unknown keyword(s) {unknown} for {getattr(fn, '__name__', fn)}; "
-                          f"known: {sorted(k for k in sig.parameters if k != 'self')}")
+        key = st.hkey(h)
+        per = {m: np.array([s["metrics"][key][m] for s in ok], dtype=float).reshape(len(ok), -1)
+               for m in ("ME", "MSE")} if ok else {}
+        summary[key] = {}
+        for m, arr in per.items():
+            summary[key][m] = {
+                "mean": arr.mean(axis=0).tolist(),
+                "std": (arr.std(axis=0, ddof=1) if len(ok) > 1 else np.zeros(arr.shape[1])).tolist(),
+                "min": arr.min(axis=0).tolist(), "max": arr.max(axis=0).tolist(),
+            }
+    if ok:
+        rho = np.array([s["spectral_radius"] for s in ok])
+        summary["spectral_radius"] = {"mean": float(rho.mean()), "min": float(rho.min()),
+                                      "max": float(rho.max())}
+    return summary
 
 
 __all__ = ["ModelSpec", "RunResult", "model_specs", "run_reproduction", "trajectory_metrics", "jsonable",
-           "as_array", "environment", "KoopmanUQError"]
+           "as_array", "certificate_summary", "tube_summary", "environment", "KoopmanUQError", "NO_SET"]
