@@ -1,6 +1,4 @@
 import itertools
-import multiprocessing
-import sys
 
 import numpy as np
 import pytest
@@ -238,20 +236,3 @@ def test_cells_without_held_out_support_are_left_unmodelled():
     assert chk.n_unchecked >= int(in_dropped.sum())
     with pytest.raises(DataError, match="held-out"):
         ReachTube(cell_size=0.5, pool_points=200, validate_points=10**7).fit(None, train, held)
-
-
-def test_parallel_prefetch_caches_the_same_reach_sets():
-    from koopman_uq.tubes import reach
-
-    train, val, traj, rng = _system(n=2, nt=80, T=60)
-    tube = ReachTube(cell_size=0.5, pool_points=200, validate_points=0).fit(None, train, val)
-    test = traj(4, 20, rng)
-    serial = [tube.outer_vertices(test.x[i, 0], test.u[i]) for i in range(4)]
-    reach._CACHE.clear()
-    tube.prefetch(list(test.x[:, 0]), list(test.u), n_jobs=2)
-    if "fork" in multiprocessing.get_all_start_methods() and sys.platform != "darwin":
-        assert len(reach._CACHE) == 4  # computed by the workers
-    for i in range(4):
-        got = tube.outer_vertices(test.x[i, 0], test.u[i])
-        assert got[1] == serial[i][1] and len(got[0]) == len(serial[i][0])
-        assert all(np.array_equal(a, b) for a, b in zip(got[0], serial[i][0], strict=True))

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from koopman_uq import engine
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DimensionError
 from koopman_uq.models.base import Rollout
@@ -200,51 +201,68 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
     rows = []
     total = len(methods) * B
     done = 0
-    for name, method in methods.items():
-        t0 = time.perf_counter()
-        if hasattr(method, "prefetch"):  # the reach tube: propagate every trajectory in parallel first
-            starts, inputs = list(X[:, 0]), list(U)
-            if reanchor_steps and hasattr(method, "radius_reanchored"):
-                from koopman_uq.tubes.reach import reanchor_segments
-
-                for i in range(B):
-                    for a, b in reanchor_segments(T, int(reanchor_steps)):
-                        starts.append(X[i, a])
-                        inputs.append(U[i, a:b])
+    with engine.current() as eng:  # the trajectories of one method run as tasks where workers exist
+        for name, method in methods.items():
+            t0 = time.perf_counter()
+            radii = np.full((B, T + 1), np.inf)
+            horizons = np.zeros(B)
+            warn: list[str] = []
+            guarantee, level, assumption, error = getattr(method, "guarantee", "?"), None, "", None
+            checks = []
             try:
-                method.prefetch(starts, inputs)
-            except Exception as exc:  # noqa: BLE001 - only speed is lost: radius computes on demand
-                logger.warning("parallel propagation of %s failed (%s); computing serially", name, exc)
-        radii = np.full((B, T + 1), np.inf)
-        horizons = np.zeros(B)
-        warn: list[str] = []
-        guarantee, level, assumption, error = getattr(method, "guarantee", "?"), None, "", None
-        checks = []
-        try:
-            for i in range(B):
-                r_i = Rollout(t=roll.t, x=roll.x[i], z=roll.z[i])
-                tr = method.radius(model, X[i, 0], U[i], r_i)
-                radii[i] = tr.radius
-                horizons[i] = tr.horizon(dt, threshold)
-                guarantee, level, assumption = tr.guarantee, tr.level, tr.assumption
-                warn.extend(w for w in tr.warnings if w not in warn and len(warn) < 5)
-                if hasattr(method, "check_assumption"):
-                    checks.append(method.check_assumption(model, X[i], U[i]))
-                done += 1
-                if progress is not None:
-                    progress(done, total, f"{name}: trajectory {i + 1}/{B}")
-        except Exception as exc:  # noqa: BLE001 - one failing method is a row, not a crash
-            logger.warning("evaluation of %s failed: %s", name, exc)
-            error = f"{type(exc).__name__}: {exc}"
-        rows.append(_summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times,
-                               dt, tuple(warn), time.perf_counter() - t0, error))
-        if reanchor_steps and hasattr(method, "radius_reanchored"):
-            rows.append(_reanchored_row(model, name, method, X, U, int(reanchor_steps), checks, times, dt,
-                                        threshold))
+                for idx, part in _radii(eng, method, model, X, U, roll):
+                    for i, (tr, check) in zip(idx, part, strict=True):
+                        radii[i] = tr.radius
+                        horizons[i] = tr.horizon(dt, threshold)
+                        guarantee, level, assumption = tr.guarantee, tr.level, tr.assumption
+                        warn.extend(w for w in tr.warnings if w not in warn and len(warn) < 5)
+                        if check is not None:
+                            checks.append(check)
+                        done += 1
+                        if progress is not None:
+                            progress(done, total, f"{name}: trajectory {i + 1}/{B}")
+            except Exception as exc:  # noqa: BLE001 - one failing method is a row, not a crash
+                logger.warning("evaluation of %s failed: %s", name, exc)
+                error = f"{type(exc).__name__}: {exc}"
+            rows.append(_summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times,
+                                   dt, tuple(warn), time.perf_counter() - t0, error))
+            if reanchor_steps and hasattr(method, "radius_reanchored"):
+                rows.append(_reanchored_row(model, name, method, X, U, int(reanchor_steps), checks, times, dt,
+                                            threshold))
     return EvaluationTable(model=model_name or getattr(model, "kind", type(model).__name__),
                            rows=tuple(rows), n_trajectories=B, n_steps=T, dt=dt, threshold=float(threshold),
                            times=tuple(float(t) for t in times), description=description,
                            time_s=time.perf_counter() - t_all)
+
+
+def _radii_part(method, model, X, U, roll, idx: range) -> list:
+    """``[(TubeRadius, AssumptionCheck or None)]`` of ``method`` along trajectories ``idx``."""
+    out = []
+    for i in idx:
+        tr = method.radius(model, X[i, 0], U[i], Rollout(t=roll.t, x=roll.x[i], z=roll.z[i]))
+        check = method.check_assumption(model, X[i], U[i]) if hasattr(method, "check_assumption") else None
+        out.append((tr, check))
+    return out
+
+
+def _radii(eng, method, model, X, U, roll):
+    """``(idx, part)`` pairs covering every trajectory in order: in-process one trajectory at a time,
+    on a cluster as tasks of contiguous chunks (the method and the model sent once per worker; chunk k
+    always on worker k, so that the reach tube's per-process cache serves every model alike)."""
+    B = X.shape[0]
+    if eng.workers <= 1 or B <= 1:
+        for i in range(B):
+            yield range(i, i + 1), _radii_part(method, model, X, U, roll, range(i, i + 1))
+        return
+    from koopman_uq.engine import chunks
+
+    parts = chunks(B, eng.workers)
+    m, mo = eng.scatter(method), eng.scatter(model)
+    handles = [eng.submit(_radii_part, m, mo, X[idx.start:idx.stop], U[idx.start:idx.stop],
+                          Rollout(t=roll.t, x=roll.x[idx.start:idx.stop], z=roll.z[idx.start:idx.stop]),
+                          range(len(idx)), key=f"radii-{method.name}", worker=k)
+               for k, idx in enumerate(parts)]
+    yield from zip(parts, eng.gather(handles), strict=True)
 
 
 def _reanchored_row(model, name, method, X, U, every, checks, times, dt, threshold) -> TubeEvaluation:

@@ -49,12 +49,8 @@ import inspect
 import itertools
 import logging
 import math
-import multiprocessing
-import os
-import sys
 import time
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
@@ -626,30 +622,6 @@ class ReachTube(AbstractTubeMethod):
     def _cache_key(self, x0: np.ndarray, u: np.ndarray) -> tuple:
         return (self._fingerprint(), x0.tobytes(), u.tobytes(), u.shape)
 
-    def prefetch(self, starts, inputs, n_jobs: int | None = None) -> None:
-        """Propagate the reach sets of several ``(x0 (n,), u (T, m))`` in parallel processes and cache
-        them (the results of `outer_vertices` are the same; only the wall time changes).
-
-        ``n_jobs``: worker processes (None: the machine's cores; 1: no parallelism).
-        """
-        self._check()
-        jobs = [(np.asarray(x0, dtype=float), np.asarray(u, dtype=float)) for x0, u in zip(starts, inputs,
-                                                                                            strict=True)]
-        todo = [(x0, u) for x0, u in jobs if self._cache_key(x0, u) not in _CACHE]
-        workers = min(len(todo), (os.cpu_count() or 1) if n_jobs is None else int(n_jobs))
-        # fork only: spawn/forkserver re-import the caller's main module (a script without a main
-        # guard would run again in every worker)
-        if (workers <= 1 or sum(u.shape[0] for _, u in todo) > _CACHE_STEPS
-                or "fork" not in multiprocessing.get_all_start_methods() or sys.platform == "darwin"):
-            return  # serial: outer_vertices computes on demand (a cache too small would evict anyway)
-        meta, arrays = self.state()
-        ctx = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(meta, arrays)) as pool:
-            results = pool.map(_worker_outer, todo, chunksize=max(1, len(todo) // (4 * workers)))
-            for (x0, u), result in zip(todo, results, strict=True):
-                _cache_store(self._cache_key(x0, u), result)
-
     def _fingerprint(self) -> str:
         if getattr(self, "_fp", None) is None:
             h = hashlib.sha1()
@@ -904,16 +876,3 @@ def _hull_hrep(r: np.ndarray):
     except (QhullError, ValueError):
         return None, None
     return eq[:, :n], -eq[:, n]
-
-
-_WORKER_TUBE: ReachTube | None = None
-
-
-def _worker_init(meta, arrays) -> None:
-    global _WORKER_TUBE
-    _WORKER_TUBE = ReachTube.from_state(meta, arrays)
-
-
-def _worker_outer(job):
-    x0, u = job
-    return _WORKER_TUBE.outer_vertices(x0, u)
