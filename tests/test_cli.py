@@ -192,7 +192,7 @@ def test_bad_data_files_give_one_line_errors(files, tmp_path):
 
 def test_bad_options_and_model_folders(files, tmp_path):
     out = tmp_path / "x"
-    fails("simulate", "--system", "lorenz", "--out", out, match="lorenz")
+    fails("simulate", "--system", "rossler", "--out", out, match="rossler")
     fails("fit", "--data", files / "data.npz", "--model", "gp", "--out", out, match="gp")
     fails("fit", "--data", files / "data.npz", "--model", "edmd", "--kernel", "gauss", "--out", out,
           match="gauss")

@@ -6,8 +6,10 @@ Shapes: ``x`` is ``(n_traj, T+1, n)``, ``u`` is ``(n_traj, T, m)``. One-step pai
 
 from __future__ import annotations
 
+import json
 import os
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,6 +17,9 @@ import numpy as np
 
 from koopman_uq.exceptions import DataError, DimensionError, ModelFileError
 from koopman_uq.io import atomic_write
+
+# the optional noise records of a data file, one value per state
+NOISE_KEYS = ("noise_std", "noise_bound", "process_noise")
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,16 @@ class TrajectorySet:
         Sampling period in seconds (> 0).
     state_names, input_names : tuple of str, optional
         Defaults ``x1..xn`` and ``u1..um``.
+    x_true : array (n_traj, T+1, n), optional
+        The clean states when ``x`` holds noisy measurements of them. Models are fitted on ``x``
+        (what a sensor gives), never on ``x_true``; it serves to check coverage of the true state.
+    noise : mapping, optional
+        What noise the data carry, per state ``(n,)``: any of ``noise_std`` (Gaussian measurement
+        noise), ``noise_bound`` (uniform measurement noise in ``[-B, B]``), ``process_noise``
+        (uniform additive disturbance per step in ``[-W, W]``).
+    system : mapping, optional
+        Provenance: the JSON-able record of the system the data were simulated from (see
+        `koopman_uq.systems.system_record`); None for measured data.
     """
 
     x: np.ndarray
@@ -55,6 +70,9 @@ class TrajectorySet:
     dt: float
     state_names: tuple[str, ...] = field(default=())
     input_names: tuple[str, ...] = field(default=())
+    x_true: np.ndarray | None = None
+    noise: Mapping[str, np.ndarray] = field(default_factory=dict)
+    system: Mapping | None = None
 
     def __post_init__(self) -> None:
         x = np.asarray(self.x, dtype=float)
@@ -92,8 +110,36 @@ class TrajectorySet:
             raise DimensionError(f"{len(state_names)} state_names for {n} states")
         if len(input_names) != m:
             raise DimensionError(f"{len(input_names)} input_names for {m} inputs")
+        x_true = None
+        if self.x_true is not None:
+            x_true = np.array(self.x_true, dtype=float)
+            if x_true.shape != x.shape:
+                raise DimensionError(f"x_true has shape {x_true.shape} but x has shape {x.shape}: the clean "
+                                     "states must match the measurements one for one")
+            if not np.all(np.isfinite(x_true)):
+                raise DataError("x_true contains NaN or Inf; remove or repair those samples")
+            x_true.setflags(write=False)
+        noise = {}
+        for key, value in dict(self.noise or {}).items():
+            if key not in NOISE_KEYS:
+                raise DataError(f"unknown noise record {key!r}; the known ones are {list(NOISE_KEYS)}")
+            arr = np.array(value, dtype=float)
+            if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+                raise DataError(f"{key} must be {n} finite non-negative values (one per state), got "
+                                f"{arr.tolist()}")
+            arr.setflags(write=False)
+            noise[key] = arr
+        system = None
+        if self.system is not None:
+            try:
+                system = json.loads(json.dumps(dict(self.system)))
+            except (TypeError, ValueError) as exc:
+                raise DataError(f"the system record must be a JSON-able mapping ({exc})") from None
         x.setflags(write=False)
         u.setflags(write=False)
+        object.__setattr__(self, "x_true", x_true)
+        object.__setattr__(self, "noise", noise)
+        object.__setattr__(self, "system", system)
         object.__setattr__(self, "x", x)
         object.__setattr__(self, "u", u)
         object.__setattr__(self, "dt", dt)
@@ -143,7 +189,16 @@ class TrajectorySet:
         idx = np.arange(self.n_trajectories)[index]
         if idx.size == 0:
             raise DataError("the selected subset holds no trajectory")
-        return TrajectorySet(self.x[idx], self.u[idx], self.dt, self.state_names, self.input_names)
+        return self._replace(x=self.x[idx], u=self.u[idx],
+                             x_true=None if self.x_true is None else self.x_true[idx])
+
+    def _replace(self, **changes) -> TrajectorySet:
+        """A copy with some fields changed (the rest, noise and provenance included, carried over)."""
+        fields = {"x": self.x, "u": self.u, "dt": self.dt, "state_names": self.state_names,
+                  "input_names": self.input_names, "x_true": self.x_true, "noise": self.noise,
+                  "system": self.system}
+        fields.update(changes)
+        return TrajectorySet(**fields)
 
     def split(
         self, fractions: tuple[float, ...] = (0.7, 0.2, 0.1), seed: int = 0
@@ -167,18 +222,20 @@ class TrajectorySet:
     # --- the .npz format (SPEC §3) ---------------------------------------------------------------
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write ``x``, ``u``, ``dt``, ``state_names``, ``input_names`` atomically to ``path``."""
+        """Write ``x``, ``u``, ``dt``, ``state_names``, ``input_names`` and, when present, ``x_true``,
+        the noise records and ``system`` (provenance, as a JSON string) atomically to ``path``."""
+        arrays = {"x": self.x, "u": self.u, "dt": np.float64(self.dt),
+                  "state_names": np.array(self.state_names, dtype=str),
+                  "input_names": np.array(self.input_names, dtype=str)}
+        if self.x_true is not None:
+            arrays["x_true"] = self.x_true
+        arrays.update(self.noise)
+        if self.system is not None:
+            arrays["system"] = np.array(json.dumps(self.system, sort_keys=True))
 
         def write(tmp: Path) -> None:
             with open(tmp, "wb") as fh:
-                np.savez(
-                    fh,
-                    x=self.x,
-                    u=self.u,
-                    dt=np.float64(self.dt),
-                    state_names=np.array(self.state_names, dtype=str),
-                    input_names=np.array(self.input_names, dtype=str),
-                )
+                np.savez(fh, **arrays)
 
         return atomic_write(path, write)
 
@@ -197,6 +254,9 @@ class TrajectorySet:
                 x, u, dt = f["x"], f["u"], f["dt"]
                 names = {k: tuple(str(s) for s in f[k]) for k in ("state_names", "input_names")
                          if k in f.files}
+                x_true = f["x_true"] if "x_true" in f.files else None
+                noise = {k: f[k] for k in NOISE_KEYS if k in f.files}
+                system_text = str(f["system"][()]) if "system" in f.files else None
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
             if isinstance(exc, DataError):
                 raise
@@ -205,4 +265,14 @@ class TrajectorySet:
             raise DataError(f"dt in {path} must be a scalar, got shape {np.shape(dt)}")
         if not (np.issubdtype(x.dtype, np.number) and np.issubdtype(u.dtype, np.number)):
             raise DataError(f"x and u in {path} must be numeric arrays")
-        return cls(x, u, float(dt), names.get("state_names", ()), names.get("input_names", ()))
+        system = None
+        if system_text is not None:
+            try:
+                system = json.loads(system_text)
+            except ValueError:
+                raise DataError(f"the system record in {path} is not valid JSON; drop the key 'system' "
+                                "or rewrite the file with `koopman-uq simulate`") from None
+            if not isinstance(system, dict):
+                raise DataError(f"the system record in {path} must be a JSON object")
+        return cls(x, u, float(dt), names.get("state_names", ()), names.get("input_names", ()),
+                   x_true=x_true, noise=noise, system=system)

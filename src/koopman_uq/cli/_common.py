@@ -19,3 +19,43 @@ def parse_vector(text: str, name: str, length: int | None = None) -> np.ndarray:
         raise click.BadParameter(f"{text!r} has {values.size} entries; this needs {length}",
                                  param_hint=name)
     return values
+
+
+def parse_box(text: str, name: str, dim: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A box ``l1:h1,l2:h2,...`` (one ``low:high`` per coordinate) as ``(low, high)`` arrays; a single
+    ``low:high`` applies to every coordinate when the dimension ``dim`` is known."""
+    try:
+        pairs = [part.split(":") for part in text.split(",")]
+        if any(len(p) != 2 for p in pairs):
+            raise ValueError
+        low, high = (np.array(v, dtype=float) for v in zip(*[(float(a), float(b)) for a, b in pairs],
+                                                            strict=True))
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not a box; give one low:high per coordinate, e.g. "
+                                 "-1:1,-0.5:0.5", param_hint=name) from None
+    if dim is not None and low.size == 1 and dim > 1:
+        low, high = np.full(dim, low[0]), np.full(dim, high[0])
+    return low, high
+
+
+def parse_levels(text: str | None, name: str) -> float | np.ndarray | None:
+    """A noise level: one number (every state alike) or a comma-separated list (one per state)."""
+    if text is None:
+        return None
+    values = parse_vector(text, name)
+    return float(values[0]) if values.size == 1 else values
+
+
+def parse_params(items: tuple[str, ...]) -> dict[str, float]:
+    """``--param NAME=VALUE`` options as a dict of floats."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            if not sep or not key.strip():
+                raise ValueError
+            out[key.strip()] = float(value)
+        except ValueError:
+            raise click.BadParameter(f"{item!r} is not NAME=NUMBER (e.g. rho=1.5)",
+                                     param_hint="--param") from None
+    return out

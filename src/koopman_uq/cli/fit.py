@@ -83,7 +83,12 @@ def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, 
             bar.close()
     model.fit_info_["split"] = {"fractions": list(SPLIT_FRACTIONS), "seed": split_seed}
     model.fit_info_["data"] = {"file": str(data_path), "n_trajectories": data.n_trajectories,
-                               "n_train": train.n_trajectories, "n_validation": validation.n_trajectories}
+                               "n_train": train.n_trajectories, "n_validation": validation.n_trajectories,
+                               "n_steps": data.n_steps}
+    if data.system is not None:  # provenance: certify can rebuild the simulator (system_from_record)
+        model.fit_info_["data"]["system"] = data.system
+    if data.noise:
+        model.fit_info_["data"]["noise"] = {k: v.tolist() for k, v in data.noise.items()}
     _save_replacing(model, out)
     info = model.fit_info_
     extra = ""

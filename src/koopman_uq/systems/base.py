@@ -8,6 +8,7 @@ inputs ``u`` are ``(B, m)`` (or ``(m,)``). The input is held constant over each 
 from __future__ import annotations
 
 import abc
+import copy
 from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import Any
@@ -15,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from koopman_uq.data import TrajectorySet
-from koopman_uq.exceptions import DataError, DimensionError
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 
 
 class ControlSystem(abc.ABC):
@@ -23,11 +24,19 @@ class ControlSystem(abc.ABC):
 
     Subclasses set ``state_names`` and ``input_names`` (tuples of str) and implement ``f``; ``params``
     is a read-only mapping of the system's parameters (used when ``f`` is called with
-    ``params=None``).
+    ``params=None``). ``name`` is how the system is named on the command line and in data files (a
+    key of ``SYSTEMS`` or ``package.module:function``; None for a function given as an object).
+
+    The domain its data are drawn from is part of the system: ``default_x0_box`` (initial states) and
+    ``default_input_box`` (inputs), each a ``(low, high)`` pair of arrays ``(n,)`` / ``(m,)``
+    (`with_domain` returns a copy with other boxes).
     """
 
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
+    name: str | None = None
+    default_x0_box: tuple[np.ndarray, np.ndarray] | None = None
+    default_input_box: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     @abc.abstractmethod
@@ -51,6 +60,54 @@ class ControlSystem(abc.ABC):
         args = ", ".join(f"{k}={v!r}" for k, v in self.params.items())
         return f"{type(self).__name__}({args})"
 
+    @property
+    def x0_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The initial-state box ``(low (n,), high (n,))`` (validated ``default_x0_box``)."""
+        if self.default_x0_box is None:
+            raise ConfigError(f"{self!r} has no initial-state box; give one (--x0-box l1:h1,l2:h2,...)")
+        return as_box(self.default_x0_box, self.n_states, "x0_box")
+
+    @property
+    def input_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The input box ``(low (m,), high (m,))`` (validated ``default_input_box``)."""
+        if self.default_input_box is None:
+            raise ConfigError(f"{self!r} has no input box; give one (--input-box l1:h1,...)")
+        return as_box(self.default_input_box, self.n_inputs, "input_box")
+
+    def with_domain(self, x0_box=None, input_box=None) -> ControlSystem:
+        """A copy of the system whose data domain is ``x0_box`` / ``input_box`` (each ``(low, high)``;
+        None keeps the current one)."""
+        out = copy.copy(self)
+        if x0_box is not None:
+            out.default_x0_box = as_box(x0_box, self.n_states, "x0_box")
+        if input_box is not None:
+            out.default_input_box = as_box(input_box, self.n_inputs, "input_box")
+        return out
+
+
+def as_box(box, dim: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A validated box ``(low (dim,), high (dim,))`` from a ``(low, high)`` pair of scalars or arrays
+    (scalars apply to every coordinate); read-only float arrays."""
+    try:
+        low, high = box
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a (low, high) pair, got {box!r}") from None
+    low, high = (np.full(dim, float(b)) if np.ndim(b) == 0 else np.asarray(b, dtype=float)
+                 for b in (low, high))
+    if low.shape != (dim,) or high.shape != (dim,):
+        raise DimensionError(f"{name} has {low.size} lower and {high.size} upper bounds for dimension "
+                             f"{dim}; give one low:high per coordinate")
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ConfigError(f"{name} bounds must be finite, got low={low.tolist()}, high={high.tolist()}")
+    if not np.all(low < high):
+        i = int(np.argmax(~(low < high)))
+        raise ConfigError(f"{name} needs low < high in every coordinate; coordinate {i + 1} has "
+                          f"low={low[i]:g}, high={high[i]:g}")
+    low, high = np.array(low), np.array(high)
+    low.setflags(write=False)
+    high.setflags(write=False)
+    return low, high
+
 
 class FunctionSystem(ControlSystem):
     """A system given by a plain function ``f(t, x, u, params) -> (..., n)`` (for user systems).
@@ -61,13 +118,23 @@ class FunctionSystem(ControlSystem):
         Vectorised right-hand side: ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``.
     state_names, input_names : sequence of str
     params : mapping, optional
+    x0_box, input_box : (low, high) pairs, optional
+        The data domain (see `ControlSystem`).
+    name : str, optional
+        ``package.module:function`` when ``f`` was imported by name (`load_function_system`), so a
+        data file can record where its system came from.
     """
 
-    def __init__(self, f: Callable, state_names, input_names, params: Mapping[str, Any] | None = None):
+    def __init__(self, f: Callable, state_names, input_names, params: Mapping[str, Any] | None = None,
+                 x0_box=None, input_box=None, name: str | None = None):
         self._f = f
         self.state_names = tuple(state_names)
         self.input_names = tuple(input_names)
         self._params = MappingProxyType(dict(params or {}))
+        self.name = name
+        self.default_x0_box = None if x0_box is None else as_box(x0_box, len(self.state_names), "x0_box")
+        self.default_input_box = (None if input_box is None
+                                  else as_box(input_box, len(self.input_names), "input_box"))
 
     @property
     def params(self) -> Mapping[str, Any]:
@@ -107,7 +174,7 @@ def _rk4(f, params, t, x, u, dt):
 
 
 def simulate(system: ControlSystem, x0: np.ndarray, u: np.ndarray, dt: float,
-             t0: float = 0.0) -> TrajectorySet:
+             t0: float = 0.0, process_noise=None, rng: np.random.Generator | None = None) -> TrajectorySet:
     """Simulate ``B`` trajectories with RK4 and zero-order-hold inputs.
 
     Parameters
@@ -119,10 +186,16 @@ def simulate(system: ControlSystem, x0: np.ndarray, u: np.ndarray, dt: float,
         Inputs; ``u[:, k]`` acts on ``[t0 + k dt, t0 + (k+1) dt)``.
     dt : float
         Sampling period (> 0), also the RK4 step.
+    process_noise : float or array (n,), optional
+        Half-widths ``W``: after every RK4 step each state gets an independent additive disturbance
+        uniform in ``[-W_i, W_i]`` (drawn from ``rng``, which is then required).
+    rng : numpy.random.Generator, optional
+        The stream of the process noise.
 
     Returns
     -------
-    TrajectorySet with ``x (B, T+1, n)``, ``u (B, T, m)`` and the system's state/input names.
+    TrajectorySet with ``x (B, T+1, n)``, ``u (B, T, m)``, the system's state/input names and, with
+    process noise, the record ``noise = {"process_noise": W}``.
     """
     x0 = np.asarray(x0, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -148,6 +221,10 @@ def simulate(system: ControlSystem, x0: np.ndarray, u: np.ndarray, dt: float,
     for name, arr in (("x0", x0), ("u", u)):
         if not np.all(np.isfinite(arr)):
             raise DataError(f"{name} contains NaN or Inf; simulate needs finite initial states and inputs")
+    w = None if process_noise is None else noise_vector(process_noise, n, "process_noise")
+    if w is not None and not isinstance(rng, np.random.Generator):
+        raise ConfigError("process_noise needs rng, a numpy.random.Generator "
+                          "(numpy.random.default_rng(seed))")
     T = u.shape[1]
     x = np.empty((x0.shape[0], T + 1, n))
     x[:, 0] = x0
@@ -155,8 +232,24 @@ def simulate(system: ControlSystem, x0: np.ndarray, u: np.ndarray, dt: float,
     with np.errstate(over="ignore", invalid="ignore"):  # divergence is reported below
         for k in range(T):
             x[:, k + 1] = _rk4(f, params, t0 + k * dt, x[:, k], u[:, k], dt)
+            if w is not None:
+                x[:, k + 1] += rng.uniform(-w, w, size=(x0.shape[0], n))
     if not np.all(np.isfinite(x)):
         traj, step = np.argwhere(~np.isfinite(x))[0][:2]
         raise DataError(f"simulation of {system!r} diverged (trajectory {traj} is non-finite at step "
                         f"{step}); use a smaller dt, smaller inputs or initial states nearer the origin")
-    return TrajectorySet(x, np.array(u), dt, system.state_names, system.input_names)
+    noise = {} if w is None else {"process_noise": w}
+    return TrajectorySet(x, np.array(u), dt, system.state_names, system.input_names, noise=noise)
+
+
+def noise_vector(value, n: int, name: str) -> np.ndarray:
+    """A non-negative finite noise level per state, ``(n,)``, from a scalar or a length-``n`` list."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise DimensionError(f"{name} has {arr.size} entries for {n} states; give one value or one "
+                             "per state")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ConfigError(f"{name} must be finite and >= 0 in every state, got {arr.tolist()}")
+    return arr

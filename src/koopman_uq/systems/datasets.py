@@ -7,6 +7,7 @@ import numpy as np
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError
 from koopman_uq.systems.base import ControlSystem, simulate
+from koopman_uq.systems.noise import noise_rng
 from koopman_uq.systems.signals import square_wave, uniform_random
 from koopman_uq.systems.vanderpol import VanDerPol
 
@@ -17,23 +18,34 @@ TEST_SIGNALS = {"korda": "korda", "square": "korda", "period": "period", "square
 
 
 def random_dataset(system: ControlSystem, seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,
-                   dt: float = PAPER_DT, low: float = -1.0, high: float = 1.0, u_low: float = -1.0,
-                   u_high: float = 1.0) -> TrajectorySet:
-    """Trajectories of ``system`` from initial states uniform in ``[low, high]^n`` under inputs i.i.d.
-    uniform in ``[u_low, u_high]``, ``n_steps`` RK4 steps of ``dt``.
+                   dt: float = PAPER_DT, x0_box=None, input_box=None, process_noise=None) -> TrajectorySet:
+    """Trajectories of ``system`` from initial states uniform in ``x0_box`` under inputs i.i.d. uniform
+    in ``input_box``, ``n_steps`` RK4 steps of ``dt``.
 
-    The initial states and the inputs draw from independent streams ``SeedSequence(seed).spawn(2)``,
-    so changing ``n_steps`` does not change the initial states. Returns x ``(n_traj, n_steps+1, n)``,
-    u ``(n_traj, n_steps, m)``.
+    The boxes (``(low, high)`` pairs of scalars or arrays ``(n,)`` / ``(m,)``) default to the system's
+    domain (``system.x0_box``, ``system.input_box``). The initial states and the inputs draw from
+    independent streams ``SeedSequence(seed).spawn(2)``, so changing ``n_steps`` does not change the
+    initial states; ``process_noise`` (half-widths W, scalar or ``(n,)``: uniform in ``[-W, W]`` added
+    after every step) has its own stream (`noise_rng`). The result records its provenance
+    (`system_record`). Returns x ``(n_traj, n_steps+1, n)``, u ``(n_traj, n_steps, m)``.
     """
     if int(n_trajectories) < 1 or int(n_steps) < 1:
         raise ConfigError(f"need n_trajectories >= 1 and n_steps >= 1, got {n_trajectories}, {n_steps}")
-    if not low < high:
-        raise ConfigError(f"need low < high for the initial-state box, got low={low}, high={high}")
+    system = system.with_domain(x0_box, input_box)
+    (low, high), (u_low, u_high) = system.x0_box, system.input_box
     seq_x, seq_u = np.random.SeedSequence(int(seed)).spawn(2)
     x0 = np.random.default_rng(seq_x).uniform(low, high, size=(int(n_trajectories), system.n_states))
     u = uniform_random(np.random.default_rng(seq_u), n_trajectories, n_steps, system.n_inputs, u_low, u_high)
-    return simulate(system, x0, u, dt)
+    rng_w = None if process_noise is None else noise_rng(seed, "process")
+    data = simulate(system, x0, u, dt, process_noise=process_noise, rng=rng_w)
+    return data._replace(system=_record(system, dt, signal="random", seed=int(seed)))
+
+
+def _record(system: ControlSystem, dt: float, **simulation) -> dict | None:
+    """The provenance record, or None for a system that has no name (a function object)."""
+    from koopman_uq.systems.registry import system_record
+
+    return None if system.name is None else system_record(system, dt, **simulation)
 
 
 def paper_dataset(seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,

@@ -36,12 +36,22 @@ def square_wave(n_steps: int, dt: float = 0.01, kind: str = "korda", amplitude: 
     return (float(amplitude) * sign)[:, None]
 
 
+def box_square_wave(n_steps: int, dt: float, input_box, kind: str = "korda",
+                    period: float = 0.3) -> np.ndarray:
+    """`square_wave` on every input alike, scaled to the input box: ``high`` where the unit wave is +1,
+    ``low`` where it is -1 (the unit wave itself for the box ``[-1, 1]``). Shape ``(n_steps, m)``."""
+    low, high = (np.asarray(b, dtype=float) for b in input_box)
+    unit = square_wave(n_steps, dt, kind=kind, period=period)
+    return 0.5 * (low + high) + 0.5 * (high - low) * unit
+
+
 def uniform_random(rng: np.random.Generator, n_traj: int, n_steps: int, n_inputs: int = 1,
-                   low: float = -1.0, high: float = 1.0) -> np.ndarray:
-    """I.i.d. inputs uniform in ``[low, high)``, shape ``(n_traj, n_steps, n_inputs)``."""
+                   low=-1.0, high=1.0) -> np.ndarray:
+    """I.i.d. inputs uniform in ``[low, high)`` (scalars or arrays ``(n_inputs,)``), shape
+    ``(n_traj, n_steps, n_inputs)``."""
     if not isinstance(rng, np.random.Generator):
         raise ConfigError(f"rng must be a numpy.random.Generator (numpy.random.default_rng(seed)), "
                           f"got {type(rng).__name__}")
-    if not low < high:
+    if not np.all(np.asarray(low) < np.asarray(high)):
         raise ConfigError(f"need low < high for uniform inputs, got low={low}, high={high}")
     return rng.uniform(low, high, size=(int(n_traj), int(n_steps), int(n_inputs)))

@@ -20,10 +20,17 @@ class VanDerPol(ControlSystem):
     input_sign : float
         Sign (gain) of the input: ``-1.0`` is the paper's ``- u`` (default); Korda & Mezic's code uses
         ``+1.0``.
+
+    Data domain (the paper's): x0 uniform in ``[-1, 1]^2``, inputs in ``[-1, 1]``. Measured over 1000
+    trajectories x 200 steps of 0.01 s under i.i.d. uniform inputs (seed 0): x1 in [-1.13, 1.12],
+    x2 in [-1.59, 1.65].
     """
 
+    name = "vanderpol"
     state_names = ("x1", "x2")
     input_names = ("u",)
+    default_x0_box = (np.full(2, -1.0), np.full(2, 1.0))
+    default_input_box = (np.array([-1.0]), np.array([1.0]))
 
     def __init__(self, input_sign: float = -1.0):
         self.input_sign = input_sign

@@ -1,0 +1,141 @@
+"""A user's own system ``f(t, x, u, params)`` named as ``package.module:function``.
+
+`load_function_system` imports the function, checks it on one sample point of the domain (and on a
+small batch, wrapping it in a loop when it is not vectorised) and returns a `FunctionSystem`. The
+state and input dimensions come from the boxes of the domain.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from koopman_uq.exceptions import ConfigError, DimensionError
+from koopman_uq.systems.base import FunctionSystem, as_box
+
+
+def is_function_spec(name: str) -> bool:
+    """Whether ``name`` has the form ``package.module:function`` (rather than a built-in's name)."""
+    return ":" in str(name)
+
+
+def import_function(spec: str) -> Callable:
+    """The callable named by ``package.module:function`` (the function may be a dotted attribute)."""
+    module_name, _, attr = str(spec).partition(":")
+    if not module_name or not attr:
+        raise ConfigError(f"--system {spec!r} must have the form package.module:function")
+    try:
+        obj = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(f"--system {spec!r}: cannot import module {module_name!r} ({exc}); check the "
+                          "name and that its folder is on PYTHONPATH") from None
+    except Exception as exc:  # the user's module failed while importing: say so in one line
+        raise ConfigError(f"--system {spec!r}: importing {module_name!r} raised "
+                          f"{type(exc).__name__}: {exc}") from None
+    for part in attr.split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise ConfigError(f"--system {spec!r}: {module_name!r} has no attribute {attr!r}; "
+                              "check the function's name") from None
+    if not callable(obj):
+        raise ConfigError(f"--system {spec!r}: {attr} is a {type(obj).__name__}, not a function "
+                          "f(t, x, u, params)")
+    return obj
+
+
+def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any] | None = None,
+                         state_names=None, input_names=None) -> FunctionSystem:
+    """Import ``spec`` and check it as the right-hand side of a system on the given domain.
+
+    Parameters
+    ----------
+    spec : str
+        ``package.module:function``; the function is ``f(t, x, u, params) -> dx``.
+    x0_box, input_box : (low, high) pairs of arrays (n,) / (m,)
+        The data domain; they fix n and m.
+    params : mapping, optional
+        Passed to ``f`` as ``params``.
+
+    The function is called once at the centre of the domain (``x (n,)``, ``u (m,)``: the output must
+    be ``(n,)`` and finite) and once on a batch ``(B, n)``: a function that does not return the same
+    rows as one-by-one calls is wrapped in a loop (correct, slower).
+    """
+    x0_box = _box(x0_box, "--x0-box")
+    input_box = _box(input_box, "--input-box")
+    n, m = x0_box[0].size, input_box[0].size
+    f = import_function(spec)
+    params = dict(params or {})
+    try:
+        inspect.signature(f).bind(0.0, None, None, params)
+    except TypeError:
+        raise ConfigError(f"--system {spec!r}: the function must take four arguments "
+                          "(t, x, u, params)") from None
+    except ValueError:
+        pass  # no signature to inspect (some builtins): the sample call below decides
+    x_c = 0.5 * (x0_box[0] + x0_box[1])
+    u_c = 0.5 * (input_box[0] + input_box[1])
+    out = _call(spec, f, x_c, u_c, params)
+    if out.shape != (n,):
+        raise DimensionError(f"--system {spec!r} returned shape {out.shape} for x of shape ({n},) (n from "
+                             f"--x0-box) and u of shape ({m},) (m from --input-box); it must return ({n},): "
+                             "give one l:h per state in --x0-box and per input in --input-box")
+    if not _vectorised(f, x0_box, input_box, params):
+        f = _looped(f)
+    return FunctionSystem(f, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
+                          [f"u{j + 1}" for j in range(m)] if input_names is None else input_names,
+                          params, x0_box=x0_box, input_box=input_box, name=str(spec))
+
+
+def _box(box, option: str):
+    if box is None:
+        raise ConfigError(f"a --system package.module:function needs {option} l1:h1,l2:h2,... (one low:high "
+                          "per coordinate: it gives the dimension)")
+    low = np.atleast_1d(np.asarray(box[0], dtype=float))
+    return as_box(box, low.size, option)
+
+
+def _call(spec, f, x, u, params) -> np.ndarray:
+    try:
+        with np.errstate(all="ignore"):
+            out = np.asarray(f(0.0, x, u, params), dtype=float)
+    except Exception as exc:  # the user's code: report it in one line
+        raise ConfigError(f"--system {spec!r}: calling it with x of shape {np.shape(x)} (from --x0-box) and "
+                          f"u of shape {np.shape(u)} (from --input-box) raised {type(exc).__name__}: "
+                          f"{exc}") from None
+    if not np.all(np.isfinite(out)):
+        raise ConfigError(f"--system {spec!r} returned non-finite values {out.tolist()} at "
+                          f"x={np.asarray(x).tolist()}, u={np.asarray(u).tolist()}; check its formula and "
+                          "the boxes")
+    return out
+
+
+def _vectorised(f, x0_box, input_box, params) -> bool:
+    """Whether ``f`` maps a batch ``(B, n)`` row by row (checked on B = n + 2 points of the domain)."""
+    n = x0_box[0].size
+    frac = np.linspace(0.1, 0.9, n + 2)[:, None]
+    x = x0_box[0] + frac * (x0_box[1] - x0_box[0])
+    u = input_box[0] + frac[::-1] * (input_box[1] - input_box[0])
+    try:
+        with np.errstate(all="ignore"):
+            batch = np.asarray(f(0.0, x, u, params), dtype=float)
+            rows = np.array([np.asarray(f(0.0, xi, ui, params), dtype=float)
+                             for xi, ui in zip(x, u, strict=True)])
+    except Exception:  # not vectorised (or not even row-wise): the loop is the safe choice
+        return False
+    return batch.shape == (x.shape[0], n) and np.allclose(batch, rows, rtol=1e-12, atol=1e-12)
+
+
+def _looped(f):
+    def f_rows(t, x, u, params):
+        if np.ndim(x) == 1:
+            return np.asarray(f(t, x, u, params), dtype=float)
+        return np.array([np.asarray(f(t, xi, ui, params), dtype=float)
+                         for xi, ui in zip(x, u, strict=True)])
+
+    f_rows.__name__ = getattr(f, "__name__", "f")
+    return f_rows

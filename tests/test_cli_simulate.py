@@ -1,0 +1,151 @@
+"""`koopman-uq simulate`: built-in and user systems, boxes, noise, provenance; bad input in one line."""
+
+import json
+import textwrap
+
+import numpy as np
+import pytest
+from test_cli import fails, run
+
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError
+from koopman_uq.systems import make_system, random_dataset, system_from_record
+
+USER_MODULE = '''
+import numpy as np
+
+def duffing(t, x, u, params):
+    """vectorised: x (..., 3), u (..., 1)"""
+    a = params.get("a", 1.0)
+    return np.stack([x[..., 1], -a * x[..., 0] - x[..., 0] ** 3 - 0.5 * x[..., 1] + u[..., 0],
+                     -x[..., 2] + x[..., 0] * x[..., 1]], axis=-1)
+
+def duffing_loop(t, x, u, params):
+    """one state at a time (not vectorised): x (3,), u (1,)"""
+    a = params.get("a", 1.0)
+    return np.array([x[1], -a * x[0] - x[0] ** 3 - 0.5 * x[1] + u[0], -x[2] + x[0] * x[1]])
+
+def three_args(t, x, u):
+    return x
+
+def wrong_shape(t, x, u, params):
+    return np.zeros(2)
+
+def blows_up(t, x, u, params):
+    return x / 0.0
+
+def raises(t, x, u, params):
+    raise RuntimeError("boom")
+
+NOT_CALLABLE = 3.0
+'''
+BOXES = ("--x0-box", "-1:1,-1:1,-0.5:0.5", "--input-box", "-1:1")
+
+
+@pytest.fixture
+def user_module(tmp_path, monkeypatch):
+    (tmp_path / "kuq_user_systems.py").write_text(textwrap.dedent(USER_MODULE))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "kuq_user_systems"
+
+
+def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path):
+    outs = []
+    for fn in ("duffing", "duffing_loop"):
+        out = tmp_path / f"{fn}.npz"
+        rc, stdout, err = run("simulate", "--system", f"{user_module}:{fn}", *BOXES, "--param", "a=2",
+                              "--trajectories", 20, "--steps", 30, "--seed", 5, "--out", out)
+        assert rc == 0, err
+        assert "3 states, 1 inputs" in stdout
+        outs.append(TrajectorySet.load(out))
+    np.testing.assert_allclose(outs[0].x, outs[1].x, rtol=1e-12, atol=1e-14)
+    d = outs[0]
+    assert d.x.shape == (20, 31, 3) and np.all(np.abs(d.x[:, 0, 2]) <= 0.5)
+    assert d.system["name"] == f"{user_module}:duffing" and d.system["params"] == {"a": 2.0}
+    assert d.system["x0_box"] == [[-1, -1, -0.5], [1, 1, 0.5]]
+    # the record rebuilds the simulator: the same seed gives the same data
+    again = random_dataset(system_from_record(d.system), seed=5, n_trajectories=20, n_steps=30)
+    np.testing.assert_array_equal(again.x, d.x)
+
+
+def test_boxes_override_a_builtin_and_square_waves_use_the_input_box(tmp_path):
+    out = tmp_path / "d.npz"
+    assert run("simulate", "--system", "lorenz", "--x0-box", "-0.2:0.2", "--input-box", "0:0.5",
+               "--trajectories", 10, "--steps", 5, "--out", out)[0] == 0
+    d = TrajectorySet.load(out)
+    assert np.all(np.abs(d.x[:, 0]) <= 0.2) and np.all((d.u >= 0) & (d.u <= 0.5))
+    assert run("simulate", "--system", "quadrotor", "--x0", "0,0,0,0,0,0", "--steps", 40,
+               "--out", out)[0] == 0
+    d = TrajectorySet.load(out)
+    assert d.u.shape == (1, 40, 2) and set(np.unique(d.u)) == {-1.0, 1.0}
+    np.testing.assert_array_equal(d.u[0, :, 0], d.u[0, :, 1])
+    assert d.system["simulation"]["x0"] == [0.0] * 6 and d.system["simulation"]["signal"] == "square"
+
+
+def test_noise_options_write_the_records_and_keep_x0_and_u(tmp_path):
+    base = ("simulate", "--system", "cartpole", "--trajectories", 15, "--steps", 20, "--seed", 2)
+    assert run(*base, "--out", tmp_path / "clean.npz")[0] == 0
+    rc, out, err = run(*base, "--noise-std", "0.01,0.02,0.03,0.04", "--process-noise", "0.001",
+                       "--out", tmp_path / "noisy.npz")
+    assert rc == 0, err
+    assert "noise_std" in out and "process_noise" in out
+    clean, noisy = (TrajectorySet.load(tmp_path / f) for f in ("clean.npz", "noisy.npz"))
+    np.testing.assert_array_equal(noisy.u, clean.u)
+    np.testing.assert_array_equal(noisy.x_true[:, 0], clean.x[:, 0])
+    assert noisy.noise["noise_std"].tolist() == [0.01, 0.02, 0.03, 0.04]
+    assert noisy.noise["process_noise"].tolist() == [0.001] * 4
+    assert run(*base, "--noise-bound", "0.05", "--out", tmp_path / "uni.npz")[0] == 0
+    uni = TrajectorySet.load(tmp_path / "uni.npz")
+    np.testing.assert_array_equal(uni.x_true, clean.x)
+    assert np.abs(uni.x - clean.x).max() <= 0.05
+
+
+def test_fit_copies_the_provenance_into_model_json(tmp_path):
+    assert run("simulate", "--system", "lorenz", "--trajectories", 20, "--steps", 20, "--noise-std", "0.01",
+               "--out", tmp_path / "d.npz")[0] == 0
+    rc, _, err = run("fit", "--data", tmp_path / "d.npz", "--model", "edmd", "--centers", 5,
+                     "--out", tmp_path / "m")
+    assert rc == 0, err
+    info = json.loads((tmp_path / "m" / "model.json").read_text())["fit_info"]["data"]
+    assert info["system"]["name"] == "lorenz" and info["system"]["dt"] == 0.01
+    assert info["noise"] == {"noise_std": [0.01] * 3} and info["n_steps"] == 20
+    assert system_from_record(info["system"]).params == make_system("lorenz").params
+
+
+def test_system_from_record_says_why_it_cannot():
+    with pytest.raises(ConfigError, match="no simulator"):
+        system_from_record(None)
+    with pytest.raises(ConfigError, match="cannot import module 'kuq_no_such_module'"):
+        system_from_record({"name": "kuq_no_such_module:f", "x0_box": [[-1], [1]], "input_box": [[-1], [1]]})
+    with pytest.raises(ConfigError, match="Python object"):
+        system_from_record({"name": None})
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (("--system", "kuq_no_such_module:f", *BOXES), "cannot import module"),
+    (("--system", "{mod}:nope", *BOXES), "no attribute 'nope'"),
+    (("--system", "{mod}:NOT_CALLABLE", *BOXES), "not a function"),
+    (("--system", "{mod}:three_args", *BOXES), "four arguments"),
+    (("--system", "{mod}:wrong_shape", *BOXES), "returned shape (2,)"),
+    (("--system", "{mod}:blows_up", *BOXES), "non-finite"),
+    (("--system", "{mod}:raises", *BOXES), "RuntimeError: boom"),
+    (("--system", "{mod}:duffing", "--input-box", "-1:1"), "needs --x0-box"),
+    (("--system", "{mod}:duffing", "--x0-box", "-1:1,-1:1", "--input-box", "-1:1"),
+     "x of shape (2,) (from --x0-box)"),
+    (("--system", "{mod}:duffing", "--x0-box", "-1:1,1:-1,0:1", "--input-box", "-1:1"), "low < high"),
+    (("--system", "{mod}", *BOXES), "unknown system"),
+    (("--system", "lorenz", "--x0-box", "-1:1,-1:1"), "dimension 3"),
+    (("--system", "lorenz", "--x0-box", "-1,1"), "not a box"),
+    (("--system", "lorenz", "--input-box", "1:0"), "low < high"),
+    (("--system", "lorenz", "--param", "rho"), "NAME=NUMBER"),
+    (("--system", "lorenz", "--param", "mass=1"), "no parameter"),
+    (("--system", "lorenz", "--input-sign", "1"), "--param"),
+    (("--noise-std", "-0.1",), "noise_std"),
+    (("--noise-bound", "0.1,0.1,0.1"), "3 entries for 2 states"),
+    (("--noise-std", "0.1", "--noise-bound", "0.1"), "not both"),
+    (("--process-noise", "-1",), "process_noise"),
+])
+def test_bad_input_is_one_line(user_module, tmp_path, args, match):
+    args = [a.format(mod=user_module) for a in args]
+    fails("simulate", *args, "--trajectories", 2, "--steps", 2, "--out", tmp_path / "x.npz", match=match)
+    assert not (tmp_path / "x.npz").exists()
