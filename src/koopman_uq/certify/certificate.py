@@ -97,8 +97,10 @@ class Certificate:
 
     # --- radii ---------------------------------------------------------------------------------------
 
-    def radii(self, model, x0, u, rollout, method: str | list[str] | None = None) -> dict[str, TubeRadius]:
-        """Radii of the fitted methods (all, one name, or a list of names) along one prediction."""
+    def radii(self, model, x0, u, rollout, method: str | list[str] | None = None,
+              x0_set=None) -> dict[str, TubeRadius]:
+        """Radii of the fitted methods (all, one name, or a list of names) along one prediction;
+        ``x0_set`` (a `koopman_uq.sets.Box` of true initial states) is passed on to each method."""
         self.check_model(model)
         if method is None:
             names = list(self.methods)
@@ -110,7 +112,7 @@ class Certificate:
                 why = self.method_errors.get(name, "it was not requested at certification")
                 raise ConfigError(f"method {name!r} is not in this certificate ({why}); fitted: "
                                   f"{sorted(self.methods)}; re-run `koopman-uq certify --method {name}`")
-            out[name] = self.methods[name].radius(model, x0, u, rollout)
+            out[name] = self.methods[name].radius(model, x0, u, rollout, x0_set=x0_set)
         return out
 
     def check_model(self, model) -> None:
@@ -394,13 +396,17 @@ def _reference(cert: Certificate, model, data, split: str) -> dict | None:
 # --- for `koopman-uq predict` -------------------------------------------------------------------------
 
 def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None,
-                     level: float = 0.95) -> dict[str, np.ndarray]:
+                     level: float = 0.95, x0_set=None) -> dict[str, np.ndarray]:
     """Radii for one prediction from the certificate in ``model_dir``.
 
     Returns {} without a certificate; else ``"radius"`` (T+1,): the sound radius of ``method`` (if
     it is sound, or an estimate asked for by name) or of the default sound method (``inf`` where
     none exists), and ``"radius_calibrated"`` when a calibrated method is fitted (``method`` if it
     is calibrated, else the first of CALIBRATED_PREFERENCE), at ``level`` where the method accepts it.
+
+    ``x0_set`` (a `koopman_uq.sets.Box` of true initial states) is passed on: the sound radius then
+    bounds every truth from the box. A calibrated method that does not take an initial set is
+    left out (no ``"radius_calibrated"``) unless it was asked for by name, when its error is raised.
     """
     cert = load_certificate(model_dir)
     if cert is None:
@@ -417,15 +423,22 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
         logger.warning("method %s is an estimate, not a sound bound", method)
     out = {"radius": np.full(T + 1, np.inf)}
     if sound is not None:
-        out["radius"] = np.asarray(cert.methods[sound].radius(model, x0, u, rollout).radius, dtype=float)
+        out["radius"] = np.asarray(cert.methods[sound].radius(model, x0, u, rollout, x0_set=x0_set).radius,
+                                   dtype=float)
     calibrated = method if guarantee == CALIBRATED else next(
         (n for n in CALIBRATED_PREFERENCE if n in cert.calibrated_methods()),
         (cert.calibrated_methods() or [None])[0])
     if calibrated is not None:
         m = cert.methods[calibrated]
         params = inspect.signature(m.radius).parameters
-        tr = (m.radius(model, x0, u, rollout, level=level) if "level" in params
-              else m.radius(model, x0, u, rollout))
+        try:
+            tr = (m.radius(model, x0, u, rollout, x0_set=x0_set, level=level) if "level" in params
+                  else m.radius(model, x0, u, rollout, x0_set=x0_set))
+        except ConfigError as exc:
+            if x0_set is None or method == calibrated:
+                raise
+            logger.warning("no calibrated radius from an initial set: %s", exc)
+            return out
         if tr.level is not None and not np.isclose(tr.level, level):
             raise ConfigError(f"method {calibrated!r} gives level {tr.level:.3g}, not the requested "
                               f"{level:.3g}; pass --level {tr.level:.3g} or re-run certify at that level")

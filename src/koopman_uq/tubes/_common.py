@@ -119,3 +119,60 @@ def check_level(level: float) -> float:
     if not 0.0 < level < 1.0:
         raise ConfigError(f"level must be in (0, 1), e.g. 0.95; got {level}")
     return level
+
+
+# --- initial sets (x0_set) -------------------------------------------------------------------------
+
+def initial_error_set(model, x0: np.ndarray, x0_set):
+    """E_0 (`bounds.lifting.LiftedInitialSet`) for a box ``x0_set`` of true initial states, or None.
+
+    The prediction starts from the measured ``x0``; the truth anywhere in the box, so the lifted
+    error starts in ``E_0 = {lift(x) - lift(x0) : x in box}`` (bounded soundly) instead of at 0.
+    """
+    if x0_set is None:
+        return None
+    from koopman_uq.bounds.lifting import lifted_initial_set
+
+    return lifted_initial_set(model, np.asarray(x0, dtype=float).reshape(-1), x0_set)
+
+
+def initial_set_support(E0, Phi: np.ndarray, G0: np.ndarray, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact support of ``Phi^k E_0`` (a Zonotope) in the directions ``G0 (q, N)``, k = 0..n_steps.
+
+    Returns ``hi, lo`` of shape ``(n_steps+1, q)``: the max and min of ``G0[r] @ e`` over it. The
+    directions are carried as ``g_k = Phi^T g_{k-1}`` like `tubes.hull.hull_support_table`, so the sum
+    with the residual tube's table is the exact support of ``Phi^k E_0 (+) R_k``.
+    """
+    G = np.asarray(G0, dtype=float)
+    c, Z = E0.center, E0.generators
+    hi = np.empty((n_steps + 1, G.shape[0]))
+    lo = np.empty_like(hi)
+    for k in range(n_steps + 1):
+        mid = G @ c
+        rad = np.abs(G @ Z).sum(axis=1)
+        hi[k], lo[k] = mid + rad, mid - rad
+        G = G @ Phi
+    return hi, lo
+
+
+def initial_set_norms(E0, Phi: np.ndarray, n_steps: int) -> np.ndarray:
+    """Sound upper bounds ``(n_steps+1,)`` on ``max ||e||_2`` over ``Phi^k E_0`` (a Zonotope)."""
+    from koopman_uq.sets import Zonotope
+
+    c, G = np.array(E0.center), np.array(E0.generators)
+    out = np.full(n_steps + 1, np.inf)
+    for k in range(n_steps + 1):
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
+            break  # Phi's powers overflowed: no bound from here on
+        out[k] = Zonotope(c, G).norm2_upper() * (1 + 1e-12)
+        with np.errstate(over="ignore", invalid="ignore"):
+            c, G = Phi @ c, Phi @ G
+    return out
+
+
+def initial_set_assumption(E0) -> str:
+    """The assumption an initial set adds to a tube's own (text for `TubeRadius.assumption`)."""
+    box = E0.box
+    return (f"the true initial state lies in the box {np.round(box.lower, 6).tolist()} .. "
+            f"{np.round(box.upper, 6).tolist()} (the prediction starts from the measured x0); "
+            f"lift(x) - lift(x0) over the box is enclosed by the {E0.describe()}")

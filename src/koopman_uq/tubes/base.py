@@ -3,7 +3,13 @@
 A tube method is an estimator: ``fit`` learns what it needs from data (residuals, constants,
 calibration scores); ``radius`` returns, for one prediction, a bound on ``||x_k - x_hat_k||_2`` at
 every step. Sound methods state the assumption under which the bound is a guarantee; calibrated
-methods state their level and exchangeability assumption. Fitted methods serialise to a JSON-able
+methods state their level and exchangeability assumption.
+
+Initial sets: ``radius(..., x0_set=None)``. With ``x0_set`` None the true trajectory starts at
+``x0`` exactly; with a `koopman_uq.sets.Box` of possible true initial states (normally centred at
+the measured ``x0``; the prediction ``rollout`` still starts from ``x0``), a sound method bounds
+``||x_k - x_hat_k||_2`` for every true trajectory that starts anywhere in the box (under its stated
+assumption), and a method that cannot raises ConfigError saying so. Fitted methods serialise to a JSON-able
 dict plus named float arrays (written by the certificate into ``certificate.json`` / ``.npz``).
 """
 
@@ -60,8 +66,9 @@ class AbstractTubeMethod(abc.ABC):
         held-out ``calibration`` TrajectorySet. Returns self."""
 
     @abc.abstractmethod
-    def radius(self, model, x0: np.ndarray, u: np.ndarray, rollout) -> TubeRadius:
-        """Radii along the prediction ``rollout = model.predict(x0, u)`` (u is (T, m))."""
+    def radius(self, model, x0: np.ndarray, u: np.ndarray, rollout, x0_set=None) -> TubeRadius:
+        """Radii along the prediction ``rollout = model.predict(x0, u)`` (u is (T, m)); with
+        ``x0_set`` (a Box) for every true initial state in it (see the module docstring)."""
 
     @abc.abstractmethod
     def state(self) -> tuple[dict, dict[str, np.ndarray]]:

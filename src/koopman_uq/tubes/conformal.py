@@ -49,6 +49,14 @@ _EXCHANGEABLE = ("the new trajectory and the calibration trajectories are exchan
                  "distribution of initial states and input sequences, drawn independently of the fit)")
 
 
+def _no_initial_set(name: str, x0_set) -> None:
+    if x0_set is not None:
+        raise ConfigError(f"the calibrated tube {name!r} does not take an initial set (x0_set / --x0-bound): "
+                          "it is calibrated on exact initial states, so its level says nothing about "
+                          "trajectories from a box; use a sound method (hull, paper-box, reach) or drop "
+                          "the initial set")
+
+
 def conformal_rank(n: int, level: float) -> int:
     """1-based rank ``ceil((n+1) level)`` of the split-conformal quantile among n scores."""
     return int(math.ceil((n + 1) * check_level(level) - 1e-12))
@@ -99,10 +107,11 @@ class ConformalStepTube(_ConformalBase):
         self.n_calibration_ = int(e.shape[0])
         return self
 
-    def radius(self, model, x0, u, rollout, level: float | None = None) -> TubeRadius:
+    def radius(self, model, x0, u, rollout, x0_set=None, level: float | None = None) -> TubeRadius:
         """Per-step conformal radius ``(T+1,)``; inf beyond the calibration horizon or when the
-        calibration set is too small for ``level``."""
+        calibration set is too small for ``level``. ``x0_set`` is not supported (ConfigError)."""
         self._check()
+        _no_initial_set(self.name, x0_set)
         level = check_level(self.level if level is None else level)
         T = int(np.asarray(u).shape[-2])
         r = np.full(T + 1, np.inf)
@@ -347,9 +356,11 @@ class ConformalPathTube(_ConformalBase):
                  "a scale part of the calibration set disjoint from the scored part")
         return _EXCHANGEABLE + f"; coverage holds for all calibrated steps at once ({scale})"
 
-    def radius(self, model, x0, u, rollout, level: float | None = None) -> TubeRadius:
-        """``q s_k`` for k = 0..T, ``(T+1,)`` (inf beyond the calibration horizon)."""
+    def radius(self, model, x0, u, rollout, x0_set=None, level: float | None = None) -> TubeRadius:
+        """``q s_k`` for k = 0..T, ``(T+1,)`` (inf beyond the calibration horizon). ``x0_set`` is not
+        supported (ConfigError)."""
         self._check()
+        _no_initial_set(self.name, x0_set)
         level = check_level(self.level if level is None else level)
         T = int(np.asarray(u).shape[-2])
         q = self.quantile(level)

@@ -37,6 +37,9 @@ from koopman_uq.models.base import _ACTIVATIONS, DecoderNetwork
 from koopman_uq.tubes._common import (
     AssumptionCheck,
     directions,
+    initial_error_set,
+    initial_set_assumption,
+    initial_set_support,
     max_products,
     norm_bound_from_support,
 )
@@ -184,11 +187,25 @@ class HullTube(AbstractTubeMethod):
 
     # --- radius --------------------------------------------------------------------------------------
 
-    def radius(self, model, x0, u, rollout) -> TubeRadius:
-        """Sound radius along ``rollout`` (``(T+1,)``); needs ``rollout.z`` for nonlinear decoders."""
+    def radius(self, model, x0, u, rollout, x0_set=None) -> TubeRadius:
+        """Sound radius along ``rollout`` (``(T+1,)``); needs ``rollout.z`` for nonlinear decoders.
+
+        With ``x0_set`` (a Box of true initial states) the error set is ``Phi^k E_0 (+) R_k``: the
+        exact support of ``Phi^k E_0`` in the same directions is added to the tables.
+        """
         self._check()
         T = int(np.asarray(u).shape[-2])
         n_tab = min(T, self.hi_.shape[0] - 1)
+        E0 = initial_error_set(model, x0, x0_set)
+        assumption = ASSUMPTION if E0 is None else ASSUMPTION + "; " + initial_set_assumption(E0)
+        hi_tab = self.hi_[:n_tab + 1]
+        lo_tab = None if self.lo_ is None else self.lo_[:n_tab + 1]
+        if E0 is not None:
+            dec = model.decoder_network()
+            G0 = self.out_dirs_ @ dec.weights[0] if self.linear_ else dec.weights[0]
+            e_hi, e_lo = initial_set_support(E0.zonotope, np.asarray(model.A_, dtype=float), G0, n_tab)
+            hi_tab = hi_tab + e_hi
+            lo_tab = None if lo_tab is None else lo_tab + e_lo
         warnings: list[str] = []
         if T > n_tab:
             warnings.append(f"tables stop at {n_tab} steps (max_steps); beyond, the bound is the "
@@ -196,7 +213,7 @@ class HullTube(AbstractTubeMethod):
         radius = np.full(T + 1, np.inf)
         lower = np.full(T + 1, np.nan)
         if self.linear_:
-            h = self.hi_[:n_tab + 1]
+            h = hi_tab
             radius[:n_tab + 1] = self.r_max_ + norm_bound_from_support(h, self.n_states_)
             lower[:n_tab + 1] = np.maximum(h.max(axis=1), 0.0)
         else:
@@ -207,19 +224,19 @@ class HullTube(AbstractTubeMethod):
             a_hat = z @ dec.weights[0].T + dec.biases[0]
             k = np.arange(T + 1)
             kt = np.minimum(k, n_tab)
-            a_lo = a_hat + self.lo_[kt]
-            a_hi = a_hat + self.hi_[kt]
+            a_lo = a_hat + lo_tab[kt]
+            a_hi = a_hat + hi_tab[kt]
             local = norm_bound_from_support(
                 interval_through_decoder(dec, a_hat, a_lo, a_hi, self.out_dirs_), self.n_states_)
             big = np.full_like(a_hat, np.inf)
             rng_bound = norm_bound_from_support(
                 interval_through_decoder(dec, a_hat, -big, big, self.out_dirs_), self.n_states_)
-            pre = np.sqrt(np.sum(np.maximum(np.abs(self.lo_[kt]), np.abs(self.hi_[kt])) ** 2, axis=1))
+            pre = np.sqrt(np.sum(np.maximum(np.abs(lo_tab[kt]), np.abs(hi_tab[kt])) ** 2, axis=1))
             lip = self.lipschitz_ * self.w0_pinv_norm_ * pre
             local[k > n_tab] = np.inf
             lip[k > n_tab] = np.inf
             bound = np.minimum(np.minimum(local, lip), rng_bound)
-            h4 = _h4_bound(dec, z[:n_tab + 1], self.lo_[:n_tab + 1], self.hi_[:n_tab + 1], self.lipschitz_)
+            h4 = _h4_bound(dec, z[:n_tab + 1], lo_tab, hi_tab, self.lipschitz_)
             if h4 is not None:  # H4's zonotope/linear relaxations: sound too, often tighter
                 bound[:n_tab + 1] = np.minimum(bound[:n_tab + 1], h4)
             radius = self.r_max_ + bound
@@ -228,7 +245,7 @@ class HullTube(AbstractTubeMethod):
                 warnings.append(f"saturates at the decoder's output range from step {sat[0]} "
                                 f"(t = {sat[0] * model.dt_:.3g} s): the bound there is the size of "
                                 "the decoder's range, not of the error")
-        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND, assumption=ASSUMPTION,
+        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND, assumption=assumption,
                           lower=lower if self.linear_ else None, warnings=tuple(warnings))
 
     # --- assumption check ---------------------------------------------------------------------------

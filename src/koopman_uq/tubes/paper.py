@@ -2,6 +2,8 @@
 
 paper-box  (sound under its assumption): ``radius_k = r_max + L * U_k`` with ``U_k`` a sound upper
            bound on ``max ||e||_2`` over the finite-horizon tube ``R_k`` of the residual box W.
+           From a box of initial states (``x0_set``), ``e_k in Phi^k E_0 (+) R_k`` with E_0 the
+           lifted initial error set (`bounds.lifting`), so ``U_k`` gains ``max ||Phi^k E_0||_2``.
 paper-mrpi (the paper's own set, an estimate): ``radius_k = L * U`` with ``U`` an upper bound on
            ``max ||e||_2`` over the invariant outer approximation ``R(alpha, s)``, the same for
            every k and without ``r_max``. It omits the reconstruction error, so it is not a bound on
@@ -21,6 +23,7 @@ from koopman_uq.certify.finite_horizon import finite_horizon_box
 from koopman_uq.certify.invariant import InvariantSet, outer_mrpi
 from koopman_uq.certify.residuals import ResidualSet, residual_set
 from koopman_uq.exceptions import ConfigError, NotFittedError, UnstableModelError
+from koopman_uq.tubes._common import initial_error_set, initial_set_assumption, initial_set_norms
 from koopman_uq.tubes.base import ESTIMATE, SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
@@ -107,18 +110,25 @@ class PaperBoxTube(_PaperTube):
             self.norm2_upper_, self.norm2_lower_ = tube.norm2_upper, tube.norm2_lower
         return self.norm2_upper_[:T + 1], self.norm2_lower_[:T + 1]
 
-    def radius(self, model, x0, u, rollout) -> TubeRadius:
+    def radius(self, model, x0, u, rollout, x0_set=None) -> TubeRadius:
         self._check()
         T = int(np.asarray(u).shape[-2])
         up, lo = self._norms(T)
+        assumption = self.assumption
+        E0 = initial_error_set(model, x0, x0_set)
+        if E0 is not None:  # ||e|| <= max ||Phi^k E_0|| + max ||R_k|| (triangle inequality)
+            up = up + initial_set_norms(E0.zonotope, self.Phi_, T)
+            assumption += "; " + initial_set_assumption(E0)
         radius = set_d_radius(self.lipschitz_, self.r_max_, up)
-        lower = set_d_radius(self.lipschitz_, self.r_max_, lo)
+        # R_k lies in Phi^k E_0 (+) R_k when 0 is in E_0, i.e. when x0 is in the box
+        keep_lower = x0_set is None or bool(x0_set.contains(np.asarray(x0, dtype=float).reshape(-1)))
+        lower = set_d_radius(self.lipschitz_, self.r_max_, lo) if keep_lower else None
         warnings = []
         big = np.flatnonzero(radius > 1.0)
         if big.size:
             warnings.append(f"radius exceeds 1.0 from step {big[0]}: the box W contains far larger "
                             "residuals than the data, and Phi's powers do not contract")
-        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND, assumption=self.assumption,
+        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND, assumption=assumption,
                           lower=lower, warnings=tuple(warnings))
 
     def state(self):
@@ -198,16 +208,24 @@ class PaperMRPITube(_PaperTube):
         self.fit_time_s_ = time.perf_counter() - t0
         return self
 
-    def radius(self, model, x0, u, rollout) -> TubeRadius:
+    def radius(self, model, x0, u, rollout, x0_set=None) -> TubeRadius:
+        """With ``x0_set``: ``e_k in Phi^k E_0 (+) R(alpha, s)``, radius ``L (U + max ||Phi^k E_0||)``
+        (still an estimate: no reconstruction term)."""
         self._check()
         T = int(np.asarray(u).shape[-2])
         radius = np.full(T + 1, self.lipschitz_ * self.latent_upper_)
         lower = np.full(T + 1, self.lipschitz_ * self.latent_lower_)
+        assumption = self.assumption
+        E0 = initial_error_set(model, x0, x0_set)
+        if E0 is not None:
+            Phi = np.asarray(model.A_, dtype=float)
+            radius = radius + self.lipschitz_ * initial_set_norms(E0.zonotope, Phi, T)
+            assumption += "; " + initial_set_assumption(E0)
         warnings = ["the paper's mRPI-based set omits the reconstruction error r_max: not sound "
                     "(fails at k = 0 whenever the reconstruction is not exact)"]
         if not self.eps_met_:
             warnings.append("R(alpha, s) did not meet the epsilon-criterion (valid but not eps-close)")
-        return TubeRadius(radius=radius, method=self.name, guarantee=ESTIMATE, assumption=self.assumption,
+        return TubeRadius(radius=radius, method=self.name, guarantee=ESTIMATE, assumption=assumption,
                           lower=lower, warnings=tuple(warnings))
 
     def state(self):

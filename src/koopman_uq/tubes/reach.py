@@ -518,26 +518,35 @@ class ReachTube(AbstractTubeMethod):
             o += m
         return M, v
 
-    def reach_sets(self, x0: np.ndarray, u: np.ndarray):
-        """Propagate the reach set from ``x0 (n,)`` under ``u (T, m)``.
+    def reach_sets(self, x0: np.ndarray, u: np.ndarray, x0_set=None):
+        """Propagate the reach set from ``x0 (n,)`` (or from the box ``x0_set``: its vertices, clipped
+        to the cells it touches) under ``u (T, m)``.
 
         Yields, per step k = 0..T, a list of vertex arrays (one convex piece per cell), or None from
         the step where the set leaves the modelled cells (or grows past ``max_pieces`` cells).
         """
         self._check()
         n = self.n_states_
-        h = float(self.cell_size)
         x0 = np.asarray(x0, dtype=float).reshape(n)
-        k0 = int(self._keys(x0[None])[0])
-        if k0 < 0 or k0 not in self._index:
-            yield None
-            return
         two = n == 2
-        pieces = {k0: [tuple(x0)] if two else x0[None].copy()}
+        if x0_set is None or not np.any(x0_set.half_widths > 0):
+            x0 = x0 if x0_set is None else x0_set.center
+            k0 = int(self._keys(x0[None])[0])
+            if k0 < 0 or k0 not in self._index:
+                yield None
+                return
+            pieces = {k0: [tuple(x0)] if two else x0[None].copy()}
+        else:
+            lo, hi = x0_set.lower, x0_set.upper
+            corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+            new: dict[int, list[np.ndarray]] = {}
+            if not self._distribute(_hull2([tuple(p) for p in corners.tolist()]) if two else corners,
+                                    lo, hi, two, new):
+                yield None
+                return
+            pieces = self._merge(new, two)
         wlist = {}
         yield [np.asarray(V, dtype=float) for V in pieces.values()]
-        shape = np.asarray(self.grid_shape_)
-        eps = 1e-9 * h
         for k in range(u.shape[0]):
             new: dict[int, list[np.ndarray]] = {}
             for key, V in pieces.items():
@@ -555,41 +564,53 @@ class ReachTube(AbstractTubeMethod):
                 else:
                     Y = _prune(((V @ M.T + v)[:, None, :] + Wv[None]).reshape(-1, n))
                     ymin, ymax = Y.min(axis=0), Y.max(axis=0)
-                lo_i = np.floor((ymin - self.grid_lo_) / h).astype(np.int64)
-                hi_i = np.floor((ymax - self.grid_lo_) / h).astype(np.int64)
-                for idx in itertools.product(*(range(a, b + 1) for a, b in zip(lo_i, hi_i, strict=True))):
-                    idx = np.asarray(idx)
-                    # the clip box is the closed cell grown by a hair: a state that `_keys` puts
-                    # in this cell despite rounding at the cell's edge stays in its piece
-                    box_lo = self.grid_lo_ + idx * h - eps
-                    box_hi = box_lo + h + 2 * eps
-                    if two:
-                        C = _clip2(Y, box_lo.tolist(), box_hi.tolist(), ymin, ymax)
-                    else:
-                        C = _clip(Y, box_lo, box_hi)
-                    if C is None:
-                        continue
-                    if np.any(idx < 0) or np.any(idx >= shape):
-                        yield None
-                        return
-                    dest = int(np.ravel_multi_index(tuple(idx), self.grid_shape_))
-                    if dest not in self._index:
-                        yield None
-                        return
-                    new.setdefault(dest, []).append(C)
+                if not self._distribute(Y, ymin, ymax, two, new):
+                    yield None
+                    return
             if len(new) > self.max_pieces:
                 yield None
                 return
-            if two:
-                pieces = {key: (parts[0] if len(parts) == 1 else _hull2([p for q in parts for p in q]))
-                          for key, parts in new.items()}
-                yield [np.asarray(V, dtype=float) for V in pieces.values()]
-            else:
-                pieces = {key: (parts[0] if len(parts) == 1 else _prune(np.concatenate(parts)))
-                          for key, parts in new.items()}
-                yield list(pieces.values())
+            pieces = self._merge(new, two)
+            yield [np.asarray(V, dtype=float) for V in pieces.values()]
 
-    def outer_vertices(self, x0: np.ndarray, u: np.ndarray):
+    def _distribute(self, Y, ymin, ymax, two: bool, new: dict) -> bool:
+        """Clip the convex piece ``Y`` (bounding box ``ymin``, ``ymax``) to every cell it touches and
+        append the parts to ``new[cell]``; False when it touches a cell without a model."""
+        h = float(self.cell_size)
+        eps = 1e-9 * h
+        shape = np.asarray(self.grid_shape_)
+        lo_i = np.floor((ymin - self.grid_lo_) / h).astype(np.int64)
+        hi_i = np.floor((ymax - self.grid_lo_) / h).astype(np.int64)
+        for idx in itertools.product(*(range(a, b + 1) for a, b in zip(lo_i, hi_i, strict=True))):
+            idx = np.asarray(idx)
+            # the clip box is the closed cell grown by a hair: a state that `_keys` puts
+            # in this cell despite rounding at the cell's edge stays in its piece
+            box_lo = self.grid_lo_ + idx * h - eps
+            box_hi = box_lo + h + 2 * eps
+            if two:
+                C = _clip2(Y, box_lo.tolist(), box_hi.tolist(), ymin, ymax)
+            else:
+                C = _clip(Y, box_lo, box_hi)
+            if C is None:
+                continue
+            if np.any(idx < 0) or np.any(idx >= shape):
+                return False
+            dest = int(np.ravel_multi_index(tuple(idx), self.grid_shape_))
+            if dest not in self._index:
+                return False
+            new.setdefault(dest, []).append(C)
+        return True
+
+    @staticmethod
+    def _merge(new: dict, two: bool) -> dict:
+        """One convex piece per cell: the hull of the parts that landed in it."""
+        if two:
+            return {key: (parts[0] if len(parts) == 1 else _hull2([p for q in parts for p in q]))
+                    for key, parts in new.items()}
+        return {key: (parts[0] if len(parts) == 1 else _prune(np.concatenate(parts)))
+                for key, parts in new.items()}
+
+    def outer_vertices(self, x0: np.ndarray, u: np.ndarray, x0_set=None):
         """Per step, the vertices of the convex hull of the whole reach set (its farthest point from
         any x_hat is one of them), or None once propagation stopped; and the stop message.
 
@@ -599,13 +620,14 @@ class ReachTube(AbstractTubeMethod):
         """
         x0 = np.asarray(x0, dtype=float)
         u = np.asarray(u, dtype=float)
-        key = self._cache_key(x0, u)
+        key = self._cache_key(x0, u) + (() if x0_set is None else
+                                        (x0_set.center.tobytes(), x0_set.half_widths.tobytes()))
         hit = _CACHE.get(key)
         if hit is not None:
             _CACHE.move_to_end(key)
             return hit
         out, message = [], None
-        for k, sets in enumerate(self.reach_sets(x0, u)):
+        for k, sets in enumerate(self.reach_sets(x0, u, x0_set)):
             if sets is None:
                 message = (f"the reach set leaves the modelled cells at step {k} "
                            f"(t = {k * self.dt_:.3g} s): no bound from there on")
@@ -661,8 +683,9 @@ class ReachTube(AbstractTubeMethod):
             self._fp = h.hexdigest()
         return self._fp
 
-    def radius(self, model, x0, u, rollout) -> TubeRadius:
-        """Farthest point of the reach set from ``rollout.x`` at every step, ``(T+1,)``."""
+    def radius(self, model, x0, u, rollout, x0_set=None) -> TubeRadius:
+        """Farthest point of the reach set from ``rollout.x`` at every step, ``(T+1,)``; with
+        ``x0_set`` (a Box) the reach set starts from the whole box."""
         self._check()
         u = np.asarray(u, dtype=float)
         x_hat = np.asarray(rollout.x, dtype=float)
@@ -670,14 +693,19 @@ class ReachTube(AbstractTubeMethod):
         if x_hat.shape != (T + 1, self.n_states_):
             raise DimensionError(f"rollout.x must be ({T + 1}, {self.n_states_}), got {x_hat.shape}")
         radius = np.full(T + 1, np.inf)
-        verts, message = self.outer_vertices(x0, u)
+        if x0_set is not None and x0_set.dim != self.n_states_:
+            raise DimensionError(f"x0_set has {x0_set.dim} states; the tube has {self.n_states_}")
+        verts, message = self.outer_vertices(x0, u, x0_set)
         for k, V in enumerate(verts):
             radius[k] = float(np.max(np.linalg.norm(V - x_hat[k], axis=1)))
         warnings = [message] if message else []
         if self.margin_source_.startswith("default"):
             warnings.append("margin not validated on held-out data")
         return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
-                          assumption=_assumption(self.margin_), warnings=tuple(warnings))
+                          assumption=_assumption(self.margin_) if x0_set is None else
+                          _assumption(self.margin_).replace("the initial state is x0", "the initial state "
+                                                            "lies in the box x0_set"),
+                          warnings=tuple(warnings))
 
     def radius_reanchored(self, model, x_true: np.ndarray, u: np.ndarray, every: int) -> TubeRadius:
         """Receding-horizon use: every ``every`` steps the state is measured (``x_true[j*every]``),
