@@ -155,7 +155,6 @@ def tanh_lines(l: np.ndarray, u: np.ndarray):
 def _crown(ws, bs, c, h) -> AffineBound:
     ibp = _interval_layers(ws, bs, c, h)
     lines = []  # per finished layer: (s_l, c_l, s_u, c_u)
-    n = c.size
     for i, (W, b) in enumerate(zip(ws, bs, strict=True)):
         Lu, du = W.copy(), b.copy()
         Ll, dl = W.copy(), b.copy()
@@ -182,19 +181,16 @@ def _crown(ws, bs, c, h) -> AffineBound:
     s_l, c_l, s_u, c_u = lines[-1]
     Al, bl = s_l[:, None] * Ll, s_l * dl + c_l - s_l * sl_l
     Au, bu = s_u[:, None] * Lu, s_u * du + c_u + s_u * sl_u
-    # clip by the output interval (sound: z is in it too) through the constant terms below
-    z_lo, z_hi = np.tanh(lo) - _TANH_ULP, np.tanh(up) + _TANH_ULP
-    return linear_bounds_form(Al, bl, Au, bu, c, h, z_lo, z_hi, n)
+    return linear_bounds_form(Al, bl, Au, bu, c, h)
 
 
-def linear_bounds_form(Al, bl, Au, bu, c, h, lo=None, hi=None, n=None) -> AffineBound:
+def linear_bounds_form(Al, bl, Au, bu, c, h) -> AffineBound:
     """`AffineBound` from linear bounds ``Al x + bl <= f(x) <= Au x + bu`` over the box ``c +- h``.
 
     Per output the slope ``a`` of the form is the lower, the upper or the mean slope, whichever
     gives the narrowest box hull; ``f(x) - a x`` then lies in ``[min (Al - a) x + bl, max (Au - a) x + bu]``.
-    Optional intervals ``lo <= f <= hi`` replace a row by its interval where that is narrower.
     """
-    n = c.size if n is None else n
+    n = c.size
     best = None
     for A in (Al, Au, (Al + Au) / 2):
         d_lo = (Al - A) @ c + bl - np.abs(Al - A) @ h
@@ -211,12 +207,4 @@ def linear_bounds_form(Al, bl, Au, bu, c, h, lo=None, hi=None, n=None) -> Affine
             best = (np.where(take, cand[0], best[0]), np.where(take[:, None], A, best[1]),
                     np.where(take, d_lo, best[2]), np.where(take, d_hi, best[3]))
     width, A, d_lo, d_hi = best
-    center = A @ c + (d_lo + d_hi) / 2
-    G_in = A * h[None, :]
-    rad = (d_hi - d_lo) / 2
-    if lo is not None:
-        use_box = (hi - lo) / 2 < width
-        center = np.where(use_box, (lo + hi) / 2, center)
-        G_in = np.where(use_box[:, None], 0.0, G_in)
-        rad = np.where(use_box, (hi - lo) / 2, rad)
-    return AffineBound(center, G_in, np.diag(rad))
+    return AffineBound(A @ c + (d_lo + d_hi) / 2, A * h[None, :], np.diag((d_hi - d_lo) / 2))

@@ -9,9 +9,11 @@ The ``mean-value`` method keeps the dependence on x: with the box centre m,
 ``pi(x) = pi(m) + g(m) (x - m) + (g(xi) - g(m)) (x - m)`` for some xi in the box (mean-value
 theorem), where ``g = kappa(r2) (x - c)`` is the gradient (``kappa = log r2 + 1`` for ``r^2 log r``,
 ``(log r + 1) / r`` for ``r log r``); the remainder is bounded by the interval of the gradient over
-the box (exact ranges of kappa and of ``x_j - c_j``, interval products). Per feature the narrower
-of the two is kept (a box containing the centre, where the gradient's interval is unbounded or
-the kernel not differentiable, keeps the exact range). The state part ``x`` of the lifting is exact.
+the box (exact ranges of kappa and of ``x_j - c_j``, interval products). Its box hull is wider
+than the exact range, but after a linear map (Phi^k, the decoder) it is far tighter, since it keeps
+how each feature moves with x (`bounds.lifting` intersects both). A feature whose centre lies in the
+box (where the gradient's interval is unbounded or the kernel not differentiable) keeps its exact
+range. The state part ``x`` of the lifting is exact.
 """
 
 from __future__ import annotations
@@ -98,7 +100,7 @@ def rbf_bound(lift: RBFLift, center: np.ndarray, half_widths: np.ndarray,
             rem = dev @ h
             rem = rem + _REL * (1.0 + np.abs(f_m) + np.abs(g_m) @ (np.abs(m) + h) + rem)
         mv_width = np.abs(g_m) @ h + rem
-        use = smooth & np.isfinite(mv_width) & (mv_width < rad)
+        use = smooth & np.isfinite(mv_width)
         cen = np.where(use, f_m, cen)
         G_in = np.where(use[:, None], np.nan_to_num(g_m) * h[None, :], G_in)
         rad = np.where(use, np.nan_to_num(rem), rad)

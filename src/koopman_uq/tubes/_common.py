@@ -137,36 +137,41 @@ def initial_error_set(model, x0: np.ndarray, x0_set):
 
 
 def initial_set_support(E0, Phi: np.ndarray, G0: np.ndarray, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Exact support of ``Phi^k E_0`` (a Zonotope) in the directions ``G0 (q, N)``, k = 0..n_steps.
+    """Support of ``Phi^k E_0`` in the directions ``G0 (q, N)``, k = 0..n_steps.
 
-    Returns ``hi, lo`` of shape ``(n_steps+1, q)``: the max and min of ``G0[r] @ e`` over it. The
-    directions are carried as ``g_k = Phi^T g_{k-1}`` like `tubes.hull.hull_support_table`, so the sum
-    with the residual tube's table is the exact support of ``Phi^k E_0 (+) R_k``.
+    ``E_0`` is a `LiftedInitialSet` (several zonotopes, each containing it): the exact support of
+    each, and the least over them. Returns ``hi, lo`` of shape ``(n_steps+1, q)``, bounds on the max
+    and min of ``G0[r] @ e`` over it. The directions are carried as ``g_k = Phi^T g_{k-1}`` like
+    `tubes.hull.hull_support_table`, so the sum with the residual tube's table bounds the support of
+    ``Phi^k E_0 (+) R_k``.
     """
     G = np.asarray(G0, dtype=float)
-    c, Z = E0.center, E0.generators
-    hi = np.empty((n_steps + 1, G.shape[0]))
-    lo = np.empty_like(hi)
+    hi = np.full((n_steps + 1, G.shape[0]), np.inf)
+    lo = np.full_like(hi, -np.inf)
     for k in range(n_steps + 1):
-        mid = G @ c
-        rad = np.abs(G @ Z).sum(axis=1)
-        hi[k], lo[k] = mid + rad, mid - rad
+        for Z in E0.zonotopes:
+            mid = G @ Z.center
+            rad = np.abs(G @ Z.generators).sum(axis=1)
+            np.minimum(hi[k], mid + rad, out=hi[k])
+            np.maximum(lo[k], mid - rad, out=lo[k])
         G = G @ Phi
     return hi, lo
 
 
 def initial_set_norms(E0, Phi: np.ndarray, n_steps: int) -> np.ndarray:
-    """Sound upper bounds ``(n_steps+1,)`` on ``max ||e||_2`` over ``Phi^k E_0`` (a Zonotope)."""
+    """Sound upper bounds ``(n_steps+1,)`` on ``max ||e||_2`` over ``Phi^k E_0`` (least over the
+    zonotopes of the `LiftedInitialSet`)."""
     from koopman_uq.sets import Zonotope
 
-    c, G = np.array(E0.center), np.array(E0.generators)
     out = np.full(n_steps + 1, np.inf)
-    for k in range(n_steps + 1):
-        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
-            break  # Phi's powers overflowed: no bound from here on
-        out[k] = Zonotope(c, G).norm2_upper() * (1 + 1e-12)
-        with np.errstate(over="ignore", invalid="ignore"):
-            c, G = Phi @ c, Phi @ G
+    for Z in E0.zonotopes:
+        c, G = np.array(Z.center), np.array(Z.generators)
+        for k in range(n_steps + 1):
+            if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
+                break  # Phi's powers overflowed: no bound from here on
+            out[k] = min(out[k], Zonotope(c, G).norm2_upper() * (1 + 1e-12))
+            with np.errstate(over="ignore", invalid="ignore"):
+                c, G = Phi @ c, Phi @ G
     return out
 
 

@@ -203,7 +203,7 @@ class HullTube(AbstractTubeMethod):
         if E0 is not None:
             dec = model.decoder_network()
             G0 = self.out_dirs_ @ dec.weights[0] if self.linear_ else dec.weights[0]
-            e_hi, e_lo = initial_set_support(E0.zonotope, np.asarray(model.A_, dtype=float), G0, n_tab)
+            e_hi, e_lo = initial_set_support(E0, np.asarray(model.A_, dtype=float), G0, n_tab)
             hi_tab = hi_tab + e_hi
             lo_tab = None if lo_tab is None else lo_tab + e_lo
         warnings: list[str] = []

@@ -117,7 +117,7 @@ class PaperBoxTube(_PaperTube):
         assumption = self.assumption
         E0 = initial_error_set(model, x0, x0_set)
         if E0 is not None:  # ||e|| <= max ||Phi^k E_0|| + max ||R_k|| (triangle inequality)
-            up = up + initial_set_norms(E0.zonotope, self.Phi_, T)
+            up = up + initial_set_norms(E0, self.Phi_, T)
             assumption += "; " + initial_set_assumption(E0)
         radius = set_d_radius(self.lipschitz_, self.r_max_, up)
         # R_k lies in Phi^k E_0 (+) R_k when 0 is in E_0, i.e. when x0 is in the box
@@ -219,7 +219,7 @@ class PaperMRPITube(_PaperTube):
         E0 = initial_error_set(model, x0, x0_set)
         if E0 is not None:
             Phi = np.asarray(model.A_, dtype=float)
-            radius = radius + self.lipschitz_ * initial_set_norms(E0.zonotope, Phi, T)
+            radius = radius + self.lipschitz_ * initial_set_norms(E0, Phi, T)
             assumption += "; " + initial_set_assumption(E0)
         warnings = ["the paper's mRPI-based set omits the reconstruction error r_max: not sound "
                     "(fails at k = 0 whenever the reconstruction is not exact)"]
