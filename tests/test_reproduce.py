@@ -2,20 +2,38 @@
 determinism, failure recording, and the atomic completion of the run folder."""
 
 import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from koopman_uq import engine
 from koopman_uq.cli import main
 from koopman_uq.exceptions import ConfigError
 from koopman_uq.experiments import load_config, run_reproduction
 from koopman_uq.experiments.pipeline import RUN_MARKER
 
+TWO_CORES = engine.available_cores() >= 2
+
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    """The quick run on an embedded cluster of two workers (the default on two cores)."""
     out = tmp_path_factory.mktemp("quick") / "run"
-    rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress"])
+    workers = ["--workers", "2"] if TWO_CORES else []
+    rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress", *workers])
+    return out, rc
+
+
+@pytest.fixture(scope="module")
+def quick_serial(tmp_path_factory):
+    """The quick run in this process."""
+    out = tmp_path_factory.mktemp("quick1") / "run"
+    rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--workers", "1"])
     return out, rc
 
 
@@ -64,6 +82,73 @@ def test_quick_run_writes_the_run_folder(quick_run):
     report = (out / "report.md").read_text()
     assert "## Verdict" in report and "0.350" in report
     assert not list(out.parent.glob("run.partial-*"))
+
+
+@pytest.mark.skipif(not TWO_CORES, reason="needs two cores")
+def test_results_do_not_depend_on_the_number_of_workers(quick_run, quick_serial):
+    (two, rc2), (one, rc1) = quick_run, quick_serial
+    assert rc1 == rc2 == 0
+    assert (two / "results.json").read_bytes() == (one / "results.json").read_bytes()
+    assert (two / "tables" / "table1_3s.md").read_bytes() == (one / "tables" / "table1_3s.md").read_bytes()
+    m2, m1 = (json.loads((d / "manifest.json").read_text()) for d in (two, one))
+    assert m2["engine"]["kind"] == "dask" and m2["engine"]["workers"] == 2
+    assert m1["engine"]["kind"] == "in-process"
+    assert set(m2["stage_totals_s"]) >= {"data", "fit", "certify", "evaluation", "figures"}
+
+
+def _wait_for_port(port: int, proc, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "the dask process exited"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
+
+
+def test_run_on_a_scheduler_started_by_hand(quick_serial, tmp_path):
+    """`dask scheduler` and `dask worker` on the loopback, as a user starts them; the run on them
+    writes the results.json of the in-process run."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dask = str(Path(sys.executable).with_name("dask"))
+    address = f"tcp://127.0.0.1:{port}"
+    procs = []
+    try:
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+        procs.append(subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                       "--no-dashboard"], **quiet))
+        _wait_for_port(port, procs[0], 60)
+        procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--nworkers", "1",
+                                       "--no-dashboard", "--host", "127.0.0.1"], **quiet))
+        out = tmp_path / "run"
+        rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--scheduler", address])
+        assert rc == 0
+        assert (out / "results.json").read_bytes() == (quick_serial[0] / "results.json").read_bytes()
+        manifest = json.loads((out / "manifest.json").read_text())
+        assert manifest["engine"]["scheduler"] == address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def test_unreachable_scheduler_is_a_one_line_error(tmp_path, capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rc = main(["reproduce", "--quick", "--out", str(tmp_path / "run"), "--no-progress",
+               "--scheduler", f"tcp://127.0.0.1:{port}"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and f"tcp://127.0.0.1:{port}" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "run").exists() and not list(tmp_path.glob("run.partial-*"))
 
 
 def test_same_config_same_numbers(quick_run, tmp_path):
@@ -121,7 +206,8 @@ def _write(tmp_path, text):
     return p
 
 
-def test_interrupted_run_leaves_the_previous_run_intact(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2] if TWO_CORES else [1])
+def test_interrupted_run_leaves_the_previous_run_intact(tmp_path, workers):
     out = tmp_path / "run"
     c = _tiny_config()
     c["certify"]["seeds"] = []  # nothing to certify: fast
@@ -133,7 +219,7 @@ def test_interrupted_run_leaves_the_previous_run_intact(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        run_reproduction(c, out, progress=interrupt)
+        run_reproduction(c, out, progress=interrupt, workers=workers)
     assert first.ok and (out / "results.json").read_bytes() == before
     assert json.loads((out / "manifest.json").read_text())["complete"] is True
     assert not list(tmp_path.glob("run.partial-*"))
