@@ -366,3 +366,22 @@ def test_horizon_curriculum_runs_its_stages_in_order(small):
     assert [st["n_windows"] for st in joint["stages"]] == [24 * 11, 24 * 5]  # strides 5 and 10 in 60 steps
     assert AutoencoderKoopman(training="koopman").horizons_for(train.n_steps) == (30, 60)
     assert model.get_params()["horizon"] == [10, 20]  # JSON-able; load() restores the tuple
+
+
+def test_pretrained_reconstruction_model_is_the_koopman_pretraining_exactly(small):
+    train, val = small
+    recon = AutoencoderKoopman(hidden=10, random_state=3, max_iter=30).fit(train, val)
+    opts = dict(hidden=10, training="koopman", horizon=20, max_iter=4, pretrain_iter=30, random_state=3)
+    scratch = AutoencoderKoopman(**opts).fit(train, val)
+    reused = AutoencoderKoopman(**opts).fit(train, val, pretrained=recon)
+    for k, w in scratch.weights_.items():
+        assert np.array_equal(reused.weights_[k], w), k
+    assert np.array_equal(reused.A_, scratch.A_) and np.array_equal(reused.B_, scratch.B_)
+    assert reused.fit_info_["pretraining"]["iterations"] == scratch.fit_info_["pretraining"]["iterations"]
+    assert "pretrained_from" in reused.fit_info_["pretraining"]
+    # a reconstruction model trained otherwise is refused, naming the option
+    other = AutoencoderKoopman(hidden=10, random_state=4, max_iter=30).fit(train, val)
+    with pytest.raises(ConfigError, match="random_state"):
+        AutoencoderKoopman(**opts).fit(train, val, pretrained=other)
+    with pytest.raises(ConfigError, match="training='koopman'"):
+        AutoencoderKoopman(hidden=10, max_iter=30).fit(train, val, pretrained=recon)

@@ -352,9 +352,9 @@ def _heldout_task(name, config, n_trajectories, seed):
     return st.run_stage(name, st.heldout_stage, config, n_trajectories, seed)
 
 
-def _fit_task(spec, seed, data, test, config, progress=None):
+def _fit_task(spec, seed, data, test, config, progress=None, pretrained=None):
     return st.run_stage(f"fit/{spec.name}/seed{seed}", st.fit_stage, spec, seed, data, test, config, progress,
-                        failed_record=lambda e: {"status": st.FAILED, "error": e})
+                        pretrained, failed_record=lambda e: {"status": st.FAILED, "error": e})
 
 
 def _certify_task(spec, seed, fit, data, calibration, test, config):
@@ -373,6 +373,31 @@ def _evaluate_task(spec, seed, fit, cert, heldout, config):
         return st.skipped(name, reason, record={"seed": seed, "status": st.SKIPPED, "error": reason})
     return st.run_stage(name, st.evaluate_stage, spec, seed, fit, cert, heldout, config,
                         failed_record=lambda e: {"seed": seed, "status": st.FAILED, "error": e})
+
+
+def _pretraining_sources(specs: list[ModelSpec]) -> dict[tuple[str, int], tuple[str, int]]:
+    """``(koopman spec, seed) -> (reconstruction spec, seed)`` where the reconstruction fit is exactly
+    the koopman fit's pretraining (`AutoencoderKoopman.pretraining_params`): trained once, used twice.
+    Reconstruction specs come first in `model_specs`, so the source is always submitted before."""
+    try:
+        from koopman_uq.models import model_class
+
+        cls = model_class("autoencoder")
+    except ImportError:
+        return {}
+    out = {}
+    recon = [s for s in specs if s.kind == "autoencoder" and s.group == "reconstruction"]
+    for spec in specs:
+        if spec.kind != "autoencoder" or spec.group != "koopman" \
+                or cls(**spec.params).joint_optimizer != "adam":
+            continue
+        for seed in spec.seeds:
+            mine = cls(**spec.params, random_state=seed).pretraining_params()
+            for r in recon:
+                if seed in r.seeds and cls(**r.params, random_state=seed).pretraining_params() == mine:
+                    out[(spec.name, seed)] = (r.name, seed)
+                    break
+    return out
 
 
 def _fit_cost(spec: ModelSpec) -> int:
@@ -440,12 +465,17 @@ class _Graph:
         order: list[str] = []
         tasks = []
         fits: dict[tuple[str, int], Any] = {}
+        reuse = _pretraining_sources(self.specs)
         for spec in self.specs:
             for seed in spec.seeds:
                 name = f"fit/{spec.name}/seed{seed}"
                 progress = self.fit_progress(f"{spec.name} seed {seed}") if self.fit_progress else None
-                fits[(spec.name, seed)] = eng.submit(_fit_task, spec, seed, data, test, c, progress,
-                                                     key=name, priority=_fit_cost(spec))
+                source = reuse.get((spec.name, seed))  # a koopman fit starts from its reconstruction model
+                after = [s for s, k in reuse.items() if k == (spec.name, seed)]
+                priority = _fit_cost(spec) + sum(_fit_cost(self._spec(n)) for n, _ in after)
+                fits[(spec.name, seed)] = eng.submit(
+                    _fit_task, spec, seed, data, test, c, progress,
+                    None if source is None else fits[source], key=name, priority=priority)
                 tasks.append(fits[(spec.name, seed)])
                 order.append(name)
         any_cert = any(s.certify_seeds for s in self.specs)
@@ -480,6 +510,9 @@ class _Graph:
         del fits, heldout, calibration
         self._collect(tasks)
         return order
+
+    def _spec(self, name: str) -> ModelSpec:
+        return next(s for s in self.specs if s.name == name)
 
     def _collect(self, handles: list) -> None:
         """Handle each outcome as its task finishes; let go of every handle once handled (a

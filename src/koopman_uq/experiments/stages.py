@@ -177,9 +177,11 @@ def heldout_stage(config: dict, n_trajectories: int, seed: int) -> Produced:
 # --- fit, certify, evaluate ----------------------------------------------------------------------
 
 def fit_stage(spec, seed: int, data: StageOutcome, test: StageOutcome, config: dict,
-              progress: Callable | None = None) -> Produced:
+              progress: Callable | None = None, pretrained: StageOutcome | None = None) -> Produced:
     """Fit one model of ``spec`` with ``seed`` and predict the test trajectory.
 
+    pretrained : the fit outcome of the reconstruction model that is this koopman model's pretraining
+        (the fit trains it itself when that outcome failed or is None).
     value: ``(model, rollout)``; info: the model's full fit_info_ (with timings, for the manifest).
     """
     from koopman_uq.models import model_class
@@ -191,7 +193,10 @@ def fit_stage(spec, seed: int, data: StageOutcome, test: StageOutcome, config: d
     if spec.kind == "autoencoder" and progress is not None:
         kwargs["progress"] = progress
     model = cls(**kwargs)
-    model.fit(train, validation)
+    if pretrained is not None and pretrained.ok:
+        model.fit(train, validation, pretrained=pretrained.value[0])
+    else:
+        model.fit(train, validation)
     info = dict(getattr(model, "fit_info_", {}) or {})
     info["split"] = {"fractions": list(config["run"]["split_fractions"]), "seed": config["run"]["split_seed"]}
     info["data"] = {"file": "../../data.npz", "seed": config["data"]["seed"]}

@@ -344,6 +344,41 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             return int(self.max_iter)
         return 100 if self.training == "reconstruction" else 20
 
+    def pretraining_params(self) -> dict[str, Any]:
+        """What determines the reconstruction training (the paper's model, or the koopman mode's
+        pretraining): a reconstruction model whose dict equals a koopman model's can be its
+        ``pretrained`` network."""
+        keys = ("hidden", "lifted", "random_state", "device", "rho", "patience", "check_every", "min_delta",
+                "history_size", "dtype", "subsample", "chunk_size", "n_threads")
+        out = {k: getattr(self, k) for k in keys}
+        out["lifted"] = self.n_lifted
+        out["iterations"] = int(self.pretrain_iter) if self.training == "koopman" else self.max_iterations
+        return out
+
+    def _pretrained_start(self, pretrained: AutoencoderKoopman, x_min, x_max, net_data):
+        """``(params, phase record)`` of ``pretrained`` as this model's pretraining (checked)."""
+        if self.training != "koopman" or self.joint_optimizer != "adam":
+            raise ConfigError("pretrained= applies to training='koopman' with joint_optimizer='adam'; "
+                              "drop it for this model")
+        if getattr(pretrained, "training", None) != "reconstruction" or not hasattr(pretrained, "weights_"):
+            raise ConfigError("pretrained= must be a fitted reconstruction AutoencoderKoopman")
+        mine, theirs = self.pretraining_params(), pretrained.pretraining_params()
+        differ = sorted(k for k in mine if mine[k] != theirs[k])
+        if differ:
+            raise ConfigError(f"pretrained= was trained with other options ({differ}: "
+                              f"{[theirs[k] for k in differ]} vs {[mine[k] for k in differ]}); "
+                              "fit it with this model's pretraining options or drop pretrained=")
+        info = pretrained.fit_info_
+        phase = info.get("reconstruction_phase")
+        same_data = (np.array_equal(pretrained.x_min_, x_min) and np.array_equal(pretrained.x_max_, x_max)
+                     and info.get("n_train_states") == int(net_data.n_trajectories * (net_data.n_steps + 1)))
+        if phase is None or not same_data:
+            raise ConfigError("pretrained= was fitted on other data (or by an older version without its "
+                              "training record); fit it on this data or drop pretrained=")
+        params = {k: np.array(pretrained.weights_[k], dtype=float) for k in _NET_KEYS}
+        return params, {**phase, "history": list(info.get("history", [])), "pretrained_from":
+                        "the reconstruction model of the same seed and options (its training reused)"}
+
     def horizons_for(self, n_steps: int) -> tuple[int, ...]:
         """The curriculum stages of the joint phase for training trajectories of ``n_steps`` steps:
         ``horizon`` as a tuple, or for ``horizon=None`` ``(n_steps // 2, n_steps)``."""
@@ -460,12 +495,18 @@ class AutoencoderKoopman(AbstractKoopmanModel):
 
     # --- fitting -----------------------------------------------------------------------------
 
-    def fit(self, data: TrajectorySet, validation: TrajectorySet | None = None) -> AutoencoderKoopman:
+    def fit(self, data: TrajectorySet, validation: TrajectorySet | None = None, *,
+            pretrained: AutoencoderKoopman | None = None) -> AutoencoderKoopman:
         """Train the network on ``data`` (early stopping on ``validation``) and fit ``[Phi Gamma]``.
 
         ``data`` and ``validation`` are `TrajectorySet` s with ``x (n_traj, T+1, n)``,
         ``u (n_traj, T, m)``. Without ``validation`` the network trains for ``max_iter`` iterations (or
         until L-BFGS converges) and the final weights are kept. Returns self.
+
+        pretrained : koopman training only: a reconstruction model fitted on the same ``data`` and
+            ``validation`` whose training equals this model's pretraining (`pretraining_params`); its
+            network replaces the pretraining, which it reproduces exactly (the same seed, options and
+            thread count give the same weights), so a reproduction that fits both modes trains it once.
         """
         import torch
 
@@ -510,6 +551,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             logger.info("training the network on %d of %d trajectories (subsample)", self.subsample,
                         data.n_trajectories)
 
+        reuse = None
+        if pretrained is not None:
+            reuse = self._pretrained_start(pretrained, x_min, x_max, net_data)
         old_threads = torch.get_num_threads()
         old_det = torch.are_deterministic_algorithms_enabled()
         try:
@@ -518,7 +562,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             if device.type == "cpu":
                 torch.use_deterministic_algorithms(True)
             trainer = _Trainer(self, device, x_min, x_max, data.n_states, data.n_inputs)
-            params, train_info = trainer.run(net_data, validation, data)
+            params, train_info = trainer.run(net_data, validation, data, pretrained=reuse)
         finally:
             torch.use_deterministic_algorithms(old_det)
             torch.set_num_threads(old_threads)
@@ -879,7 +923,7 @@ class _Trainer:
         return sum(w[k] * v for k, v in terms.items())
 
     def run(self, train: TrajectorySet, validation: TrajectorySet | None,
-            ls_data: TrajectorySet | None = None):
+            ls_data: TrajectorySet | None = None, pretrained: tuple[dict, dict] | None = None):
         import torch
 
         model = self.model
@@ -889,8 +933,11 @@ class _Trainer:
         params = self._init_params()
         phases = []
         if model.training == "koopman":
-            params, rec = self._lbfgs(params, data, "reconstruction", int(model.pretrain_iter), 0,
-                                      int(model.pretrain_iter) + model.max_iterations)
+            if pretrained is not None:
+                params, rec = pretrained
+            else:
+                params, rec = self._lbfgs(params, data, "reconstruction", int(model.pretrain_iter), 0,
+                                          int(model.pretrain_iter) + model.max_iterations)
             phases.append(rec)
             # the same least squares as the final refit (every training pair, even with subsample): on a
             # subsample the truncated fit let in barely excited directions with |eigenvalue| ~ 5
@@ -934,6 +981,8 @@ class _Trainer:
         if model.training == "koopman":
             info["pretraining"] = phases[0]
             info["joint"] = {k: v for k, v in last.items() if k != "history"}
+        else:  # what a koopman model needs to reuse this training as its pretraining
+            info["reconstruction_phase"] = {k: v for k, v in last.items() if k != "history"}
         return params, info
 
     def _lbfgs(self, init: dict[str, np.ndarray], data, mode: str, max_iter: int, offset: int,
