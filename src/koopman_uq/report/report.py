@@ -12,6 +12,7 @@ import numpy as np
 
 from koopman_uq.experiments.reference import DEVIATIONS
 from koopman_uq.io import write_text
+from koopman_uq.report.summary import summary
 from koopman_uq.report.tables import all_tables, certified_entry, fmt
 
 FIGURE_CAPTIONS = {
@@ -149,6 +150,7 @@ def render_report(run_dir: str | os.PathLike) -> str:
     if name == "quick":
         out += ["> This is a `--quick` run: the same pipeline on reduced sizes. Its numbers are a smoke "
                 "test, not the paper's experiment.", ""]
+    out += summary(results, manifest)  # the answer first (report/summary.py), then the details
 
     # what was run
     out += ["## What was run", ""]
@@ -196,8 +198,11 @@ def render_report(run_dir: str | os.PathLike) -> str:
     if timings:
         cpu = manifest.get("cpu_timings_s", {})
         load = (manifest.get("load_average") or {}).get("end")
-        out += ["Time per stage: wall clock, and CPU time of this process (all threads; on a machine shared "
-                "with other work the wall time grows, the CPU time much less)"
+        eng = manifest.get("engine") or {}
+        out += ["Time per stage: wall clock, and CPU time of the process that ran it (all threads; on a "
+                "machine shared with other work the wall time grows, the CPU time much less); stages ran "
+                f"{'in this process' if eng.get('kind') != 'dask' else 'as Dask tasks'} with "
+                f"{eng.get('workers', 1)} worker(s) at once, so their sum exceeds the run's wall time"
                 + (f"; load average (1, 5, 15 min) at the end: {load}" if load else "") + ".", "",
                 "| stage | status | wall [s] | CPU [s] |", "|---|---|---|---|"]
         status = manifest.get("stages", {})
