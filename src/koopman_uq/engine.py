@@ -87,6 +87,21 @@ def limited_threads(threads: int = 1):
             torch.set_num_threads(old_torch if old_torch is not None else threads)
 
 
+# Below this matrix width one thread per task: the products of koopman-uq's networks and lifts (widths
+# 20-102 in the paper) gain little from a second thread, while a thread that shares its core with
+# another busy process stalls the others at every barrier (issue 13: 2 torch threads beside one busy
+# process, n1 = 100 fit 1006 s instead of 139 s)
+SMALL_WIDTH = 256
+
+
+def threads_for(width: int, available: int | None = None) -> int:
+    """BLAS/torch threads for work on matrices about ``width`` wide: 1 below `SMALL_WIDTH`, else
+    ``available`` (default: the cores available)."""
+    if int(width) < SMALL_WIDTH:
+        return 1
+    return max(1, int(available) if available is not None else available_cores())
+
+
 def _run_task(fn: Callable, threads: int, args: tuple, kwargs: dict) -> Any:
     with limited_threads(threads):
         return fn(*args, **kwargs)
@@ -326,5 +341,5 @@ def chunks(n: int, parts: int) -> list[range]:
     return [range(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
 
-__all__ = ["Engine", "available_cores", "chunks", "current", "limited_threads", "session",
-           "CONNECT_TIMEOUT_S"]
+__all__ = ["Engine", "available_cores", "chunks", "current", "limited_threads", "session", "threads_for",
+           "CONNECT_TIMEOUT_S", "SMALL_WIDTH"]

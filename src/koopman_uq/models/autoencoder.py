@@ -212,7 +212,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         this many states (exact, not mini-batching: intermediate arrays stay in cache, ~1.5-2x faster on
         CPU); None evaluates all data at once.
     n_threads : int or None
-        Torch intra-op threads during ``fit`` (restored afterwards); None leaves torch's setting.
+        Torch intra-op threads during ``fit`` (restored afterwards); None chooses by the network's width
+        (`training_threads`: one for widths below 256, else torch's setting).
     joint_optimizer : {"adam", "lbfgs"}
         Koopman training: the joint phase by Adam on seeded mini-batches of prediction windows (default)
         or by full-batch L-BFGS (the earlier method; it stopped after 2-4 iterations on the paper's data).
@@ -343,6 +344,18 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         if self.max_iter is not None:
             return int(self.max_iter)
         return 100 if self.training == "reconstruction" else 20
+
+    def training_threads(self) -> int:
+        """Torch threads of ``fit``: ``n_threads``, else chosen by the work's size (`engine.threads_for`:
+        one for the paper's widths, whose small products gain little from a second thread while a core
+        shared with another busy process slowed a 2-thread fit 7x, issue 13)."""
+        if self.n_threads is not None:
+            return int(self.n_threads)
+        import torch
+
+        from koopman_uq.engine import threads_for
+
+        return threads_for(max(int(self.hidden), self.n_lifted), torch.get_num_threads())
 
     def pretraining_params(self) -> dict[str, Any]:
         """What determines the reconstruction training (the paper's model, or the koopman mode's
@@ -557,8 +570,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         old_threads = torch.get_num_threads()
         old_det = torch.are_deterministic_algorithms_enabled()
         try:
-            if self.n_threads is not None:
-                torch.set_num_threads(int(self.n_threads))
+            torch.set_num_threads(self.training_threads())
             if device.type == "cpu":
                 torch.use_deterministic_algorithms(True)
             trainer = _Trainer(self, device, x_min, x_max, data.n_states, data.n_inputs)
