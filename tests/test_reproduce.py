@@ -238,3 +238,21 @@ def test_refuses_to_replace_a_folder_that_is_not_a_run(tmp_path):
         run_reproduction(_tiny_config(), keep)
     assert (keep / "thesis.tex").read_text() == "precious"
     assert main(["reproduce", "--quick", "--out", str(keep), "--no-progress"]) == 2
+
+
+def test_a_lost_task_is_a_failed_stage_and_so_are_its_dependents(tmp_path, monkeypatch):
+    from koopman_uq.experiments import pipeline
+
+    def crash(*args, **kwargs):
+        raise MemoryError("worker killed")
+
+    monkeypatch.setattr(pipeline, "_certify_task", crash)
+    c = _tiny_config()
+    c["evaluation"].update(enabled=True, n_trajectories=2)
+    result = run_reproduction(c, tmp_path / "run", workers=1)
+    stages = {f["stage"]: f["error"] for f in result.failures}
+    assert set(stages) == {"certify/edmd-r2logr/seed0", "evaluation/edmd-r2logr/seed0"}
+    assert all("task lost: MemoryError: worker killed" in e for e in stages.values())
+    results = _results(result.path)
+    assert results["models"]["edmd-r2logr"]["seeds"]["0"]["status"] == "ok"
+    assert results["models"]["edmd-r2logr"]["certification"]["0"]["status"] == "failed"

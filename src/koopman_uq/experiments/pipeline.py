@@ -441,7 +441,7 @@ class _Graph:
     def run(self) -> None:
         c = self.config
         data, test = self.eng.submit(_data_task, c, key="data"), self.eng.submit(_test_task, c, key="test")
-        self._collect([data, test])
+        self._collect([data, test], ["data", "test_trajectory"])
         order = ["data", "test_trajectory"]
         if self.outcomes["data"].ok and self.outcomes["test_trajectory"].ok:
             order += self.submit_all(data, test)
@@ -508,19 +508,25 @@ class _Graph:
                     order.append(name)
                 del cert, fit
         del fits, heldout, calibration
-        self._collect(tasks)
+        self._collect(tasks, order)
         return order
 
     def _spec(self, name: str) -> ModelSpec:
         return next(s for s in self.specs if s.name == name)
 
-    def _collect(self, handles: list) -> None:
+    def _collect(self, handles: list, names: list[str]) -> None:
         """Handle each outcome as its task finishes; let go of every handle once handled (a
-        certificate holds every training residual: 140 000 x N floats at the paper's size)."""
+        certificate holds every training residual: 140 000 x N floats at the paper's size). A task
+        that raised anyway (its worker died, say) is a failed stage, and so are those that needed it."""
+        name_of = dict(zip(handles, names, strict=True))
         queue = deque(handles)
         handles.clear()
         for handle in self.eng.as_completed(queue):  # consumes the queue
-            outcome = handle.result()
+            name = name_of.pop(handle)
+            try:
+                outcome = handle.result()
+            except Exception as exc:  # noqa: BLE001 - the stage itself never raises: the task was lost
+                outcome = _lost(name, exc)
             del handle
             self._finish(outcome)
 
@@ -629,6 +635,16 @@ class _Graph:
         self.ledger.add(outcome)
         if self.on_stage is not None:
             self.on_stage(name, outcome.status, outcome.seconds, outcome.error)
+
+
+def _lost(name: str, exc: BaseException) -> StageOutcome:
+    """The outcome of a task that did not return (its worker died, or a task it needed did)."""
+    error = f"task lost: {st.describe(exc)}"
+    kind, *rest = name.split("/")
+    seed = int(rest[-1][4:]) if rest and rest[-1].startswith("seed") else None
+    record = {"status": st.FAILED, "error": error} if kind == "fit" else \
+        {"seed": seed, "status": st.FAILED, "error": error} if kind in ("certify", "evaluation") else None
+    return StageOutcome(name, st.FAILED, error, 0.0, 0.0, record=record)
 
 
 def _record(outcome: StageOutcome | None):
