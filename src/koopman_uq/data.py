@@ -207,6 +207,11 @@ class TrajectorySet:
 
         Returns one TrajectorySet per fraction, e.g. ``train, val, test = data.split()``.
         """
+        return tuple(self.subset(idx) for idx in self.split_indices(fractions, seed))
+
+    def split_indices(self, fractions: tuple[float, ...] = (0.7, 0.2, 0.1),
+                      seed: int = 0) -> tuple[np.ndarray, ...]:
+        """The sorted trajectory indices of each part of `split` (same fractions and seed)."""
         fr = np.asarray(fractions, dtype=float)
         if fr.ndim != 1 or fr.size < 1 or np.any(fr <= 0) or not np.isclose(fr.sum(), 1.0):
             raise DataError(f"split fractions must be positive and sum to 1, got {fractions}")
@@ -217,7 +222,7 @@ class TrajectorySet:
             raise DataError(f"{nt} trajectories are too few for a split into {fractions}")
         order = np.random.default_rng(seed).permutation(nt)
         bounds = np.concatenate([[0], np.cumsum(counts)])
-        return tuple(self.subset(np.sort(order[a:b])) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
+        return tuple(np.sort(order[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
 
     # --- the .npz format (SPEC §3) ---------------------------------------------------------------
 

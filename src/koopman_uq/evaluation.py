@@ -27,17 +27,21 @@ HORIZON_THRESHOLD = 1.0
 
 
 def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int = 0, system=None,
-                         dt: float = 0.01, low: float = -1.0, high: float = 1.0,
+                         dt: float = 0.01, x0_box=None, input_box=None,
                          period_range: tuple[float, float] = (0.2, 1.2)) -> TrajectorySet:
-    """Fresh trajectories: x0 uniform in ``[low, high]^n``; the first half under unit square waves
-    (period uniform in ``period_range`` seconds, phase uniform in one period), the rest under i.i.d.
-    inputs uniform in ``[-1, 1]``. ``system`` defaults to ``VanDerPol()``. Seeded by ``seed``
+    """Fresh trajectories of ``system`` (default ``VanDerPol()``) in its data domain: x0 uniform in
+    ``x0_box``; the first half under square waves switching between the corners of ``input_box``
+    (per input: period uniform in ``period_range`` seconds, phase uniform in one period), the rest
+    under i.i.d. inputs uniform in ``input_box``. The boxes default to the system's (``system.x0_box``,
+    ``system.input_box``; ``[-1, 1]^2`` and ``[-1, 1]`` for Van der Pol). Seeded by ``seed``
     (independent streams for states, periods/phases and random inputs).
 
-    Returns x ``(n_trajectories, n_steps+1, n)``, u ``(n_trajectories, n_steps, m)``.
+    Returns x ``(n_trajectories, n_steps+1, n)``, u ``(n_trajectories, n_steps, m)``, with the
+    provenance record of the system when it has a name.
     """
     from koopman_uq.systems.base import simulate
-    from koopman_uq.systems.signals import square_wave, uniform_random
+    from koopman_uq.systems.registry import system_record
+    from koopman_uq.systems.signals import box_square_wave, uniform_random
     from koopman_uq.systems.vanderpol import VanDerPol
 
     nt, T = int(n_trajectories), int(n_steps)
@@ -46,7 +50,8 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
     lo_p, hi_p = period_range
     if not 0 < lo_p <= hi_p:
         raise ConfigError(f"period_range must be 0 < low <= high seconds, got {period_range}")
-    system = VanDerPol() if system is None else system
+    system = (VanDerPol() if system is None else system).with_domain(x0_box, input_box)
+    (low, high), (u_low, u_high) = system.x0_box, system.input_box
     n, m = system.n_states, system.n_inputs
     s_x, s_sq, s_u = np.random.SeedSequence(int(seed)).spawn(3)
     x0 = np.random.default_rng(s_x).uniform(low, high, size=(nt, n))
@@ -54,13 +59,18 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
     rng_sq = np.random.default_rng(s_sq)
     u = np.empty((nt, T, m))
     for i in range(n_sq):
-        period = rng_sq.uniform(lo_p, hi_p)
-        shift = int(rng_sq.integers(0, max(1, int(round(period / dt)))))
-        wave = square_wave(T + shift, dt, kind="period", period=period)[shift:]
-        u[i] = np.repeat(wave, m, axis=1) if m > 1 else wave
+        for j in range(m):  # each input its own period and phase
+            period = rng_sq.uniform(lo_p, hi_p)
+            shift = int(rng_sq.integers(0, max(1, int(round(period / dt)))))
+            box_j = (u_low[j:j + 1], u_high[j:j + 1])
+            u[i, :, j] = box_square_wave(T + shift, dt, box_j, kind="period", period=period)[shift:, 0]
     if nt > n_sq:
-        u[n_sq:] = uniform_random(np.random.default_rng(s_u), nt - n_sq, T, m)
-    return simulate(system, x0, u, dt)
+        u[n_sq:] = uniform_random(np.random.default_rng(s_u), nt - n_sq, T, m, u_low, u_high)
+    data = simulate(system, x0, u, dt)
+    if system.name is None:
+        return data
+    return data._replace(system=system_record(system, dt, signal="heldout (square waves and random)",
+                                              seed=int(seed), period_range=[float(lo_p), float(hi_p)]))
 
 
 @dataclass(frozen=True)

@@ -245,7 +245,8 @@ def _instantiate(cls: type, context: dict) -> AbstractTubeMethod:
 
 def certify(model, train, validation=None, calibration=None, methods=None, lipschitz_solver: str = "auto",
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
-            s_max: int = 1000, default_method: str | None = None) -> Certificate:
+            s_max: int = 1000, default_method: str | None = None,
+            calibration_record: dict | None = None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -260,6 +261,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     progress : None or ``progress(n_done, n_total, message)``.
     kind, eps, s_max : residual box kind ("inf" = the paper's, "box") and `outer_mrpi` options.
     default_method : the default sound method (default: the first fitted of DEFAULT_PREFERENCE).
+    calibration_record : where ``calibration`` came from (`koopman_uq.certify.calibration`), written
+        into ``splits["calibration_data"]``.
     """
     model.check_fitted()
     names = list(TUBE_METHODS) if methods is None else list(methods)
@@ -326,6 +329,9 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             assumption = getattr(method, "assumption", "")
             info[name] = {"guarantee": guarantee, "assumption": assumption if isinstance(assumption, str)
                           else "", "fit_time_s": time.perf_counter() - t0}
+            held = _heldout_use(method, guarantee, cal)
+            if held is not None:
+                info[name]["held_out"] = held
         timings[f"method_{name}_s"] = time.perf_counter() - t0
         tick(f"tube method {name}")
 
@@ -348,13 +354,31 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                 "validation": None if validation is None else validation.n_trajectories,
                 "calibration": None if cal is None else cal.n_trajectories,
                 "calibration_source": ("calibration" if calibration is not None
-                                       else "validation" if validation is not None else None)},
+                                       else "validation" if validation is not None else None),
+                "calibration_data": calibration_record},
         timings=timings, Phi=np.array(model.A_, dtype=float),
         created={"utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                  "koopman_uq": _version()})
     reference = _reference(cert, model, validation if validation is not None else train,
                            "validation" if validation is not None else "train")
     return _replace(cert, reference=reference)
+
+
+def _heldout_use(method, guarantee: str, cal) -> dict | None:
+    """How many held-out trajectories and steps calibrated a calibrated tube, or validated a sound
+    tube's margins (a method with an ``auto`` ``margin_source_``); None for a method that used none."""
+    if cal is None:
+        return None
+    size = {"n_trajectories": int(cal.n_trajectories), "n_steps": int(cal.n_steps),
+            "n_pairs": int(cal.n_pairs)}
+    if guarantee == CALIBRATED:
+        scored = getattr(method, "n_calibration_", None)
+        return {"role": "calibrated", **size,
+                "n_scored_trajectories": None if scored is None else int(scored)}
+    source = getattr(method, "margin_source_", None)
+    if isinstance(source, str) and source.startswith("auto"):
+        return {"role": "margins validated", **size, "margin_source": source}
+    return None
 
 
 def _replace(cert: Certificate, **changes) -> Certificate:

@@ -35,14 +35,27 @@ def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
 @click.option("--solver", type=click.Choice(["auto", "clarabel", "scs", "barrier"]), default="auto",
               show_default=True, help="Solver of the Lipschitz SDP.")
 @click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False), default=None,
-              help="Held-out trajectories for calibrated methods (default: the validation split).")
-@click.option("--max-steps", type=click.IntRange(min=1), default=1000, show_default=True,
-              help="Horizon (steps) the tubes precompute.")
+              help="Held-out trajectories that calibrate the calibrated tubes and validate the reach "
+                   "tube's margins (default: see --calibration-source).")
+@click.option("--calibration-source", type=click.Choice(["auto", "simulated", "heldout"]), default="auto",
+              show_default=True,
+              help="Without --calibration: 'simulated' = fresh trajectories of the system the data came "
+                   "from (as `reproduce` does), 'heldout' = the data's validation and test trajectories; "
+                   "'auto' simulates where the data name a system that can be rebuilt.")
+@click.option("--calibration-trajectories", type=click.IntRange(min=2), default=1000, show_default=True,
+              help="Number of simulated calibration trajectories.")
+@click.option("--calibration-seed", type=int, default=2024, show_default=True,
+              help="Seed of the simulated calibration trajectories.")
+@click.option("--max-steps", type=click.IntRange(min=1), default=None,
+              help="Horizon (steps) the tubes precompute and the simulated calibration trajectories "
+                   "cover (default: the data's trajectory length, at least 700).")
 @click.option("--split-seed", type=int, default=None,
               help="Override the split seed recorded in model.json (fractions 0.7/0.2/0.1 if none).")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
-def command(model_dir, data_path, methods, solver, calibration_path, max_steps, split_seed, progress) -> None:
+def command(model_dir, data_path, methods, solver, calibration_path, calibration_source,
+            calibration_trajectories, calibration_seed, max_steps, split_seed, progress) -> None:
     """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
+    from koopman_uq.certify import calibration as calib
     from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
     from koopman_uq.data import TrajectorySet
     from koopman_uq.models import load_model
@@ -56,7 +69,14 @@ def command(model_dir, data_path, methods, solver, calibration_path, max_steps, 
         fractions, seed = (0.7, 0.2, 0.1), split_seed
     parts = data.split(fractions, seed=seed)
     train, validation = parts[0], (parts[1] if len(parts) > 1 else None)
-    calibration = TrajectorySet.load(calibration_path) if calibration_path else None
+    max_steps = calib.default_steps(data.n_steps) if max_steps is None else max_steps
+    if calibration_path:
+        cal = calib.file_calibration(TrajectorySet.load(calibration_path), str(calibration_path))
+    else:
+        record = ((model.fit_info_ or {}).get("data") or {}).get("system") or data.system
+        cal = calib.calibration_for(record, data, fractions, seed, max_steps, source=calibration_source,
+                                    seed=calibration_seed, n_trajectories=calibration_trajectories,
+                                    data_name=str(data_path))
 
     bar = None
     callback = None
@@ -71,9 +91,9 @@ def command(model_dir, data_path, methods, solver, calibration_path, max_steps, 
             bar.set_postfix_str(message)
             bar.update(n_done - bar.n)
     try:
-        cert = certify(model, train, validation=validation, calibration=calibration,
+        cert = certify(model, train, validation=validation, calibration=cal.data,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
-                       progress=callback)
+                       progress=callback, calibration_record=cal.record)
     finally:
         if bar is not None:
             bar.close()
@@ -100,6 +120,18 @@ def summary(cert, path) -> str:
                                          else f"failed: {cert.lipschitz_error}"),
         f"  methods fitted         : {', '.join(cert.methods) or 'none'}",
     ]
+    cal = (cert.splits or {}).get("calibration_data")
+    if cal:
+        what = cal["source"] + (f" ({cal['system']}, seed {cal['seed']})" if cal["source"] == "simulated"
+                                else "")
+        lines.append(f"  held-out trajectories  : {what}: {cal['n_trajectories']} x {cal['n_steps']} steps")
+        if "why_not_simulated" in cal:
+            lines.append(f"    (not simulated: {cal['why_not_simulated']})")
+    for name, info in cert.method_info.items():
+        if "held_out" in info:
+            h = info["held_out"]
+            lines.append(f"  {name:<22} : {h['role']} on {h['n_trajectories']} trajectories x "
+                         f"{h['n_steps']} steps")
     for name, err in cert.method_errors.items():
         lines.append(f"  method failed          : {name}: {err.splitlines()[0][:160]}")
     lines.append(f"  default sound method   : {cert.default_method}")

@@ -20,7 +20,8 @@ from koopman_uq.cli._common import parse_vector
 @click.option("--inputs", "inputs_path", type=click.Path(dir_okay=False), default=None,
               help="CSV of inputs: one row per step, one column per input (a header row is allowed).")
 @click.option("--signal", type=click.Choice(["square", "square-period"]), default=None,
-              help="Built-in input: Korda's square wave switching every 0.3 s, or a 0.3 s period.")
+              help="Built-in input: Korda's square wave switching every 0.3 s, or a 0.3 s period, on every "
+                   "input alike, between the corners of the data's input box (default [-1, 1]).")
 @click.option("--steps", type=click.IntRange(min=1), default=None,
               help="Prediction steps (default: the rows of --inputs, or the steps of --truth).")
 @click.option("--truth", "truth_path", type=click.Path(dir_okay=False), default=None,
@@ -36,7 +37,7 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, 
     from koopman_uq.exceptions import ConfigError, DataError, DimensionError
     from koopman_uq.io import write_text
     from koopman_uq.models import load_model
-    from koopman_uq.systems.signals import square_wave
+    from koopman_uq.systems.signals import box_square_wave
 
     model_dir = Path(model_dir)
     model = load_model(model_dir)
@@ -60,13 +61,13 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, 
             raise DataError(f"--inputs {inputs_path} has {u.shape[0]} rows but --steps is {steps}; "
                             "they must match (drop --steps to use every row)")
     elif signal is not None:
-        if m != 1:
-            raise ConfigError(f"--signal is a scalar input but the model has {m} inputs; use --inputs")
         if steps is None:
             if truth is None:
                 raise ConfigError("--signal needs --steps (e.g. --steps 700 for 7 s at dt = 0.01 s)")
             steps = truth.n_steps
-        u = square_wave(steps, dt, kind="korda" if signal == "square" else "period")
+        record = ((model.fit_info_ or {}).get("data") or {}).get("system") or {}
+        box = record.get("input_box") or (np.full(m, -1.0), np.full(m, 1.0))
+        u = box_square_wave(steps, dt, box, kind="korda" if signal == "square" else "period")
     elif truth is not None:
         u = truth.u[0] if steps is None else truth.u[0, :steps]
     else:
@@ -103,6 +104,13 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, 
     text, summary = prediction_csv(rollout.t, rollout.x, model.state_names_, radii, x_true)
     write_text(out_path, text)
     click.echo(f"wrote {out_path}: {T + 1} rows ({T * dt:g} s){summary}")
+    cal = radii.get("radius_calibrated")
+    if cal is not None and not np.all(np.isfinite(cal)):
+        k = int(np.argmax(~np.isfinite(cal)))
+        click.echo(f"koopman-uq: warning: radius_calibrated is calibrated only up to step {k - 1} "
+                   f"({(k - 1) * dt:g} s; the calibration trajectories' length) and empty beyond: re-run "
+                   f"`koopman-uq certify --max-steps {T}` (simulated calibration) or pass --calibration "
+                   f"with trajectories of {T} steps", err=True)
 
 
 def read_inputs(path, m: int) -> np.ndarray:
@@ -191,4 +199,7 @@ def prediction_csv(t, x_hat, state_names, radii: dict, x_true=None) -> tuple[str
         if finite.any():
             summary += f"; true state inside the radius at {int(np.sum(err[finite] <= radius[finite]))}/" \
                        f"{int(finite.sum())} steps"
+        if cal is not None:
+            fin = np.isfinite(cal)
+            summary += f"; inside radius_calibrated at {int(np.sum(err[fin] <= cal[fin]))}/{T1} steps"
     return buf.getvalue(), summary

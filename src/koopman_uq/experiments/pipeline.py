@@ -563,7 +563,7 @@ class _Runner:
             calibration = self._calibration_data()
             cert = certify(model, self.train, validation=self.validation, calibration=calibration,
                            methods=c["methods"] or None, lipschitz_solver=c["lipschitz_solver"],
-                           max_steps=c["max_steps"])
+                           max_steps=c["max_steps"], calibration_record=self.results.get("calibration_data"))
             cert.save(self.folder / "models" / f"{spec.name}-seed{seed}")
             self.certificates[(spec.name, seed)] = cert
             cert_entry.update(certificate_summary(cert))
@@ -597,15 +597,15 @@ class _Runner:
         if c["calibration"] == "validation":
             return self.validation
         if self.calibration is None:
-            from koopman_uq.evaluation import heldout_trajectories
+            # the same function as `koopman-uq certify` without --calibration (certify/calibration.py)
+            from koopman_uq.certify.calibration import simulated_calibration
             from koopman_uq.systems.vanderpol import VanDerPol
 
-            self.calibration = heldout_trajectories(
-                n_trajectories=c["calibration_trajectories"], n_steps=self.config["test"]["n_steps"],
-                seed=c["calibration_seed"], system=VanDerPol(input_sign=self.config["data"]["input_sign"]))
-            self.results["calibration_data"] = {
-                "source": "koopman_uq.evaluation.heldout_trajectories", "seed": c["calibration_seed"],
-                "n_trajectories": self.calibration.n_trajectories, "n_steps": self.calibration.n_steps}
+            cal = simulated_calibration(
+                VanDerPol(input_sign=self.config["data"]["input_sign"]), self.config["test"]["n_steps"],
+                seed=c["calibration_seed"], n_trajectories=c["calibration_trajectories"])
+            self.calibration = cal.data
+            self.results["calibration_data"] = cal.record
         return self.calibration
 
     def _stage_evaluation_data(self) -> bool:
