@@ -454,4 +454,6 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
             raise ConfigError(f"method {calibrated!r} gives level {tr.level:.3g}, not the requested "
                               f"{level:.3g}; pass --level {tr.level:.3g} or re-run certify at that level")
         out["radius_calibrated"] = np.asarray(tr.radius, dtype=float)
+        for text in tr.warnings:  # e.g. too few calibration trajectories, or a horizon beyond them
+            logger.warning("%s: %s", calibrated, text)
     return out

@@ -105,7 +105,7 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, 
     write_text(out_path, text)
     click.echo(f"wrote {out_path}: {T + 1} rows ({T * dt:g} s){summary}")
     cal = radii.get("radius_calibrated")
-    if cal is not None and not np.all(np.isfinite(cal)):
+    if cal is not None and np.isfinite(cal[0]) and not np.all(np.isfinite(cal)):
         k = int(np.argmax(~np.isfinite(cal)))
         click.echo(f"koopman-uq: warning: radius_calibrated is calibrated only up to step {k - 1} "
                    f"({(k - 1) * dt:g} s; the calibration trajectories' length) and empty beyond: re-run "

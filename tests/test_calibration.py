@@ -1,0 +1,129 @@
+"""Where certify's held-out trajectories come from (certify/calibration.py): library and CLI."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from test_cli import run
+
+from koopman_uq.certify.calibration import (
+    calibration_for,
+    default_steps,
+    heldout_calibration,
+    simulated_calibration,
+)
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError
+from koopman_uq.systems import make_system, random_dataset
+
+
+def test_simulated_calibration_is_seeded_and_in_the_systems_domain():
+    sys_ = make_system("cartpole", input_box=([-0.5], [0.5]))
+    a = simulated_calibration(sys_, 80, seed=7, n_trajectories=30)
+    b = simulated_calibration(sys_, 80, seed=7, n_trajectories=30)
+    np.testing.assert_array_equal(a.data.x, b.data.x)
+    assert a.data.x.shape == (30, 81, 4) and a.record["n_steps"] == 80 and a.record["seed"] == 7
+    assert a.record["source"] == "simulated" and a.record["system"] == "cartpole"
+    lo, hi = sys_.x0_box
+    assert np.all((a.data.x[:, 0] >= lo) & (a.data.x[:, 0] <= hi))
+    # half square waves between the corners of the input box, half i.i.d. in it
+    assert set(np.unique(a.data.u[:15])) == {-0.5, 0.5}
+    assert np.all(np.abs(a.data.u[15:]) <= 0.5) and np.unique(a.data.u[15:]).size > 100
+    assert not np.array_equal(simulated_calibration(sys_, 80, seed=8, n_trajectories=30).data.x, a.data.x)
+
+
+def test_multi_input_square_waves_are_independent_per_input():
+    cal = simulated_calibration(make_system("quadrotor"), 200, seed=0, n_trajectories=10)
+    u = cal.data.u[:5]
+    assert set(np.unique(u)) == {-1.0, 1.0}
+    assert not np.array_equal(u[..., 0], u[..., 1])
+
+
+def test_heldout_calibration_is_the_data_outside_the_training_split():
+    data = random_dataset(make_system("lorenz"), seed=0, n_trajectories=50, n_steps=10)
+    cal = heldout_calibration(data, (0.7, 0.2, 0.1), 3, name="d.npz")
+    train_idx, val_idx, test_idx = data.split_indices((0.7, 0.2, 0.1), seed=3)
+    held = cal.record["trajectory_indices"]
+    assert held == sorted(np.concatenate([val_idx, test_idx]).tolist())
+    assert not set(held) & set(train_idx.tolist()) and cal.data.n_trajectories == 15
+    np.testing.assert_array_equal(cal.data.x, data.x[held])
+    np.testing.assert_array_equal(data.split((0.7, 0.2, 0.1), seed=3)[0].x, data.x[train_idx])
+    assert cal.record["source"] == "held out from d.npz" and cal.record["split"]["parts"] == [1, 2]
+
+
+def test_calibration_for_simulates_where_it_can_and_says_why_not():
+    data = random_dataset(make_system("lorenz"), seed=0, n_trajectories=40, n_steps=10)
+    sim = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_trajectories=12)
+    assert sim.record["source"] == "simulated" and sim.data.x.shape == (12, 26, 3)
+    held = calibration_for(None, data, (0.7, 0.2, 0.1), 0, 25)
+    assert held.record["source"].startswith("held out")
+    assert "no simulator" in held.record["why_not_simulated"]
+    gone = {**data.system, "name": "kuq_module_that_is_gone:f"}
+    held = calibration_for(gone, data, (0.7, 0.2, 0.1), 0, 25)
+    assert "cannot import module" in held.record["why_not_simulated"]
+    with pytest.raises(ConfigError, match="no simulator"):
+        calibration_for(None, data, (0.7, 0.2, 0.1), 0, 25, source="simulated")
+    assert calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, source="heldout").record[
+        "source"].startswith("held out")
+    assert default_steps(200) == 700 and default_steps(900) == 900
+
+
+def _rows(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def _cert(model_dir):
+    return json.loads((model_dir / "certificate.json").read_text())
+
+
+def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
+    d = tmp_path
+    assert run("simulate", "--system", "lorenz", "--trajectories", 60, "--steps", 50,
+               "--out", d / "d.npz")[0] == 0
+    assert run("fit", "--data", d / "d.npz", "--model", "edmd", "--centers", 10, "--out", d / "m")[0] == 0
+    rc, out, err = run("certify", "--model", d / "m", "--data", d / "d.npz", "--method", "hull", "--method",
+                       "conformal-path", "--method", "conformal-step", "--calibration-trajectories", 60,
+                       "--calibration-seed", 5, "--max-steps", 80, "--no-progress")
+    assert rc == 0, err
+    assert "simulated (lorenz, seed 5): 60 x 80 steps" in out
+    cert = _cert(d / "m")
+    cal = cert["splits"]["calibration_data"]
+    assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 60, 80)
+    held = cert["methods"]["conformal-path"]["info"]["held_out"]
+    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["n_scored_trajectories"] == 30
+    assert "held_out" not in cert["methods"]["hull"]["info"]
+    # a prediction over the whole calibrated horizon has radius_calibrated at every step 0..80
+    assert run("simulate", "--system", "lorenz", "--x0", "0.2,0.3,-0.1", "--steps", 80,
+               "--out", d / "t.npz")[0] == 0
+    rc, out, err = run("predict", "--model", d / "m", "--truth", d / "t.npz", "--out", d / "p.csv")
+    assert rc == 0 and "warning" not in err, err
+    rows = _rows(d / "p.csv")
+    assert len(rows) == 81 and all(r["radius_calibrated"] for r in rows)
+
+
+def test_certify_cli_holds_out_measured_data_and_predict_says_where_calibration_ends(tmp_path):
+    d = tmp_path
+    sim = random_dataset(make_system("vanderpol"), seed=1, n_trajectories=200, n_steps=40)
+    TrajectorySet(sim.x, sim.u, sim.dt).save(d / "measured.npz")  # no provenance: measured data
+    assert run("fit", "--data", d / "measured.npz", "--model", "edmd", "--centers", 10,
+               "--out", d / "m")[0] == 0
+    rc, out, err = run("certify", "--model", d / "m", "--data", d / "measured.npz",
+                       "--method", "conformal-path", "--no-progress")
+    assert rc == 0, err
+    assert f"held out from {d / 'measured.npz'}: 60 x 40 steps" in out and "not simulated" in out
+    cal = _cert(d / "m")["splits"]["calibration_data"]
+    assert len(cal["trajectory_indices"]) == 60
+    assert cal["split"] == {"fractions": [0.7, 0.2, 0.1], "seed": 0, "parts": [1, 2]}
+    rc, out, err = run("predict", "--model", d / "m", "--x0", ",".join(map(str, sim.x[0, 0])),
+                       "--signal", "square", "--steps", 60, "--out", d / "p.csv")
+    assert rc == 0, err
+    assert "calibrated only up to step 40" in err and "--max-steps 60" in err
+    rows = _rows(d / "p.csv")
+    assert all(r["radius_calibrated"] for r in rows[:41])
+    assert not any(r["radius_calibrated"] for r in rows[41:])
+    # asking for a simulation that cannot be had is a one-line error
+    rc, _, err = run("certify", "--model", d / "m", "--data", d / "measured.npz", "--calibration-source",
+                     "simulated", "--no-progress")
+    assert rc != 0 and len(err.strip().splitlines()) == 1 and "no simulator" in err
