@@ -119,7 +119,7 @@ def test_predict_uses_prediction_radii_when_a_certificate_exists(files, tmp_path
     (mdir / "certificate.json").write_text("{}")
     calls = {}
 
-    def fake_radii(model_dir, model, x0, u, rollout, method=None, level=0.95):
+    def fake_radii(model_dir, model, x0, u, rollout, method=None, level=0.95, x0_set=None):
         calls.update(method=method, level=level, T=u.shape[0])
         T1 = u.shape[0] + 1
         err = np.linalg.norm(paper_test(n_steps=120).x[0, :T1] - rollout.x, axis=-1)
@@ -240,6 +240,49 @@ def test_bad_options_and_model_folders(files, tmp_path):
     fails("predict", "--model", tmp_path / "broken", "--x0", "0,0", "--signal", "square", "--steps", 5,
           "--out", out, match="readable")
     assert not out.exists()
+
+
+def test_predict_from_an_initial_box_bounds_every_truth_in_it(files, tmp_path):
+    """certify (hull, conformal), then predict --x0-bound: the sound radius grows to cover truths that
+    start anywhere in the box; the calibrated radius is left out, and stderr says both."""
+    import shutil
+
+    mdir = tmp_path / "m"
+    shutil.copytree(files / "model", mdir)
+    rc, out, err = run("certify", "--model", mdir, "--data", files / "data.npz", "--method", "hull",
+                       "--method", "conformal-step", "--max-steps", 60)
+    assert rc == 0, err
+    rc, out, err = run("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--signal", "square", "--steps", 50,
+                       "--out", tmp_path / "point.csv")
+    assert rc == 0, err
+    rc, out, err = run("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--signal", "square", "--steps", 50,
+                       "--x0-bound", "0.02,0.01", "--out", tmp_path / "box.csv")
+    assert rc == 0, err
+    assert "every true initial state in the box" in err and "no radius_calibrated" in err
+    hp, point = _read_csv(tmp_path / "point.csv")
+    hb, box = _read_csv(tmp_path / "box.csv")
+    assert "radius_calibrated" in hp and "radius_calibrated" not in hb
+    r_point = np.array([float(r[3]) for r in point])
+    r_box = np.array([float(r[3]) for r in box])
+    assert np.all(r_box >= r_point) and r_box[0] >= np.hypot(0.02, 0.01) * 0.999
+    # a truth from a corner of the box is inside the box radius at every step
+    assert run("simulate", "--x0", "-0.08,-0.49", "--signal", "square", "--steps", 50,
+               "--out", tmp_path / "corner.npz")[0] == 0
+    rc, out, err = run("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--truth", tmp_path / "corner.npz",
+                       "--x0-bound", "0.02,0.01", "--out", tmp_path / "corner.csv")
+    assert rc == 0, err
+    header, rows = _read_csv(tmp_path / "corner.csv")
+    assert all(r[header.index("inside")] == "true" for r in rows)
+    out_csv = tmp_path / "bad.csv"
+    common = ("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--signal", "square", "--steps", 5)
+    fails(*common, "--x0-bound", "-0.1", "--out", out_csv, match="--x0-bound '-0.1': half-widths must be")
+    fails(*common, "--x0-bound", "0.1,0.1,0.1", "--out", out_csv, match="has 3 entries")
+    fails(*common, "--x0-bound", "wide", "--out", out_csv, match="not a number")
+    fails(*common, "--x0-bound", "0.1", "--method", "conformal-step", "--out", out_csv,
+          match="does not take an initial set")
+    fails("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--truth", tmp_path / "corner.npz",
+          "--x0-bound", "0.001", "--out", out_csv, match="outside the box")
+    assert not out_csv.exists()
 
 
 def test_fit_autoencoder_through_the_cli(files, tmp_path):

@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from koopman_uq.cli._common import parse_vector
+from koopman_uq.cli._common import parse_vector, parse_x0_bound
 
 
 @click.command("predict")
@@ -25,12 +25,16 @@ from koopman_uq.cli._common import parse_vector
               help="Prediction steps (default: the rows of --inputs, or the steps of --truth).")
 @click.option("--truth", "truth_path", type=click.Path(dir_okay=False), default=None,
               help="Data file (.npz) with the true trajectory: adds <state>_true and inside columns.")
+@click.option("--x0-bound", "x0_bound_text", default=None,
+              help="Half-width of the box of possible true initial states around --x0, one number or one "
+                   "per state (e.g. 0.02 or 0.02,0.05): the sound radius then bounds every truth from it.")
 @click.option("--method", default=None, help="Tube method of the certificate (default: its default).")
 @click.option("--level", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=0.95,
               show_default=True, help="Level of the calibrated radius.")
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Output CSV.")
-def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, level, out_path) -> None:
+def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, x0_bound_text, method, level,
+            out_path) -> None:
     """Predict from X0 under the inputs and write t, states, radius (and truth) to OUT."""
     from koopman_uq.data import TrajectorySet
     from koopman_uq.exceptions import ConfigError, DataError, DimensionError
@@ -78,11 +82,20 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, 
         x0 = truth.x[0, 0]
     else:
         raise ConfigError("give the initial state with --x0 (e.g. --x0 -0.1,-0.5) or --truth")
+    x0_set = None
+    if x0_bound_text is not None:
+        from koopman_uq.sets import Box
+
+        x0_set = Box(x0, parse_x0_bound(x0_bound_text, n))
     x_true = None
     if truth is not None:
         if truth.n_steps < T:
             raise DataError(f"--truth has {truth.n_steps} steps, fewer than the {T} predicted")
-        if not np.allclose(truth.x[0, 0], x0, rtol=0, atol=1e-9):
+        if x0_set is not None:
+            if not x0_set.contains(truth.x[0, 0], tol=1e-12):
+                raise DataError(f"the first state {truth.x[0, 0].tolist()} of --truth is outside the box "
+                                f"--x0 {x0.tolist()} +- --x0-bound {x0_set.half_widths.tolist()}")
+        elif not np.allclose(truth.x[0, 0], x0, rtol=0, atol=1e-9):
             raise DataError(f"--x0 {x0.tolist()} is not the first state {truth.x[0, 0].tolist()} of --truth")
         if not np.allclose(truth.u[0, :T], u, rtol=0, atol=1e-9):
             raise DataError("the inputs differ from those of --truth over the prediction; predict with "
@@ -96,13 +109,20 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, method, 
         except ImportError as exc:
             raise ConfigError(f"{model_dir} has a certificate but the certification module cannot be "
                               f"imported ({exc})") from exc
-        radii = prediction_radii(model_dir, model, x0, u, rollout, method=method, level=level)
+        radii = prediction_radii(model_dir, model, x0, u, rollout, method=method, level=level,
+                                 x0_set=x0_set)
     elif method is not None:
         raise ConfigError(f"--method {method} needs a certificate: run `koopman-uq certify --model "
                           f"{model_dir} --data DATA` first")
     text, summary = prediction_csv(rollout.t, rollout.x, model.state_names_, radii, x_true)
     write_text(out_path, text)
     click.echo(f"wrote {out_path}: {T + 1} rows ({T * dt:g} s){summary}")
+    if x0_set is not None and radii:
+        note = (f"note: radius bounds ||x_k - x_hat_k|| for every true initial state in the box --x0 +- "
+                f"{x0_set.half_widths.tolist()} (the prediction starts from --x0)")
+        if "radius_calibrated" not in radii:
+            note += "; no radius_calibrated: the calibrated tubes do not take an initial set"
+        click.echo(note, err=True)
 
 
 def read_inputs(path, m: int) -> np.ndarray:
