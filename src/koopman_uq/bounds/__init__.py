@@ -1,5 +1,6 @@
 """What a network does to a set: certified Lipschitz constants, bounds of the decoder's deviation,
-and the set D of state errors (the decoder applied to the lifted error set).
+the set D of state errors (the decoder applied to the lifted error set), and the lifting's image of
+a box of initial states (`encoder`: tanh encoders; `rbf`: thin-plate RBFs; `lifting`: E_0).
 
 Used by the tubes and the certificate, never the other way round.
 """

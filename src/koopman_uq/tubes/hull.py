@@ -19,6 +19,12 @@ of R_k in every direction needed:
   H4's `decoder_bounds.deviation_bound` over the same pre-activation box (zonotope relaxation of
   tanh). The tightest wins (each is sound on its own).
 
+From a box of true initial states (``x0_set``) the error starts in the lifted initial error set
+E_0 (`bounds.lifting`: zonotopes containing ``lift(x) - lift(x0)`` over the box) and lies in
+``Phi^k E_0 (+) R_k``; the support of ``Phi^k E_0`` in the same directions (exact for each zonotope,
+the least over them) is added to the tables before the decoder bounds, which are unchanged
+(``x_k - x_hat_k = (x_k - dec(lift(x_k))) + (dec(lift(x_k)) - dec(z_hat_k))``, z_hat from the measured x0).
+
 The radius is ``r_max`` plus that bound. Both tables are precomputed up to ``max_steps`` at fit time
 (they do not depend on the prediction for a linear decoder); beyond ``max_steps`` the radius is
 infinite (linear decoder) or ``r_max`` + the decoder's output range (tanh decoder).
