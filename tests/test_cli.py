@@ -192,7 +192,7 @@ def test_bad_data_files_give_one_line_errors(files, tmp_path):
 
 def test_bad_options_and_model_folders(files, tmp_path):
     out = tmp_path / "x"
-    fails("simulate", "--system", "lorenz", "--out", out, match="lorenz")
+    fails("simulate", "--system", "rossler", "--out", out, match="rossler")
     fails("fit", "--data", files / "data.npz", "--model", "gp", "--out", out, match="gp")
     fails("fit", "--data", files / "data.npz", "--model", "edmd", "--kernel", "gauss", "--out", out,
           match="gauss")
@@ -277,7 +277,7 @@ def test_predict_from_an_initial_box_bounds_every_truth_in_it(files, tmp_path):
     common = ("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--signal", "square", "--steps", 5)
     fails(*common, "--x0-bound", "-0.1", "--out", out_csv, match="--x0-bound '-0.1': half-widths must be")
     fails(*common, "--x0-bound", "0.1,0.1,0.1", "--out", out_csv, match="has 3 entries")
-    fails(*common, "--x0-bound", "wide", "--out", out_csv, match="not a number")
+    fails(*common, "--x0-bound", "wide", "--out", out_csv, match="not a comma-separated list of numbers")
     fails(*common, "--x0-bound", "0.1", "--method", "conformal-step", "--out", out_csv,
           match="does not take an initial set")
     fails("predict", "--model", mdir, "--x0", "-0.1,-0.5", "--truth", tmp_path / "corner.npz",
