@@ -59,3 +59,16 @@ def parse_params(items: tuple[str, ...]) -> dict[str, float]:
             raise click.BadParameter(f"{item!r} is not NAME=NUMBER (e.g. rho=1.5)",
                                      param_hint="--param") from None
     return out
+
+
+def parse_x0_bound(text: str, n: int) -> np.ndarray:
+    """``--x0-bound``: one half-width for every state or one per state (comma list) -> ``(n,)``."""
+    from koopman_uq.exceptions import ConfigError, DimensionError
+
+    values = parse_vector(text, "--x0-bound")
+    if values.size not in (1, n):
+        raise DimensionError(f"--x0-bound {text!r} has {values.size} entries; give one (every state) or "
+                             f"{n} (one per state)")
+    if np.any(values < 0):
+        raise ConfigError(f"--x0-bound {text!r}: half-widths must be >= 0 (e.g. 0.02)")
+    return np.broadcast_to(values, (n,)).copy()
