@@ -349,7 +349,8 @@ def _test_task(config):
 
 
 def _heldout_task(name, config, n_trajectories, seed):
-    return st.run_stage(name, st.heldout_stage, config, n_trajectories, seed)
+    body = st.calibration_stage if name == "calibration_data" else st.heldout_stage
+    return st.run_stage(name, body, config, n_trajectories, seed)
 
 
 def _fit_task(spec, seed, data, test, config, progress=None, pretrained=None):

@@ -163,7 +163,7 @@ def test_stage(config: dict) -> Produced:
 
 
 def heldout_stage(config: dict, n_trajectories: int, seed: int) -> Produced:
-    """Fresh trajectories as long as the test (evaluation or calibration). value: TrajectorySet."""
+    """Fresh trajectories as long as the test, on which every model is evaluated. value: TrajectorySet."""
     from koopman_uq.evaluation import heldout_trajectories
     from koopman_uq.systems.vanderpol import VanDerPol
 
@@ -172,6 +172,17 @@ def heldout_stage(config: dict, n_trajectories: int, seed: int) -> Produced:
     record = {"source": "koopman_uq.evaluation.heldout_trajectories", "seed": seed,
               "n_trajectories": ts.n_trajectories, "n_steps": ts.n_steps}
     return Produced(record=record, value=ts)
+
+
+def calibration_stage(config: dict, n_trajectories: int, seed: int) -> Produced:
+    """Fresh calibration trajectories as long as the test: the same function as `koopman-uq certify`
+    without --calibration (`koopman_uq.certify.calibration`). value: TrajectorySet."""
+    from koopman_uq.certify.calibration import simulated_calibration
+    from koopman_uq.systems.vanderpol import VanDerPol
+
+    cal = simulated_calibration(VanDerPol(input_sign=config["data"]["input_sign"]), config["test"]["n_steps"],
+                                seed=seed, n_trajectories=n_trajectories)
+    return Produced(record=cal.record, value=cal.data)
 
 
 # --- fit, certify, evaluate ----------------------------------------------------------------------
@@ -226,6 +237,7 @@ def certify_stage(spec, seed: int, fit: StageOutcome, data: StageOutcome, calibr
 
     c = config["certify"]
     _, train, validation, test_split = data.value
+    record = None
     if c["calibration"] == "test":
         cal = test_split
     elif c["calibration"] == "validation":
@@ -234,11 +246,12 @@ def certify_stage(spec, seed: int, fit: StageOutcome, data: StageOutcome, calibr
         if calibration is None or not calibration.ok:
             raise KoopmanUQError("the calibration trajectories are unavailable: "
                                  + (calibration.error if calibration is not None else "not drawn"))
-        cal = calibration.value
+        cal, record = calibration.value, calibration.record
     model, rollout = fit.value
     x_true, u_test = test.value.x[0], test.value.u[0]
     cert = certify(model, train, validation=validation, calibration=cal, methods=c["methods"] or None,
-                   lipschitz_solver=c["lipschitz_solver"], max_steps=c["max_steps"])
+                   lipschitz_solver=c["lipschitz_solver"], max_steps=c["max_steps"],
+                   calibration_record=record)
     entry: dict[str, Any] = {"seed": seed, "status": FAILED}
     entry.update(certificate_summary(cert))
     parts = []
