@@ -129,3 +129,14 @@ def test_noise_axis_gives_rows_per_level(tmp_path):
     rows = read_rows(result.path)
     assert [r["noise_std"] for r in rows] == ["0.0", "0.05"] and all(r["status"] == "ok" for r in rows)
     assert rows[0]["rmse"] != rows[1]["rmse"]  # the noisy data give another model
+
+
+def test_parquet_beside_the_csv_when_pyarrow_is_importable(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    cfg = load_sweep(_write(tmp_path, TINY))
+    cfg["grid"].update(sizes=[8], seeds=[0])
+    result = run_sweep(cfg, tmp_path / "out")
+    assert result.parquet
+    table = pq.read_table(result.path / "results.parquet")
+    assert table.num_rows == 2 and table.column_names == list(COLUMNS)
+    assert table.column("rmse").to_pylist() == [float(r["rmse"]) for r in read_rows(result.path)]
