@@ -140,3 +140,16 @@ def test_parquet_beside_the_csv_when_pyarrow_is_importable(tmp_path):
     table = pq.read_table(result.path / "results.parquet")
     assert table.num_rows == 2 and table.column_names == list(COLUMNS)
     assert table.column("rmse").to_pylist() == [float(r["rmse"]) for r in read_rows(result.path)]
+
+
+def test_unreachable_scheduler_leaves_no_folder(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    cfg = _write(tmp_path, TINY)
+    assert main(["sweep", "--config", str(cfg), "--out", str(tmp_path / "o"), "--no-progress",
+                 "--scheduler", address]) == 2
+    err = capsys.readouterr().err.strip()
+    assert address in err and len(err.splitlines()) == 1 and not (tmp_path / "o").exists()

@@ -277,7 +277,7 @@ def session(workers: int | None = None, scheduler: str | None = None, threads: i
     from distributed import Client, LocalCluster
 
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR,
+                           dashboard_address="127.0.0.1:0", memory_limit=0, silence_logs=logging.ERROR,
                            env={k: str(threads) for k in _THREAD_ENV})
     try:
         with Client(cluster, set_as_default=False) as client:

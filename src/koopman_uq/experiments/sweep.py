@@ -15,6 +15,7 @@ from its exact initial state and compares with its exact states, so coverage is 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import hashlib
@@ -316,7 +317,6 @@ def run_sweep(cfg: dict, out: str | Path, *, workers: int | None = 1, scheduler:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a folder; choose another DIR")
-    out.mkdir(parents=True, exist_ok=True)
     grid = cells(cfg)
     wanted = {c.key: c for c in grid}
     # rows of earlier runs: kept if their cell is in this grid with the same settings and finished
@@ -331,14 +331,17 @@ def run_sweep(cfg: dict, out: str | Path, *, workers: int | None = 1, scheduler:
     done = {k: v for k, v in done.items() if {r["method"] for r in v} == methods}
     todo = [c for c in grid if c.key not in done]
     rows: dict[tuple, list[dict]] = dict(done)
-    write_json(out / MANIFEST, {"tool": "koopman-uq sweep", "config": cfg, "n_cells": len(grid),
-                                "skipped": len(grid) - len(todo), "complete": False})
     n_done = len(grid) - len(todo)
-    if progress is not None:
-        progress(n_done, len(grid), "resumed" if n_done else "start")
     info = {"kind": "in-process", "workers": 1}
-    if todo:
-        with engine.session(workers=workers, scheduler=scheduler) as eng:
+    with contextlib.ExitStack() as stack:
+        # connect first: a bad --scheduler leaves no trace in the folder
+        eng = stack.enter_context(engine.session(workers=workers, scheduler=scheduler)) if todo else None
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / MANIFEST, {"tool": "koopman-uq sweep", "config": cfg, "n_cells": len(grid),
+                                    "skipped": n_done, "complete": False})
+        if progress is not None:
+            progress(n_done, len(grid), "resumed" if n_done else "start")
+        if eng is not None:
             info = eng.describe()
             handles = [eng.submit(run_cell, c, cfg, key=f"sweep-{c.system}-{c.model}-{c.size}") for c in todo]
             for handle in eng.as_completed(handles):
