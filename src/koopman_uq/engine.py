@@ -194,9 +194,6 @@ class Engine:
             return value
         return self.client.scatter(value, broadcast=True, hash=False)
 
-    def result(self, handle) -> Any:
-        return handle.result()
-
     def gather(self, handles: Sequence) -> list:
         """The values of ``handles``, in order (the first failing task's exception is raised)."""
         if self.client is None:
@@ -222,10 +219,6 @@ class Engine:
         """``[fn(item, *args, **kwargs) for item in items]``, as tasks on the engine's workers."""
         items = list(items)
         return self.gather([self.submit(fn, item, *args, **kwargs) for item in items])
-
-    def cancel(self, handles: Iterable) -> None:
-        if self.client is not None:
-            self.client.cancel(list(handles))
 
 
 _KEYS = iter(range(1 << 62))
