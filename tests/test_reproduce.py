@@ -256,3 +256,27 @@ def test_a_lost_task_is_a_failed_stage_and_so_are_its_dependents(tmp_path, monke
     results = _results(result.path)
     assert results["models"]["edmd-r2logr"]["seeds"]["0"]["status"] == "ok"
     assert results["models"]["edmd-r2logr"]["certification"]["0"]["status"] == "failed"
+
+
+def _config_section(config):
+    return {"n_trajectories": config["data"]["n_trajectories"]}
+
+
+def _model_section(config, spec, seed, model, cert):
+    return {"kind": model.kind, "methods": sorted(cert.methods)}
+
+
+def test_extra_sections_run_as_tasks_into_results(tmp_path, monkeypatch):
+    from koopman_uq.experiments import pipeline
+
+    monkeypatch.setattr(pipeline, "SECTIONS", [
+        pipeline.Section("extra", _config_section),
+        pipeline.Section("closed_loop", _model_section, model=True, select=lambda s: s.kind == "edmd"),
+        pipeline.Section("off", _config_section, enabled=lambda c: False)])
+    c = _tiny_config(methods=["hull"])
+    result = run_reproduction(c, tmp_path / "run", workers=1)
+    assert result.ok, result.failures
+    results = _results(result.path)
+    assert results["extra"] == {"n_trajectories": c["data"]["n_trajectories"]}
+    assert results["closed_loop"] == {"model": "edmd-r2logr", "seed": 0, "kind": "edmd", "methods": ["hull"]}
+    assert "off" not in results and "closed_loop/edmd-r2logr/seed0" in results["stages"]

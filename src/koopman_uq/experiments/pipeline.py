@@ -401,6 +401,38 @@ def _pretraining_sources(specs: list[ModelSpec]) -> dict[tuple[str, int], tuple[
     return out
 
 
+@dataclass(frozen=True)
+class Section:
+    """An extra part of the reproduction, run as a task, whose record becomes ``results[key]``.
+
+    ``compute(config)``, or with ``model=True`` ``compute(config, spec, seed, model, certificate)`` on
+    the first certified (spec, seed) that ``select(spec)`` accepts; a module-level function (it may run
+    on another machine) that returns a JSON-able record. ``enabled(config)`` says whether the run has
+    it. The stage is named ``key`` (``key/<spec>/seed<k>`` with a model); a failure is recorded there.
+    """
+
+    key: str
+    compute: Callable
+    enabled: Callable[[dict], bool] = field(default=lambda config: True)
+    model: bool = False
+    select: Callable[[ModelSpec], bool] = field(default=lambda spec: True)
+
+
+# --- hooks: the extra sections of other issues, one line each (``SECTIONS.append(Section(...))``) ---
+SECTIONS: list[Section] = []
+# --- end of hooks ---
+
+
+def _section_task(name, compute, config, *model_args):
+    if model_args:
+        spec, seed, fit, cert = model_args
+        if not cert.ok:
+            return st.skipped(name, "no certificate for this model")
+        return st.run_stage(name, lambda: st.Produced(record=compute(config, spec, seed, fit.value[0],
+                                                                     cert.value)))
+    return st.run_stage(name, lambda: st.Produced(record=compute(config)))
+
+
 def _fit_cost(spec: ModelSpec) -> int:
     """A rough relative cost of one fit: the scheduler starts the longest first (shorter tail)."""
     if spec.kind != "autoencoder":
@@ -422,6 +454,7 @@ class _Graph:
         self.fit_progress = fit_progress if not eng.distributed else None
         self.specs = model_specs(config)
         self.ledger = _Ledger()
+        self.order: list[str] = []  # stage names in the graph's order
         self.outcomes: dict[str, StageOutcome] = {}  # without values (those are written or passed on)
         self.fit_info: dict[str, dict] = {}
         self.arrays: dict[str, np.ndarray] = {}
@@ -452,6 +485,7 @@ class _Graph:
                 self._finish(st.skipped(name, "data or test trajectory unavailable"))
                 order.append(name)
         del data, test
+        self.order = order
         for name in order:
             self.ledger.add(self.outcomes[name])
         self._save_arrays()
@@ -494,6 +528,12 @@ class _Graph:
                                      cc["calibration_seed"], key="calibration_data", priority=1000)
             tasks.append(calibration)
             order.append("calibration_data")
+        sections: dict[tuple[str, int], list[Section]] = {}  # model sections: on the first selected model
+        for section in SECTIONS:
+            where = next(((s.name, seed) for s in self.specs if section.model and section.enabled(c)
+                          and section.select(s) for seed in s.certify_seeds), None)
+            if where is not None:
+                sections.setdefault(where, []).append(section)
         for spec in self.specs:
             for seed in spec.certify_seeds:
                 name = f"certify/{spec.name}/seed{seed}"
@@ -507,7 +547,17 @@ class _Graph:
                     tasks.append(eng.submit(_evaluate_task, spec, seed, fit, cert, heldout, c, key=name,
                                             priority=3000))
                     order.append(name)
+                for section in sections.get((spec.name, seed), ()):
+                    name = f"{section.key}/{spec.name}/seed{seed}"
+                    tasks.append(eng.submit(_section_task, name, section.compute, c, spec, seed, fit, cert,
+                                            key=name, priority=1500))
+                    order.append(name)
                 del cert, fit
+        for section in SECTIONS:
+            if section.enabled(c) and not section.model:
+                tasks.append(eng.submit(_section_task, section.key, section.compute, c, key=section.key,
+                                        priority=1500))
+                order.append(section.key)
         del fits, heldout, calibration
         self._collect(tasks, order)
         return order
@@ -596,6 +646,13 @@ class _Graph:
             o = self.outcomes.get(key)
             if o is not None and o.ok:
                 results[key] = o.record
+        for name in self.order:  # the sections, in the graph's order
+            key, o = name.split("/", 1)[0], self.outcomes[name]
+            if any(key == s.key for s in SECTIONS):
+                rest = name.split("/")
+                where = {"model": rest[1], "seed": int(rest[2][4:])} if len(rest) == 3 else {}
+                results[key] = ({**where, **o.record} if o.ok and isinstance(o.record, dict) else
+                                o.record if o.ok else {**where, "status": o.status, "error": o.error})
         results["stages"] = {k: dict(v) for k, v in self.ledger.status.items()}
         results["failures"] = self.ledger.failures
         return results
@@ -681,5 +738,6 @@ def _summary(seeds: dict, horizons_s) -> dict:
     return summary
 
 
-__all__ = ["ModelSpec", "RunResult", "model_specs", "run_reproduction", "trajectory_metrics", "jsonable",
-           "as_array", "certificate_summary", "tube_summary", "environment", "KoopmanUQError", "NO_SET"]
+__all__ = ["SECTIONS", "ModelSpec", "RunResult", "Section", "model_specs", "run_reproduction",
+           "trajectory_metrics", "jsonable", "as_array", "certificate_summary", "tube_summary", "environment",
+           "KoopmanUQError", "NO_SET"]
