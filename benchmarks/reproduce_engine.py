@@ -26,19 +26,20 @@ from pathlib import Path
 RUN = """
 import sys
 from koopman_uq.experiments import load_config, run_reproduction
-config = load_config(sys.argv[1] or None)
+config = load_config(sys.argv[1] or None, quick=sys.argv[4] == "1")
 kw = {} if sys.argv[3] == "baseline" else {"workers": int(sys.argv[3])}
 run_reproduction(config, sys.argv[2], **kw)
 """
 
 
-def run(label: str, config: str, out: Path, src: str | None, workers: str) -> dict:
+def run(label: str, config: str, out: Path, src: str | None, workers: str, quick: bool) -> dict:
     env = dict(os.environ)
     if src is not None:
         env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", RUN, config or "", str(out), workers], env=env, check=True,
+    subprocess.run([sys.executable, "-c", RUN, config or "", str(out), workers, "1" if quick else "0"],
+                   env=env, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -58,6 +59,7 @@ def main() -> None:
     ap.add_argument("--config", default="", help="TOML merged over the packaged paper.toml")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="the [quick] sections (like reproduce --quick)")
     args = ap.parse_args()
     print(f"load at start {os.getloadavg()}; cores {len(os.sched_getaffinity(0))}; "
           f"config {args.config or 'default'}")
@@ -66,7 +68,7 @@ def main() -> None:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for label, src, workers in variants:
-            reps = [run(label, args.config, Path(tmp) / f"{workers}-{i}", src, workers)
+            reps = [run(label, args.config, Path(tmp) / f"{workers}-{i}", src, workers, args.quick)
                     for i in range(args.repeats)]
             med = {k: statistics.median(r[k] for r in reps) for k in ("wall", "cpu", "peak_mib")}
             results.append({**reps[0], **med})
