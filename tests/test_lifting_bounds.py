@@ -99,14 +99,15 @@ def test_the_three_network_methods_rank_as_expected_on_average():
     assert mean["interval"] > 2.0 and mean["crown"] < 1.5  # intervals lose the correlation
 
 
+@pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("kernel", ["r2logr", "rlogr"])
 @pytest.mark.parametrize("method", RBF_METHODS)
-def test_rbf_bounds_contain_every_sample(kernel, method):
+def test_rbf_bounds_contain_every_sample(kernel, method, n):
     rng = np.random.default_rng(7)
-    lift = RBFLift(n_centers=40, kernel=kernel, random_state=2).fit(np.zeros((1, 2)))
+    lift = RBFLift(n_centers=40, kernel=kernel, random_state=2).fit(np.zeros((1, n)))
     for hw in (1e-3, 0.05, 0.3, 1.5):  # large boxes contain centres (no gradient there)
-        c = rng.uniform(-1, 1, 2)
-        h = np.array([hw, 0.7 * hw])
+        c = rng.uniform(-1, 1, n)
+        h = hw * np.linspace(1.0, 0.6, n)
         Y = lift.transform(_samples(rng, c, h))
         _assert_encloses(rbf_bound(lift, c, h, method), Y, rng)
 

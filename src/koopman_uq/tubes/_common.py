@@ -159,17 +159,19 @@ def initial_set_support(E0, Phi: np.ndarray, G0: np.ndarray, n_steps: int) -> tu
 
 
 def initial_set_norms(E0, Phi: np.ndarray, n_steps: int) -> np.ndarray:
-    """Sound upper bounds ``(n_steps+1,)`` on ``max ||e||_2`` over ``Phi^k E_0`` (least over the
-    zonotopes of the `LiftedInitialSet`)."""
-    from koopman_uq.sets import Zonotope
-
+    """Sound upper bounds ``(n_steps+1,)`` on ``max ||e||_2`` over ``Phi^k E_0``: per zonotope
+    ``c + G xi`` the lesser of the box-hull corner ``|| |c| + |G| 1 ||`` and ``||c|| + sum_j ||g_j||``
+    (O(N p) per step; these sets have more generators than an exact vertex search allows), and the
+    least over the zonotopes of the `LiftedInitialSet`."""
     out = np.full(n_steps + 1, np.inf)
     for Z in E0.zonotopes:
         c, G = np.array(Z.center), np.array(Z.generators)
         for k in range(n_steps + 1):
             if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
                 break  # Phi's powers overflowed: no bound from here on
-            out[k] = min(out[k], Zonotope(c, G).norm2_upper() * (1 + 1e-12))
+            box = np.linalg.norm(np.abs(c) + np.abs(G).sum(axis=1))
+            cols = np.linalg.norm(c) + np.linalg.norm(G, axis=0).sum()
+            out[k] = min(out[k], min(box, cols) * (1 + 1e-12))
             with np.errstate(over="ignore", invalid="ignore"):
                 c, G = Phi @ c, Phi @ G
     return out
