@@ -151,3 +151,24 @@ def test_certificate_passes_the_initial_set_on(world):
     assert np.all(with_box >= without) and with_box[0] > without[0]
     with pytest.raises(ConfigError, match="does not take an initial set"):
         cert.radii(model, X0, u, roll, method="conformal-step", x0_set=box)
+
+
+@pytest.mark.parametrize("name", SOUND_METHODS)
+def test_a_zero_width_box_gives_the_point_tube_and_an_offset_box_still_covers(world, name):
+    data, u, truth, models = world
+    model = models["ae"]
+    train = _with(data, truth)
+    tube = _fit(name, model, train, calibration=train)
+    roll = model.predict(X0, u)
+    r0 = tube.radius(model, X0, u, roll).radius
+    rz = tube.radius(model, X0, u, roll, x0_set=Box(X0, np.zeros(2))).radius
+    finite = np.isfinite(r0)
+    np.testing.assert_allclose(rz[finite], r0[finite], rtol=1e-6, atol=1e-9)
+    # the measured x0 need not be the box centre (nor in it): truths from a box beside it
+    centre = X0 + np.array([0.6, -0.4]) * HALF
+    inside = np.all(np.abs(truth.x[:, 0] - centre) <= 0.5 * HALF, axis=1)
+    r = tube.radius(model, X0, u, roll, x0_set=Box(centre, 0.5 * HALF)).radius
+    err = np.linalg.norm(truth.x[inside] - roll.x[None], axis=2)
+    covered = _covered_steps(tube, model, truth.subset(np.flatnonzero(inside)))
+    ok = covered & np.isfinite(r)[None]
+    assert inside.sum() > 1000 and not np.any((err > r[None] * (1 + 1e-9) + 1e-12) & ok)

@@ -19,10 +19,14 @@ input normalisation folded into ``W_0``, ``b_0``: `AutoencoderKoopman.encoder_ne
 
 Why not a library: ``bound-propagation`` 0.4.7 (PyPI) installs with torch 2.13 and covers tanh, but
 it works in torch float32 with no outward rounding, cannot take the EDMD lifting (thin-plate RBFs),
-and returns per-output intervals (bounds), not the affine dependence on the input that the tubes
-carry through Phi; auto_LiRPA does not install with torch 2.13. These relaxations are ~150 lines
-of numpy in float64 with every interval rounded outward (`_affine.affine_slack`); the measured
-comparison is in ``benchmarks/initial_sets.py``.
+and returns per-output intervals, not the affine dependence on the input that the tubes carry
+through Phi; auto_LiRPA does not install with torch 2.13. Measured on an AE60 encoder
+(``benchmarks/initial_sets.py``, half-widths 0.01-0.3): its CROWN gave the same widths as this one
+(1.001-1.026x the sampled hull) in 9-14 ms against 5-7 ms here (0.3 ms for the zonotope, within
+0.2% of it). These relaxations are ~200 lines of numpy in float64; every computed interval is
+widened by a-priori bounds of the float64 rounding (`_affine.affine_slack`; the back-substitution's
+by a generous multiple of it): outward rounding by estimate, not directed-rounding interval
+arithmetic.
 """
 
 from __future__ import annotations
