@@ -43,6 +43,12 @@ class LiftedInitialSet:
     box: Box
     time_s: float
 
+    @property
+    def zonotope(self) -> Zonotope:
+        """The single enclosure with the narrowest box hull (the intersection is tighter still)."""
+        widths = [float(np.abs(Z.generators).sum()) for Z in self.zonotopes]
+        return self.zonotopes[int(np.argmin(widths))]
+
     def support(self, D: np.ndarray) -> np.ndarray:
         """Upper bound ``(K,)`` on ``max_{e in E_0} d . e`` for directions ``D (K, N)``."""
         return np.min([Z.support(D) for Z in self.zonotopes], axis=0)
