@@ -182,8 +182,10 @@ def test_lifted_initial_set_contains_every_lifted_error_for_every_method(kind):
             E0 = lifted_initial_set(model, x0, box, method=method, splits=splits)
             assert np.all(E >= E0.lower - tol) and np.all(E <= E0.upper + tol)
             assert np.all((E @ D.T).max(axis=0) <= E0.support(D) + tol)
-            for Z in E0.zonotopes + (E0.zonotope,):
-                assert np.all((E @ D.T).max(axis=0) <= Z.support(D) + tol)
+            for enc in E0.enclosures + (E0.zonotope,):  # zonotopes and unions of pieces
+                assert np.all((E @ D.T).max(axis=0) <= enc.support(D) + tol)
+                if hasattr(enc, "support_pair"):
+                    assert np.all((E @ D.T).min(axis=0) >= enc.support_pair(D)[1] - tol)
     # splitting tightens the interval bound; the auto choice is within 10% of the sampled hull
     one = lifted_initial_set(model, x0, box, method=lifting_methods(model)[0], splits=1)
     eight = lifted_initial_set(model, x0, box, method=lifting_methods(model)[0], splits=8)

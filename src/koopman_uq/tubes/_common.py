@@ -139,21 +139,27 @@ def initial_error_set(model, x0: np.ndarray, x0_set):
 def initial_set_support(E0, Phi: np.ndarray, G0: np.ndarray, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Support of ``Phi^k E_0`` in the directions ``G0 (q, N)``, k = 0..n_steps.
 
-    ``E_0`` is a `LiftedInitialSet` (several zonotopes, each containing it): the exact support of
-    each, and the least over them. Returns ``hi, lo`` of shape ``(n_steps+1, q)``, bounds on the max
-    and min of ``G0[r] @ e`` over it. The directions are carried as ``g_k = Phi^T g_{k-1}`` like
-    `tubes.hull.hull_support_table`, so the sum with the residual tube's table bounds the support of
-    ``Phi^k E_0 (+) R_k``.
+    ``E_0`` is a `LiftedInitialSet` (several enclosures, each containing it): the exact support of
+    each (a zonotope, or a union of zonotopes), and the least over them. Returns ``hi, lo`` of shape
+    ``(n_steps+1, q)``, bounds on the max and min of ``G0[r] @ e`` over it. The directions are carried
+    as ``g_k = Phi^T g_{k-1}`` like `tubes.hull.hull_support_table`, so the sum with the residual
+    tube's table bounds the support of ``Phi^k E_0 (+) R_k``.
     """
+    from koopman_uq.sets import Zonotope
+
     G = np.asarray(G0, dtype=float)
     hi = np.full((n_steps + 1, G.shape[0]), np.inf)
     lo = np.full_like(hi, -np.inf)
     for k in range(n_steps + 1):
-        for Z in E0.zonotopes:
-            mid = G @ Z.center
-            rad = np.abs(G @ Z.generators).sum(axis=1)
-            np.minimum(hi[k], mid + rad, out=hi[k])
-            np.maximum(lo[k], mid - rad, out=lo[k])
+        for enc in E0.enclosures:
+            if isinstance(enc, Zonotope):
+                mid = G @ enc.center
+                rad = np.abs(G @ enc.generators).sum(axis=1)
+                e_hi, e_lo = mid + rad, mid - rad
+            else:
+                e_hi, e_lo = enc.support_pair(G)
+            np.minimum(hi[k], e_hi, out=hi[k])
+            np.maximum(lo[k], e_lo, out=lo[k])
         G = G @ Phi
     return hi, lo
 
@@ -161,11 +167,16 @@ def initial_set_support(E0, Phi: np.ndarray, G0: np.ndarray, n_steps: int) -> tu
 def initial_set_norms(E0, Phi: np.ndarray, n_steps: int) -> np.ndarray:
     """Sound upper bounds ``(n_steps+1,)`` on ``max ||e||_2`` over ``Phi^k E_0``: per zonotope
     ``c + G xi`` the lesser of the box-hull corner ``|| |c| + |G| 1 ||`` and ``||c|| + sum_j ||g_j||``
-    (O(N p) per step; these sets have more generators than an exact vertex search allows), and the
-    least over the zonotopes of the `LiftedInitialSet`."""
+    (O(N p) per step; these sets have more generators than an exact vertex search allows), per union
+    of zonotopes the same per piece (`ZonotopeUnion.norm_bounds`), and the least over the enclosures."""
+    from koopman_uq.sets import Zonotope
+
     out = np.full(n_steps + 1, np.inf)
-    for Z in E0.zonotopes:
-        c, G = np.array(Z.center), np.array(Z.generators)
+    for enc in E0.enclosures:
+        if not isinstance(enc, Zonotope):
+            np.minimum(out, enc.norm_bounds(Phi, n_steps), out=out)
+            continue
+        c, G = np.array(enc.center), np.array(enc.generators)
         for k in range(n_steps + 1):
             if not (np.all(np.isfinite(c)) and np.all(np.isfinite(G))):
                 break  # Phi's powers overflowed: no bound from here on
