@@ -172,3 +172,28 @@ def test_a_zero_width_box_gives_the_point_tube_and_an_offset_box_still_covers(wo
     covered = _covered_steps(tube, model, truth.subset(np.flatnonzero(inside)))
     ok = covered & np.isfinite(r)[None]
     assert inside.sum() > 1000 and not np.any((err > r[None] * (1 + 1e-9) + 1e-12) & ok)
+
+
+@pytest.mark.parametrize("kind", ["edmd", "ae"])
+def test_support_and_norm_bounds_of_phi_powers_of_the_initial_set_hold_for_samples(world, kind):
+    """tubes._common's streams of Phi^k E_0 (every enclosure: zonotopes and unions of pieces)."""
+    from koopman_uq.bounds.lifting import lifted_initial_set
+    from koopman_uq.tubes._common import initial_set_norms, initial_set_support
+
+    model = world[3][kind]
+    rng = np.random.default_rng(3)
+    box = Box(X0, 2 * HALF)
+    E = model.lift(X0 + box.half_widths * rng.uniform(-1, 1, (N_TRUTHS, 2))) - model.lift(X0)
+    E0 = lifted_initial_set(model, X0, box)
+    assert any(type(e).__name__ == "ZonotopeUnion" for e in E0.enclosures)
+    N = E.shape[1]
+    Phi = np.asarray(model.A_, dtype=float)
+    G0 = rng.normal(size=(7, N))
+    hi, lo = initial_set_support(E0, Phi, G0, 6)
+    norms = initial_set_norms(E0, Phi, 6)
+    P = np.eye(N)
+    for k in range(7):
+        proj = E @ P.T @ G0.T
+        assert np.all(proj.max(axis=0) <= hi[k] + 1e-9) and np.all(proj.min(axis=0) >= lo[k] - 1e-9)
+        assert np.linalg.norm(E @ P.T, axis=1).max() <= norms[k] * (1 + 1e-9)
+        P = Phi @ P

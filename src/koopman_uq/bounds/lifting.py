@@ -45,25 +45,34 @@ class ZonotopeUnion:
 
     def support_pair(self, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(max, min)`` of ``d . e`` over the union for directions ``D (K, N)``, each ``(K,)``."""
+        P, N, n = self.G_in.shape
         mid = D @ self.centers.T  # (K, P)
-        r = np.abs(np.einsum("kN,pNn->kpn", D, self.G_in)).sum(axis=2) + np.abs(D) @ self.rad.T
+        lin = (D @ self._G_flat()).reshape(D.shape[0], P, n)  # one BLAS product for all pieces
+        r = np.abs(lin).sum(axis=2) + np.abs(D) @ self.rad.T
         return (mid + r).max(axis=1), (mid - r).min(axis=1)
 
     def support(self, D: np.ndarray) -> np.ndarray:
         return self.support_pair(D)[0]
 
+    def _G_flat(self) -> np.ndarray:
+        """``G_in`` as one ``(N, P n)`` matrix (pieces side by side)."""
+        P, N, n = self.G_in.shape
+        return self.G_in.transpose(1, 0, 2).reshape(N, P * n)
+
     def norm_bounds(self, Phi: np.ndarray, n_steps: int) -> np.ndarray:
         """Upper bounds ``(n_steps+1,)`` on ``max ||Phi^k e||_2`` over the union: per piece the lesser
         of its box-hull corner and ``||c|| + sum_j ||g_j||``, the largest over the pieces."""
-        P = np.eye(Phi.shape[0])
+        n_p, N, n = self.G_in.shape
+        Gf = self._G_flat()
+        P = np.eye(N)
         out = np.full(n_steps + 1, np.inf)
         for k in range(n_steps + 1):
             if not np.all(np.isfinite(P)):
                 break  # Phi's powers overflowed: no bound from here on
             c = self.centers @ P.T  # (pieces, N)
-            G = np.einsum("ij,pjn->pin", P, self.G_in)
-            box = np.linalg.norm(np.abs(c) + np.abs(G).sum(axis=2) + self.rad @ np.abs(P).T, axis=1)
-            cols = (np.linalg.norm(c, axis=1) + np.linalg.norm(G, axis=1).sum(axis=1)
+            G = (P @ Gf).reshape(N, n_p, n)
+            box = np.linalg.norm(np.abs(c) + np.abs(G).sum(axis=2).T + self.rad @ np.abs(P).T, axis=1)
+            cols = (np.linalg.norm(c, axis=1) + np.linalg.norm(G, axis=0).sum(axis=1)
                     + self.rad @ np.linalg.norm(P, axis=0))
             out[k] = float(np.minimum(box, cols).max()) * (1 + 1e-12)
             with np.errstate(over="ignore", invalid="ignore"):
