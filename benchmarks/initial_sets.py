@@ -35,8 +35,11 @@ from koopman_uq.tubes.base import SOUND, TUBE_METHODS, tube_method_class
 
 
 def _median_time(fn, *args, repeats=3, **kwargs):
+    from koopman_uq.tubes import reach
+
     times, out = [], None
     for _ in range(repeats):
+        reach._CACHE.clear()  # the reach tube caches its reach sets: time the computation
         t0 = time.perf_counter()
         out = fn(*args, **kwargs)
         times.append(time.perf_counter() - t0)
