@@ -152,3 +152,21 @@ def test_refuses_to_replace_a_folder_that_is_not_a_run(tmp_path):
         run_reproduction(_tiny_config(), keep)
     assert (keep / "thesis.tex").read_text() == "precious"
     assert main(["reproduce", "--quick", "--out", str(keep), "--no-progress"]) == 2
+
+
+def test_reproduce_calibrates_with_the_function_certify_uses(quick_run):
+    # `koopman-uq certify` without --calibration and `reproduce` draw calibration trajectories with one
+    # function (certify/calibration.py): same system, seed, count and length give the same record
+    from koopman_uq.certify.calibration import simulated_calibration
+    from koopman_uq.systems import VanDerPol
+
+    out, _ = quick_run
+    results = _results(out)
+    c = load_config(quick=True)
+    expected = simulated_calibration(VanDerPol(input_sign=c["data"]["input_sign"]), c["test"]["n_steps"],
+                                     seed=c["certify"]["calibration_seed"],
+                                     n_trajectories=c["certify"]["calibration_trajectories"]).record
+    assert results["calibration_data"] == expected
+    model_dir = results["models"]["edmd-r2logr"]["seeds"]["0"]["model_dir"]
+    cert = json.loads((out / model_dir / "certificate.json").read_text())
+    assert cert["splits"]["calibration_data"] == expected
