@@ -127,3 +127,15 @@ def test_certify_cli_holds_out_measured_data_and_predict_says_where_calibration_
     rc, _, err = run("certify", "--model", d / "m", "--data", d / "measured.npz", "--calibration-source",
                      "simulated", "--no-progress")
     assert rc != 0 and len(err.strip().splitlines()) == 1 and "no simulator" in err
+
+
+def test_simulated_calibration_carries_the_datas_process_noise():
+    sys_ = make_system("vanderpol")
+    data = random_dataset(sys_, seed=0, n_trajectories=30, n_steps=10, process_noise=0.002)
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 50, n_trajectories=20)
+    clean = simulated_calibration(sys_, 50, n_trajectories=20)
+    assert cal.record["process_noise"] == [0.002, 0.002] and "process_noise" not in clean.record
+    np.testing.assert_array_equal(cal.data.x[:, 0], clean.data.x[:, 0])
+    np.testing.assert_array_equal(cal.data.u, clean.data.u)
+    w = np.abs(cal.data.x - clean.data.x)
+    assert 0 < w.max() < 0.002 * 50

@@ -28,18 +28,20 @@ HORIZON_THRESHOLD = 1.0
 
 def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int = 0, system=None,
                          dt: float = 0.01, x0_box=None, input_box=None,
-                         period_range: tuple[float, float] = (0.2, 1.2)) -> TrajectorySet:
+                         period_range: tuple[float, float] = (0.2, 1.2), process_noise=None) -> TrajectorySet:
     """Fresh trajectories of ``system`` (default ``VanDerPol()``) in its data domain: x0 uniform in
     ``x0_box``; the first half under square waves switching between the corners of ``input_box``
     (per input: period uniform in ``period_range`` seconds, phase uniform in one period), the rest
     under i.i.d. inputs uniform in ``input_box``. The boxes default to the system's (``system.x0_box``,
-    ``system.input_box``; ``[-1, 1]^2`` and ``[-1, 1]`` for Van der Pol). Seeded by ``seed``
-    (independent streams for states, periods/phases and random inputs).
+    ``system.input_box``; ``[-1, 1]^2`` and ``[-1, 1]`` for Van der Pol). ``process_noise`` (half-widths
+    W, scalar or ``(n,)``) adds uniform disturbances after every step, as `simulate` does. Seeded by
+    ``seed`` (independent streams for states, periods/phases, random inputs and process noise).
 
     Returns x ``(n_trajectories, n_steps+1, n)``, u ``(n_trajectories, n_steps, m)``, with the
     provenance record of the system when it has a name.
     """
     from koopman_uq.systems.base import simulate
+    from koopman_uq.systems.noise import noise_rng
     from koopman_uq.systems.registry import system_record
     from koopman_uq.systems.signals import box_square_wave, uniform_random
     from koopman_uq.systems.vanderpol import VanDerPol
@@ -66,7 +68,8 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
             u[i, :, j] = box_square_wave(T + shift, dt, box_j, kind="period", period=period)[shift:, 0]
     if nt > n_sq:
         u[n_sq:] = uniform_random(np.random.default_rng(s_u), nt - n_sq, T, m, u_low, u_high)
-    data = simulate(system, x0, u, dt)
+    rng_w = None if process_noise is None else noise_rng(seed, "process")
+    data = simulate(system, x0, u, dt, process_noise=process_noise, rng=rng_w)
     if system.name is None:
         return data
     return data._replace(system=system_record(system, dt, signal="heldout (square waves and random)",

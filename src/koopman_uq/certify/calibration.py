@@ -59,19 +59,22 @@ def default_steps(data_steps: int) -> int:
 
 
 def simulated_calibration(system, n_steps: int, seed: int = CALIBRATION_SEED,
-                          n_trajectories: int = CALIBRATION_TRAJECTORIES,
-                          dt: float = 0.01) -> CalibrationData:
+                          n_trajectories: int = CALIBRATION_TRAJECTORIES, dt: float = 0.01,
+                          process_noise=None) -> CalibrationData:
     """``n_trajectories`` fresh trajectories of ``system`` in its domain, ``n_steps`` steps of ``dt``
-    (`heldout_trajectories`, seeded by ``seed``)."""
+    (`heldout_trajectories`, seeded by ``seed``), with the data's process noise when it had some (it
+    is part of the dynamics the tubes must cover; measurement noise is declared to certify apart)."""
     from koopman_uq.evaluation import heldout_trajectories
 
     data = heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,
-                                dt=dt)
+                                dt=dt, process_noise=process_noise)
     record = {"source": "simulated", "system": system.name, "params": dict(system.params),
               "x0_box": [b.tolist() for b in system.x0_box],
               "input_box": [b.tolist() for b in system.input_box], "seed": int(seed),
               "inputs": _SIGNALS, "function": "koopman_uq.evaluation.heldout_trajectories",
               "n_trajectories": data.n_trajectories, "n_steps": data.n_steps}
+    if process_noise is not None:
+        record["process_noise"] = data.noise["process_noise"].tolist()
     return CalibrationData(data, record)
 
 
@@ -105,8 +108,8 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
                     data_name: str = "the data file") -> CalibrationData:
     """Simulated calibration where ``system_record`` (the model's data provenance) rebuilds a
     simulator, held out from ``data`` otherwise (``source="auto"``); ``"simulated"`` fails with the
-    reason when it cannot, ``"heldout"`` never simulates. Simulated trajectories are ``n_steps`` long
-    and drawn at the data's dt."""
+    reason when it cannot, ``"heldout"`` never simulates. Simulated trajectories are ``n_steps`` long,
+    drawn at the data's dt and with the data's process noise (``data.noise["process_noise"]``)."""
     from koopman_uq.systems.registry import system_from_record
 
     if source not in SOURCES:
@@ -124,7 +127,7 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
                 raise ConfigError(f"the recorded system has n={system.n_states}, m={system.n_inputs} but "
                                   f"the data n={data.n_states}, m={data.n_inputs}; pass --calibration FILE")
             return simulated_calibration(system, n_steps, seed=seed, n_trajectories=n_trajectories,
-                                         dt=data.dt)
+                                         dt=data.dt, process_noise=data.noise.get("process_noise"))
     cal = heldout_calibration(data, fractions, split_seed, name=data_name)
     cal.record["why_not_simulated"] = why_not
     logger.info("calibrating on %d held-out trajectories of %s (%s)", cal.data.n_trajectories, data_name,
