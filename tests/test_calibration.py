@@ -139,3 +139,20 @@ def test_simulated_calibration_carries_the_datas_process_noise():
     np.testing.assert_array_equal(cal.data.u, clean.data.u)
     w = np.abs(cal.data.x - clean.data.x)
     assert 0 < w.max() < 0.002 * 50
+
+
+def test_a_users_module_function_is_simulated_for_calibration(tmp_path, monkeypatch):
+    (tmp_path / "kuq_cal_user.py").write_text(
+        "import numpy as np\n\ndef f(t, x, u, p):\n"
+        "    return np.stack([x[..., 1], -x[..., 0] + u[..., 0]], axis=-1)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert run("simulate", "--system", "kuq_cal_user:f", "--x0-box", "-1:1,-0.5:0.5", "--input-box", "-1:1",
+               "--trajectories", 30, "--steps", 20, "--out", tmp_path / "d.npz")[0] == 0
+    data = TrajectorySet.load(tmp_path / "d.npz")
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 60, n_trajectories=10)
+    assert cal.record["source"] == "simulated" and cal.record["system"] == "kuq_cal_user:f"
+    assert cal.data.x.shape == (10, 61, 2) and np.all(np.abs(cal.data.x[:, 0, 1]) <= 0.5)
+    from koopman_uq.systems import system_from_record
+
+    np.testing.assert_array_equal(
+        cal.data.x, simulated_calibration(system_from_record(data.system), 60, n_trajectories=10).data.x)
