@@ -6,12 +6,13 @@ Per system: `simulate` 1000 x 200 (dt 0.01, i.i.d. inputs in the system's box), 
 long: the default 700) and ``--calibration-source heldout`` (the 300 validation + test trajectories,
 200 steps: the baseline). Each certificate is then used by `predict --truth` on a square-wave test from
 an x0 inside the domain, over ``--test-steps`` (default 200 = 2 s, the data's length) and over 700
-steps, and on ``--fresh`` fresh trajectories (x0 in the domain, square waves and random inputs, seed
-777) for the calibrated tube's path coverage. Prints one table row per (system, source): calibrated
-radius present at how many steps of the long test, coverage of the truth by ``radius_calibrated`` on
-the 2 s test, path coverage on the fresh trajectories, median calibrated radius at 1 s, the default
-sound tube's horizon (radius <= 1) on the 2 s test and whether the truth stayed inside it, `certify`
-wall and CPU time and peak memory of the `certify` process; the ratio rows compare simulated to held-out.
+steps, and on 2 x ``--fresh`` fresh trajectories (seed 777, x0 in the domain, once under i.i.d. inputs
+like the data, once under the square wave) for the calibrated tube's path coverage. Prints one table
+row per (system, source): calibrated radius present at how many steps of the long test, coverage of
+the truth by ``radius_calibrated`` on the 2 s test, path coverage on the fresh trajectories, median
+calibrated radius at 1 s, the default sound tube's horizon (radius <= 1) on the 2 s test and whether
+the truth stayed inside it, `certify` wall and CPU time and peak memory of the `certify` process; the
+ratio rows compare simulated to held-out.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/certify_flow.py \
         [--systems vanderpol,lorenz,cartpole,quadrotor,user] [--work /tmp/certify_flow] [--fresh 200] \
@@ -85,8 +86,9 @@ def main() -> None:
     (args.work / "kuq_bench_motor.py").write_text(textwrap.dedent(USER_MODULE))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(args.work), os.environ.get("PYTHONPATH", "")])}
     print(f"load average at start: {os.getloadavg()}")
-    header = ("| system | calibration | cal. steps of 700 | truth in cal. (2 s) | path coverage fresh | "
-              "cal. radius 1 s | sound horizon (2 s) | truth in sound | certify wall s | cpu s | peak MiB |")
+    header = ("| system | calibration | cal. steps of 700 | truth in cal. (2 s) | path cov. fresh random / "
+              "square | cal. radius 1 s | sound horizon (2 s) | truth in sound | certify wall s | cpu s | "
+              "peak MiB |")
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     for system in args.systems.split(","):
@@ -100,9 +102,10 @@ def main() -> None:
         for steps in (args.test_steps, 700):
             cli("simulate", *sys_args, "--x0", TEST_X0[system], "--signal", "square", "--steps", steps,
                 "--out", d / f"truth{steps}.npz", env=env)
-        cli("simulate", *sys_args, "--trajectories", args.fresh, "--steps", args.test_steps, "--seed", 777,
-            "--out", d / "fresh.npz", env=env)
-        fresh = TrajectorySet.load(d / "fresh.npz")
+        for signal in ("random", "square"):
+            cli("simulate", *sys_args, "--trajectories", args.fresh, "--steps", args.test_steps,
+                "--seed", 777, "--signal", signal, "--out", d / f"fresh-{signal}.npz", env=env)
+        fresh = {s: TrajectorySet.load(d / f"fresh-{s}.npz") for s in ("random", "square")}
         rows = {}
         for source in ("simulated", "heldout"):
             wall, cpu, peak, _ = cli("certify", "--model", d / "model", "--data", d / "data.npz",
@@ -114,7 +117,7 @@ def main() -> None:
                 env=env)
             err, rad, cal = read_prediction(d / "p2.csv", names)
             _, _, cal7 = read_prediction(d / "p7.csv", names)
-            covered = _path_coverage(d, fresh, names, env)
+            covered = [_path_coverage(d, fresh[s], names, env) for s in ("random", "square")]
             above = np.flatnonzero(~(rad <= 1.0))
             horizon = (max(above[0] - 1, 0) if above.size else rad.size - 1) * 0.01
             fin = np.isfinite(rad)
@@ -122,8 +125,8 @@ def main() -> None:
                             float(cal[min(100, cal.size - 1)]), horizon,
                             bool(np.all(err[fin] <= rad[fin])), wall, cpu, peak)
             r = rows[source]
-            print(f"| {system} | {source} | {r[0]}/701 | {r[1]:.1%} | {r[2]:.1%} | {r[3]:.3g} | "
-                  f"{r[4]:.2f} s | {r[5]} | {r[6]:.1f} | {r[7]:.1f} | {r[8]:.0f} |", flush=True)
+            print(f"| {system} | {source} | {r[0]}/701 | {r[1]:.1%} | {r[2][0]:.1%} / {r[2][1]:.1%} | "
+                  f"{r[3]:.3g} | {r[4]:.2f} s | {r[5]} | {r[6]:.1f} | {r[7]:.1f} | {r[8]:.0f} |", flush=True)
         s, h = rows["simulated"], rows["heldout"]
         print(f"| {system} | ratio sim/held | {s[0] / max(h[0], 1):.2f} | | | {s[3] / h[3]:.2f} | | | "
               f"{s[6] / h[6]:.2f} | {s[7] / h[7]:.2f} | |", flush=True)
