@@ -11,8 +11,9 @@ like the data, once under the square wave) for the calibrated tube's path covera
 row per (system, source): calibrated radius present at how many steps of the long test, coverage of
 the truth by ``radius_calibrated`` on the 2 s test, path coverage on the fresh trajectories, median
 calibrated radius at 1 s, the default sound tube's horizon (radius <= 1) on the 2 s test and whether
-the truth stayed inside it, `certify` wall and CPU time and peak memory of the `certify` process; the
-ratio rows compare simulated to held-out.
+the truth stayed inside it, `certify` wall and CPU time, and the peak memory of the largest child
+process so far (the first `certify` of the row's system dominates); the ratio rows compare simulated
+to held-out.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/certify_flow.py \
         [--systems vanderpol,lorenz,cartpole,quadrotor,user] [--work /tmp/certify_flow] [--fresh 200] \
