@@ -151,3 +151,49 @@ def test_certificate_passes_the_initial_set_on(world):
     assert np.all(with_box >= without) and with_box[0] > without[0]
     with pytest.raises(ConfigError, match="does not take an initial set"):
         cert.radii(model, X0, u, roll, method="conformal-step", x0_set=box)
+
+
+@pytest.mark.parametrize("name", SOUND_METHODS)
+def test_a_zero_width_box_gives_the_point_tube_and_an_offset_box_still_covers(world, name):
+    data, u, truth, models = world
+    model = models["ae"]
+    train = _with(data, truth)
+    tube = _fit(name, model, train, calibration=train)
+    roll = model.predict(X0, u)
+    r0 = tube.radius(model, X0, u, roll).radius
+    rz = tube.radius(model, X0, u, roll, x0_set=Box(X0, np.zeros(2))).radius
+    finite = np.isfinite(r0)
+    np.testing.assert_allclose(rz[finite], r0[finite], rtol=1e-6, atol=1e-9)
+    # the measured x0 need not be the box centre (nor in it): truths from a box beside it
+    centre = X0 + np.array([0.6, -0.4]) * HALF
+    inside = np.all(np.abs(truth.x[:, 0] - centre) <= 0.5 * HALF, axis=1)
+    r = tube.radius(model, X0, u, roll, x0_set=Box(centre, 0.5 * HALF)).radius
+    err = np.linalg.norm(truth.x[inside] - roll.x[None], axis=2)
+    covered = _covered_steps(tube, model, truth.subset(np.flatnonzero(inside)))
+    ok = covered & np.isfinite(r)[None]
+    assert inside.sum() > 1000 and not np.any((err > r[None] * (1 + 1e-9) + 1e-12) & ok)
+
+
+@pytest.mark.parametrize("kind", ["edmd", "ae"])
+def test_support_and_norm_bounds_of_phi_powers_of_the_initial_set_hold_for_samples(world, kind):
+    """tubes._common's streams of Phi^k E_0 (every enclosure: zonotopes and unions of pieces)."""
+    from koopman_uq.bounds.lifting import lifted_initial_set
+    from koopman_uq.tubes._common import initial_set_norms, initial_set_support
+
+    model = world[3][kind]
+    rng = np.random.default_rng(3)
+    box = Box(X0, 2 * HALF)
+    E = model.lift(X0 + box.half_widths * rng.uniform(-1, 1, (N_TRUTHS, 2))) - model.lift(X0)
+    E0 = lifted_initial_set(model, X0, box)
+    assert any(type(e).__name__ == "ZonotopeUnion" for e in E0.enclosures)
+    N = E.shape[1]
+    Phi = np.asarray(model.A_, dtype=float)
+    G0 = rng.normal(size=(7, N))
+    hi, lo = initial_set_support(E0, Phi, G0, 6)
+    norms = initial_set_norms(E0, Phi, 6)
+    P = np.eye(N)
+    for k in range(7):
+        proj = E @ P.T @ G0.T
+        assert np.all(proj.max(axis=0) <= hi[k] + 1e-9) and np.all(proj.min(axis=0) >= lo[k] - 1e-9)
+        assert np.linalg.norm(E @ P.T, axis=1).max() <= norms[k] * (1 + 1e-9)
+        P = Phi @ P

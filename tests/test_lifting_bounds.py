@@ -99,14 +99,15 @@ def test_the_three_network_methods_rank_as_expected_on_average():
     assert mean["interval"] > 2.0 and mean["crown"] < 1.5  # intervals lose the correlation
 
 
+@pytest.mark.parametrize("n", [2, 3])
 @pytest.mark.parametrize("kernel", ["r2logr", "rlogr"])
 @pytest.mark.parametrize("method", RBF_METHODS)
-def test_rbf_bounds_contain_every_sample(kernel, method):
+def test_rbf_bounds_contain_every_sample(kernel, method, n):
     rng = np.random.default_rng(7)
-    lift = RBFLift(n_centers=40, kernel=kernel, random_state=2).fit(np.zeros((1, 2)))
+    lift = RBFLift(n_centers=40, kernel=kernel, random_state=2).fit(np.zeros((1, n)))
     for hw in (1e-3, 0.05, 0.3, 1.5):  # large boxes contain centres (no gradient there)
-        c = rng.uniform(-1, 1, 2)
-        h = np.array([hw, 0.7 * hw])
+        c = rng.uniform(-1, 1, n)
+        h = hw * np.linspace(1.0, 0.6, n)
         Y = lift.transform(_samples(rng, c, h))
         _assert_encloses(rbf_bound(lift, c, h, method), Y, rng)
 
@@ -181,8 +182,10 @@ def test_lifted_initial_set_contains_every_lifted_error_for_every_method(kind):
             E0 = lifted_initial_set(model, x0, box, method=method, splits=splits)
             assert np.all(E >= E0.lower - tol) and np.all(E <= E0.upper + tol)
             assert np.all((E @ D.T).max(axis=0) <= E0.support(D) + tol)
-            for Z in E0.zonotopes:
-                assert np.all((E @ D.T).max(axis=0) <= Z.support(D) + tol)
+            for enc in E0.enclosures + (E0.zonotope,):  # zonotopes and unions of pieces
+                assert np.all((E @ D.T).max(axis=0) <= enc.support(D) + tol)
+                if hasattr(enc, "support_pair"):
+                    assert np.all((E @ D.T).min(axis=0) >= enc.support_pair(D)[1] - tol)
     # splitting tightens the interval bound; the auto choice is within 10% of the sampled hull
     one = lifted_initial_set(model, x0, box, method=lifting_methods(model)[0], splits=1)
     eight = lifted_initial_set(model, x0, box, method=lifting_methods(model)[0], splits=8)
