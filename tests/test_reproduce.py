@@ -280,3 +280,21 @@ def test_extra_sections_run_as_tasks_into_results(tmp_path, monkeypatch):
     assert results["extra"] == {"n_trajectories": c["data"]["n_trajectories"]}
     assert results["closed_loop"] == {"model": "edmd-r2logr", "seed": 0, "kind": "edmd", "methods": ["hull"]}
     assert "off" not in results and "closed_loop/edmd-r2logr/seed0" in results["stages"]
+
+
+def test_reproduce_calibrates_with_the_function_certify_uses(quick_run):
+    # `koopman-uq certify` without --calibration and `reproduce` draw calibration trajectories with one
+    # function (certify/calibration.py): same system, seed, count and length give the same record
+    from koopman_uq.certify.calibration import simulated_calibration
+    from koopman_uq.systems import VanDerPol
+
+    out, _ = quick_run
+    results = _results(out)
+    c = load_config(quick=True)
+    expected = simulated_calibration(VanDerPol(input_sign=c["data"]["input_sign"]), c["test"]["n_steps"],
+                                     seed=c["certify"]["calibration_seed"],
+                                     n_trajectories=c["certify"]["calibration_trajectories"]).record
+    assert results["calibration_data"] == expected
+    model_dir = results["models"]["edmd-r2logr"]["seeds"]["0"]["model_dir"]
+    cert = json.loads((out / model_dir / "certificate.json").read_text())
+    assert cert["splits"]["calibration_data"] == expected
