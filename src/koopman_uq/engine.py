@@ -166,26 +166,18 @@ class Engine:
         return {"kind": "dask" if self.distributed else "in-process", "workers": self.workers,
                 "threads_per_task": self.threads, "scheduler": self.address}
 
-    def submit(self, fn: Callable, *args, key: str | None = None, priority: int = 0,
-               worker: int | None = None, **kwargs):
+    def submit(self, fn: Callable, *args, key: str | None = None, priority: int = 0, **kwargs):
         """Run ``fn(*args, **kwargs)`` as a task; handles among the arguments are waited for and
         replaced by their values. Returns a handle (`result`, `as_completed`, `gather`).
 
         key : a readable name (Dask's dashboard and logs); priority : among the tasks ready to run,
-        higher first (Dask; in-process tasks run when their result is first needed, in that order);
-        worker : prefer the worker of this index (modulo their number; another may still take it),
-        so that tasks on the same data find a process-level cache warm.
+        higher first (Dask; in-process tasks run when their result is first needed, in that order).
         """
         if self.client is None:
             return _Lazy(fn, self.threads, args, kwargs)
         opts: dict[str, Any] = {"pure": False, "priority": int(priority)}
         if key is not None:
             opts["key"] = _unique_key(key)
-        if worker is not None:
-            addresses = sorted(self.client.scheduler_info().get("workers", {}))
-            if addresses:
-                opts["workers"] = [addresses[int(worker) % len(addresses)]]
-                opts["allow_other_workers"] = True
         return self.client.submit(_run_task, fn, self.threads, args, kwargs, **opts)
 
     def scatter(self, value: Any):

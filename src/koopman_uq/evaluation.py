@@ -260,8 +260,8 @@ def _radii_part(method, model, X, U, roll, idx: range) -> list:
 
 def _radii(eng, method, model, X, U, roll):
     """``(idx, part)`` pairs covering every trajectory in order: in-process one trajectory at a time,
-    on a cluster as tasks of contiguous chunks (the method and the model sent once per worker; chunk k
-    always on worker k, so that the reach tube's per-process cache serves every model alike)."""
+    on a cluster as tasks of contiguous chunks (the method and the model sent once per worker), ahead
+    of the other tasks waiting (a chunk pinned to one worker waited there behind a 6-minute fit)."""
     B = X.shape[0]
     if eng.workers <= 1 or B <= 1:
         for i in range(B):
@@ -273,8 +273,8 @@ def _radii(eng, method, model, X, U, roll):
     m, mo = eng.scatter(method), eng.scatter(model)
     handles = [eng.submit(_radii_part, m, mo, X[idx.start:idx.stop], U[idx.start:idx.stop],
                           Rollout(t=roll.t, x=roll.x[idx.start:idx.stop], z=roll.z[idx.start:idx.stop]),
-                          range(len(idx)), key=f"radii-{method.name}", worker=k)
-               for k, idx in enumerate(parts)]
+                          range(len(idx)), key=f"radii-{method.name}", priority=10_000)
+               for idx in parts]
     yield from zip(parts, eng.gather(handles), strict=True)
 
 
