@@ -127,9 +127,9 @@ def _reach_evaluation(workers):
     tube = ReachTube(cell_size=0.5, pool_points=200, validate_points=0).fit(model, train, cal)
     held = heldout_trajectories(n_trajectories=5, n_steps=60, seed=2)
     reach._CACHE.clear()
-    with engine.session(workers=workers) as eng:
-        # evaluate_tubes, run as a task, finds the session's workers itself
-        table = eng.submit(evaluate_tubes, model, {"reach": tube}, held, times=(0.2,)).result()
+    with engine.session(workers=workers):
+        # evaluate_tubes finds the open session itself and sends chunks of trajectories to its workers
+        table = evaluate_tubes(model, {"reach": tube}, held, times=(0.2,))
     return table, len(reach._CACHE)
 
 
@@ -138,11 +138,13 @@ def _fan_out(n):
         return eng.distributed, eng.workers, eng.map(_square, range(n))
 
 
-def test_current_engine_inside_a_task_is_the_sessions_cluster():
-    with engine.session(workers=1) as eng:
-        assert eng.submit(_fan_out, 3).result() == (False, 1, [0, 1, 4])
+def test_current_engine_is_the_open_session_and_in_process_inside_tasks():
+    assert _fan_out(3) == (False, 1, [0, 1, 4])  # no session
     with engine.session(workers=2) as eng:
-        assert eng.submit(_fan_out, 3).result() == (True, 2, [0, 1, 4])
+        assert _fan_out(3) == (True, 2, [0, 1, 4])  # the caller's session
+        # a task never waits for tasks of its own (its worker would start another beside it)
+        assert eng.submit(_fan_out, 3).result() == (False, 1, [0, 1, 4])
+    assert _fan_out(3) == (False, 1, [0, 1, 4])
 
 
 def test_reach_evaluation_on_two_workers_equals_the_serial_one():

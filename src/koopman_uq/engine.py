@@ -17,9 +17,9 @@ threads; issue 13). Results do not depend on the engine: every task is a pure fu
 arguments, run with the same thread count everywhere (float reductions in another thread count could
 round differently).
 
-Inside a task, `current()` returns an engine on the same cluster (Dask's ``worker_client``: the task
-leaves its worker slot while it waits), or the in-process engine when there is none, so that a task
-can fan out over trajectories without knowing where it runs.
+`current()` returns the innermost open session of this process (in-process when there is none, and
+inside a task on a worker), so that a library function such as `evaluate_tubes` can fan out over
+trajectories without knowing where it runs.
 """
 
 from __future__ import annotations
@@ -257,7 +257,8 @@ def session(workers: int | None = None, scheduler: str | None = None, threads: i
         return
     n = _check_workers(workers, threads)
     if n == 1:
-        yield Engine(None, workers=1, threads=threads)
+        with _registered(Engine(None, workers=1, threads=threads)) as eng:
+            yield eng
         return
     from distributed import Client, LocalCluster
 
@@ -265,10 +266,20 @@ def session(workers: int | None = None, scheduler: str | None = None, threads: i
                            dashboard_address="127.0.0.1:0", memory_limit=0, silence_logs=logging.ERROR,
                            env={k: str(threads) for k in _THREAD_ENV})
     try:
-        with Client(cluster, set_as_default=False) as client:
-            yield Engine(client, workers=n, threads=threads, address=None)
+        with Client(cluster, set_as_default=False) as client, \
+                _registered(Engine(client, workers=n, threads=threads, address=None)) as eng:
+            yield eng
     finally:
         cluster.close()
+
+
+@contextlib.contextmanager
+def _registered(eng: Engine) -> Iterator[Engine]:
+    _ACTIVE.append(eng)
+    try:
+        yield eng
+    finally:
+        _ACTIVE.remove(eng)
 
 
 @contextlib.contextmanager
@@ -290,7 +301,8 @@ def _connect(address: str, threads: int, timeout: float) -> Iterator[Engine]:
         if n == 0:
             client.wait_for_workers(1, timeout=timeout * 6)
             n = sum(w.get("nthreads", 1) for w in client.scheduler_info().get("workers", {}).values())
-        yield Engine(client, workers=max(1, n), threads=threads, address=address)
+        with _registered(Engine(client, workers=max(1, n), threads=threads, address=address)) as eng:
+            yield eng
     except TimeoutError:
         raise ConfigError(f"--scheduler {address}: the scheduler has no workers; start some "
                           f"(`dask worker {address} --nthreads 1`)") from None
@@ -298,25 +310,27 @@ def _connect(address: str, threads: int, timeout: float) -> Iterator[Engine]:
         client.close()
 
 
+_ACTIVE: list[Engine] = []  # the sessions open in this process, innermost last
+
+
 def current(threads: int = 1) -> contextlib.AbstractContextManager[Engine]:
-    """An engine for fanning out from inside a task: on the task's cluster when it runs on a Dask
-    worker, else in-process. Use as ``with engine.current() as eng: eng.map(...)``."""
+    """An engine for fanning out: the innermost open `session` of this process, else in-process.
+
+    Inside a task on a Dask worker it is in-process: a task that waited there for tasks of its own
+    would leave its worker slot (Dask's ``secede``) and the worker would start another task beside
+    it, more busy threads than cores (measured: three fits at once on two workers). Use as
+    ``with engine.current() as eng: eng.map(...)``.
+    """
     try:
         from distributed import get_worker
 
         get_worker()
+        in_worker = True
     except (ImportError, ValueError):
-        return contextlib.nullcontext(Engine(None, workers=1, threads=threads))
-    return _worker_engine(threads)
-
-
-@contextlib.contextmanager
-def _worker_engine(threads: int) -> Iterator[Engine]:
-    from distributed import worker_client
-
-    with worker_client() as client:
-        n = sum(w.get("nthreads", 1) for w in client.scheduler_info().get("workers", {}).values())
-        yield Engine(client, workers=max(1, n), threads=threads)
+        in_worker = False
+    if not in_worker and _ACTIVE:
+        return contextlib.nullcontext(_ACTIVE[-1])
+    return contextlib.nullcontext(Engine(None, workers=1, threads=threads))
 
 
 def chunks(n: int, parts: int) -> list[range]:
