@@ -85,11 +85,13 @@ def test_early_stopping_keeps_best_validation_weights(small):
     assert center.shape == (2,)
 
 
-def test_least_squares_recovers_a_known_linear_latent_model():
+@pytest.mark.parametrize("regression", ["lstsq", "tls"])
+def test_least_squares_recovers_a_known_linear_latent_model(regression):
     # An invertible 2-2-2 encoder: generate latent trajectories of a known (Phi, Gamma), map them back to
-    # states with the inverse encoder; the least-squares stage must return (Phi, Gamma) exactly.
+    # states with the inverse encoder; the least-squares stage (plain or total) must return (Phi, Gamma)
+    # exactly.
     rng = np.random.default_rng(3)
-    model = AutoencoderKoopman(hidden=2, lifted=2)
+    model = AutoencoderKoopman(hidden=2, lifted=2, regression=regression)
     E0 = np.array([[0.9, 0.2], [-0.3, 0.8]])
     E1 = np.array([[0.7, -0.1], [0.25, 0.6]])
     b0, b1 = np.array([0.1, -0.05]), np.array([0.02, 0.03])

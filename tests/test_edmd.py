@@ -210,3 +210,22 @@ def test_paper_edmd_row_over_seeds(kernel):
     assert np.all(np.abs(mean - paper) <= 3.5 * std), (kernel, mean, std)
     assert np.all(rows[:, :2] < 1.0)  # no seed diverges on the 7 s test
     assert np.all(rows3[:, :2] <= rows[:, :2] + 1e-12)  # the 3 s errors are part of the 7 s ones
+
+
+def test_tls_recovers_the_state_block_of_a_linear_system_exactly():
+    data = _linear_data(A_LIN, B_LIN)
+    model = EDMD(n_centers=12, regression="tls").fit(data)
+    assert model.fit_info_["regression"] == "tls"
+    np.testing.assert_allclose(model.A_[:2, :2], A_LIN, atol=1e-9)
+    np.testing.assert_allclose(model.A_[:2, 2:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(model.B_[:2], B_LIN, atol=1e-9)
+    np.testing.assert_allclose(model.C_, np.eye(2, model.n_lifted_), atol=1e-12)
+    # (the RBF rows are not closed under a linear system: TLS treats that closure error as noise,
+    # so only the state block, not the multi-step prediction, is exact here)
+
+
+def test_tls_rejects_a_ridge():
+    with pytest.raises(ConfigError, match="ridge"):
+        EDMD(n_centers=4, regression="tls", ridge=1e-3).fit(_linear_data(A_LIN, B_LIN))
+    with pytest.raises(ConfigError, match="regression"):
+        EDMD(n_centers=4, regression="pca").fit(_linear_data(A_LIN, B_LIN))

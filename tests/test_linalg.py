@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from koopman_uq.exceptions import DataError
-from koopman_uq.linalg import lstsq
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError
+from koopman_uq.linalg import lstsq, regress, tls
 
 
 @pytest.fixture(autouse=True)
@@ -149,3 +149,74 @@ def test_fortran_and_c_ordered_features_give_the_same_solution():
     f = lstsq(np.asfortranarray(F), Y, method="cholqr2")
     assert c.method == f.method == "cholqr2"
     np.testing.assert_allclose(f.coef, c.coef, rtol=1e-12, atol=1e-15)
+
+
+# --- total least squares ---------------------------------------------------------------------------
+
+def _six_state_system():
+    """Three damped rotations (moduli 0.99, 0.97, 0.95) in random coordinates, one input."""
+    rng = np.random.default_rng(0)
+    A = np.zeros((6, 6))
+    for i, (r, a) in enumerate(zip((0.99, 0.97, 0.95), (0.3, 0.7, 1.2), strict=True)):
+        A[2 * i:2 * i + 2, 2 * i:2 * i + 2] = r * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    Q, _ = np.linalg.qr(rng.standard_normal((6, 6)))
+    return Q @ A @ Q.T, rng.standard_normal((6, 1))
+
+
+def _snapshots(A, B, T, noise, seed):
+    """T pairs of one trajectory under i.i.d. inputs; states measured with Gaussian noise of
+    ``noise`` x each state's RMS. Returns features [y_k, u_k] (T, 7) and targets y_{k+1} (T, 6)."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros((T + 1, 6))
+    x[0] = rng.standard_normal(6)
+    u = rng.uniform(-1, 1, (T, 1))
+    for k in range(T):
+        x[k + 1] = A @ x[k] + B @ u[k]
+    y = x + noise * np.sqrt(np.mean(x ** 2, axis=0)) * rng.standard_normal(x.shape)
+    return np.hstack([y[:-1], u]), y[1:]
+
+
+def test_tls_recovers_exact_data_like_least_squares():
+    rng = np.random.default_rng(1)
+    F = rng.normal(size=(200, 5))
+    coef = rng.normal(size=(5, 2))
+    for exact in ((), (4,), (0, 3)):
+        np.testing.assert_allclose(tls(F, F @ coef, exact_columns=exact).coef, coef, atol=1e-10)
+    np.testing.assert_allclose(tls(F, F @ coef[:, 0]).coef, coef[:, 0], atol=1e-10)
+    A, B = _six_state_system()
+    F, Y = _snapshots(A, B, 300, 0.0, seed=3)
+    for regression in ("lstsq", "tls"):
+        AB = regress(F, Y, regression=regression, exact_columns=[6]).coef
+        np.testing.assert_allclose(AB[:6].T, A, atol=1e-9)
+        np.testing.assert_allclose(AB[6:].T, B, atol=1e-9)
+
+
+def test_tls_removes_the_eigenvalue_damping_bias_of_least_squares():
+    # 6-state linear system, 300 snapshots, noise 10% / 20% of the signal RMS, 10 noise draws:
+    # least squares shrinks the eigenvalue moduli (-0.03 / -0.10 measured), TLS stays within 0.002
+    A, B = _six_state_system()
+    true = np.sort(np.abs(np.linalg.eigvals(A)))
+    for noise, ls_at_most in ((0.1, -0.02), (0.2, -0.07)):
+        bias = {"lstsq": [], "tls": []}
+        for seed in range(10):
+            F, Y = _snapshots(A, B, 300, noise, seed=100 + seed)
+            for regression in bias:
+                Ah = regress(F, Y, regression=regression, exact_columns=[6]).coef[:6].T
+                bias[regression].append(np.mean(np.sort(np.abs(np.linalg.eigvals(Ah))) - true))
+        ls, tl = np.mean(bias["lstsq"]), np.mean(bias["tls"])
+        assert ls < ls_at_most
+        assert abs(tl) < 0.002 and abs(tl) < abs(ls) / 20
+
+
+def test_tls_bad_input():
+    F = np.ones((50, 3)) + np.arange(150).reshape(50, 3) ** 0.5
+    with pytest.raises(DimensionError, match="exact_columns"):
+        tls(F, F[:, 0], exact_columns=[3])
+    with pytest.raises(DimensionError):
+        tls(F, F[:10, 0])
+    with pytest.raises(DataError, match="too few"):
+        tls(F[:3], F[:3, :2])
+    with pytest.raises(ConfigError, match="ridge"):
+        regress(F, F[:, 0], regression="tls", ridge=1.0)
+    with pytest.raises(ConfigError, match="regression must be"):
+        regress(F, F[:, 0], regression="fb")

@@ -10,6 +10,9 @@ Two QR factorisations of the column-scaled data matrix are available:
   It is used only when the Cholesky factorisations succeed, the condition number of the first factor is
   at most ``CHOLQR2_MAX_COND`` and ``Q1`` is far enough from singular (``||Q1'Q1 - I||_2 <= 0.5``);
   otherwise ``lstsq`` falls back to Householder QR. ``"auto"`` (default) picks this way.
+
+`tls` adds total least squares for regressors measured with noise (errors in variables); `regress`
+chooses between the two.
 """
 
 from __future__ import annotations
@@ -26,6 +29,9 @@ from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 # the first pass) near 1e-2, well inside the regime where the second pass restores O(eps).
 CHOLQR2_MAX_COND = 1e7
 LSTSQ_METHODS = ("auto", "householder", "cholqr2")
+# How a lifted linear model is regressed: plain least squares, or total least squares (errors in the
+# regressors too: the states, hence their lifts, are measured with noise), see `tls`.
+REGRESSIONS = ("lstsq", "tls")
 
 
 @dataclass(frozen=True)
@@ -228,3 +234,97 @@ def _cholqr2(F: np.ndarray, ridge: float) -> QRFactor | None:
     sv = np.linalg.svd(R, compute_uv=False)
     # cond <= CHOLQR2_MAX_COND is far from numerical rank deficiency
     return QRFactor(Q1, R2, R, s, ridge, p, float(sv[0] / sv[-1]), "cholqr2")
+
+
+def tls(features: np.ndarray, targets: np.ndarray, *, exact_columns=(), rank: int | None = None,
+        method: str = "auto") -> LstsqResult:
+    """Total least squares ``features @ coef ~= targets`` with errors in the features and targets.
+
+    Plain least squares on noisy regressors is biased toward zero (errors in variables: a Koopman
+    matrix fitted on noisy states is too damped; Dawson, Hemati, Williams & Rowley 2016). TLS finds
+    the smallest correction of ``[features, targets]`` that makes the system consistent. Columns in
+    ``exact_columns`` (e.g. the inputs u, known exactly) are not corrected: mixed LS-TLS (Golub &
+    Van Loan, section 6.3; Van Huffel & Vandewalle 1991), by one QR factorisation of
+    ``[exact, noisy, targets]`` (`qr_factor`) and the SVD of the small triangular block of the noisy
+    columns and targets. Every column is first scaled to unit 2-norm: TLS is consistent when the
+    errors of the scaled noisy columns and targets are i.i.d. with a common variance (e.g. noise of the
+    same fraction of each signal's RMS); the lifted EDMD / autoencoder problem meets this only
+    approximately. Where the noisy feature block is numerically rank deficient (rank k below its
+    width), the truncated TLS solution of rank k is returned (Fierro, Golub, Hansen & O'Leary 1997).
+
+    Parameters
+    ----------
+    features : (M, p); targets : (M, q) or (M,)
+    exact_columns : indices of error-free feature columns.
+    method : QR of the stacked matrix, as in `lstsq`.
+
+    Returns an `LstsqResult` (``coef (p, q)``; ``condition`` and ``rank`` of the scaled features).
+    """
+    F = np.asarray(features, dtype=float)
+    Y = np.asarray(targets, dtype=float)
+    squeeze = Y.ndim == 1
+    Y = Y[:, None] if squeeze else Y
+    if F.ndim != 2 or Y.ndim != 2 or Y.shape[0] != F.shape[0]:
+        raise DimensionError(f"features must be (M, p) and targets (M, q) with the same M, got "
+                             f"{F.shape} and {np.shape(targets)}")
+    M, p = F.shape
+    q = Y.shape[1]
+    ex = np.unique(np.asarray(list(exact_columns), dtype=int))
+    if ex.size and (ex[0] < 0 or ex[-1] >= p):
+        raise DimensionError(f"exact_columns must be feature indices in 0..{p - 1}, got {ex.tolist()}")
+    noisy = np.setdiff1d(np.arange(p), ex)
+    e, k_noisy = ex.size, noisy.size
+    if M < p + q:
+        raise DataError(f"{M} samples are too few for total least squares on {p} features and {q} "
+                        "targets; provide more data")
+    factor = qr_factor(np.concatenate([F[:, ex], F[:, noisy], Y], axis=1), method=method)
+    R = factor.r  # R of the column-scaled stack [exact, noisy, targets]
+    s = factor.scale
+    sv = np.linalg.svd(R[:p, :p], compute_uv=False)
+    tol = sv[0] * max(M, p) * np.finfo(float).eps
+    feature_rank = int(np.sum(sv > tol))
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    coef_s = np.zeros((p, q))
+    if k_noisy:
+        block = R[e:, e:]  # (k_noisy + q) square: the noisy columns and targets, exact part projected out
+        sv_noisy = np.linalg.svd(block[:k_noisy, :k_noisy], compute_uv=False)
+        k = int(np.sum(sv_noisy > sv_noisy[0] * max(M, p) * np.finfo(float).eps)) if sv_noisy.size else 0
+        if rank is not None:
+            k = min(k, int(rank))
+        _, _, Vt = np.linalg.svd(block)
+        V = Vt.T
+        V12, V22 = V[:k_noisy, k:], V[k_noisy:, k:]
+        sv22 = np.linalg.svd(V22, compute_uv=False)
+        if sv22.size == 0 or sv22[0] < 1e-12:
+            raise DataError("total least squares has no solution here (the targets are orthogonal to "
+                            "the smallest singular directions); use regression='lstsq'")
+        coef_s[e:] = -V12 @ np.linalg.pinv(V22, rcond=1e-12)
+    if e:
+        # the exact columns by least squares given the noisy part: R11 X1 = R13 - R12 X2
+        rhs = R[:e, p:] - R[:e, e:p] @ coef_s[e:]
+        coef_s[:e] = scipy.linalg.solve_triangular(R[:e, :e], rhs, check_finite=False)
+    coef = np.empty((p, q))
+    order = np.concatenate([ex, noisy])
+    coef[order] = coef_s * s[p:][None, :] / s[:p][:, None]
+    if not np.all(np.isfinite(coef)):
+        raise DataError("total least squares gave non-finite coefficients; use regression='lstsq'")
+    return LstsqResult(coef[:, 0] if squeeze else coef, cond, feature_rank, 0.0, factor.method)
+
+
+def regress(features: np.ndarray, targets: np.ndarray, *, regression: str = "lstsq", ridge: float = 0.0,
+            exact_columns=(), method: str = "auto") -> LstsqResult:
+    """``features @ coef ~= targets`` by ``regression`` ("lstsq": `lstsq` with ``ridge``; "tls":
+    `tls`, with ``exact_columns`` free of error). The one entry point of the models' lifted fits."""
+    check_regression(regression, ridge)
+    if regression == "tls":
+        return tls(features, targets, exact_columns=exact_columns, method=method)
+    return lstsq(features, targets, ridge=ridge, method=method)
+
+
+def check_regression(regression: str, ridge: float = 0.0) -> str:
+    if regression not in REGRESSIONS:
+        raise ConfigError(f"regression must be one of {REGRESSIONS}, got {regression!r}")
+    if regression == "tls" and ridge:
+        raise ConfigError(f"ridge={ridge} applies to regression='lstsq' only; total least squares "
+                          "(regression='tls') is unregularised: set ridge=0")
+    return regression

@@ -31,6 +31,9 @@ _AE_ONLY = ("hidden", "lifted", "training", "device", "max_iter")
               help="EDMD: number of RBF centers (default 100).")
 @click.option("--ridge", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="Tikhonov weight of the least-squares fit.")
+@click.option("--regression", type=click.Choice(["lstsq", "tls"]), default="lstsq", show_default=True,
+              help="Lifted fit ([A B] / [Phi Gamma]): least squares, or total least squares with exact "
+                   "inputs (less damping bias when the recorded states are noisy; needs --ridge 0).")
 @click.option("--hidden", type=click.IntRange(min=1), default=None,
               help="Autoencoder: hidden width n1 (default 60).")
 @click.option("--lifted", type=click.IntRange(min=1), default=None,
@@ -45,7 +48,7 @@ _AE_ONLY = ("hidden", "lifted", "training", "device", "max_iter")
                    "with other work, 1 is often much faster. Default: leave the library settings.")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Progress bar on stderr (autoencoder).")
-def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, hidden, lifted,
+def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, regression, hidden, lifted,
             training, device, max_iter, threads, progress) -> None:
     """Fit MODEL on the training split of DATA (validation split for early stopping); write OUT."""
     from koopman_uq.data import TrajectorySet
@@ -66,11 +69,12 @@ def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, 
     if kind == "edmd":
         model = model_class("edmd")(n_centers=100 if centers is None else centers,
                                     kernel=kernel or "r2logr", ridge=ridge, random_state=seed,
-                                    n_threads=threads)
+                                    n_threads=threads, regression=regression)
     else:
         params = {"hidden": 60 if hidden is None else hidden, "lifted": lifted,
                   "training": training or "reconstruction", "random_state": seed,
-                  "device": device or "cpu", "ridge": ridge, "n_threads": threads}
+                  "device": device or "cpu", "ridge": ridge, "n_threads": threads,
+                  "regression": regression}
         if max_iter is not None:
             params["max_iter"] = max_iter
         if progress:
@@ -88,7 +92,7 @@ def command(data_path, kind, out_dir, seed, split_seed, kernel, centers, ridge, 
     info = model.fit_info_
     extra = ""
     if "condition" in info:
-        extra = f", cond {info['condition']:.3g} ({info.get('lstsq_method', 'qr')})"
+        extra = f", cond {info['condition']:.3g} ({info.get('lstsq_method', 'qr')}, {regression})"
     click.echo(f"fitted {kind} (N = {model.n_lifted_}, {train.n_pairs} training pairs{extra}) in "
                f"{info.get('fit_time_s', float('nan')):.2f} s; spectral radius "
                f"{model.spectral_radius:.6f}; wrote {out}")

@@ -110,7 +110,7 @@ import numpy as np
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError, NotFittedError
 from koopman_uq.io import atomic_write
-from koopman_uq.linalg import lstsq, spectral_radius
+from koopman_uq.linalg import check_regression, lstsq, regress, spectral_radius
 from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
 
 logger = logging.getLogger(__name__)
@@ -204,6 +204,9 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         Both are evaluated and recorded in ``fit_info_["koopman_vs_lstsq"]``.
     ridge : float
         Tikhonov weight of the least-squares fit of ``[Phi Gamma]`` (0 = plain least squares).
+    regression : {"lstsq", "tls"}
+        The final fit of ``[Phi Gamma]`` on the encoded pairs: least squares, or total least squares
+        with the inputs exact (`koopman_uq.linalg.tls`, for noisy measured states; ridge must be 0).
     subsample : int or None
         Optional, explicit: train the network on this many training trajectories (seeded choice); the
         least-squares fit still uses every training pair. None (default) uses all of them.
@@ -281,6 +284,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         joint_linear: str = "lstsq",
         joint_ridge: float = 1e-12,
         joint_patience: int = 10,
+        regression: str = "lstsq",
     ) -> None:
         self.hidden = hidden
         self.lifted = lifted
@@ -314,6 +318,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.joint_linear = joint_linear
         self.joint_ridge = joint_ridge
         self.joint_patience = joint_patience
+        self.regression = regression
 
     # --- hyperparameters ---------------------------------------------------------------------
 
@@ -334,6 +339,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             "lr_decay": self.lr_decay, "batch_size": self.batch_size, "window_stride": self.window_stride,
             "koopman_lr_factor": self.koopman_lr_factor, "joint_linear": self.joint_linear,
             "joint_ridge": self.joint_ridge, "joint_patience": self.joint_patience,
+            "regression": self.regression,
         }
 
     @property
@@ -385,6 +391,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                 continue
             if not isinstance(value, (int, float, np.floating)) or not math.isfinite(value) or value < 0:
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        check_regression(self.regression, self.ridge)
         if self.max_iter is not None:
             positive_int("max_iter", self.max_iter, "e.g. 100, or None for the default")
         positive_int("patience", self.patience, "the number of validation checks without improvement")
@@ -599,7 +606,8 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         N, m = self.n_lifted_, data.n_inputs
         features = np.concatenate([z[:, :-1], data.u], axis=-1).reshape(-1, N + m)
         targets = z[:, 1:].reshape(-1, N)
-        res = lstsq(features, targets, ridge=float(self.ridge))
+        res = regress(features, targets, regression=self.regression, ridge=float(self.ridge),
+                      exact_columns=range(N, N + m))
         if res.rank < N + m:
             # usual for tanh features of a 2-D state (cond 1e10..1e13): the truncated minimum-norm
             # solution is the intended one; the rank is recorded in fit_info_["lstsq"]

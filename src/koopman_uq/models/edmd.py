@@ -16,7 +16,7 @@ import numpy as np
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, ModelFileError
 from koopman_uq.lifting.rbf import KERNELS, RBFLift
-from koopman_uq.linalg import LSTSQ_METHODS, qr_factor
+from koopman_uq.linalg import LSTSQ_METHODS, check_regression, qr_factor, regress
 from koopman_uq.models.base import AbstractKoopmanModel, DecoderNetwork
 
 FORMAT_VERSION = 1
@@ -56,6 +56,11 @@ class EDMD(AbstractKoopmanModel):
     lstsq_method : {"auto", "householder", "cholqr2"}
         QR factorisation of the least-squares problem (see `koopman_uq.linalg`); every choice is
         numerically sound, "auto" is the fastest one that is.
+    regression : {"lstsq", "tls"}
+        How ``[A B]`` is fitted: plain least squares (the paper's), or total least squares with the
+        inputs exact (`koopman_uq.linalg.tls`): for measured, noisy states, whose errors bias least
+        squares toward a too-damped A. ``C`` is least squares either way (the state is lifted first,
+        so it is ``[I 0]``).
     n_threads : int or None
         Cap on the BLAS threads during ``fit`` (threadpoolctl; restored afterwards). None (default)
         leaves the setting alone. On a machine shared with other busy processes, 1 avoids the
@@ -71,7 +76,7 @@ class EDMD(AbstractKoopmanModel):
 
     def __init__(self, n_centers: int = 100, kernel: str = "r2logr", ridge: float = 0.0,
                  random_state: int = 0, domain="unit", lstsq_method: str = "auto",
-                 n_threads: int | None = None):
+                 n_threads: int | None = None, regression: str = "lstsq"):
         self.n_centers = n_centers
         self.kernel = kernel
         self.ridge = ridge
@@ -79,6 +84,7 @@ class EDMD(AbstractKoopmanModel):
         self.domain = domain
         self.lstsq_method = lstsq_method
         self.n_threads = n_threads
+        self.regression = regression
 
     def get_params(self) -> dict:
         domain = self.domain
@@ -86,7 +92,7 @@ class EDMD(AbstractKoopmanModel):
             domain = [np.asarray(b, dtype=float).tolist() for b in domain]
         return {"n_centers": self.n_centers, "kernel": self.kernel, "ridge": self.ridge,
                 "random_state": self.random_state, "domain": domain, "lstsq_method": self.lstsq_method,
-                "n_threads": self.n_threads}
+                "n_threads": self.n_threads, "regression": self.regression}
 
     def _check_params(self) -> None:
         if self.kernel not in KERNELS:
@@ -96,6 +102,7 @@ class EDMD(AbstractKoopmanModel):
         ridge = self.ridge
         if isinstance(ridge, bool) or not isinstance(ridge, int | float) or not (0 <= ridge < np.inf):
             raise ConfigError(f"ridge must be a finite number >= 0, got {self.ridge!r}")
+        check_regression(self.regression, ridge)
         K = self.n_centers
         if isinstance(K, bool) or not isinstance(K, int | np.integer) or K < 1:
             raise ConfigError(f"n_centers must be a positive integer, got {K!r}")
@@ -146,7 +153,14 @@ class EDMD(AbstractKoopmanModel):
         factor = qr_factor(features, ridge=float(self.ridge), method=self.lstsq_method)
         t_factor = time.perf_counter() - t0
         t0 = time.perf_counter()
-        AB = factor.solve_projected(_project_shifted(factor.basis, features[:, :N], z_last, T)).coef
+        if self.regression == "tls":  # noisy states: errors in the lifted regressors too
+            targets = np.empty((data.n_pairs, N))
+            targets[:-1] = features[1:, :N]
+            targets[T - 1::T] = z_last
+            AB = regress(features, targets, regression="tls", exact_columns=range(N, N + m),
+                         method=self.lstsq_method).coef
+        else:
+            AB = factor.solve_projected(_project_shifted(factor.basis, features[:, :N], z_last, T)).coef
         # C on the leading N columns (z_k alone) of the same factorisation; the state is lifted
         # first, so the targets are those columns and the solution is [I 0] up to rounding
         C = factor.solve(features[:, :n], n_leading=N).coef.T
@@ -165,6 +179,7 @@ class EDMD(AbstractKoopmanModel):
             "condition": factor.condition,
             "rank": factor.rank,
             "lstsq_method": factor.method,
+            "regression": self.regression,
             "ridge": float(self.ridge),
             "C_identity_error": float(np.max(np.abs(C - np.eye(n, N)))),
             "spectral_radius": self.spectral_radius,
