@@ -4,11 +4,17 @@
 initial states uniform in the data domain, half of them under square waves of random period and
 phase, half under i.i.d. uniform inputs. `evaluate_tubes` runs every fitted tube method along every
 trajectory and summarises, per method, a frozen `TubeEvaluation` row; `EvaluationTable` holds them and
-renders JSON and Markdown.
+renders JSON and Markdown (`EvaluationTable.summary` is the ``eval.json`` of `koopman-uq evaluate`).
+
+Noisy data: predictions start from the first *measured* state ``x[:, 0]`` and coverage is checked
+against the true states (``truth``, else the data's ``x_true``, else ``x`` itself); ``x0_bound`` gives
+every method the box of half-widths ``x0_bound`` around the measured x0 as its initial set. Assumption
+checks run along the true states.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -17,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from koopman_uq.data import TrajectorySet
-from koopman_uq.exceptions import ConfigError, DimensionError
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 from koopman_uq.models.base import Rollout
 
 logger = logging.getLogger(__name__)
@@ -97,6 +103,10 @@ class TubeEvaluation:
     check_violations: int | None
     check_trajectories_violated: int | None
     warnings: tuple[str, ...] = field(default=())
+    # coverage over the steps up to each trajectory's first assumption violation (all steps when its
+    # check is clean), and how many of those steps lie outside; None without a check
+    coverage_where_clean: float | None = None
+    outside_where_clean: int | None = None
     time_s: float = 0.0
     error: str | None = None
 
@@ -117,6 +127,8 @@ class EvaluationTable:
     times: tuple[float, ...]
     description: str = ""
     time_s: float = 0.0
+    truth: str = "data"  # what coverage is checked against: "data", "x_true" or "truth file"
+    x0_bound: tuple[float, ...] | None = None  # half-widths of the initial box, if one was used
 
     def row(self, method: str) -> TubeEvaluation:
         for r in self.rows:
@@ -128,6 +140,23 @@ class EvaluationTable:
         d = asdict(self)
         d["rows"] = [r.to_dict() for r in self.rows]
         return _jsonable(d)
+
+    def summary(self) -> dict:
+        """``{"methods": {NAME: {...}}}`` with exactly the keys of SPEC section 6 per method (plus the
+        guarantee, its level and assumption, the coverage where the check is clean and any error)."""
+        out = {}
+        for r in self.rows:
+            out[r.method] = {
+                "path_coverage": r.path_coverage, "step_coverage_min": r.coverage_min,
+                "median_ratio": r.tightness_median, "max_ratio": r.tightness_max,
+                "horizon_median_s": r.horizon_median, "horizon_min_s": r.horizon_min,
+                "check_violations": r.check_violations, "n_trajectories": r.n_trajectories,
+                "n_steps": r.n_steps, "guarantee": r.guarantee, "level": r.level,
+                "assumption": r.assumption, "coverage_where_check_clean": r.coverage_where_clean,
+                "outside_where_check_clean": r.outside_where_clean, "check_steps": r.check_steps,
+                "error": r.error}
+        return _jsonable({"methods": out, "truth": self.truth, "x0_bound": self.x0_bound,
+                          "horizon_threshold": self.threshold, "dt": self.dt})
 
     def to_markdown(self) -> str:
         t_cols = " | ".join(f"r({t:g} s)" for t in self.times)
@@ -172,7 +201,8 @@ def _jsonable(obj):
 def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], trajectories: TrajectorySet,
                    *, times: Sequence[float] = REPORT_TIMES, threshold: float = HORIZON_THRESHOLD,
                    model_name: str | None = None, progress: Callable[[int, int, str], None] | None = None,
-                   description: str = "", reanchor_steps: int | None = None) -> EvaluationTable:
+                   description: str = "", reanchor_steps: int | None = None, truth=None,
+                   x0_bound=None, level: float | None = None) -> EvaluationTable:
     """Evaluate fitted tube methods along every trajectory of ``trajectories``.
 
     Parameters
@@ -185,6 +215,10 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
     reanchor_steps : if set, methods with ``radius_reanchored`` (the reach tube) get an extra row
         ``"<name>@<steps>"``: the state is measured every that many steps and prediction and tube
         restart there (receding-horizon use; errors are measured against that piecewise prediction).
+    truth : None, an array ``(B, T+1, n)`` or a TrajectorySet: the true states coverage is checked
+        against (default: ``trajectories.x_true`` where present, else ``trajectories.x``).
+    x0_bound : None or ``(n,)`` half-widths: each method gets ``x0_set = Box(x[i, 0], x0_bound)``.
+    level : coverage level asked of the methods that take one (calibrated tubes).
     """
     t_all = time.perf_counter()
     if not isinstance(methods, Mapping):
@@ -194,15 +228,21 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
                              f"{model.n_states_}")
     X, U = trajectories.x, trajectories.u
     B, T = U.shape[0], U.shape[1]
+    Xt, truth_source = _truth(trajectories, truth)
+    boxes = _initial_boxes(X[:, 0], x0_bound)
     roll = model.predict(X[:, 0], U)
-    err = np.linalg.norm(X - roll.x, axis=-1)  # (B, T+1)
+    err = np.linalg.norm(Xt - roll.x, axis=-1)  # (B, T+1), against the true states
     dt = float(model.dt_)
     rows = []
     total = len(methods) * B
     done = 0
     for name, method in methods.items():
         t0 = time.perf_counter()
-        if hasattr(method, "prefetch"):  # the reach tube: propagate every trajectory in parallel first
+        extra = {} if boxes is None else {"x0_set": None}
+        if level is not None and "level" in inspect.signature(method.radius).parameters:
+            extra["level"] = float(level)
+        # the reach tube: propagate every trajectory in parallel first (from points only)
+        if hasattr(method, "prefetch") and boxes is None:
             starts, inputs = list(X[:, 0]), list(U)
             if reanchor_steps and hasattr(method, "radius_reanchored"):
                 from koopman_uq.tubes.reach import reanchor_segments
@@ -223,13 +263,15 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
         try:
             for i in range(B):
                 r_i = Rollout(t=roll.t, x=roll.x[i], z=roll.z[i])
-                tr = method.radius(model, X[i, 0], U[i], r_i)
+                if boxes is not None:
+                    extra["x0_set"] = boxes[i]
+                tr = method.radius(model, X[i, 0], U[i], r_i, **extra)
                 radii[i] = tr.radius
                 horizons[i] = tr.horizon(dt, threshold)
                 guarantee, level, assumption = tr.guarantee, tr.level, tr.assumption
                 warn.extend(w for w in tr.warnings if w not in warn and len(warn) < 5)
                 if hasattr(method, "check_assumption"):
-                    checks.append(method.check_assumption(model, X[i], U[i]))
+                    checks.append(method.check_assumption(model, Xt[i], U[i]))
                 done += 1
                 if progress is not None:
                     progress(done, total, f"{name}: trajectory {i + 1}/{B}")
@@ -244,7 +286,39 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
     return EvaluationTable(model=model_name or getattr(model, "kind", type(model).__name__),
                            rows=tuple(rows), n_trajectories=B, n_steps=T, dt=dt, threshold=float(threshold),
                            times=tuple(float(t) for t in times), description=description,
-                           time_s=time.perf_counter() - t_all)
+                           time_s=time.perf_counter() - t_all, truth=truth_source,
+                           x0_bound=None if boxes is None else tuple(float(v) for v in boxes[0].half_widths))
+
+
+def _truth(trajectories: TrajectorySet, truth) -> tuple[np.ndarray, str]:
+    """The true states ``(B, T+1, n)`` and where they come from (see `evaluate_tubes`)."""
+    X = trajectories.x
+    if truth is None:
+        x_true = getattr(trajectories, "x_true", None)
+        return (X, "data") if x_true is None else (x_true, "x_true")
+    if isinstance(truth, TrajectorySet):
+        if truth.u.shape == trajectories.u.shape and not np.allclose(truth.u, trajectories.u):
+            raise DataError("the truth file's inputs differ from the data's; pass the clean states of "
+                            "these very trajectories")
+        truth = truth.x
+    Xt = np.asarray(truth, dtype=float)
+    if Xt.shape != X.shape:
+        raise DimensionError(f"the true states have shape {Xt.shape} but the measured data {X.shape}; "
+                             "pass the clean states of the same trajectories")
+    if not np.all(np.isfinite(Xt)):
+        raise DataError("the true states contain NaN or Inf")
+    return Xt, "truth file"
+
+
+def _initial_boxes(x0: np.ndarray, x0_bound) -> list | None:
+    """One Box of half-widths ``x0_bound`` around each measured ``x0 (B, n)``, or None."""
+    if x0_bound is None:
+        return None
+    from koopman_uq.sets import Box
+    from koopman_uq.systems.base import noise_vector
+
+    h = noise_vector(x0_bound, x0.shape[-1], "x0_bound")
+    return [Box(c, h) for c in x0]
 
 
 def _reanchored_row(model, name, method, X, U, every, checks, times, dt, threshold) -> TubeEvaluation:
@@ -269,12 +343,13 @@ def _reanchored_row(model, name, method, X, U, every, checks, times, dt, thresho
     except Exception as exc:  # noqa: BLE001
         logger.warning("re-anchored evaluation of %s failed: %s", name, exc)
         error = f"{type(exc).__name__}: {exc}"
-    return _summarise(label, guarantee, None, assumption, radii, err, horizons, checks, times, dt,
-                      tuple(warn), time.perf_counter() - t0, error)
+    # the re-anchored row's checks are those of the whole trajectories (no per-segment first violation)
+    return _summarise(label, guarantee, None, assumption, radii, err, horizons, [], times, dt,
+                      tuple(warn), time.perf_counter() - t0, error, checks_summary=checks)
 
 
 def _summarise(name, guarantee, level, assumption, radii, err, horizons, checks, times, dt, warnings,
-               elapsed, error) -> TubeEvaluation:
+               elapsed, error, checks_summary=None) -> TubeEvaluation:
     B, T1 = radii.shape
     inside = err <= radii
     finite = np.isfinite(radii)
@@ -284,6 +359,14 @@ def _summarise(name, guarantee, level, assumption, radii, err, horizons, checks,
     for t in times:
         k = int(round(t / dt))
         radius_at[f"{t:g}"] = float(np.median(radii[:, k])) if k < T1 else float("nan")
+    clean_cov = clean_out = None
+    if checks and len(checks) == B:
+        # a violation at transition j voids the guarantee from step j + 1 on
+        last = np.array([T1 - 1 if c.first_violation is None else c.first_violation for c in checks])
+        mask = np.arange(T1)[None, :] <= last[:, None]
+        clean_cov = float(inside[mask].mean())
+        clean_out = int((~inside & mask).sum())
+    checks = checks or checks_summary or []
     if checks:
         check_exact = all(c.exact for c in checks)
         check_steps = int(sum(c.n_checked for c in checks))
@@ -301,4 +384,5 @@ def _summarise(name, guarantee, level, assumption, radii, err, horizons, checks,
         horizon_median=float(np.median(horizons)), horizon_min=float(np.min(horizons)),
         horizon_max=float(np.max(horizons)), radius_at=radius_at, check_exact=check_exact,
         check_steps=check_steps, check_violations=check_viol, check_trajectories_violated=check_traj,
-        warnings=warnings, time_s=float(elapsed), error=error)
+        warnings=warnings, time_s=float(elapsed), error=error, coverage_where_clean=clean_cov,
+        outside_where_clean=clean_out)

@@ -8,7 +8,9 @@ state and the inputs:
   measurement then lies within ``bound`` of the true state: the guarantee that the sound tubes use).
 
 `measurement_noise` builds one from the command-line options (a scalar or one value per state),
-rejecting a negative or non-finite value and a vector of the wrong length with one-line errors.
+rejecting a negative or non-finite value and a vector of the wrong length with one-line errors
+(`koopman_uq.systems.base.noise_vector`, the check of `simulate`'s noise options); `from_data` reads
+the noise record of a data file written by `simulate --noise-std / --noise-bound`.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koopman_uq.exceptions import ConfigError, DimensionError
+from koopman_uq.exceptions import ConfigError
+from koopman_uq.systems.base import noise_vector
 
 KINDS = ("gaussian", "uniform")
 _PARAM = {"gaussian": "noise_std", "uniform": "noise_bound"}
@@ -37,13 +40,8 @@ class MeasurementNoise:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ConfigError(f"noise kind must be one of {KINDS}, got {self.kind!r}")
-        s = np.array(self.scale, dtype=float).reshape(-1)
-        name = _PARAM[self.kind]
-        if s.size < 1 or not np.all(np.isfinite(s)):
-            raise ConfigError(f"{name} must be finite numbers, got {self.scale!r}")
-        if np.any(s < 0):
-            raise ConfigError(f"{name} must be >= 0 (a standard deviation or bound per state), got "
-                              f"{s.min():g}; pass a non-negative value")
+        s = np.atleast_1d(np.asarray(self.scale, dtype=float))
+        s = noise_vector(s, s.size, _PARAM[self.kind]).copy()
         s.setflags(write=False)
         object.__setattr__(self, "scale", s)
 
@@ -56,13 +54,9 @@ class MeasurementNoise:
         return bool(np.all(self.scale == 0))
 
     def check_states(self, n: int) -> MeasurementNoise:
-        """This noise for ``n`` states (a scalar scale is broadcast); DimensionError otherwise."""
-        if self.scale.size == n:
-            return self
-        if self.scale.size == 1:
-            return MeasurementNoise(self.kind, np.full(n, float(self.scale[0])))
-        raise DimensionError(f"{_PARAM[self.kind]} has {self.scale.size} values but the model has {n} "
-                             "states; pass one value or one per state")
+        """This noise for ``n`` states (a single value is broadcast); DimensionError otherwise."""
+        scale = self.scale[0] if self.scale.size == 1 else self.scale
+        return MeasurementNoise(self.kind, noise_vector(scale, int(n), _PARAM[self.kind]))
 
     def sample(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
         """Noise ``shape + (n,)`` drawn with ``rng``."""
@@ -113,3 +107,12 @@ def measurement_noise(std=None, bound=None, n_states: int | None = None) -> Meas
         return None
     noise = MeasurementNoise("gaussian", std) if std is not None else MeasurementNoise("uniform", bound)
     return noise if n_states is None else noise.check_states(int(n_states))
+
+
+def noise_from_data(data) -> MeasurementNoise | None:
+    """The measurement noise a TrajectorySet records (``noise_std`` or ``noise_bound``), or None."""
+    rec = getattr(data, "noise", None) or {}
+    std, bound = rec.get("noise_std"), rec.get("noise_bound")
+    if std is None and bound is None:
+        return None
+    return measurement_noise(std=std, bound=bound, n_states=data.n_states)

@@ -84,6 +84,7 @@ class Certificate:
     Phi: np.ndarray = field(repr=False)
     reference: dict | None = None
     created: dict = field(default_factory=dict)
+    noise: dict | None = None  # the declared measurement noise (MeasurementNoise.to_dict()), if any
 
     @property
     def lipschitz_value(self) -> float | None:
@@ -147,7 +148,7 @@ class Certificate:
             "invariant_set": self.invariant.to_dict(),
             "methods": methods, "method_errors": self.method_errors,
             "default_method": self.default_method, "max_steps": self.max_steps,
-            "reference": self.reference, "timings": self.timings,
+            "reference": self.reference, "timings": self.timings, "noise": self.noise,
             "guarantees": _guarantee_text(self),
         }
         for k, v in self.residual.arrays().items():
@@ -234,7 +235,7 @@ def _from_json(doc: dict, arrays: dict) -> Certificate:
         r_max_validation=rec["r_max_validation"], residual=residual, invariant=invariant, methods=methods,
         method_errors=errors, method_info=info, default_method=default, max_steps=doc["max_steps"],
         splits=doc["splits"], timings=doc["timings"], Phi=Phi, reference=doc.get("reference"),
-        created=doc.get("created", {}))
+        created=doc.get("created", {}), noise=doc.get("noise"))
 
 
 # --- certify ----------------------------------------------------------------------------------------
@@ -247,7 +248,7 @@ def _instantiate(cls: type, context: dict) -> AbstractTubeMethod:
 
 def certify(model, train, validation=None, calibration=None, methods=None, lipschitz_solver: str = "auto",
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
-            s_max: int = 1000, default_method: str | None = None) -> Certificate:
+            s_max: int = 1000, default_method: str | None = None, noise=None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -262,8 +263,12 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     progress : None or ``progress(n_done, n_total, message)``.
     kind, eps, s_max : residual box kind ("inf" = the paper's, "box") and `outer_mrpi` options.
     default_method : the default sound method (default: the first fitted of DEFAULT_PREFERENCE).
+    noise : a declared `koopman_uq.noise.MeasurementNoise` (or None): passed to the methods that take
+        it (the calibrated tubes then cover the true state from a noisy x0) and recorded.
     """
     model.check_fitted()
+    if noise is not None:
+        noise = noise.check_states(int(model.n_states_))
     names = list(TUBE_METHODS) if methods is None else list(methods)
     unknown = [n for n in names if n not in TUBE_METHODS]
     if unknown:
@@ -312,7 +317,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     cal = calibration if calibration is not None else validation
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
-               "lipschitz_solver": lipschitz_solver}
+               "lipschitz_solver": lipschitz_solver, "noise": noise}
     fitted, errors, info = {}, {}, {}
     for name in names:
         t0 = time.perf_counter()
@@ -353,7 +358,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                                        else "validation" if validation is not None else None)},
         timings=timings, Phi=np.array(model.A_, dtype=float),
         created={"utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-                 "koopman_uq": _version()})
+                 "koopman_uq": _version()},
+        noise=None if noise is None else noise.to_dict())
     reference = _reference(cert, model, validation if validation is not None else train,
                            "validation" if validation is not None else "train")
     return _replace(cert, reference=reference)

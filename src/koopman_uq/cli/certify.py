@@ -40,15 +40,25 @@ def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
               help="Horizon (steps) the tubes precompute.")
 @click.option("--split-seed", type=int, default=None,
               help="Override the split seed recorded in model.json (fractions 0.7/0.2/0.1 if none).")
+@click.option("--noise-std", "noise_std", default=None,
+              help="Declare Gaussian measurement noise (std, one value or one per state): the calibrated "
+                   "tubes then cover the true state from a noisy x0.")
+@click.option("--noise-bound", "noise_bound", default=None,
+              help="Declare uniform measurement noise in [-B, B] (one value or one per state).")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
-def command(model_dir, data_path, methods, solver, calibration_path, max_steps, split_seed, progress) -> None:
+def command(model_dir, data_path, methods, solver, calibration_path, max_steps, split_seed, noise_std,
+            noise_bound, progress) -> None:
     """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
     from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
+    from koopman_uq.cli._common import parse_levels
     from koopman_uq.data import TrajectorySet
     from koopman_uq.models import load_model
+    from koopman_uq.noise import measurement_noise
 
     model_dir = Path(model_dir)
     model = load_model(model_dir)
+    noise = measurement_noise(std=parse_levels(noise_std, "--noise-std"),
+                              bound=parse_levels(noise_bound, "--noise-bound"), n_states=model.n_states_)
     data = TrajectorySet.load(data_path)
     if split_seed is None:
         fractions, seed = recorded_split(model, model_dir)
@@ -73,7 +83,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, max_steps, 
     try:
         cert = certify(model, train, validation=validation, calibration=calibration,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
-                       progress=callback)
+                       progress=callback, noise=noise)
     finally:
         if bar is not None:
             bar.close()
@@ -99,6 +109,9 @@ def summary(cert, path) -> str:
                                          f"lower bound {cert.lipschitz['lower']:.4g})" if cert.lipschitz
                                          else f"failed: {cert.lipschitz_error}"),
         f"  methods fitted         : {', '.join(cert.methods) or 'none'}",
+        "  measurement noise      : " + (cert.noise["model"] if cert.noise else
+                                         "none declared (calibrated tubes cover the recorded states, or "
+                                         "x_true where the calibration data have it)"),
     ]
     for name, err in cert.method_errors.items():
         lines.append(f"  method failed          : {name}: {err.splitlines()[0][:160]}")

@@ -17,6 +17,27 @@ calibration trajectories are exchangeable, e.g. drawn i.i.d. from the same distr
 probabilistic statement about a population of trajectories, not a bound for a given one; these
 tubes are labelled "calibrated", never "sound". Beyond the calibration horizon the radius is inf.
 
+Measurement noise (``noise``, a declared `koopman_uq.noise.MeasurementNoise`, and the calibration
+data's clean states ``x_true`` where they have them). What is scored, hence what is covered:
+
+- clean states known, noise declared: every calibration prediction starts from ``x_true[:, 0]`` plus
+  a fresh draw of the declared noise (seeded by ``random_state``) and is scored against ``x_true``:
+  the tube covers the *true* state of a new trajectory predicted from an x0 measured with that noise;
+- clean states known, no noise declared: predictions from the recorded (measured) x0, scored against
+  ``x_true``: the true state, for an x0 measured with the same noise as the calibration data's;
+- only measured states, noise declared: predictions from the measured x0, scored against the
+  measured states, then inflated so that the *true* state is covered at the same level: by
+  ``||B||_2`` for uniform noise in ``[-B, B]`` (the largest possible measurement error); for Gaussian
+  noise the measured-target quantile is taken at ``level + d`` with ``d = (1 - level) / 5`` and the
+  radius grows by a bound on ``||v_k||_2`` that fails with probability at most d over the covered steps
+  (chi-square tail, union bound over steps for the path-wise tube);
+- neither: the recorded states (the true state only where the data are noise-free).
+
+Measured (Van der Pol, EDMD, 1000 x 200 data with Gaussian measurement noise; ``koopman-uq
+evaluate`` on 300 fresh noisy trajectories against their clean states, see README): with
+``certify --noise-std`` the path-wise tube at 95% covered the true state on 0.95 (sigma = 0.02)
+and 0.94 (0.05) of the trajectories.
+
 Measured (paper run, 8 seed-0 models, 200 calibration trajectories; ``benchmarks/conformal.py``): the
 distance scale lowers the median tightness ratio of the path-wise tube at 95% from 4.2-5.9 (constant
 scale) to 3.1-4.7 at the same coverage. With the reproduction's 1000 calibration trajectories (seed
@@ -40,6 +61,7 @@ from scipy.signal import lfilter
 from scipy.spatial import cKDTree
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
+from koopman_uq.noise import MeasurementNoise
 from koopman_uq.tubes._common import check_level
 from koopman_uq.tubes.base import CALIBRATED, AbstractTubeMethod, TubeRadius
 
@@ -49,12 +71,10 @@ _EXCHANGEABLE = ("the new trajectory and the calibration trajectories are exchan
                  "distribution of initial states and input sequences, drawn independently of the fit)")
 
 
-def _no_initial_set(name: str, x0_set) -> None:
-    if x0_set is not None:
-        raise ConfigError(f"the calibrated tube {name!r} does not take an initial set (x0_set / --x0-bound): "
-                          "it is calibrated on exact initial states, so its level says nothing about "
-                          "trajectories from a box; use a sound method (hull, paper-box, reach) or drop "
-                          "the initial set")
+# what the scores measure (see the module docstring)
+_MODES = ("recorded", "true-measured", "true-declared", "measured-inflated")
+_FIX = ("use a sound method (hull, paper-box, reach) for a box of initial states, or certify with "
+        "--noise-bound B equal to the box's half-widths and predict from the measured x0 with --x0-bound B")
 
 
 def conformal_rank(n: int, level: float) -> int:
@@ -70,19 +90,130 @@ class _ConformalBase(AbstractTubeMethod):
             raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call "
                                  "fit(model, train, calibration) with held-out calibration trajectories")
 
-    @staticmethod
-    def _rollouts(model, calibration) -> tuple[np.ndarray, np.ndarray]:
-        """The model's predictions from every calibration trajectory's first state, ``(B, T+1, n)``,
-        and their errors ``||x_k - x_hat_k||_2``, ``(B, T+1)``."""
+    def _declared_noise(self, n: int) -> MeasurementNoise | None:
+        noise = self.noise
+        if isinstance(noise, dict):
+            noise = MeasurementNoise.from_dict(noise)
+        if noise is not None and not isinstance(noise, MeasurementNoise):
+            raise ConfigError(f"noise must be a MeasurementNoise (koopman_uq.noise), its dict or None, got "
+                              f"{type(noise).__name__}")
+        return None if noise is None else noise.check_states(n)
+
+    def _rollouts(self, model, calibration) -> tuple[np.ndarray, np.ndarray]:
+        """The model's predictions from every calibration trajectory's (measured or noise-perturbed)
+        first state, ``(B, T+1, n)``, and their errors ``||target_k - x_hat_k||_2``, ``(B, T+1)``,
+        against the clean states where known (see the module docstring); sets the scoring mode."""
         if calibration is None:
             raise DataError("conformal tubes need held-out calibration trajectories: pass "
                             "calibration=TrajectorySet (not the training data)")
-        roll = model.predict(calibration.x[:, 0], calibration.u)
+        noise = self._declared_noise(calibration.n_states)
+        truth = getattr(calibration, "x_true", None)
+        x0, target = calibration.x[:, 0], calibration.x
+        if truth is not None and noise is not None:
+            rng = np.random.default_rng(np.random.SeedSequence(int(self.random_state)).spawn(2)[1])
+            x0, target, mode = truth[:, 0] + noise.sample(rng, truth.shape[:1]), truth, "true-declared"
+        elif truth is not None:
+            target, mode = truth, "true-measured"
+        elif noise is not None and not noise.is_zero:
+            mode = "measured-inflated"
+        else:
+            mode = "recorded"
+        self.calibration_mode_ = mode
+        self.noise_ = None if noise is None else noise.to_dict()
+        self.data_noise_ = {k: np.asarray(v, dtype=float).tolist()
+                            for k, v in (getattr(calibration, "noise", None) or {}).items()}
+        roll = model.predict(x0, calibration.u)
         x_hat = np.asarray(roll.x, dtype=float)
-        e = np.linalg.norm(calibration.x - x_hat, axis=-1)
+        e = np.linalg.norm(target - x_hat, axis=-1)
         if not (np.all(np.isfinite(e)) and np.all(np.isfinite(x_hat))):
             raise DataError("the model's predictions on the calibration data are not finite")
         return x_hat, e
+
+    # --- what is covered -------------------------------------------------------------------------
+
+    def _noise_model(self) -> MeasurementNoise | None:
+        return MeasurementNoise.from_dict(getattr(self, "noise_", None))
+
+    def _score_level(self, level: float) -> float:
+        """The level of the scored (measured-target) quantile: ``level + (1 - level) / 5`` when a
+        Gaussian inflation spends the rest of the miss probability, else ``level``."""
+        noise = self._noise_model()
+        if self.calibration_mode_ == "measured-inflated" and noise.kind == "gaussian":
+            return level + (1.0 - level) / 5.0
+        return level
+
+    def _inflation(self, level: float, n_covered: int) -> float:
+        """What is added to the measured-target radius so that it covers the true state (0 unless the
+        mode is "measured-inflated"); ``n_covered`` steps are covered at once."""
+        if self.calibration_mode_ != "measured-inflated":
+            return 0.0
+        noise = self._noise_model()
+        if noise.kind == "uniform":
+            return noise.norm_bound()
+        return noise.norm_quantile(1.0 - (1.0 - level) / 5.0 / max(int(n_covered), 1))
+
+    def _covered_text(self, level: float, inflation: float) -> str:
+        """Exactly what the radius covers, under which noise model."""
+        noise = self._noise_model()
+        mode = self.calibration_mode_
+        head = f"calibrated, not sound: probability >= {level:g} that "
+        if mode == "recorded":
+            return head + ("the tube covers the recorded state (the true state only if the data are "
+                           "noise-free: no measurement noise was declared and the calibration data have "
+                           "no clean states); the prediction starts from the recorded x0")
+        if mode == "true-measured":
+            rec = ", ".join(f"{k} = {v}" for k, v in self.data_noise_.items()) or "no noise record"
+            return head + ("the tube covers the TRUE state (scored against the calibration data's clean "
+                           "states x_true) of a trajectory predicted from an x0 measured with the same "
+                           f"noise as the calibration data's ({rec}); no noise model was declared")
+        if mode == "true-declared":
+            return head + ("the tube covers the TRUE state of a trajectory predicted from an x0 measured "
+                           f"with {noise.describe()}; calibrated on the clean states x_true, each "
+                           "calibration x0 perturbed by a seeded draw of that noise")
+        if noise.kind == "uniform":
+            how = (f"the measured-target radius plus ||B||_2 = {inflation:.4g}, the largest possible "
+                   "measurement error, so the true state is covered at the same level")
+        else:
+            how = (f"the measured-target radius at level {self._score_level(level):g} plus "
+                   f"{inflation:.4g}, a bound on ||v_k||_2 that fails with probability <= "
+                   f"{(1 - level) / 5:g} over the covered steps (chi-square tail, union bound)")
+        return head + ("the tube covers the TRUE state of a trajectory predicted from its measured x0, "
+                       f"under {noise.describe()}: no clean states were available, so the scores are "
+                       f"against measured states and the radius is {how}")
+
+    def _initial_set(self, x0, x0_set) -> str:
+        """'' when ``x0_set`` is None; the text for a box that is the declared uniform noise box
+        around the measured x0 (the situation the tube is calibrated for); ConfigError otherwise."""
+        if x0_set is None:
+            return ""
+        noise = self._noise_model()
+        if noise is None or noise.kind != "uniform" or self.calibration_mode_ not in (
+                "true-declared", "measured-inflated"):
+            raise ConfigError(f"the calibrated tube {self.name!r} cannot bound every trajectory from a box "
+                              "of initial states (x0_set / --x0-bound): its level is a probability over "
+                              "trajectories and measurement noise; " + _FIX)
+        c, h = np.asarray(x0_set.center, dtype=float), np.asarray(x0_set.half_widths, dtype=float)
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if c.shape != x0.shape or not (np.allclose(c, x0, rtol=0, atol=1e-9 * (1 + np.abs(x0).max()))
+                                       and np.allclose(h, noise.scale, rtol=1e-9, atol=0)):
+            raise ConfigError(f"the calibrated tube {self.name!r} takes an initial set only as the declared "
+                              f"noise box: centred at the measured x0 with half-widths "
+                              f"{noise.scale.tolist()} (certified --noise-bound), got half-widths "
+                              f"{h.tolist()}; " + _FIX)
+        return ("; the initial set is the declared noise box around the measured x0: the true x0 is "
+                "covered in probability over that noise, not for every point of the box")
+
+    def _noise_state(self) -> dict:
+        return {"noise": self.noise_, "calibration_mode": self.calibration_mode_,
+                "data_noise": self.data_noise_}
+
+    def _restore_noise(self, meta: dict) -> None:
+        # certificates written before the noise-aware scores: the recorded states, no noise
+        self.noise_ = meta.get("noise")
+        self.calibration_mode_ = meta.get("calibration_mode", "recorded")
+        if self.calibration_mode_ not in _MODES:
+            raise ConfigError(f"unknown conformal calibration mode {self.calibration_mode_!r}")
+        self.data_noise_ = meta.get("data_noise", {})
 
 
 class ConformalStepTube(_ConformalBase):
@@ -92,12 +223,18 @@ class ConformalStepTube(_ConformalBase):
     ----------
     level : float
         Default coverage level (``radius(..., level=...)`` can ask for another).
+    noise : MeasurementNoise, its dict, or None
+        The declared measurement noise (see the module docstring).
+    random_state : int
+        Seed of the noise drawn onto the calibration x0 (clean states known, noise declared).
     """
 
     name = "conformal-step"
 
-    def __init__(self, level: float = 0.95):
+    def __init__(self, level: float = 0.95, noise=None, random_state: int = 0):
         self.level = level
+        self.noise = noise
+        self.random_state = random_state
 
     def fit(self, model, train, calibration=None):
         """Score the model's errors on ``calibration`` (``train`` is not used: it is not held out)."""
@@ -109,36 +246,50 @@ class ConformalStepTube(_ConformalBase):
 
     def radius(self, model, x0, u, rollout, x0_set=None, level: float | None = None) -> TubeRadius:
         """Per-step conformal radius ``(T+1,)``; inf beyond the calibration horizon or when the
-        calibration set is too small for ``level``. ``x0_set`` is not supported (ConfigError)."""
+        calibration set is too small for ``level``. ``x0_set``: only the declared uniform noise box
+        around ``x0`` (else ConfigError)."""
         self._check()
-        _no_initial_set(self.name, x0_set)
+        box_text = self._initial_set(x0, x0_set)
         level = check_level(self.level if level is None else level)
+        score_level = self._score_level(level)
         T = int(np.asarray(u).shape[-2])
         r = np.full(T + 1, np.inf)
-        rank = conformal_rank(self.n_calibration_, level)
+        rank = conformal_rank(self.n_calibration_, score_level)
+        inflation = self._inflation(level, 1)
         warnings = []
         if rank > self.n_calibration_:
             warnings.append(f"{self.n_calibration_} calibration trajectories are too few for level "
-                            f"{level}: need at least {math.ceil(level / (1 - level))}")
+                            f"{score_level:g}: need at least {math.ceil(score_level / (1 - score_level))}")
         else:
             k = min(T, self.sorted_errors_.shape[1] - 1)
-            r[:k + 1] = self.sorted_errors_[rank - 1, :k + 1]
+            r[:k + 1] = self.sorted_errors_[rank - 1, :k + 1] + inflation
             if T > k:
                 warnings.append(f"calibrated only up to step {k}; infinite beyond")
         return TubeRadius(radius=r, method=self.name, guarantee=CALIBRATED,
-                          assumption=_EXCHANGEABLE + "; coverage is marginal, per step",
+                          assumption=self._assumption(level, inflation) + box_text,
                           level=level, warnings=tuple(warnings))
+
+    def _assumption(self, level: float, inflation: float) -> str:
+        return (self._covered_text(level, inflation) + ", at each step separately (marginal); "
+                + _EXCHANGEABLE)
+
+    @property
+    def assumption(self) -> str:
+        self._check()
+        return self._assumption(float(self.level), self._inflation(float(self.level), 1))
 
     def state(self):
         self._check()
-        return ({"name": self.name, "level": float(self.level), "n_calibration": self.n_calibration_},
+        return ({"name": self.name, "level": float(self.level), "n_calibration": self.n_calibration_,
+                 "random_state": self.random_state, **self._noise_state()},
                 {"sorted_errors": self.sorted_errors_})
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(level=meta["level"])
+        obj = cls(level=meta["level"], noise=meta.get("noise"), random_state=meta.get("random_state", 0))
         obj.sorted_errors_ = np.asarray(arrays["sorted_errors"], dtype=float)
         obj.n_calibration_ = int(meta["n_calibration"])
+        obj._restore_noise(meta)
         return obj
 
 
@@ -185,7 +336,9 @@ class ConformalPathTube(_ConformalBase):
     max_reference : int
         At most this many reference pairs (drawn with ``random_state``).
     random_state : int
-        Seed of the split and of the reference subsample.
+        Seed of the split, of the reference subsample and of the noise drawn onto the calibration x0.
+    noise : MeasurementNoise, its dict, or None
+        The declared measurement noise (see the module docstring).
     """
 
     name = "conformal-path"
@@ -193,7 +346,7 @@ class ConformalPathTube(_ConformalBase):
 
     def __init__(self, level: float = 0.95, scale: str = "distance", scale_fraction: float = 0.5,
                  scale_quantile: float = 0.9, smooth: int = 25, floor: float = 0.2, memory: float = 0.95,
-                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0):
+                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0, noise=None):
         self.level = level
         self.scale = scale
         self.scale_fraction = scale_fraction
@@ -204,6 +357,7 @@ class ConformalPathTube(_ConformalBase):
         self.n_neighbors = n_neighbors
         self.max_reference = max_reference
         self.random_state = random_state
+        self.noise = noise
 
     # --- options --------------------------------------------------------------------------------
 
@@ -349,32 +503,42 @@ class ConformalPathTube(_ConformalBase):
         phi = self._log_feature(self._distances(x_hat[None, :K], u[None, :K - 1]))[0]
         return np.maximum(self.scale_[:K] * self._relative_scale(phi), self.floor_value_)
 
-    @property
-    def assumption(self) -> str:
+    def _assumption(self, level: float, inflation: float, steps: str) -> str:
         scale = ("a per-step scale" if self.scale == "constant" else
                  "a scale that depends only on the model's prediction, the inputs, the training data and "
                  "a scale part of the calibration set disjoint from the scored part")
-        return _EXCHANGEABLE + f"; coverage holds for all calibrated steps at once ({scale})"
+        return (self._covered_text(level, inflation) + f", at {steps} at once ({scale}); "
+                + _EXCHANGEABLE)
+
+    @property
+    def assumption(self) -> str:
+        self._check()
+        K = self.scale_.size
+        return self._assumption(float(self.level), self._inflation(float(self.level), K),
+                                "all calibrated steps")
 
     def radius(self, model, x0, u, rollout, x0_set=None, level: float | None = None) -> TubeRadius:
         """``q s_k`` for k = 0..T, ``(T+1,)`` (inf beyond the calibration horizon). ``x0_set`` is not
-        supported (ConfigError)."""
+        supported as the declared uniform noise box around ``x0`` only (else ConfigError)."""
         self._check()
-        _no_initial_set(self.name, x0_set)
+        box_text = self._initial_set(x0, x0_set)
         level = check_level(self.level if level is None else level)
+        score_level = self._score_level(level)
         T = int(np.asarray(u).shape[-2])
-        q = self.quantile(level)
+        q = self.quantile(score_level)
         s = self.scale_along(model, x0, u, rollout)
         r = np.full(T + 1, np.inf)
         k = s.size - 1
-        r[:k + 1] = q * s
+        inflation = self._inflation(level, k + 1)
+        r[:k + 1] = q * s + inflation
         warnings = []
         if not np.isfinite(q):
-            warnings.append(f"{self.n_calibration_} scoring trajectories are too few for level {level}")
+            warnings.append(f"{self.n_calibration_} scoring trajectories are too few for level "
+                            f"{score_level:g}")
         if T > k:
             warnings.append(f"calibrated only up to step {k}; infinite beyond")
         return TubeRadius(radius=r, method=self.name, guarantee=CALIBRATED,
-                          assumption=self.assumption.replace("all calibrated steps", f"all steps <= {k}"),
+                          assumption=self._assumption(level, inflation, f"all steps <= {k}") + box_text,
                           level=level, warnings=tuple(warnings))
 
     def state(self):
@@ -385,7 +549,7 @@ class ConformalPathTube(_ConformalBase):
                 "n_neighbors": int(self.n_neighbors), "max_reference": int(self.max_reference),
                 "random_state": self.random_state, "n_calibration": self.n_calibration_,
                 "n_scale": self.n_scale_, "floor_value": float(self.floor_value_), "beta": float(self.beta_),
-                "eps": float(self.eps_)}
+                "eps": float(self.eps_), **self._noise_state()}
         arrays = {"scale": self.scale_, "sorted_scores": self.sorted_scores_}
         if self.scale == "distance":
             meta["reference_source"] = self.reference_source_
@@ -399,8 +563,10 @@ class ConformalPathTube(_ConformalBase):
         obj = cls(level=meta["level"], scale=scale, scale_fraction=meta["scale_fraction"],
                   scale_quantile=meta["scale_quantile"], smooth=meta["smooth"], floor=meta["floor"],
                   memory=meta.get("memory", 0.95), n_neighbors=meta.get("n_neighbors", 5),
-                  max_reference=meta.get("max_reference", 5000), random_state=meta["random_state"])
+                  max_reference=meta.get("max_reference", 5000), random_state=meta["random_state"],
+                  noise=meta.get("noise"))
         obj._check_options()
+        obj._restore_noise(meta)
         obj.scale_ = np.asarray(arrays["scale"], dtype=float)
         obj.sorted_scores_ = np.asarray(arrays["sorted_scores"], dtype=float)
         obj.n_calibration_ = int(meta["n_calibration"])
