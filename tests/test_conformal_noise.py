@@ -71,6 +71,27 @@ def test_calibration_on_exact_states_under_covers_a_noisy_x0():
     assert c_aware >= LEVEL - 0.05, c_aware
 
 
+def test_simulated_clean_calibration_is_the_truth():
+    # simulated data without a measurement-noise record are clean: x0 is perturbed, x is the target
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(5)
+    clean = _walks(rng, 100)
+    u = np.zeros((100, T, 1))
+    noise = MeasurementNoise("gaussian", [SIGMA, SIGMA])
+    sim = TrajectorySet(clean, u, 0.01, system={"name": "walk"})
+    with_truth = TrajectorySet(clean, u, 0.01, x_true=clean)
+    for cls in (ConformalStepTube, ConformalPathTube):
+        a = cls(noise=noise).fit(model, None, sim)
+        b = cls(noise=noise).fit(model, None, with_truth)
+        assert a.calibration_mode_ == "true-declared"
+        ra, rb = (t.radius(model, np.zeros(2), u[0], None) for t in (a, b))
+        np.testing.assert_array_equal(ra.radius, rb.radius)
+        assert "simulated (noise-free) states" in ra.assumption
+        # measured data (no system record) are not taken for clean ones
+        assert cls(noise=noise).fit(model, None, TrajectorySet(clean, u, 0.01)).calibration_mode_ == \
+            "measured-inflated"
+
+
 def test_labels_say_what_is_covered_and_round_trip():
     model = linear_state_model(np.eye(2), np.zeros((2, 1)))
     rng = np.random.default_rng(2)

@@ -107,7 +107,9 @@ class _ConformalBase(AbstractTubeMethod):
             raise DataError("conformal tubes need held-out calibration trajectories: pass "
                             "calibration=TrajectorySet (not the training data)")
         noise = self._declared_noise(calibration.n_states)
-        truth = getattr(calibration, "x_true", None)
+        truth, self.truth_source_ = getattr(calibration, "x_true", None), "the clean states x_true"
+        if truth is None and _simulated_clean(calibration):
+            truth, self.truth_source_ = calibration.x, "the simulated (noise-free) states"
         x0, target = calibration.x[:, 0], calibration.x
         if truth is not None and noise is not None:
             rng = np.random.default_rng(np.random.SeedSequence(int(self.random_state)).spawn(2)[1])
@@ -163,13 +165,17 @@ class _ConformalBase(AbstractTubeMethod):
                            "no clean states); the prediction starts from the recorded x0")
         if mode == "true-measured":
             rec = ", ".join(f"{k} = {v}" for k, v in self.data_noise_.items()) or "no noise record"
+            if self.truth_source_ != "the clean states x_true":  # simulated, noise-free data
+                return head + ("the tube covers the state of a trajectory predicted from its exact x0 "
+                               f"(calibrated on {self.truth_source_}; no measurement noise declared)")
             return head + ("the tube covers the TRUE state (scored against the calibration data's clean "
                            "states x_true) of a trajectory predicted from an x0 measured with the same "
                            f"noise as the calibration data's ({rec}); no noise model was declared")
         if mode == "true-declared":
             return head + ("the tube covers the TRUE state of a trajectory predicted from an x0 measured "
-                           f"with {noise.describe()}; calibrated on the clean states x_true, each "
-                           "calibration x0 perturbed by a seeded draw of that noise")
+                           f"with {noise.describe()}; calibrated on {self.truth_source_} of the "
+                           "calibration trajectories, each calibration x0 perturbed by a seeded draw of "
+                           "that noise")
         if noise.kind == "uniform":
             how = (f"the measured-target radius plus ||B||_2 = {inflation:.4g}, the largest possible "
                    "measurement error, so the true state is covered at the same level")
@@ -205,7 +211,7 @@ class _ConformalBase(AbstractTubeMethod):
 
     def _noise_state(self) -> dict:
         return {"noise": self.noise_, "calibration_mode": self.calibration_mode_,
-                "data_noise": self.data_noise_}
+                "data_noise": self.data_noise_, "truth_source": self.truth_source_}
 
     def _restore_noise(self, meta: dict) -> None:
         # certificates written before the noise-aware scores: the recorded states, no noise
@@ -214,6 +220,14 @@ class _ConformalBase(AbstractTubeMethod):
         if self.calibration_mode_ not in _MODES:
             raise ConfigError(f"unknown conformal calibration mode {self.calibration_mode_!r}")
         self.data_noise_ = meta.get("data_noise", {})
+        self.truth_source_ = meta.get("truth_source", "the clean states x_true")
+
+
+def _simulated_clean(data) -> bool:
+    """Whether ``data`` are simulated states without measurement noise (a system record, no
+    ``noise_std``/``noise_bound`` record): their states are then the true states."""
+    rec = getattr(data, "noise", None) or {}
+    return getattr(data, "system", None) is not None and not ({"noise_std", "noise_bound"} & set(rec))
 
 
 class ConformalStepTube(_ConformalBase):
