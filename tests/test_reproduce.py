@@ -66,6 +66,16 @@ def test_quick_run_writes_the_run_folder(quick_run):
     assert not list(out.parent.glob("run.partial-*"))
 
 
+def test_quick_run_has_the_noise_section(quick_run):
+    out, _ = quick_run
+    noise = _results(out)["noise"]
+    assert noise["sigma"] == 0.02 and set(noise["fits"]) == {"lstsq", "tls"}
+    assert noise["fits"]["lstsq"]["rmse_from_clean_x0"] > 0
+    declared = noise["tubes"]["calibrated with the declared noise"]
+    assert 0 <= declared["path_coverage"] <= 1 and "TRUE state" in declared["assumption"]
+    assert "## Measurement noise (issue 11)" in (out / "report.md").read_text()
+
+
 def test_same_config_same_numbers(quick_run, tmp_path):
     """A second run of a subset of the quick configuration reproduces the first run's numbers exactly."""
     out, _ = quick_run

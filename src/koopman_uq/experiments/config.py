@@ -117,10 +117,21 @@ SCHEMA: dict[str, Any] = {
         "seed": (int, _nonneg),
         "options": (dict, None),
     },
+    "noise": {  # issue 11: `koopman_uq.experiments.noise`
+        "enabled": (bool, None),
+        "sigma": (float, _nonneg),
+        "n_trajectories": (int, _positive),
+        "n_steps": (int, _positive),
+        "n_evaluation": (int, _positive),
+        "n_centers": (int, _positive),
+        "level": (float, lambda v: 0 < v < 1),
+        "seed": (int, _nonneg),
+    },
 }
 for _key in ("input_sign",):
     SCHEMA["data"][_key][1].__doc__ = "-1.0 or 1.0"
 SCHEMA["certify"]["level"][1].__doc__ = "strictly between 0 and 1"
+SCHEMA["noise"]["level"][1].__doc__ = "strictly between 0 and 1"
 
 
 # --- loading and merging ---------------------------------------------------------------------------

@@ -411,6 +411,14 @@ class _Runner:
         else:
             for spec in self.specs:
                 self.stages.skip(f"fit/{spec.name}", "data or test trajectory unavailable")
+        if c["noise"]["enabled"]:  # --- hook: issue 11's noise section (experiments/noise.py) ---
+            from koopman_uq.experiments.noise import noise_study
+
+            with self.stages.run("noise") as entry:
+                self.results["noise"] = None
+                self.results["noise"] = noise_study(c["noise"])
+            if entry["status"] != "ok":
+                self.results["noise"] = {"error": entry["error"]}
         self._save_arrays()
         self.results["stages"] = {k: dict(v) for k, v in self.stages.status.items()}
         self.results["failures"] = self.stages.failures

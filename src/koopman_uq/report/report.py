@@ -245,6 +245,10 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["What each set guarantees, and under which assumption:", ""]
         out += [f"- **{k}**: {a}" for k, a in assumptions.items()] + [""]
 
+    from koopman_uq.report.noise import noise_markdown
+
+    out += noise_markdown(results.get("noise"))  # --- hook: issue 11's noise section ---
+
     # deviations
     out += ["## Deviations from the paper, and why", ""]
     devs = list(DEVIATIONS) + config_deviations(cfg)
