@@ -1,10 +1,12 @@
 import json
 
 import numpy as np
+import pytest
 from _tube_fixtures import linear_state_model
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.evaluation import evaluate_tubes, heldout_trajectories
+from koopman_uq.exceptions import ConfigError, DimensionError
 from koopman_uq.tubes._common import AssumptionCheck
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
@@ -73,3 +75,56 @@ def test_evaluate_tubes_hand_computed():
     json.dumps(table.to_dict())
     md = table.to_markdown()
     assert "| fixture | constant | sound |" in md and "failed" in md
+
+
+class _Boxed(_Constant):
+    """Records the initial sets it is given and flags a violation at a chosen transition."""
+
+    name = "boxed"
+
+    def __init__(self, r, first=None):
+        super().__init__(r)
+        self.first, self.boxes, self.checked = first, [], []
+
+    def radius(self, model, x0, u, rollout, x0_set=None):
+        self.boxes.append(x0_set)
+        return super().radius(model, x0, u, rollout)
+
+    def check_assumption(self, model, x, u):
+        self.checked.append(np.array(x))
+        bad = self.first is not None
+        return AssumptionCheck(self.name, len(u), int(bad), self.first, 0, True, "test")
+
+
+def test_evaluation_against_true_states_from_an_initial_box():
+    # measured x0 is off by 0.05; the model predicts x_k = measured x0; the truth stands still at 0
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    T = 3
+    truth = np.zeros((2, T + 1, 2))
+    x = truth.copy()
+    x[:, :, 1] = 0.05  # every measurement of x2 is 0.05 too high
+    data = TrajectorySet(x, np.zeros((2, T, 1)), 0.01, x_true=truth)
+    tight, loose = _Boxed(np.full(T + 1, 0.04), first=1), _Boxed(np.full(T + 1, 0.06))
+    table = evaluate_tubes(model, {"tight": tight, "loose": loose}, data, x0_bound=[0.05, 0.05])
+    assert table.truth == "x_true" and table.x0_bound == (0.05, 0.05)
+    assert table.row("tight").path_coverage == 0.0 and table.row("loose").path_coverage == 1.0
+    box = tight.boxes[0]
+    np.testing.assert_array_equal(box.center, x[0, 0])
+    np.testing.assert_array_equal(box.half_widths, [0.05, 0.05])
+    np.testing.assert_array_equal(tight.checked[0], truth[0])  # checks run along the true states
+    # steps up to the first violation (transition 1): k = 0, 1 of each trajectory, all outside
+    assert table.row("tight").coverage_where_clean == 0.0 and table.row("tight").outside_where_clean == 4
+    assert table.row("loose").coverage_where_clean == 1.0
+    summary = table.summary()
+    assert set(summary["methods"]["tight"]) >= {
+        "path_coverage", "step_coverage_min", "median_ratio", "max_ratio", "horizon_median_s",
+        "horizon_min_s", "check_violations", "n_trajectories", "n_steps"}
+    json.dumps(summary)
+    # a truth given separately wins; a truth of another shape is a DimensionError
+    same = evaluate_tubes(model, {"loose": _Boxed(np.full(T + 1, 0.06))},
+                          TrajectorySet(x, np.zeros((2, T, 1)), 0.01), truth=truth)
+    assert same.truth == "truth file" and same.row("loose").path_coverage == 1.0
+    with pytest.raises(DimensionError, match="shape"):
+        evaluate_tubes(model, {"loose": loose}, data, truth=truth[:1])
+    with pytest.raises(ConfigError, match="x0_bound"):
+        evaluate_tubes(model, {"loose": loose}, data, x0_bound=[-0.1, 0.1])
