@@ -33,10 +33,15 @@ data's clean states ``x_true`` where they have them). What is scored, hence what
   (chi-square tail, union bound over steps for the path-wise tube);
 - neither: the recorded states (the true state only where the data are noise-free).
 
-Measured (Van der Pol, EDMD, 1000 x 200 data with Gaussian measurement noise; ``koopman-uq
-evaluate`` on 300 fresh noisy trajectories against their clean states, see README): with
-``certify --noise-std`` the path-wise tube at 95% covered the true state on 0.95 (sigma = 0.02)
-and 0.94 (0.05) of the trajectories.
+Measured (Van der Pol, EDMD fitted on 1000 x 200 noisy trajectories, ``certify --noise-std SIGMA``
+calibrated on 1000 simulated trajectories; ``koopman-uq evaluate`` on fresh noisy trajectories against
+their clean states): path-wise tube at 95%, true-state path coverage 0.903 / 0.950 / 0.953 / 0.930 /
+0.913 on five draws of 300 (sigma = 0.02; 0.944 on 1500) and 0.917 / 0.950 / 0.940 / 0.953 / 0.913
+(sigma = 0.05), median tightness ratio 3.9-4.2 and 2.8-3.0. Over 6 calibration draws of 300 held-out
+trajectories (sigma = 0.05, 1200 test trajectories each) the coverage was 0.944 on average with a
+standard deviation of 0.027 between draws: valid on average, and a single calibration of 150 scored
+trajectories can land a few points under the level. Calibrated on exact states instead, the same tube
+under-covers a noisy x0 (tests/test_conformal_noise.py).
 
 Measured (paper run, 8 seed-0 models, 200 calibration trajectories; ``benchmarks/conformal.py``): the
 distance scale lowers the median tightness ratio of the path-wise tube at 95% from 4.2-5.9 (constant
