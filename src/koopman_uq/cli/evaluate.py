@@ -36,14 +36,13 @@ def command(model_dir, data_path, truth_path, x0_bound, methods, level, threshol
             progress) -> None:
     """Evaluate the certified tubes of MODEL on DATA against the true states; write OUT (JSON)."""
     from koopman_uq.certify.certificate import load_certificate
-    from koopman_uq.cli._common import parse_levels
+    from koopman_uq.cli._common import parse_x0_bound
     from koopman_uq.data import TrajectorySet
     from koopman_uq.evaluation import evaluate_tubes
     from koopman_uq.exceptions import ConfigError, DimensionError
     from koopman_uq.io import write_json
     from koopman_uq.models import load_model
     from koopman_uq.noise import noise_from_data
-    from koopman_uq.systems.base import noise_vector
     from koopman_uq.tubes._common import check_level
 
     check_level(level)
@@ -61,7 +60,7 @@ def command(model_dir, data_path, truth_path, x0_bound, methods, level, threshol
     truth = TrajectorySet.load(truth_path) if truth_path else None
     bound = None
     if x0_bound is not None:
-        bound = noise_vector(parse_levels(x0_bound, "--x0-bound"), data.n_states, "--x0-bound")
+        bound = parse_x0_bound(x0_bound, data.n_states)
     names = _split_names(methods) or list(cert.methods)
     unknown = [n for n in names if n not in cert.methods]
     if unknown:
