@@ -12,6 +12,10 @@ For every sigma in ``--sigmas`` (default 0, 0.01, 0.02, 0.05), on ``--n-train`` 
   median tightness ratio and time; plus ``conformal-path (exact)``, the path tube calibrated on exact
   states (the issue's failure mode), and the tightness ratio of the noise-aware path tube to it.
 
+First, the mathematics (``linear_bias``): a 6-state linear system (three damped rotations, moduli
+0.99/0.97/0.95, random coordinates, one i.i.d. input), 300 snapshots, noise 5/10/20% of each state's
+RMS, 20 draws: mean eigenvalue-modulus bias and relative operator error of least squares and TLS.
+
 Prints Markdown tables, the wall time, peak memory and load average; ``--figure`` saves the
 coverage/tightness-against-sigma figure (`koopman_uq.report.noise.plot_noise`), ``--json`` the rows.
 
@@ -29,6 +33,41 @@ import os
 import resource
 import time
 from pathlib import Path
+
+import numpy as np
+
+
+def linear_bias(noise_levels=(0.05, 0.1, 0.2), n_draws: int = 20, n_snapshots: int = 300) -> list[dict]:
+    """Eigenvalue-modulus bias and relative error of [A B] by least squares and TLS (see above)."""
+    from koopman_uq.linalg import regress
+
+    rng = np.random.default_rng(0)
+    A = np.zeros((6, 6))
+    for i, (r, a) in enumerate(zip((0.99, 0.97, 0.95), (0.3, 0.7, 1.2), strict=True)):
+        A[2 * i:2 * i + 2, 2 * i:2 * i + 2] = r * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    Q, _ = np.linalg.qr(rng.standard_normal((6, 6)))
+    A, B = Q @ A @ Q.T, rng.standard_normal((6, 1))
+    true = np.sort(np.abs(np.linalg.eigvals(A)))
+    rows = []
+    for level in noise_levels:
+        out = {"lstsq": ([], []), "tls": ([], [])}
+        for d in range(n_draws):
+            g = np.random.default_rng(100 + d)
+            x = np.zeros((n_snapshots + 1, 6))
+            x[0] = g.standard_normal(6)
+            u = g.uniform(-1, 1, (n_snapshots, 1))
+            for k in range(n_snapshots):
+                x[k + 1] = A @ x[k] + B @ u[k]
+            y = x + level * np.sqrt(np.mean(x ** 2, axis=0)) * g.standard_normal(x.shape)
+            F = np.hstack([y[:-1], u])
+            for reg, (bias, err) in out.items():
+                Ah = regress(F, y[1:], regression=reg, exact_columns=[6]).coef[:6].T
+                bias.append(np.mean(np.sort(np.abs(np.linalg.eigvals(Ah))) - true))
+                err.append(np.linalg.norm(Ah - A) / np.linalg.norm(A))
+        for reg, (bias, err) in out.items():
+            rows.append({"noise": level, "regression": reg, "bias": float(np.mean(bias)),
+                         "relative_error": float(np.mean(err))})
+    return rows
 
 
 def main() -> None:
@@ -55,6 +94,12 @@ def main() -> None:
     t_all = time.perf_counter()
     load0 = os.getloadavg()
     methods = [m for m in args.methods.split(",") if m]
+    print("## Errors in variables: 6-state linear system, 300 snapshots, 20 noise draws\n")
+    print("| noise (of RMS) | regression | mean eigenvalue-modulus bias | relative operator error |")
+    print("|---|---|---|---|")
+    for r in linear_bias():
+        print(f"| {r['noise']:.0%} | {r['regression']} | {r['bias']:+.4f} | {r['relative_error']:.3f} |")
+    print(flush=True)
     fit_rows, tube_rows = [], []
     for sigma in (float(s) for s in args.sigmas.split(",")):
         data = noisy_vanderpol(args.n_train, args.n_steps, sigma, args.seed)
