@@ -9,8 +9,8 @@ state and the inputs:
 
 `measurement_noise` builds one from the command-line options (a scalar or one value per state),
 rejecting a negative or non-finite value and a vector of the wrong length with one-line errors
-(`koopman_uq.systems.base.noise_vector`, the check of `simulate`'s noise options); `from_data` reads
-the noise record of a data file written by `simulate --noise-std / --noise-bound`.
+(`koopman_uq.systems.base.noise_vector`, the check of `simulate`'s noise options);
+`noise_from_data` reads the noise record of a data file written by `simulate --noise-std/--noise-bound`.
 """
 
 from __future__ import annotations
