@@ -200,9 +200,9 @@ class _ConformalBase(AbstractTubeMethod):
         noise = self._noise_model()
         if noise is None or noise.kind != "uniform" or self.calibration_mode_ not in (
                 "true-declared", "measured-inflated"):
-            raise ConfigError(f"the calibrated tube {self.name!r} cannot bound every trajectory from a box "
-                              "of initial states (x0_set / --x0-bound): its level is a probability over "
-                              "trajectories and measurement noise; " + _FIX)
+            raise ConfigError(f"the calibrated tube {self.name!r} does not take an initial set (x0_set / "
+                              "--x0-bound) here: it cannot bound every trajectory from a box, its level is "
+                              "a probability over trajectories and measurement noise; " + _FIX)
         c, h = np.asarray(x0_set.center, dtype=float), np.asarray(x0_set.half_widths, dtype=float)
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if c.shape != x0.shape or not (np.allclose(c, x0, rtol=0, atol=1e-9 * (1 + np.abs(x0).max()))
