@@ -22,7 +22,8 @@ def _one_blas_thread():
 @pytest.fixture(scope="module")
 def noisy(tmp_path_factory):
     """Noisy Van der Pol data (200 x 60, sigma 0.02), a fitted EDMD certified with --noise-std, and
-    40 fresh noisy test trajectories (with x_true) plus their clean states as a separate truth file."""
+    40 fresh noisy test trajectories (with x_true) plus their clean states as a separate truth file.
+    Calibrated on the data's held-out trajectories (noisy, with x_true), not on simulated ones: fast."""
     d = tmp_path_factory.mktemp("noisy")
     common = ("--steps", 60, "--noise-std", 0.02)
     assert run("simulate", "--trajectories", 200, "--seed", 0, *common, "--out", d / "data.npz")[0] == 0
@@ -30,7 +31,7 @@ def noisy(tmp_path_factory):
     assert run("fit", "--data", d / "data.npz", "--model", "edmd", "--centers", 20, "--out", d / "m")[0] == 0
     rc, out, err = run("certify", "--model", d / "m", "--data", d / "data.npz", "--noise-std", 0.02,
                        "--method", "conformal-path", "--method", "conformal-step", "--method", "hull",
-                       "--no-progress")
+                       "--calibration-source", "heldout", "--no-progress")
     assert rc == 0, err
     assert "Gaussian measurement noise" in out
     test = TrajectorySet.load(d / "test.npz")
@@ -108,7 +109,7 @@ def test_certify_bound_labels_and_record(noisy, tmp_path):
     m = tmp_path / "m"
     shutil.copytree(noisy / "m", m)
     rc, out, err = run("certify", "--model", m, "--data", noisy / "data.npz", "--noise-bound", "0.02,0.03",
-                       "--method", "conformal-path", "--no-progress")
+                       "--method", "conformal-path", "--calibration-source", "heldout", "--no-progress")
     assert rc == 0, err
     cert = json.loads((m / "certificate.json").read_text())
     assert cert["noise"]["kind"] == "uniform" and cert["noise"]["scale"] == [0.02, 0.03]
