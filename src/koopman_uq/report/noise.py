@@ -26,7 +26,7 @@ def noise_markdown(record: dict | None) -> list[str]:
         if f.get("error"):
             out.append(f"| {name} | failed: {f['error'][:80]} | |")
         else:
-            out.append(f"| {name} | {fmt(f['rmse_from_clean_x0'])} | {fmt(f['spectral_radius'])} |")
+            out.append(f"| {name} | {fmt(f['rmse_from_clean_x0'])} | {f['spectral_radius']:.6f} |")
     out += ["", f"Path-wise conformal tube at {fmt(record['level'])} (least-squares model):", "",
             "| calibration | true-state path coverage | min step coverage | median ratio |",
             "|---|---|---|---|"]
@@ -36,9 +36,18 @@ def noise_markdown(record: dict | None) -> list[str]:
         else:
             out.append(f"| {label} | {fmt(t['path_coverage'])} | {fmt(t['step_coverage_min'])} "
                        f"| {fmt(t['median_ratio'])} |")
-    out += ["", "Total least squares on the RBF lifting treats the dictionary's closure error as noise and "
-            "is unstable here (see `koopman_uq.linalg.tls`); on a linear system it removes the damping bias "
-            "of least squares. The conformal tube's guarantee is stated in `certificate.json`.", ""]
+    ls, tl = record["fits"].get("lstsq", {}), record["fits"].get("tls", {})
+    if not tl.get("error") and not ls.get("error"):
+        e_ls, e_tl = ls["rmse_from_clean_x0"], tl["rmse_from_clean_x0"]
+        if e_tl is None or (e_ls is not None and e_tl > e_ls):
+            text = (f"Total least squares predicted worse than least squares here (spectral radius "
+                    f"{tl['spectral_radius']:.3g}): on the RBF lifting it treats the dictionary's closure "
+                    "error as noise")
+        else:
+            text = "Total least squares predicted at least as well as least squares here"
+        out += ["", text + "; on a linear system it removes the damping bias of least squares "
+                "(`koopman_uq.linalg.tls`)."]
+    out += ["", "The guarantee of each tube is stated in `certificate.json`.", ""]
     return out
 
 
