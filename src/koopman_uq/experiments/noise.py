@@ -44,6 +44,11 @@ def fit_errors(model, fresh) -> dict:
             "spectral_radius": float(model.spectral_radius)}
 
 
+def noise_section(config: dict) -> dict:
+    """The reproduction's hook: `noise_study` of the resolved configuration's ``[noise]`` section."""
+    return noise_study(config["noise"])
+
+
 def noise_study(section: dict | None = None) -> dict:
     """Run the study for the ``[noise]`` section (missing keys: `SECTION_DEFAULTS`); see the module
     docstring. Returns a JSON-able record (floats may be non-finite: the run's JSON writer turns them

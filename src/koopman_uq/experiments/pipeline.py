@@ -412,11 +412,11 @@ class _Runner:
             for spec in self.specs:
                 self.stages.skip(f"fit/{spec.name}", "data or test trajectory unavailable")
         if c["noise"]["enabled"]:  # --- hook: issue 11's noise section (experiments/noise.py) ---
-            from koopman_uq.experiments.noise import noise_study
+            from koopman_uq.experiments.noise import noise_section
 
             with self.stages.run("noise") as entry:
                 self.results["noise"] = None
-                self.results["noise"] = noise_study(c["noise"])
+                self.results["noise"] = noise_section(c)
             if entry["status"] != "ok":
                 self.results["noise"] = {"error": entry["error"]}
         self._save_arrays()
