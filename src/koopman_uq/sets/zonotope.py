@@ -122,6 +122,11 @@ class Zonotope(AbstractSet):
             return float(abs(self.center[0]) + np.abs(self.generators).sum())
         return norm2_upper_planar(self.support)
 
+    def reduce_order(self, max_generators: int) -> Zonotope:
+        """An enclosing zonotope with at most ``max_generators`` (>= dim) generators (Girard 2005):
+        the generators with the least ``||g||_1 - ||g||_inf`` are replaced by their box hull."""
+        return Zonotope(self.center, reduce_generators(self.generators, max_generators))
+
     def norm2_lower(self, n_random: int = 64, n_ascent: int = 20, random_state: int = 0) -> float:
         """Lower bound ``max ||v||_2`` over vertices ``v`` found from the signed axes and random
         directions, each improved by ascent ``d <- v / ||v||`` (every ``v`` is in the set)."""
@@ -138,6 +143,38 @@ class Zonotope(AbstractSet):
         signs = np.array(list(itertools.product((-1.0, 1.0), repeat=q)))
         V = self.center + signs @ self.generators.T
         return float(np.linalg.norm(V, axis=1).max())
+
+
+def reduce_generators(G: np.ndarray, max_generators: int) -> np.ndarray:
+    """Generators ``(n, q <= max_generators)`` of a zonotope that contains ``c + G [-1, 1]^p`` for any
+    centre c: the ``max_generators - n`` generators with the largest ``||g||_1 - ||g||_inf`` are kept,
+    the rest summed into their box hull ``diag(sum |g|)`` (Girard 2005; the box of a set of generators
+    contains their zonotope, so the result only ever enlarges the set)."""
+    n, p = G.shape
+    q = int(max_generators)
+    if q < n:
+        raise ConfigError(f"max_generators must be >= the dimension {n}, got {q}")
+    if p <= q:
+        return G
+    a = np.abs(G)
+    score = a.sum(axis=0) - a.max(axis=0)
+    order = np.argsort(score)
+    rest, keep = order[:p - (q - n)], order[p - (q - n):]
+    return np.hstack([G[:, keep], np.diag(a[:, rest].sum(axis=1))])
+
+
+def zonotope_norm2_upper(center: np.ndarray, G: np.ndarray, n_exact: int = EXACT_VERTEX_LIMIT) -> float:
+    """Sound upper bound on ``max ||c + G xi||_2`` over ``||xi||_inf <= 1``: exact (all vertex signs)
+    over the ``n_exact`` longest generators plus the lengths of the others (triangle inequality),
+    and never above `_zonotope_norm_upper`'s bounds."""
+    p = G.shape[1]
+    if p <= n_exact:
+        return Zonotope(center, G)._vertex_max()
+    lengths = np.linalg.norm(G, axis=0)
+    order = np.argsort(lengths)
+    head, tail = order[p - n_exact:], order[:p - n_exact]
+    split = Zonotope(center, G[:, head])._vertex_max() + float(lengths[tail].sum())
+    return min(split, _zonotope_norm_upper(center, G))
 
 
 def _ascent_norm_lower(zonotope, n_random: int, n_ascent: int, random_state: int, best: float) -> float:

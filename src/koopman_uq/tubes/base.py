@@ -79,6 +79,7 @@ TUBE_METHODS["paper-box"] = "koopman_uq.tubes.paper:PaperBoxTube"
 TUBE_METHODS["paper-mrpi"] = "koopman_uq.tubes.paper:PaperMRPITube"
 TUBE_METHODS["hull"] = "koopman_uq.tubes.hull:HullTube"
 TUBE_METHODS["reach"] = "koopman_uq.tubes.reach:ReachTube"
+TUBE_METHODS["reach-kd"] = "koopman_uq.tubes.reach_kd:KDReachTube"
 TUBE_METHODS["conformal-step"] = "koopman_uq.tubes.conformal:ConformalStepTube"
 TUBE_METHODS["conformal-path"] = "koopman_uq.tubes.conformal:ConformalPathTube"
 

@@ -1,0 +1,139 @@
+"""A k-d tree partition of the state space adapted to the data (for the reach tubes).
+
+The root is the bounding box of the training states. A node is split at the median of its training
+states along its widest coordinate (measured relative to the root's extent, so that states in
+different units count alike), or the next widest, as long as both halves keep at least
+``min_train`` training states and ``min_held`` held-out states; otherwise it is a leaf. Leaves
+tile the root: half-open boxes ``[lo, hi)`` (closed on the root's upper faces), every point of the
+root lies in exactly one leaf. Dense regions get small leaves and sparse ones large leaves, so the
+number of leaves is about ``min(n_train / min_train, n_held / min_held)`` whatever the dimension
+(a uniform grid needs ``(range / h)^n`` cells for the same resolution).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from koopman_uq.exceptions import ConfigError, DataError
+
+
+@dataclass(frozen=True)
+class KDPartition:
+    """Leaves ``lo (L, n)``, ``hi (L, n)`` and the tree that finds them.
+
+    Internal nodes are rows of ``split_dim``, ``split_value``, ``left``, ``right``; a child index
+    ``>= 0`` is a node, ``-1 - j`` is leaf ``j``. A tree that is a single leaf has no nodes.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    split_dim: np.ndarray
+    split_value: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+
+    @property
+    def n_leaves(self) -> int:
+        return self.lo.shape[0]
+
+    @property
+    def root_lo(self) -> np.ndarray:
+        return self.lo.min(axis=0)
+
+    @property
+    def root_hi(self) -> np.ndarray:
+        return self.hi.max(axis=0)
+
+    def locate(self, x: np.ndarray) -> np.ndarray:
+        """Leaf index of every state ``x (P, n)``; -1 outside the root box."""
+        x = np.asarray(x, dtype=float)
+        P = x.shape[0]
+        inside = np.all((x >= self.root_lo) & (x <= self.root_hi), axis=1)
+        out = np.full(P, -1, dtype=np.int64)
+        if self.split_dim.size == 0:
+            out[inside] = 0
+            return out
+        node = np.zeros(P, dtype=np.int64)
+        active = np.flatnonzero(inside)
+        while active.size:
+            nd = node[active]
+            go_left = x[active, self.split_dim[nd]] < self.split_value[nd]
+            child = np.where(go_left, self.left[nd], self.right[nd])
+            done = child < 0
+            out[active[done]] = -1 - child[done]
+            node[active[~done]] = child[~done]
+            active = active[~done]
+        return out
+
+    def overlapping(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Indices of the leaves whose closed boxes meet the closed box ``[lo, hi]``."""
+        return np.flatnonzero(np.all((self.lo <= hi) & (self.hi >= lo), axis=1))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"lo": self.lo, "hi": self.hi, "split_dim": self.split_dim.astype(float),
+                "split_value": self.split_value, "left": self.left.astype(float),
+                "right": self.right.astype(float)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> KDPartition:
+        ints = {k: np.asarray(arrays[k]).astype(np.int64) for k in ("split_dim", "left", "right")}
+        return cls(lo=np.asarray(arrays["lo"], dtype=float), hi=np.asarray(arrays["hi"], dtype=float),
+                   split_value=np.asarray(arrays["split_value"], dtype=float), **ints)
+
+
+def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_train: int = 100,
+                 min_held: int = 30) -> KDPartition:
+    """Partition the bounding box of ``x_train (P, n)`` (see the module docstring).
+
+    ``x_held (Q, n)`` are held-out states (None or empty: only ``min_train`` constrains the splits);
+    held-out states outside the root are ignored.
+    """
+    x_train = np.asarray(x_train, dtype=float)
+    if x_train.ndim != 2 or x_train.shape[0] < 1:
+        raise DataError(f"x_train must be (P, n) with P >= 1, got shape {x_train.shape}")
+    if int(min_train) < 1:
+        raise ConfigError(f"min_train must be >= 1, got {min_train}")
+    n = x_train.shape[1]
+    root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
+    extent = np.where(root_hi > root_lo, root_hi - root_lo, 1.0)
+    held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
+    held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
+    need_held = int(min_held) if held.shape[0] else 0
+    leaves_lo, leaves_hi = [], []
+    split_dim, split_value, left, right = [], [], [], []
+
+    def build(ti: np.ndarray, hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+        """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""
+        pts = x_train[ti]
+        width = (pts.max(axis=0) - pts.min(axis=0)) / extent
+        for d in np.argsort(-width, kind="stable"):
+            if width[d] <= 0:
+                break
+            s = float(np.median(pts[:, d]))
+            if s <= pts[:, d].min():  # many equal values: split just above the smallest
+                s = float(np.min(pts[pts[:, d] > pts[:, d].min(), d]))
+            below = pts[:, d] < s
+            hb = held[hi_idx, d] < s
+            if (min(below.sum(), (~below).sum()) >= int(min_train)
+                    and min(hb.sum(), (~hb).sum()) >= need_held):
+                node = len(split_dim)
+                split_dim.append(int(d))
+                split_value.append(s)
+                left.append(0)
+                right.append(0)
+                lhi, rlo = hi.copy(), lo.copy()
+                lhi[d], rlo[d] = s, s
+                left[node] = build(ti[below], hi_idx[hb], lo, lhi)
+                right[node] = build(ti[~below], hi_idx[~hb], rlo, hi)
+                return node
+        leaves_lo.append(lo)
+        leaves_hi.append(hi)
+        return -len(leaves_lo)
+
+    build(np.arange(x_train.shape[0]), np.arange(held.shape[0]), root_lo.copy(), root_hi.copy())
+    return KDPartition(lo=np.array(leaves_lo), hi=np.array(leaves_hi),
+                       split_dim=np.array(split_dim, dtype=np.int64),
+                       split_value=np.array(split_value, dtype=float),
+                       left=np.array(left, dtype=np.int64), right=np.array(right, dtype=np.int64))

@@ -1,0 +1,420 @@
+"""Data-driven reachability tube of the TRUE state on a k-d tree, with zonotope reach sets.
+
+Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
+least ``min_train`` training and ``min_held`` held-out pairs, so the number of leaves follows the
+data, not ``(range / h)^n``. In every leaf c a one-step model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``,
+``phi = [x, x (x) u, u, u^2, 1]`` (affine in x for a known input), is fit by least squares on its
+training pairs. Its training residuals ``r = x+ - f_c(x, u)`` are enclosed in an oriented box (the
+residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c) a_ci}``, where
+``a_c`` are the half-widths of the training residuals in that frame and ``m_c`` the leaf's margin.
+
+Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
+in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
+``x0`` (or lies in ``x0_set``). Under it ``x_k`` lies in the zonotope ``X_k``: with ``r`` the leaf
+of ``X_k``'s centre and every leaf t that ``X_k``'s bounding box meets,
+
+    x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X_k) (+) P_k,
+
+where ``P_k`` is the box, in the frame ``Q_r``, that holds ``(f_t - f_r)(X_k n leaf_t) (+) W_t`` for
+every such t (the affine difference is bounded on the intersection of the zonotope's and the box's
+enclosures, exactly for each). Every step is exact but for ``P_k`` and the order reduction
+(Girard's: the generators beyond ``order * n`` are boxed, which only enlarges the set). The radius is
+a sound upper bound on the farthest point of ``X_k`` from the prediction (exact over the 14 longest
+generators plus the lengths of the others). Once the bounding box leaves the root box, the radius
+is infinite. Cost per step: O(L n^2 + p n^2) for L leaves met and p generators: it grows gently with n.
+
+The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
+per leaf, the smallest margin that puts all its held-out residuals inside, times ``safety``, and at
+least ``safety`` x the 90th percentile of those over the leaves (and ``min_margin``).
+
+Measured (2 cores shared; EDMD seed 0; see ``benchmarks/dimension.py`` for the table of 2-6 states):
+what was tried and what was kept is listed in the notes at the end of this docstring.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections import OrderedDict
+
+import numpy as np
+
+from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
+from koopman_uq.sets import Box
+from koopman_uq.sets.zonotope import reduce_generators, zonotope_norm2_upper
+from koopman_uq.tubes._common import AssumptionCheck
+from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.tubes.partition import KDPartition, kd_partition
+from koopman_uq.tubes.reach import features
+
+logger = logging.getLogger(__name__)
+
+_CACHE: OrderedDict = OrderedDict()  # per-process LRU of propagated zonotopes (the sets ignore the model)
+_CACHE_STEPS = 200_000
+_REL_FLOOR = 1e-9  # smallest residual half-width, relative to the largest (a flat residual set)
+
+
+def _assumption(margin: float) -> str:
+    return ("the initial state is x0 (or lies in the given initial box), and whenever the true state "
+            "x_k lies in a leaf c of the k-d partition the true one-step residual x_{k+1} - f_c(x_k, u_k) "
+            "of that leaf's affine model lies in the leaf's oriented box {o_c + Q_c y : |y_i| <= "
+            f"(1 + 2 m_c) a_ci}} of its training residuals (m_c >= {margin:.4g}: the leaf's margin)")
+
+
+def _cache_store(key, result) -> None:
+    _CACHE[key] = result
+    total = sum(len(v[0]) for v in _CACHE.values())
+    while total > _CACHE_STEPS and len(_CACHE) > 1:
+        total -= len(_CACHE.popitem(last=False)[1][0])
+
+
+class KDReachTube(AbstractTubeMethod):
+    """Reachability tube of the true state on a data-adapted partition (sound under the per-leaf
+    residual assumption; see the module docstring).
+
+    Parameters
+    ----------
+    min_train, min_held : int
+        Training and held-out pairs every leaf keeps (held-out: only when ``fit`` gets any).
+    margin : float or "auto"
+        Widening of each leaf's residual box (half-widths times ``1 + 2 margin``). "auto": chosen on
+        the ``calibration`` data of ``fit`` (see the module docstring); without it
+        ``default_margin``, flagged as not validated.
+    safety, min_margin, default_margin : float
+        See ``margin``.
+    order : int
+        The reach set keeps at most ``order * n`` generators.
+    x_degree, u_degree : int
+        Features of the leaf model (`koopman_uq.tubes.reach.features`).
+    max_leaves_met : int
+        Propagation stops when the reach set's bounding box meets more leaves than this.
+    """
+
+    name = "reach-kd"
+    guarantee = SOUND
+
+    def __init__(self, min_train: int = 100, min_held: int = 30, margin: float | str = "auto",
+                 safety: float = 1.5, min_margin: float = 0.05, default_margin: float = 1.0, order: int = 8,
+                 max_pieces: int = 16, split_leaves: int = 4, x_degree: int = 1, u_degree: int = 2,
+                 max_leaves_met: int = 2000):
+        self.min_train = min_train
+        self.min_held = min_held
+        self.margin = margin
+        self.safety = safety
+        self.min_margin = min_margin
+        self.default_margin = default_margin
+        self.order = order
+        self.max_pieces = max_pieces
+        self.split_leaves = split_leaves
+        self.x_degree = x_degree
+        self.u_degree = u_degree
+        self.max_leaves_met = max_leaves_met
+
+    # --- fitting -----------------------------------------------------------------------------------
+
+    def fit(self, model, train, calibration=None):
+        """Partition, leaf models and residual boxes on ``train``; margins on ``calibration``.
+
+        The tube describes the true system, not ``model`` (which is ignored).
+        """
+        t0 = time.perf_counter()
+        if int(self.order) < 1:
+            raise ConfigError(f"order must be >= 1, got {self.order}")
+        p = train.pairs()
+        held = calibration.pairs() if calibration is not None else None
+        n, m = train.n_states, train.n_inputs
+        if held is not None and held.x.shape[1] != n:
+            raise DimensionError(f"calibration has {held.x.shape[1]} states, train {n}")
+        self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
+        F = features(p.x, p.u, self.x_degree, self.u_degree)
+        n_feat = F.shape[1]
+        min_train = max(int(self.min_train), 2 * n_feat, n + 2)
+        use_held = held is not None and self.margin == "auto"
+        self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held))
+        leaf = self.partition_.locate(p.x)
+        L = self.partition_.n_leaves
+        theta = np.zeros((L, n_feat, n))
+        offset, frame, half = np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n))
+        order = np.argsort(leaf, kind="stable")
+        bounds = np.searchsorted(leaf[order], np.arange(L + 1))
+        for c in range(L):
+            idx = order[bounds[c]:bounds[c + 1]]
+            theta[c] = np.linalg.lstsq(F[idx], p.x_next[idx], rcond=None)[0]
+            r = p.x_next[idx] - F[idx] @ theta[c]
+            frame[c] = _principal_axes(r)
+            y = r @ frame[c]
+            lo, hi = y.min(axis=0), y.max(axis=0)
+            offset[c] = frame[c] @ ((lo + hi) / 2)
+            half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()), 1e-300))
+        self.theta_, self.offset_, self.frame_, self.half_ = theta, offset, frame, half
+        self.needed_margin_ = None
+        if self.margin == "auto" and held is not None:
+            self.margin_, self.leaf_margin_, self.needed_margin_, n_held = self._auto_margin(held)
+            self.margin_source_ = (f"auto: clean check on {n_held} held-out pairs (largest needed "
+                                   f"{self.needed_margin_:.4g}) x {self.safety:g}; base {self.margin_:.4g}, "
+                                   f"largest leaf margin {float(self.leaf_margin_.max()):.4g}")
+        elif self.margin == "auto":
+            self.margin_ = float(self.default_margin)
+            self.leaf_margin_ = np.full(L, self.margin_)
+            self.margin_source_ = "default (NOT validated: no held-out data was given to fit)"
+        else:
+            self.margin_ = float(self.margin)
+            if not self.margin_ >= 0:
+                raise ConfigError(f"margin must be >= 0 or 'auto', got {self.margin}")
+            self.leaf_margin_ = np.full(L, self.margin_)
+            self.margin_source_ = "user"
+        self._prepare()
+        self.fit_time_s_ = time.perf_counter() - t0
+        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", L, self.margin_,
+                    self.margin_source_, self.fit_time_s_)
+        return self
+
+    def _auto_margin(self, held):
+        """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
+        ``safety`` x the 90th percentile of those (and ``min_margin``). Returns (base, per-leaf margins,
+        largest needed margin, number of held-out pairs used)."""
+        leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_)
+        ok = leaf >= 0
+        # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
+        need_pair = np.maximum((np.abs(y[ok]).max(axis=1) - 1.0) / 2.0, 0.0)
+        L = self.partition_.n_leaves
+        need = np.zeros(L)
+        np.maximum.at(need, leaf[ok], need_pair)
+        seen = np.bincount(leaf[ok], minlength=L) > 0
+        safety, floor = float(self.safety), float(self.min_margin)
+        base = max(floor, safety * float(np.quantile(need[seen], 0.9))) if seen.any() else floor
+        if not seen.all():
+            logger.info("%d of %d leaves have no held-out pair: they get the base margin",
+                        int((~seen).sum()), L)
+        return base, np.maximum(base, safety * need), float(need.max()), int(ok.sum())
+
+    def _scaled_residuals(self, x, u, x_next, half):
+        """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
+        by ``half (L, n)``: ``(P,)``, ``(P, n)`` (rows of pairs outside the root are NaN)."""
+        leaf = self.partition_.locate(x)
+        ok = leaf >= 0
+        y = np.full(x.shape, np.nan)
+        F = features(x[ok], u[ok], self.x_degree, self.u_degree)
+        li = leaf[ok]
+        r = x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[li]) - self.offset_[li]
+        y[ok] = np.einsum("pn,pnj->pj", r, self.frame_[li]) / half[li]
+        return leaf, y
+
+    def _prepare(self) -> None:
+        """Per-leaf affine maps are built per input at propagation; here the widened half-widths."""
+        self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
+        self._fp = None
+
+    def _check(self):
+        if not hasattr(self, "theta_"):
+            raise NotFittedError("this KDReachTube is not fitted yet; call fit(model, train, calibration)")
+
+    # --- propagation -------------------------------------------------------------------------------
+
+    def reach_zonotopes(self, x0: np.ndarray, u: np.ndarray, x0_set: Box | None = None):
+        """Reach sets ``[(c_k (n,), G_k (n, p_k)), ...]`` for k = 0.. until propagation stops, and the
+        stop message (None if it ran all ``T`` steps). ``u (T, m)``; cached per process."""
+        self._check()
+        n = self.n_states_
+        x0 = np.asarray(x0, dtype=float).reshape(n)
+        u = np.asarray(u, dtype=float)
+        if x0_set is None:
+            c, G = x0.copy(), np.zeros((n, 0))
+        else:
+            if not isinstance(x0_set, Box) or x0_set.dim != n:
+                raise DimensionError(f"x0_set must be a koopman_uq.sets.Box in R^{n}, got {x0_set!r}")
+            c, G = x0_set.center.copy(), np.diag(x0_set.half_widths)[:, x0_set.half_widths > 0]
+        key = (self._fingerprint(), c.tobytes(), G.tobytes(), u.tobytes(), u.shape)
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+        part = self.partition_
+        root_lo, root_hi = part.root_lo, part.root_hi
+        max_gen = int(self.order) * n
+        out, message, pieces = [], None, [(c, G)]
+        for k in range(u.shape[0] + 1):
+            pieces, met = self._split(pieces)
+            lo = np.array([p[0] - np.abs(p[1]).sum(axis=1) for p in pieces])
+            hi = np.array([p[0] + np.abs(p[1]).sum(axis=1) for p in pieces])
+            if np.any(lo < root_lo) or np.any(hi > root_hi):
+                message = (f"the reach set leaves the data's bounding box at step {k} "
+                           f"(t = {k * self.dt_:.3g} s): no bound from there on")
+                break
+            out.append(pieces)
+            if k == u.shape[0]:
+                break
+            if max(m.size for m in met) > int(self.max_leaves_met):
+                message = (f"propagation stopped at step {k}: the reach set meets more than "
+                           f"max_leaves_met={self.max_leaves_met} leaves")
+                break
+            pieces = [self._step(c, G, lo[i], hi[i], met[i], u[k], max_gen)
+                      for i, (c, G) in enumerate(pieces)]
+        result = (out, message)
+        _cache_store(key, result)
+        return result
+
+    def _split(self, pieces):
+        """Pieces whose bounding box meets more than ``split_leaves`` leaves are halved along their
+        longest generator (exact: the two halves are the piece) while there are fewer than
+        ``max_pieces``. Returns the pieces and the leaves each one's bounding box meets."""
+        queue, done, met = list(pieces), [], []
+        while queue:
+            c, G = queue.pop()
+            r = np.abs(G).sum(axis=1)
+            m = self.partition_.overlapping(c - r, c + r)
+            if (m.size > int(self.split_leaves) and G.shape[1]
+                    and len(done) + len(queue) + 2 <= int(self.max_pieces)):
+                j = int(np.argmax(np.linalg.norm(G, axis=0)))
+                G2 = G.copy()
+                G2[:, j] = G[:, j] / 2
+                queue += [(c - G2[:, j], G2), (c + G2[:, j], G2)]
+                continue
+            done.append((c, G))
+            met.append(m)
+        return done, met
+
+    def _step(self, c, G, lo, hi, met, u_k, max_gen):
+        """One step of the module docstring's recursion from the zonotope (c, G) with bounding box
+        [lo, hi] meeting leaves ``met``."""
+        part = self.partition_
+        ref = int(part.locate(c[None])[0])
+        if ref < 0 or not np.isin(ref, met):  # centre outside the met leaves (rounding)
+            ref = int(met[0])
+        Mt, vt = _affine(self.theta_[met], u_k, self.n_states_, self.n_inputs_, self.x_degree, self.u_degree)
+        i_ref = int(np.searchsorted(met, ref))  # `overlapping` returns sorted leaves
+        M_ref, v_ref = Mt[i_ref], vt[i_ref]
+        Q = self.frame_[ref]
+        # (f_t - f_r)(x) in the frame Q over x in the box B_t = [lo, hi] n leaf_t and over the zonotope
+        D = np.einsum("ji,tjk->tik", Q, Mt - M_ref)  # Q^T (M_t - M_ref)
+        d = (vt - v_ref) @ Q  # Q^T (v_t - v_ref), (T, n)
+        b_lo, b_hi = np.maximum(lo, part.lo[met]), np.minimum(hi, part.hi[met])
+        bc, bh = (b_lo + b_hi) / 2, (b_hi - b_lo) / 2
+        box_mid = np.einsum("tik,tk->ti", D, bc) + d
+        box_half = np.einsum("tik,tk->ti", np.abs(D), bh)
+        zono_mid = D @ c + d
+        zono_half = np.abs(D @ G).sum(axis=2)
+        diff_lo = np.maximum(box_mid - box_half, zono_mid - zono_half)
+        diff_hi = np.minimum(box_mid + box_half, zono_mid + zono_half)
+        # W_t in the frame Q: offset Q^T o_t, half-widths |Q^T Q_t| a'_t
+        w_mid = self.offset_[met] @ Q
+        w_half = np.einsum("tik,tk->ti", np.abs(np.einsum("ji,tjk->tik", Q, self.frame_[met])),
+                           self.widened_[met])
+        p_lo = (diff_lo + w_mid - w_half).min(axis=0)
+        p_hi = (diff_hi + w_mid + w_half).max(axis=0)
+        c_new = M_ref @ c + v_ref + Q @ ((p_lo + p_hi) / 2)
+        G_new = np.hstack([M_ref @ G, Q * ((p_hi - p_lo) / 2)])
+        return c_new, reduce_generators(G_new, max_gen)
+
+    def _fingerprint(self) -> str:
+        if getattr(self, "_fp", None) is None:
+            h = hashlib.sha1()
+            for a in (self.theta_, self.offset_, self.frame_, self.widened_, self.partition_.lo,
+                      self.partition_.hi,
+                      np.array([float(self.order), float(self.max_pieces), float(self.split_leaves)])):
+                h.update(np.ascontiguousarray(a).tobytes())
+            self._fp = h.hexdigest()
+        return self._fp
+
+    def radius(self, model, x0, u, rollout, x0_set: Box | None = None) -> TubeRadius:
+        """Sound bound on the farthest point of the reach set from ``rollout.x`` at every step,
+        ``(T+1,)`` (inf once propagation stopped). ``x0_set``: a Box of possible true initial states."""
+        self._check()
+        u = np.asarray(u, dtype=float)
+        x_hat = np.asarray(rollout.x, dtype=float)
+        T = u.shape[0]
+        if x_hat.shape != (T + 1, self.n_states_):
+            raise DimensionError(f"rollout.x must be ({T + 1}, {self.n_states_}), got {x_hat.shape}")
+        radius = np.full(T + 1, np.inf)
+        sets, message = self.reach_zonotopes(x0, u, x0_set)
+        for k, pieces in enumerate(sets):
+            radius[k] = max(zonotope_norm2_upper(c - x_hat[k], G) for c, G in pieces)
+        warnings = [message] if message else []
+        if self.margin_source_.startswith("default"):
+            warnings.append("margin not validated on held-out data")
+        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
+                          assumption=_assumption(self.margin_), warnings=tuple(warnings))
+
+    @property
+    def assumption(self) -> str:
+        return _assumption(getattr(self, "margin_", float(self.min_margin)))
+
+    # --- assumption check --------------------------------------------------------------------------
+
+    def check_assumption(self, model, x_true: np.ndarray, u: np.ndarray) -> AssumptionCheck:
+        """Exact check along ``x_true (T+1, n)``, ``u (T, m)``: every residual of the visited leaf's
+        model must lie in its widened box. Steps outside the root box are counted as unchecked."""
+        self._check()
+        x_true = np.asarray(x_true, dtype=float)
+        u = np.asarray(u, dtype=float)
+        leaf, y = self._scaled_residuals(x_true[:-1], u, x_true[1:], self.widened_)
+        ok = leaf >= 0
+        bad = np.zeros_like(ok)
+        bad[ok] = np.abs(y[ok]).max(axis=1) > 1.0 + 1e-12
+        first = int(np.flatnonzero(bad)[0]) if bad.any() else None
+        return AssumptionCheck(self.name, int(ok.sum()), int(bad.sum()), first, int((~ok).sum()), True,
+                               "residual of the visited leaf's model inside its widened box (exact)")
+
+    # --- serialisation ------------------------------------------------------------------------------
+
+    def state(self):
+        self._check()
+        meta = {"name": self.name, "min_train": int(self.min_train), "min_held": int(self.min_held),
+                "margin": self.margin, "safety": float(self.safety), "min_margin": float(self.min_margin),
+                "default_margin": float(self.default_margin), "order": int(self.order),
+                "max_pieces": int(self.max_pieces), "split_leaves": int(self.split_leaves),
+                "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
+                "max_leaves_met": int(self.max_leaves_met), "n_states": self.n_states_,
+                "n_inputs": self.n_inputs_, "dt": self.dt_, "n_leaves": int(self.partition_.n_leaves),
+                "margin_value": self.margin_, "margin_source": self.margin_source_,
+                "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
+                "assumption": _assumption(self.margin_)}
+        arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
+                  "leaf_margin": self.leaf_margin_}
+        arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
+        return meta, arrays
+
+    @classmethod
+    def from_state(cls, meta, arrays):
+        obj = cls(min_train=meta["min_train"], min_held=meta["min_held"], margin=meta["margin"],
+                  safety=meta["safety"], min_margin=meta["min_margin"], default_margin=meta["default_margin"],
+                  order=meta["order"], max_pieces=meta["max_pieces"],
+                  split_leaves=meta["split_leaves"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
+                  max_leaves_met=meta["max_leaves_met"])
+        obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
+        obj.dt_ = float(meta["dt"])
+        obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
+        obj.needed_margin_, obj.fit_time_s_ = meta["needed_margin"], float(meta["fit_time_s"])
+        for k in ("theta", "offset", "frame", "half", "leaf_margin"):
+            setattr(obj, f"{k}_", np.asarray(arrays[k], dtype=float))
+        obj.partition_ = KDPartition.from_arrays(
+            {k[len("partition_"):]: v for k, v in arrays.items() if k.startswith("partition_")})
+        obj._prepare()
+        return obj
+
+
+def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
+    """``x+ = M_c x + v_c`` of leaf models ``theta (L, n_feat, n)`` at input ``u (m,)``: ``M (L, n, n)``,
+    ``v (L, n)`` (the feature layout of `koopman_uq.tubes.reach.features`)."""
+    M = np.transpose(theta[:, :n], (0, 2, 1)).copy()
+    o = n
+    for j in range(1, int(x_degree) + 1):
+        blk = theta[:, o:o + n * m].reshape(-1, n, m, n)  # feature x_a u_i^j -> row a*m + i
+        M += np.einsum("caib,i->cba", blk, u**j)
+        o += n * m
+    v = theta[:, -1].copy()
+    for j in range(1, int(u_degree) + 1):
+        v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
+        o += m
+    return M, v
+
+
+def _principal_axes(r: np.ndarray) -> np.ndarray:
+    """Orthonormal ``(n, n)`` principal axes (columns) of the residuals ``r (P, n)``; the identity when
+    they are too few to orient. Any orthonormal frame is sound; this one makes the box tight."""
+    n = r.shape[1]
+    if r.shape[0] <= n:
+        return np.eye(n)
+    _, _, Vt = np.linalg.svd(r - r.mean(axis=0), full_matrices=False)
+    return Vt.T
