@@ -42,7 +42,6 @@ import numpy as np
 
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
-from koopman_uq.sets.zonotope import reduce_generators, zonotope_norm2_upper
 from koopman_uq.tubes._common import AssumptionCheck
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 from koopman_uq.tubes.partition import KDPartition, kd_partition
@@ -52,7 +51,10 @@ logger = logging.getLogger(__name__)
 
 _CACHE: OrderedDict = OrderedDict()  # per-process LRU of propagated zonotopes (the sets ignore the model)
 _CACHE_STEPS = 200_000
-_REL_FLOOR = 1e-9  # smallest residual half-width, relative to the largest (a flat residual set)
+# smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
+# hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
+# round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
+_REL_FLOOR = 1e-2
 
 
 def _assumption(margin: float) -> str:
@@ -95,8 +97,9 @@ class KDReachTube(AbstractTubeMethod):
     guarantee = SOUND
 
     def __init__(self, min_train: int = 100, min_held: int = 30, margin: float | str = "auto",
-                 safety: float = 1.5, min_margin: float = 0.05, default_margin: float = 1.0, order: int = 8,
-                 max_pieces: int = 16, split_leaves: int = 4, x_degree: int = 1, u_degree: int = 2,
+                 safety: float = 1.5, min_margin: float = 0.05, default_margin: float = 1.0,
+                 rebox_every: int = 50,
+                 smooth: bool = True, x_degree: int = 1, u_degree: int = 2,
                  max_leaves_met: int = 2000):
         self.min_train = min_train
         self.min_held = min_held
@@ -104,9 +107,8 @@ class KDReachTube(AbstractTubeMethod):
         self.safety = safety
         self.min_margin = min_margin
         self.default_margin = default_margin
-        self.order = order
-        self.max_pieces = max_pieces
-        self.split_leaves = split_leaves
+        self.rebox_every = rebox_every
+        self.smooth = smooth
         self.x_degree = x_degree
         self.u_degree = u_degree
         self.max_leaves_met = max_leaves_met
@@ -119,8 +121,8 @@ class KDReachTube(AbstractTubeMethod):
         The tube describes the true system, not ``model`` (which is ignored).
         """
         t0 = time.perf_counter()
-        if int(self.order) < 1:
-            raise ConfigError(f"order must be >= 1, got {self.order}")
+        if int(self.rebox_every) < 1:
+            raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
         p = train.pairs()
         held = calibration.pairs() if calibration is not None else None
         n, m = train.n_states, train.n_inputs
@@ -146,7 +148,7 @@ class KDReachTube(AbstractTubeMethod):
             y = r @ frame[c]
             lo, hi = y.min(axis=0), y.max(axis=0)
             offset[c] = frame[c] @ ((lo + hi) / 2)
-            half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()), 1e-300))
+            half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
         self.theta_, self.offset_, self.frame_, self.half_ = theta, offset, frame, half
         self.needed_margin_ = None
         if self.margin == "auto" and held is not None:
@@ -182,6 +184,10 @@ class KDReachTube(AbstractTubeMethod):
         need = np.zeros(L)
         np.maximum.at(need, leaf[ok], need_pair)
         seen = np.bincount(leaf[ok], minlength=L) > 0
+        if self.smooth:  # a leaf needs at least what its neighbours need (the tails are alike there)
+            part = self.partition_
+            near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
+            need = np.where(near, need[None], 0.0).max(axis=1)
         safety, floor = float(self.safety), float(self.min_margin)
         base = max(floor, safety * float(np.quantile(need[seen], 0.9))) if seen.any() else floor
         if not seen.all():
@@ -212,107 +218,120 @@ class KDReachTube(AbstractTubeMethod):
 
     # --- propagation -------------------------------------------------------------------------------
 
-    def reach_zonotopes(self, x0: np.ndarray, u: np.ndarray, x0_set: Box | None = None):
-        """Reach sets ``[(c_k (n,), G_k (n, p_k)), ...]`` for k = 0.. until propagation stops, and the
-        stop message (None if it ran all ``T`` steps). ``u (T, m)``; cached per process."""
+    def reach_boxes(self, x0: np.ndarray, u: np.ndarray, x0_set: Box | None = None):
+        """Reach sets as unions of boxes, one per leaf: per step k = 0.. a tuple ``(leaf (K,), lo (K, n),
+        hi (K, n))`` until propagation stops, and the stop message (None if it ran all ``T`` steps).
+        ``u (T, m)``; cached per process."""
         self._check()
         n = self.n_states_
         x0 = np.asarray(x0, dtype=float).reshape(n)
         u = np.asarray(u, dtype=float)
         if x0_set is None:
-            c, G = x0.copy(), np.zeros((n, 0))
+            lo, hi = x0.copy(), x0.copy()
         else:
             if not isinstance(x0_set, Box) or x0_set.dim != n:
                 raise DimensionError(f"x0_set must be a koopman_uq.sets.Box in R^{n}, got {x0_set!r}")
-            c, G = x0_set.center.copy(), np.diag(x0_set.half_widths)[:, x0_set.half_widths > 0]
-        key = (self._fingerprint(), c.tobytes(), G.tobytes(), u.tobytes(), u.shape)
+            lo, hi = x0_set.lower, x0_set.upper
+        key = (self._fingerprint(), lo.tobytes(), hi.tobytes(), u.tobytes(), u.shape)
         hit = _CACHE.get(key)
         if hit is not None:
             _CACHE.move_to_end(key)
             return hit
-        part = self.partition_
-        root_lo, root_hi = part.root_lo, part.root_hi
-        max_gen = int(self.order) * n
-        out, message, pieces = [], None, [(c, G)]
-        for k in range(u.shape[0] + 1):
-            pieces, met = self._split(pieces)
-            lo = np.array([p[0] - np.abs(p[1]).sum(axis=1) for p in pieces])
-            hi = np.array([p[0] + np.abs(p[1]).sum(axis=1) for p in pieces])
-            if np.any(lo < root_lo) or np.any(hi > root_hi):
-                message = (f"the reach set leaves the data's bounding box at step {k} "
-                           f"(t = {k * self.dt_:.3g} s): no bound from there on")
-                break
-            out.append(pieces)
-            if k == u.shape[0]:
-                break
-            if max(m.size for m in met) > int(self.max_leaves_met):
-                message = (f"propagation stopped at step {k}: the reach set meets more than "
-                           f"max_leaves_met={self.max_leaves_met} leaves")
-                break
-            pieces = [self._step(c, G, lo[i], hi[i], met[i], u[k], max_gen)
-                      for i, (c, G) in enumerate(pieces)]
+        out, message = [], None
+        boxes = self._distribute(lo[None], hi[None])
+        every = max(1, int(self.rebox_every))
+        T = u.shape[0]
+        k = 0
+        while boxes is not None:
+            # a period: the boxes become zonotopes and are mapped, each with the model of the leaf of
+            # its centre and the differences to the other leaves it meets, for `every` steps
+            _, b_lo, b_hi = boxes
+            c = (b_lo + b_hi) / 2
+            G = np.einsum("ki,ij->kij", (b_hi - b_lo) / 2, np.eye(n))
+            for j in range(every):
+                r = np.abs(G).sum(axis=2)
+                if j and not self._inside_root(c - r, c + r):
+                    boxes = None
+                    break
+                out.append((c - r, c + r))
+                if k == T:
+                    break
+                c, G = self._step(c, G, c - r, c + r, u[k])
+                k += 1
+            else:
+                r = np.abs(G).sum(axis=2)
+                boxes = self._distribute(c - r, c + r)
+                if boxes is not None and boxes[0].size > int(self.max_leaves_met):
+                    message = (f"propagation stopped at step {k}: the reach set meets more than "
+                               f"max_leaves_met={self.max_leaves_met} leaves")
+                    break
+                continue
+            break
+        if len(out) < T + 1 and message is None:
+            message = (f"the reach set leaves the data's bounding box at step {len(out)} "
+                       f"(t = {len(out) * self.dt_:.3g} s): no bound from there on")
         result = (out, message)
         _cache_store(key, result)
         return result
 
-    def _split(self, pieces):
-        """Pieces whose bounding box meets more than ``split_leaves`` leaves are halved along their
-        longest generator (exact: the two halves are the piece) while there are fewer than
-        ``max_pieces``. Returns the pieces and the leaves each one's bounding box meets."""
-        queue, done, met = list(pieces), [], []
-        while queue:
-            c, G = queue.pop()
-            r = np.abs(G).sum(axis=1)
-            m = self.partition_.overlapping(c - r, c + r)
-            if (m.size > int(self.split_leaves) and G.shape[1]
-                    and len(done) + len(queue) + 2 <= int(self.max_pieces)):
-                j = int(np.argmax(np.linalg.norm(G, axis=0)))
-                G2 = G.copy()
-                G2[:, j] = G[:, j] / 2
-                queue += [(c - G2[:, j], G2), (c + G2[:, j], G2)]
-                continue
-            done.append((c, G))
-            met.append(m)
-        return done, met
-
-    def _step(self, c, G, lo, hi, met, u_k, max_gen):
-        """One step of the module docstring's recursion from the zonotope (c, G) with bounding box
-        [lo, hi] meeting leaves ``met``."""
+    def _inside_root(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         part = self.partition_
-        ref = int(part.locate(c[None])[0])
-        if ref < 0 or not np.isin(ref, met):  # centre outside the met leaves (rounding)
-            ref = int(met[0])
-        Mt, vt = _affine(self.theta_[met], u_k, self.n_states_, self.n_inputs_, self.x_degree, self.u_degree)
-        i_ref = int(np.searchsorted(met, ref))  # `overlapping` returns sorted leaves
-        M_ref, v_ref = Mt[i_ref], vt[i_ref]
-        Q = self.frame_[ref]
-        # (f_t - f_r)(x) in the frame Q over x in the box B_t = [lo, hi] n leaf_t and over the zonotope
-        D = np.einsum("ji,tjk->tik", Q, Mt - M_ref)  # Q^T (M_t - M_ref)
-        d = (vt - v_ref) @ Q  # Q^T (v_t - v_ref), (T, n)
-        b_lo, b_hi = np.maximum(lo, part.lo[met]), np.minimum(hi, part.hi[met])
-        bc, bh = (b_lo + b_hi) / 2, (b_hi - b_lo) / 2
-        box_mid = np.einsum("tik,tk->ti", D, bc) + d
-        box_half = np.einsum("tik,tk->ti", np.abs(D), bh)
-        zono_mid = D @ c + d
-        zono_half = np.abs(D @ G).sum(axis=2)
-        diff_lo = np.maximum(box_mid - box_half, zono_mid - zono_half)
-        diff_hi = np.minimum(box_mid + box_half, zono_mid + zono_half)
-        # W_t in the frame Q: offset Q^T o_t, half-widths |Q^T Q_t| a'_t
-        w_mid = self.offset_[met] @ Q
-        w_half = np.einsum("tik,tk->ti", np.abs(np.einsum("ji,tjk->tik", Q, self.frame_[met])),
-                           self.widened_[met])
-        p_lo = (diff_lo + w_mid - w_half).min(axis=0)
-        p_hi = (diff_hi + w_mid + w_half).max(axis=0)
-        c_new = M_ref @ c + v_ref + Q @ ((p_lo + p_hi) / 2)
-        G_new = np.hstack([M_ref @ G, Q * ((p_hi - p_lo) / 2)])
-        return c_new, reduce_generators(G_new, max_gen)
+        return not (np.any(lo < part.root_lo) or np.any(hi > part.root_hi))
+
+    def _step(self, c, G, lo, hi, u_k):
+        """One step of the module docstring's recursion for every piece: zonotopes ``c (K, n)``,
+        ``G (K, n, p)`` with bounding boxes ``[lo, hi] (K, n)``; returns ``(K, n)``, ``(K, n, p + n)``."""
+        part = self.partition_
+        n = self.n_states_
+        ki, li = np.nonzero(np.all((part.lo[None] <= hi[:, None]) & (part.hi[None] >= lo[:, None]), axis=2))
+        M_all, v_all = _affine(self.theta_, u_k, n, self.n_inputs_, self.x_degree, self.u_degree)
+        ref = part.locate(c)
+        ref = np.where(ref >= 0, ref, li[np.searchsorted(ki, np.arange(c.shape[0]))])  # rounding
+        Q = self.frame_[ref]  # (K, n, n)
+        Qp = Q[ki]
+        # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t and over the zonotope, per pair
+        D = np.einsum("pji,pjk->pik", Qp, M_all[li] - M_all[ref][ki])
+        d = np.einsum("pj,pji->pi", v_all[li] - v_all[ref][ki], Qp)
+        b_lo, b_hi = np.maximum(lo[ki], part.lo[li]), np.minimum(hi[ki], part.hi[li])
+        box_mid = np.einsum("pik,pk->pi", D, (b_lo + b_hi) / 2) + d
+        box_half = np.einsum("pik,pk->pi", np.abs(D), (b_hi - b_lo) / 2)
+        zono_mid = np.einsum("pik,pk->pi", D, c[ki]) + d
+        zono_half = np.abs(np.einsum("pik,pkq->piq", D, G[ki])).sum(axis=2)
+        w_mid = np.einsum("pj,pji->pi", self.offset_[li], Qp)
+        w_half = np.einsum("pik,pk->pi", np.abs(np.einsum("pji,pjk->pik", Qp, self.frame_[li])),
+                           self.widened_[li])
+        K = c.shape[0]
+        p_lo, p_hi = np.full((K, n), np.inf), np.full((K, n), -np.inf)
+        np.minimum.at(p_lo, ki, np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half)
+        np.maximum.at(p_hi, ki, np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half)
+        M_ref = M_all[ref]
+        c_new = (np.einsum("kij,kj->ki", M_ref, c) + v_all[ref]
+                 + np.einsum("kij,kj->ki", Q, (p_lo + p_hi) / 2))
+        G_new = np.concatenate([np.einsum("kij,kjq->kiq", M_ref, G), Q * ((p_hi - p_lo) / 2)[:, None, :]],
+                               axis=2)
+        return c_new, G_new
+
+    def _distribute(self, lo: np.ndarray, hi: np.ndarray):
+        """The union of boxes ``[lo, hi] (K, n)`` cut into leaves and re-boxed per leaf: ``(leaf, lo,
+        hi)`` (it contains the union), or None when a box leaves the root."""
+        part = self.partition_
+        if np.any(lo < part.root_lo) or np.any(hi > part.root_hi):
+            return None
+        meet = np.all((part.lo[None] <= hi[:, None]) & (part.hi[None] >= lo[:, None]), axis=2)
+        ki, li = np.nonzero(meet)
+        L, n = part.n_leaves, lo.shape[1]
+        new_lo, new_hi = np.full((L, n), np.inf), np.full((L, n), -np.inf)
+        np.minimum.at(new_lo, li, np.maximum(lo[ki], part.lo[li]))
+        np.maximum.at(new_hi, li, np.minimum(hi[ki], part.hi[li]))
+        leaf = np.unique(li)
+        return leaf, new_lo[leaf], new_hi[leaf]
 
     def _fingerprint(self) -> str:
         if getattr(self, "_fp", None) is None:
             h = hashlib.sha1()
             for a in (self.theta_, self.offset_, self.frame_, self.widened_, self.partition_.lo,
                       self.partition_.hi,
-                      np.array([float(self.order), float(self.max_pieces), float(self.split_leaves)])):
+                      np.array([float(self.rebox_every)])):
                 h.update(np.ascontiguousarray(a).tobytes())
             self._fp = h.hexdigest()
         return self._fp
@@ -327,9 +346,11 @@ class KDReachTube(AbstractTubeMethod):
         if x_hat.shape != (T + 1, self.n_states_):
             raise DimensionError(f"rollout.x must be ({T + 1}, {self.n_states_}), got {x_hat.shape}")
         radius = np.full(T + 1, np.inf)
-        sets, message = self.reach_zonotopes(x0, u, x0_set)
-        for k, pieces in enumerate(sets):
-            radius[k] = max(zonotope_norm2_upper(c - x_hat[k], G) for c, G in pieces)
+        sets, message = self.reach_boxes(x0, u, x0_set)
+        for k, (lo, hi) in enumerate(sets):
+            # farthest point of a box from x_hat is a corner: exact for the union
+            far = np.maximum(np.abs(lo - x_hat[k]), np.abs(hi - x_hat[k]))
+            radius[k] = float(np.sqrt((far**2).sum(axis=1)).max())
         warnings = [message] if message else []
         if self.margin_source_.startswith("default"):
             warnings.append("margin not validated on held-out data")
@@ -362,8 +383,7 @@ class KDReachTube(AbstractTubeMethod):
         self._check()
         meta = {"name": self.name, "min_train": int(self.min_train), "min_held": int(self.min_held),
                 "margin": self.margin, "safety": float(self.safety), "min_margin": float(self.min_margin),
-                "default_margin": float(self.default_margin), "order": int(self.order),
-                "max_pieces": int(self.max_pieces), "split_leaves": int(self.split_leaves),
+                "default_margin": float(self.default_margin), "rebox_every": int(self.rebox_every), "smooth": bool(self.smooth),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
                 "max_leaves_met": int(self.max_leaves_met), "n_states": self.n_states_,
                 "n_inputs": self.n_inputs_, "dt": self.dt_, "n_leaves": int(self.partition_.n_leaves),
@@ -379,8 +399,7 @@ class KDReachTube(AbstractTubeMethod):
     def from_state(cls, meta, arrays):
         obj = cls(min_train=meta["min_train"], min_held=meta["min_held"], margin=meta["margin"],
                   safety=meta["safety"], min_margin=meta["min_margin"], default_margin=meta["default_margin"],
-                  order=meta["order"], max_pieces=meta["max_pieces"],
-                  split_leaves=meta["split_leaves"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
+                  rebox_every=meta["rebox_every"], smooth=meta["smooth"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
                   max_leaves_met=meta["max_leaves_met"])
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
