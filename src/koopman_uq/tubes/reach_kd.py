@@ -99,7 +99,7 @@ class KDReachTube(AbstractTubeMethod):
     def __init__(self, min_train: int = 100, min_held: int = 30, margin: float | str = "auto",
                  safety: float = 1.5, min_margin: float = 0.05, default_margin: float = 1.0,
                  rebox_every: int = 50,
-                 smooth: bool = True, x_degree: int = 1, u_degree: int = 2,
+                 smooth: float = 1.0, pool: float = 0.5, x_degree: int = 1, u_degree: int = 2,
                  max_leaves_met: int = 2000):
         self.min_train = min_train
         self.min_held = min_held
@@ -109,6 +109,7 @@ class KDReachTube(AbstractTubeMethod):
         self.default_margin = default_margin
         self.rebox_every = rebox_every
         self.smooth = smooth
+        self.pool = pool
         self.x_degree = x_degree
         self.u_degree = u_degree
         self.max_leaves_met = max_leaves_met
@@ -140,8 +141,15 @@ class KDReachTube(AbstractTubeMethod):
         offset, frame, half = np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n))
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(L + 1))
+        part = self.partition_
         for c in range(L):
-            idx = order[bounds[c]:bounds[c + 1]]
+            # the model and its residual box come from the pairs in the leaf grown by `pool` x its
+            # width on every side: the model must hold in all of the leaf, not only where its own
+            # pairs happen to lie
+            grow = float(self.pool) * (part.hi[c] - part.lo[c])
+            g_lo, g_hi = part.lo[c] - grow, part.hi[c] + grow
+            cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
+            idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
             theta[c] = np.linalg.lstsq(F[idx], p.x_next[idx], rcond=None)[0]
             r = p.x_next[idx] - F[idx] @ theta[c]
             frame[c] = _principal_axes(r)
@@ -184,10 +192,12 @@ class KDReachTube(AbstractTubeMethod):
         need = np.zeros(L)
         np.maximum.at(need, leaf[ok], need_pair)
         seen = np.bincount(leaf[ok], minlength=L) > 0
-        if self.smooth:  # a leaf needs at least what its neighbours need (the tails are alike there)
+        q = float(self.smooth)
+        if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
             part = self.partition_
             near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
-            need = np.where(near, need[None], 0.0).max(axis=1)
+            around = np.nanquantile(np.where(near & seen[None], need[None], np.nan), q, axis=1)
+            need = np.maximum(need, np.nan_to_num(around))
         safety, floor = float(self.safety), float(self.min_margin)
         base = max(floor, safety * float(np.quantile(need[seen], 0.9))) if seen.any() else floor
         if not seen.all():
@@ -383,7 +393,8 @@ class KDReachTube(AbstractTubeMethod):
         self._check()
         meta = {"name": self.name, "min_train": int(self.min_train), "min_held": int(self.min_held),
                 "margin": self.margin, "safety": float(self.safety), "min_margin": float(self.min_margin),
-                "default_margin": float(self.default_margin), "rebox_every": int(self.rebox_every), "smooth": bool(self.smooth),
+                "default_margin": float(self.default_margin), "rebox_every": int(self.rebox_every), "smooth": float(self.smooth),
+                "pool": float(self.pool),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
                 "max_leaves_met": int(self.max_leaves_met), "n_states": self.n_states_,
                 "n_inputs": self.n_inputs_, "dt": self.dt_, "n_leaves": int(self.partition_.n_leaves),
@@ -399,7 +410,7 @@ class KDReachTube(AbstractTubeMethod):
     def from_state(cls, meta, arrays):
         obj = cls(min_train=meta["min_train"], min_held=meta["min_held"], margin=meta["margin"],
                   safety=meta["safety"], min_margin=meta["min_margin"], default_margin=meta["default_margin"],
-                  rebox_every=meta["rebox_every"], smooth=meta["smooth"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
+                  rebox_every=meta["rebox_every"], smooth=meta["smooth"], pool=meta["pool"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
                   max_leaves_met=meta["max_leaves_met"])
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
