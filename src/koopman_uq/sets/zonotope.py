@@ -146,21 +146,23 @@ class Zonotope(AbstractSet):
 
 
 def reduce_generators(G: np.ndarray, max_generators: int) -> np.ndarray:
-    """Generators ``(n, q <= max_generators)`` of a zonotope that contains ``c + G [-1, 1]^p`` for any
-    centre c: the ``max_generators - n`` generators with the largest ``||g||_1 - ||g||_inf`` are kept,
-    the rest summed into their box hull ``diag(sum |g|)`` (Girard 2005; the box of a set of generators
-    contains their zonotope, so the result only ever enlarges the set)."""
-    n, p = G.shape
+    """Generators ``(..., n, q <= max_generators)`` of zonotopes that contain ``c + G [-1, 1]^p`` for any
+    centre c (``G (..., n, p)``, a batch in the leading axes): the ``max_generators - n`` generators
+    with the largest ``||g||_1 - ||g||_inf`` are kept, the rest summed into their box hull
+    ``diag(sum |g|)`` (Girard 2005; the box of a set of generators contains their zonotope, so the
+    result only ever enlarges the set)."""
+    n, p = G.shape[-2:]
     q = int(max_generators)
     if q < n:
         raise ConfigError(f"max_generators must be >= the dimension {n}, got {q}")
     if p <= q:
         return G
     a = np.abs(G)
-    score = a.sum(axis=0) - a.max(axis=0)
-    order = np.argsort(score)
-    rest, keep = order[:p - (q - n)], order[p - (q - n):]
-    return np.hstack([G[:, keep], np.diag(a[:, rest].sum(axis=1))])
+    order = np.argsort(a.sum(axis=-2) - a.max(axis=-2), axis=-1)
+    rest, keep = order[..., :p - (q - n)], order[..., p - (q - n):]
+    kept = np.take_along_axis(G, keep[..., None, :], axis=-1)
+    boxed = np.take_along_axis(a, rest[..., None, :], axis=-1).sum(axis=-1)
+    return np.concatenate([kept, boxed[..., :, None] * np.eye(n)], axis=-1)
 
 
 def zonotope_norm2_upper(center: np.ndarray, G: np.ndarray, n_exact: int = EXACT_VERTEX_LIMIT) -> float:

@@ -71,6 +71,30 @@ class KDPartition:
         """Indices of the leaves whose closed boxes meet the closed box ``[lo, hi]``."""
         return np.flatnonzero(np.all((self.lo <= hi) & (self.hi >= lo), axis=1))
 
+    def overlapping_many(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs ``(k, leaf)``, sorted by k, of the closed boxes ``[lo[k], hi[k]]`` (``(K, n)``) and the
+        leaves whose closed boxes meet them (a descent of the tree: O(pairs x depth))."""
+        lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        inside = np.all((hi >= self.root_lo) & (lo <= self.root_hi), axis=1)
+        k = np.flatnonzero(inside)
+        if self.split_dim.size == 0:
+            return k, np.zeros(k.size, dtype=np.int64)
+        node = np.zeros(k.size, dtype=np.int64)
+        out_k, out_leaf = [], []
+        while k.size:
+            d, s = self.split_dim[node], self.split_value[node]
+            go_l = lo[k, d] <= s
+            go_r = hi[k, d] >= s
+            k = np.concatenate([k[go_l], k[go_r]])
+            child = np.concatenate([self.left[node[go_l]], self.right[node[go_r]]])
+            leaf = child < 0
+            out_k.append(k[leaf])
+            out_leaf.append(-1 - child[leaf])
+            k, node = k[~leaf], child[~leaf]
+        ks, ls = np.concatenate(out_k), np.concatenate(out_leaf)
+        order = np.lexsort((ls, ks))
+        return ks[order], ls[order]
+
     def arrays(self) -> dict[str, np.ndarray]:
         return {"lo": self.lo, "hi": self.hi, "split_dim": self.split_dim.astype(float),
                 "split_value": self.split_value, "left": self.left.astype(float),

@@ -42,6 +42,7 @@ import numpy as np
 
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
+from koopman_uq.sets.zonotope import reduce_generators
 from koopman_uq.tubes._common import AssumptionCheck
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 from koopman_uq.tubes.partition import KDPartition, kd_partition
@@ -51,6 +52,7 @@ logger = logging.getLogger(__name__)
 
 _CACHE: OrderedDict = OrderedDict()  # per-process LRU of propagated zonotopes (the sets ignore the model)
 _CACHE_STEPS = 200_000
+_POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller validated boxes
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
 # round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
@@ -96,10 +98,11 @@ class KDReachTube(AbstractTubeMethod):
     name = "reach-kd"
     guarantee = SOUND
 
-    def __init__(self, min_train: int = 100, min_held: int = 30, margin: float | str = "auto",
+    def __init__(self, min_train: int = 50, min_held: int = 20, margin: float | str = "auto",
                  safety: float = 1.5, min_margin: float = 0.05, default_margin: float = 1.0,
                  rebox_every: int = 50,
-                 smooth: float = 1.0, pool: float = 0.5, x_degree: int = 1, u_degree: int = 2,
+                 smooth: float = 1.0, pool: float | str = "auto",
+                 order: int = 8, x_degree: int = 1, u_degree: int = 2,
                  max_leaves_met: int = 2000):
         self.min_train = min_train
         self.min_held = min_held
@@ -110,6 +113,7 @@ class KDReachTube(AbstractTubeMethod):
         self.rebox_every = rebox_every
         self.smooth = smooth
         self.pool = pool
+        self.order = order
         self.x_degree = x_degree
         self.u_degree = u_degree
         self.max_leaves_met = max_leaves_met
@@ -135,18 +139,44 @@ class KDReachTube(AbstractTubeMethod):
         min_train = max(int(self.min_train), 2 * n_feat, n + 2)
         use_held = held is not None and self.margin == "auto"
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held))
-        leaf = self.partition_.locate(p.x)
-        L = self.partition_.n_leaves
-        theta = np.zeros((L, n_feat, n))
+        pools = _POOLS if self.pool == "auto" else (float(self.pool),)
+        if not all(q >= 0 for q in pools):
+            raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
+        best = None
+        for q in pools:
+            self.pool_ = q
+            self.theta_, self.offset_, self.frame_, self.half_ = self._leaf_models(p, F, q)
+            self._set_margins(held)
+            # the average size of the validated residual boxes the held-out pairs meet: what every
+            # step adds to the reach set
+            score = self._box_size(held) if held is not None else 0.0
+            if best is None or score < best[0]:
+                best = (score, dict(self.__dict__))
+        self.__dict__.update(best[1])
+        if len(pools) > 1:
+            self.margin_source_ += (f"; pool {self.pool_:g} (of {list(pools)}: the smaller validated "
+                                    "residual boxes on the held-out pairs)")
+        self._prepare()
+        self.fit_time_s_ = time.perf_counter() - t0
+        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves, self.margin_,
+                    self.margin_source_, self.fit_time_s_)
+        return self
+
+    def _leaf_models(self, p, F, pool: float):
+        """Per leaf: the model ``theta (L, n_feat, n)`` and its residual box (offsets ``(L, n)``, frames
+        ``(L, n, n)``, half-widths ``(L, n)``), both from the training pairs in the leaf grown by
+        ``pool`` x its width on every side (a model must hold in all of its leaf, not only where its
+        own pairs happen to lie)."""
+        part = self.partition_
+        n = p.x.shape[1]
+        leaf = part.locate(p.x)
+        L = part.n_leaves
+        theta = np.zeros((L, F.shape[1], n))
         offset, frame, half = np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n))
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(L + 1))
-        part = self.partition_
         for c in range(L):
-            # the model and its residual box come from the pairs in the leaf grown by `pool` x its
-            # width on every side: the model must hold in all of the leaf, not only where its own
-            # pairs happen to lie
-            grow = float(self.pool) * (part.hi[c] - part.lo[c])
+            grow = pool * (part.hi[c] - part.lo[c])
             g_lo, g_hi = part.lo[c] - grow, part.hi[c] + grow
             cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
             idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
@@ -157,7 +187,10 @@ class KDReachTube(AbstractTubeMethod):
             lo, hi = y.min(axis=0), y.max(axis=0)
             offset[c] = frame[c] @ ((lo + hi) / 2)
             half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
-        self.theta_, self.offset_, self.frame_, self.half_ = theta, offset, frame, half
+        return theta, offset, frame, half
+
+    def _set_margins(self, held) -> None:
+        L = self.partition_.n_leaves
         self.needed_margin_ = None
         if self.margin == "auto" and held is not None:
             self.margin_, self.leaf_margin_, self.needed_margin_, n_held = self._auto_margin(held)
@@ -174,11 +207,12 @@ class KDReachTube(AbstractTubeMethod):
                 raise ConfigError(f"margin must be >= 0 or 'auto', got {self.margin}")
             self.leaf_margin_ = np.full(L, self.margin_)
             self.margin_source_ = "user"
-        self._prepare()
-        self.fit_time_s_ = time.perf_counter() - t0
-        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", L, self.margin_,
-                    self.margin_source_, self.fit_time_s_)
-        return self
+
+    def _box_size(self, held) -> float:
+        """Mean over the held-out pairs of the 2-norm of their leaf's widened box's half-widths."""
+        leaf = self.partition_.locate(held.x)
+        size = np.linalg.norm(self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None]), axis=1)
+        return float(size[leaf[leaf >= 0]].mean())
 
     def _auto_margin(self, held):
         """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
@@ -293,33 +327,33 @@ class KDReachTube(AbstractTubeMethod):
         ``G (K, n, p)`` with bounding boxes ``[lo, hi] (K, n)``; returns ``(K, n)``, ``(K, n, p + n)``."""
         part = self.partition_
         n = self.n_states_
-        ki, li = np.nonzero(np.all((part.lo[None] <= hi[:, None]) & (part.hi[None] >= lo[:, None]), axis=2))
+        ki, li = part.overlapping_many(lo, hi)
+        K = c.shape[0]
+        starts = np.searchsorted(ki, np.arange(K))  # every piece lies in the root: it meets a leaf
         M_all, v_all = _affine(self.theta_, u_k, n, self.n_inputs_, self.x_degree, self.u_degree)
         ref = part.locate(c)
-        ref = np.where(ref >= 0, ref, li[np.searchsorted(ki, np.arange(c.shape[0]))])  # rounding
+        ref = np.where(ref >= 0, ref, li[starts])  # a centre outside the root by rounding
         Q = self.frame_[ref]  # (K, n, n)
-        Qp = Q[ki]
+        QpT = np.swapaxes(Q, 1, 2)[ki]
+        mv = lambda A, x: np.matmul(A, x[..., None])[..., 0]  # noqa: E731 - batched matrix-vector
         # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t and over the zonotope, per pair
-        D = np.einsum("pji,pjk->pik", Qp, M_all[li] - M_all[ref][ki])
-        d = np.einsum("pj,pji->pi", v_all[li] - v_all[ref][ki], Qp)
+        D = np.matmul(QpT, M_all[li] - M_all[ref][ki])
+        d = mv(QpT, v_all[li] - v_all[ref][ki])
         b_lo, b_hi = np.maximum(lo[ki], part.lo[li]), np.minimum(hi[ki], part.hi[li])
-        box_mid = np.einsum("pik,pk->pi", D, (b_lo + b_hi) / 2) + d
-        box_half = np.einsum("pik,pk->pi", np.abs(D), (b_hi - b_lo) / 2)
-        zono_mid = np.einsum("pik,pk->pi", D, c[ki]) + d
-        zono_half = np.abs(np.einsum("pik,pkq->piq", D, G[ki])).sum(axis=2)
-        w_mid = np.einsum("pj,pji->pi", self.offset_[li], Qp)
-        w_half = np.einsum("pik,pk->pi", np.abs(np.einsum("pji,pjk->pik", Qp, self.frame_[li])),
-                           self.widened_[li])
-        K = c.shape[0]
-        p_lo, p_hi = np.full((K, n), np.inf), np.full((K, n), -np.inf)
-        np.minimum.at(p_lo, ki, np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half)
-        np.maximum.at(p_hi, ki, np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half)
+        box_mid = mv(D, (b_lo + b_hi) / 2) + d
+        box_half = mv(np.abs(D), (b_hi - b_lo) / 2)
+        zono_mid = mv(D, c[ki]) + d
+        zono_half = np.abs(np.matmul(D, G[ki])).sum(axis=2)
+        w_mid = mv(QpT, self.offset_[li])
+        w_half = mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
+        p_lo = np.minimum.reduceat(np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half,
+                                   starts, axis=0)
+        p_hi = np.maximum.reduceat(np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half,
+                                   starts, axis=0)
         M_ref = M_all[ref]
-        c_new = (np.einsum("kij,kj->ki", M_ref, c) + v_all[ref]
-                 + np.einsum("kij,kj->ki", Q, (p_lo + p_hi) / 2))
-        G_new = np.concatenate([np.einsum("kij,kjq->kiq", M_ref, G), Q * ((p_hi - p_lo) / 2)[:, None, :]],
-                               axis=2)
-        return c_new, G_new
+        c_new = mv(M_ref, c) + v_all[ref] + mv(Q, (p_lo + p_hi) / 2)
+        G_new = np.concatenate([np.matmul(M_ref, G), Q * ((p_hi - p_lo) / 2)[:, None, :]], axis=2)
+        return c_new, reduce_generators(G_new, int(self.order) * n)
 
     def _distribute(self, lo: np.ndarray, hi: np.ndarray):
         """The union of boxes ``[lo, hi] (K, n)`` cut into leaves and re-boxed per leaf: ``(leaf, lo,
@@ -327,8 +361,7 @@ class KDReachTube(AbstractTubeMethod):
         part = self.partition_
         if np.any(lo < part.root_lo) or np.any(hi > part.root_hi):
             return None
-        meet = np.all((part.lo[None] <= hi[:, None]) & (part.hi[None] >= lo[:, None]), axis=2)
-        ki, li = np.nonzero(meet)
+        ki, li = part.overlapping_many(lo, hi)
         L, n = part.n_leaves, lo.shape[1]
         new_lo, new_hi = np.full((L, n), np.inf), np.full((L, n), -np.inf)
         np.minimum.at(new_lo, li, np.maximum(lo[ki], part.lo[li]))
@@ -341,7 +374,7 @@ class KDReachTube(AbstractTubeMethod):
             h = hashlib.sha1()
             for a in (self.theta_, self.offset_, self.frame_, self.widened_, self.partition_.lo,
                       self.partition_.hi,
-                      np.array([float(self.rebox_every)])):
+                      np.array([float(self.rebox_every), float(self.order)])):
                 h.update(np.ascontiguousarray(a).tobytes())
             self._fp = h.hexdigest()
         return self._fp
@@ -394,7 +427,7 @@ class KDReachTube(AbstractTubeMethod):
         meta = {"name": self.name, "min_train": int(self.min_train), "min_held": int(self.min_held),
                 "margin": self.margin, "safety": float(self.safety), "min_margin": float(self.min_margin),
                 "default_margin": float(self.default_margin), "rebox_every": int(self.rebox_every), "smooth": float(self.smooth),
-                "pool": float(self.pool),
+                "pool": self.pool, "pool_value": float(self.pool_), "order": int(self.order),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
                 "max_leaves_met": int(self.max_leaves_met), "n_states": self.n_states_,
                 "n_inputs": self.n_inputs_, "dt": self.dt_, "n_leaves": int(self.partition_.n_leaves),
@@ -410,11 +443,12 @@ class KDReachTube(AbstractTubeMethod):
     def from_state(cls, meta, arrays):
         obj = cls(min_train=meta["min_train"], min_held=meta["min_held"], margin=meta["margin"],
                   safety=meta["safety"], min_margin=meta["min_margin"], default_margin=meta["default_margin"],
-                  rebox_every=meta["rebox_every"], smooth=meta["smooth"], pool=meta["pool"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
+                  rebox_every=meta["rebox_every"], smooth=meta["smooth"], pool=meta["pool"], order=meta["order"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
                   max_leaves_met=meta["max_leaves_met"])
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
+        obj.pool_ = float(meta["pool_value"])
         obj.needed_margin_, obj.fit_time_s_ = meta["needed_margin"], float(meta["fit_time_s"])
         for k in ("theta", "offset", "frame", "half", "leaf_margin"):
             setattr(obj, f"{k}_", np.asarray(arrays[k], dtype=float))
