@@ -43,7 +43,9 @@ FORMAT_VERSION = 1
 CERTIFICATE_JSON = "certificate.json"
 CERTIFICATE_NPZ = "certificate.npz"
 # The default sound method is the first of these that was fitted (else any fitted sound method).
-DEFAULT_PREFERENCE = ("reach", "hull", "paper-box")  # H5: reach is the tightest sound tube
+# reach-kd: the data-adapted reach tube, useful on 2-6 states (issue 10); reach: the grid tube it
+# replaces as the default (2 states only in reasonable time)
+DEFAULT_PREFERENCE = ("reach-kd", "reach", "hull", "paper-box")
 # The calibrated method used for "radius_calibrated" when none is asked for.
 CALIBRATED_PREFERENCE = ("conformal-path", "conformal-step")
 HORIZON_THRESHOLD = 1.0  # radius (state units) that ends the reported "certified horizon"

@@ -192,6 +192,9 @@ class ReachTube(AbstractTubeMethod):
         passes this value (state units).
     max_pieces : int
         Propagation stops when the reach set spans more cells than this.
+    max_cells : int
+        ``fit`` raises ConfigError when the training states occupy more grid cells than this (the
+        grid grows as ``(range / h)^n``: 550 cells on Van der Pol, 77 000 on a 4-state cart-pole).
     """
 
     name = "reach"
@@ -202,7 +205,8 @@ class ReachTube(AbstractTubeMethod):
                  min_points: int = 30,
                  pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
                  simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2,
-                 min_own_points: int | None = 1, validate_points: int = 20, validate_grow: float = 0.0):
+                 min_own_points: int | None = 1, validate_points: int = 20, validate_grow: float = 0.0,
+                 max_cells: int = 20000):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
@@ -219,6 +223,7 @@ class ReachTube(AbstractTubeMethod):
         self.u_degree = u_degree
         self.validate_points = validate_points
         self.validate_grow = validate_grow
+        self.max_cells = max_cells
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -273,6 +278,10 @@ class ReachTube(AbstractTubeMethod):
         keys = self._keys(p.x)
         order = np.argsort(keys, kind="stable")
         uniq, start, counts = np.unique(keys[order], return_index=True, return_counts=True)
+        if uniq.size > int(self.max_cells):
+            raise ConfigError(f"the training states occupy {uniq.size} grid cells of size {h:g} (more than "
+                              f"max_cells={self.max_cells}: fitting would take minutes); use the reach-kd "
+                              "tube, whose cost follows the data, or a larger cell_size")
         F_all = features(p.x, p.u, self.x_degree, self.u_degree)
         n_feat = F_all.shape[1]
         need = max(int(self.min_points), 2 * n_feat, n + 2)
@@ -760,7 +769,7 @@ class ReachTube(AbstractTubeMethod):
                 "max_pieces": int(self.max_pieces), "simplify_tol": float(self.simplify_tol),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
                 "min_own_points": self.min_own_points, "validate_points": int(self.validate_points),
-                "validate_grow": float(self.validate_grow),
+                "validate_grow": float(self.validate_grow), "max_cells": int(self.max_cells),
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
                 "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
@@ -782,7 +791,7 @@ class ReachTube(AbstractTubeMethod):
                   x_degree=meta["x_degree"], u_degree=meta["u_degree"],
                   min_own_points=meta.get("min_own_points", 1),
                   validate_points=meta.get("validate_points", 0),
-                  validate_grow=meta.get("validate_grow", 0.0))
+                  validate_grow=meta.get("validate_grow", 0.0), max_cells=meta.get("max_cells", 20000))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])

@@ -40,6 +40,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from koopman_uq.bounds.lifting import check_box
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
@@ -158,8 +159,8 @@ class KDReachTube(AbstractTubeMethod):
                                     "residual boxes on the held-out pairs)")
         self._prepare()
         self.fit_time_s_ = time.perf_counter() - t0
-        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves, self.margin_,
-                    self.margin_source_, self.fit_time_s_)
+        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves,
+                    self.margin_, self.margin_source_, self.fit_time_s_)
         return self
 
     def _leaf_models(self, p, F, pool: float):
@@ -273,9 +274,8 @@ class KDReachTube(AbstractTubeMethod):
         if x0_set is None:
             lo, hi = x0.copy(), x0.copy()
         else:
-            if not isinstance(x0_set, Box) or x0_set.dim != n:
-                raise DimensionError(f"x0_set must be a koopman_uq.sets.Box in R^{n}, got {x0_set!r}")
-            lo, hi = x0_set.lower, x0_set.upper
+            box = check_box(x0_set, n)
+            lo, hi = box.lower, box.upper
         key = (self._fingerprint(), lo.tobytes(), hi.tobytes(), u.tobytes(), u.shape)
         hit = _CACHE.get(key)
         if hit is not None:
@@ -424,13 +424,9 @@ class KDReachTube(AbstractTubeMethod):
 
     def state(self):
         self._check()
-        meta = {"name": self.name, "min_train": int(self.min_train), "min_held": int(self.min_held),
-                "margin": self.margin, "safety": float(self.safety), "min_margin": float(self.min_margin),
-                "default_margin": float(self.default_margin), "rebox_every": int(self.rebox_every), "smooth": float(self.smooth),
-                "pool": self.pool, "pool_value": float(self.pool_), "order": int(self.order),
-                "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
-                "max_leaves_met": int(self.max_leaves_met), "n_states": self.n_states_,
-                "n_inputs": self.n_inputs_, "dt": self.dt_, "n_leaves": int(self.partition_.n_leaves),
+        meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
+                "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
+                "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
                 "margin_value": self.margin_, "margin_source": self.margin_source_,
                 "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
                 "assumption": _assumption(self.margin_)}
@@ -441,14 +437,10 @@ class KDReachTube(AbstractTubeMethod):
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(min_train=meta["min_train"], min_held=meta["min_held"], margin=meta["margin"],
-                  safety=meta["safety"], min_margin=meta["min_margin"], default_margin=meta["default_margin"],
-                  rebox_every=meta["rebox_every"], smooth=meta["smooth"], pool=meta["pool"], order=meta["order"], x_degree=meta["x_degree"], u_degree=meta["u_degree"],
-                  max_leaves_met=meta["max_leaves_met"])
+        obj = cls(**{k: meta[k] for k in _OPTIONS})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
-        obj.dt_ = float(meta["dt"])
+        obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
-        obj.pool_ = float(meta["pool_value"])
         obj.needed_margin_, obj.fit_time_s_ = meta["needed_margin"], float(meta["fit_time_s"])
         for k in ("theta", "offset", "frame", "half", "leaf_margin"):
             setattr(obj, f"{k}_", np.asarray(arrays[k], dtype=float))
@@ -456,6 +448,10 @@ class KDReachTube(AbstractTubeMethod):
             {k[len("partition_"):]: v for k, v in arrays.items() if k.startswith("partition_")})
         obj._prepare()
         return obj
+
+
+_OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
+            "order", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
