@@ -47,6 +47,13 @@ def test_certify_records_everything_and_survives_failing_methods(setup):
     assert ref["coverage"]["all_inside"]
 
 
+def test_the_data_adapted_reach_tube_is_the_default(setup):
+    model, train, val = setup
+    cert = certify(model, train, validation=val, methods=["hull", "reach-kd"], max_steps=30)
+    assert cert.default_method == "reach-kd"
+    assert "k-d partition" in cert.method_info["reach-kd"]["assumption"]
+
+
 def test_save_load_round_trip_and_prediction_radii(setup, tmp_path):
     model, train, val = setup
     cert = certify(model, train, validation=val, methods=["paper-box", "paper-mrpi"], max_steps=50)

@@ -61,6 +61,25 @@ def test_zonotope_support_properties(zr, data):
     assert Z.norm2_lower() <= exact + 1e-9 <= Z.norm2_upper() + 2e-9
 
 
+@FAST
+@given(zonotopes(), st.data())
+def test_order_reduction_only_enlarges(zr, data):
+    Z, rng = zr
+    n = Z.dim
+    q = data.draw(st.integers(n, n + 4))
+    R = Z.reduce_order(q)
+    assert R.n_generators == min(Z.n_generators, q)
+    D = rng.normal(size=(200, n))
+    assert np.all(R.support(D) >= Z.support(D) - 1e-12)  # support dominance = containment
+    xi = rng.choice([-1.0, 1.0], size=(50, Z.n_generators))  # vertices of Z
+    assert np.all(R.contains(Z.center + xi @ Z.generators.T, tol=1e-7))
+    # the batched form reduces every zonotope of a stack the same way
+    from koopman_uq.sets.zonotope import reduce_generators
+
+    stack = np.stack([Z.generators, 2 * Z.generators])
+    np.testing.assert_allclose(reduce_generators(stack, q)[1], 2 * R.generators, atol=1e-12)
+
+
 def test_zonotope_contains_rejects_outside_points():
     Z = Zonotope([0.0, 0.0], [[1.0, 1.0], [0.0, 1.0]])
     assert Z.contains([2.0, 1.0]) and Z.contains([0.0, 1.0])

@@ -165,20 +165,6 @@ def reduce_generators(G: np.ndarray, max_generators: int) -> np.ndarray:
     return np.concatenate([kept, boxed[..., :, None] * np.eye(n)], axis=-1)
 
 
-def zonotope_norm2_upper(center: np.ndarray, G: np.ndarray, n_exact: int = EXACT_VERTEX_LIMIT) -> float:
-    """Sound upper bound on ``max ||c + G xi||_2`` over ``||xi||_inf <= 1``: exact (all vertex signs)
-    over the ``n_exact`` longest generators plus the lengths of the others (triangle inequality),
-    and never above `_zonotope_norm_upper`'s bounds."""
-    p = G.shape[1]
-    if p <= n_exact:
-        return Zonotope(center, G)._vertex_max()
-    lengths = np.linalg.norm(G, axis=0)
-    order = np.argsort(lengths)
-    head, tail = order[p - n_exact:], order[:p - n_exact]
-    split = Zonotope(center, G[:, head])._vertex_max() + float(lengths[tail].sum())
-    return min(split, _zonotope_norm_upper(center, G))
-
-
 def _ascent_norm_lower(zonotope, n_random: int, n_ascent: int, random_state: int, best: float) -> float:
     """Largest norm of vertices found from the signed axes and random directions, each improved by
     ascent ``d <- v / ||v||`` (every vertex lies in the set, so this is a lower bound)."""

@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+
+from koopman_uq.exceptions import ConfigError, DataError
+from koopman_uq.tubes.partition import KDPartition, kd_partition
+
+
+def _cloud(seed=0, n=3):
+    rng = np.random.default_rng(seed)
+    # dense in the middle, sparse outside: the leaves must follow the density
+    x = np.concatenate([rng.normal(scale=0.3, size=(6000, n)), rng.uniform(-2, 2, size=(1500, n))])
+    held = np.concatenate([rng.normal(scale=0.3, size=(2000, n)), rng.uniform(-2, 2, size=(500, n))])
+    return x, held
+
+
+def test_leaves_tile_the_root_and_hold_enough_pairs():
+    x, held = _cloud()
+    part = kd_partition(x, held, min_train=60, min_held=20)
+    assert part.n_leaves > 20
+    leaf = part.locate(x)
+    assert np.all(leaf >= 0)
+    # each point lies in the half-open box of its leaf (closed on the root's upper faces)
+    lo, hi = part.lo[leaf], part.hi[leaf]
+    on_top = np.isclose(x, part.root_hi) & (hi == part.root_hi)
+    assert np.all((x >= lo) & ((x < hi) | on_top))
+    assert np.bincount(leaf, minlength=part.n_leaves).min() >= 60
+    h_leaf = part.locate(held)
+    assert np.bincount(h_leaf[h_leaf >= 0], minlength=part.n_leaves).min() >= 20
+    # dense regions get small leaves
+    vol = np.prod(part.hi - part.lo, axis=1)
+    centre = np.all(np.abs((part.lo + part.hi) / 2) < 0.3, axis=1)
+    assert np.median(vol[centre]) < 0.1 * np.median(vol[~centre])
+    # the leaves' volumes add up to the root's (a tiling: no gaps, no overlaps)
+    assert vol.sum() == pytest.approx(np.prod(part.root_hi - part.root_lo), rel=1e-9)
+
+
+def test_points_outside_the_root_have_no_leaf():
+    x, held = _cloud(1, n=2)
+    part = kd_partition(x, held, 50, 10)
+    far = np.array([[10.0, 0.0], [0.0, -10.0]])
+    assert np.all(part.locate(far) == -1)
+
+
+def test_box_queries_match_brute_force():
+    x, held = _cloud(2)
+    part = kd_partition(x, held, 40, 10)
+    rng = np.random.default_rng(3)
+    lo = rng.uniform(-2.5, 1.5, size=(400, 3))
+    hi = lo + rng.uniform(0, 1.0, size=(400, 3))
+    ki, li = part.overlapping_many(lo, hi)
+    meet = np.all((part.lo[None] <= hi[:, None]) & (part.hi[None] >= lo[:, None]), axis=2)
+    k2, l2 = np.nonzero(meet)
+    assert np.array_equal(ki, k2) and np.array_equal(li, l2)
+    for k in range(0, 400, 37):
+        assert np.array_equal(part.overlapping(lo[k], hi[k]), l2[k2 == k])
+
+
+def test_round_trip_and_bad_input():
+    x, held = _cloud(4, n=2)
+    part = kd_partition(x, held, 50, 10)
+    back = KDPartition.from_arrays(part.arrays())
+    assert np.array_equal(back.locate(x), part.locate(x))
+    with pytest.raises(ConfigError, match="min_train"):
+        kd_partition(x, held, min_train=0)
+    with pytest.raises(DataError, match="x_train"):
+        kd_partition(np.zeros((0, 2)))
+    single = kd_partition(x[:10], None, min_train=50)
+    assert single.n_leaves == 1 and np.all(single.locate(x[:10]) == 0)

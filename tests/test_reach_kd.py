@@ -1,0 +1,152 @@
+import numpy as np
+import pytest
+
+from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
+from koopman_uq.models.base import Rollout
+from koopman_uq.sets import Box
+from koopman_uq.systems import FunctionSystem
+from koopman_uq.systems.base import simulate
+from koopman_uq.systems.datasets import random_dataset
+from koopman_uq.systems.signals import square_wave
+from koopman_uq.tubes.reach_kd import KDReachTube, _affine
+
+
+def _f(t, x, u, params):
+    """A pendulum with a third, driven state: nonlinear, 3 states, 1 input."""
+    a, b, c = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([b, -np.sin(a) - 0.3 * b + u[..., 0], -c + a * b], axis=-1)
+
+
+SYSTEM = FunctionSystem(_f, ("a", "b", "c"), ("u",), x0_box=(np.full(3, -1.0), np.full(3, 1.0)),
+                        input_box=(np.array([-1.0]), np.array([1.0])))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
+    tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2).fit(None, train, cal)
+    return tube, train, cal
+
+
+def _roll(x):
+    return Rollout(t=np.arange(x.shape[0]) * 0.02, x=x, z=x)
+
+
+def test_sampled_leaf_dynamics_never_leave_the_reach_set(fitted):
+    """10 000 states from an initial box, moved by the leaf models with residuals drawn anywhere in
+    the assumption set (corners included), stay in the reach set's pieces at every step."""
+    tube, _, _ = fitted
+    rng = np.random.default_rng(7)
+    box = Box([0.1, -0.2, 0.05], [0.03, 0.02, 0.04])
+    T = 45
+    u = square_wave(T, 0.02, amplitude=0.8).reshape(T, 1)
+    sets, _ = tube.reach_boxes(box.center, u, x0_set=box)
+    assert len(sets) > 20  # long enough to go through re-boxing and order reduction
+    x = box.center + box.half_widths * rng.uniform(-1, 1, size=(10_000, 3))
+    x[:8] = box.center + box.half_widths * np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
+    for k, (lo, hi) in enumerate(sets):
+        inside = np.any(np.all((x[:, None] >= lo[None] - 1e-9) & (x[:, None] <= hi[None] + 1e-9), axis=2),
+                        axis=1)
+        assert inside.all(), f"step {k}: {np.sum(~inside)} samples outside the reach set"
+        if k == u.shape[0]:
+            break
+        leaf = tube.partition_.locate(x)
+        assert np.all(leaf >= 0)  # inside the reach set, which lies in the root
+        M, v = _affine(tube.theta_[leaf], u[k], 3, 1, tube.x_degree, tube.u_degree)
+        y = rng.uniform(-1, 1, size=x.shape)
+        y = np.where(rng.random(x.shape) < 0.3, np.sign(y), y)  # many residuals on the set's faces
+        w = tube.offset_[leaf] + np.einsum("pij,pj->pi", tube.frame_[leaf], y * tube.widened_[leaf])
+        x = np.einsum("pij,pj->pi", M, x) + v + w
+
+
+def test_true_trajectories_from_an_initial_box_stay_inside(fitted):
+    """10 000 true trajectories from a box of initial states: every one whose assumption check is
+    clean lies inside the radius around the prediction at every step where it is finite."""
+    tube, _, _ = fitted
+    rng = np.random.default_rng(3)
+    box = Box([-0.2, 0.3, 0.1], [0.05, 0.05, 0.05])
+    T = 40
+    u = square_wave(T, 0.02).reshape(T, 1)
+    x0 = box.center + box.half_widths * rng.uniform(-1, 1, size=(10_000, 3))
+    truth = simulate(SYSTEM, x0, np.broadcast_to(u, (10_000, T, 1)).copy(), 0.02).x
+    x_hat = truth.mean(axis=0)  # any prediction: the radius bounds the distance to it
+    r = tube.radius(None, box.center, u, _roll(x_hat), x0_set=box).radius
+    finite = np.isfinite(r)
+    assert finite[0] and finite.sum() > 20
+    clean = np.array([tube.check_assumption(None, truth[i], u).clean for i in range(truth.shape[0])])
+    assert clean.mean() > 0.95
+    dist = np.linalg.norm(truth[clean] - x_hat, axis=2)
+    assert np.all(dist[:, finite] <= r[finite] + 1e-12)
+    # a box of width zero is the exact initial state
+    r0 = tube.radius(None, box.center, u, _roll(x_hat)).radius
+    assert np.all(r0[np.isfinite(r0)] <= r[: r0.size][np.isfinite(r0)] + 1e-12)
+
+
+def test_check_is_exact_and_flags_a_residual_outside(fitted):
+    tube, train, _ = fitted
+    x, u = train.x[0].copy(), train.u[0]
+    base = tube.check_assumption(None, x, u)
+    assert base.exact and base.n_checked + base.n_unchecked == u.shape[0]
+    leaf = tube.partition_.locate(x[5:6])[0]
+    x[6] += tube.frame_[leaf][:, 0] * tube.widened_[leaf][0] * 3 + tube.offset_[leaf]  # 3x off the box
+    bad = tube.check_assumption(None, x, u)
+    assert bad.n_violations >= 1 and bad.first_violation <= 6
+
+
+def test_state_round_trip_gives_the_same_radius(fitted):
+    tube, train, _ = fitted
+    meta, arrays = tube.state()
+    back = KDReachTube.from_state(meta, arrays)
+    x, u = train.x[3], train.u[3]
+    a = tube.radius(None, x[0], u, _roll(x)).radius
+    b = back.radius(None, x[0], u, _roll(x)).radius
+    assert np.array_equal(a, b)
+    assert meta["assumption"].startswith("the initial state is x0")
+    assert meta["pool_value"] in (0.0, 0.5)
+
+
+def test_margins_are_validated_on_the_held_out_pairs(fitted):
+    tube, _, cal = fitted
+    assert tube.margin_source_.startswith("auto")
+    checks = [tube.check_assumption(None, cal.x[i], cal.u[i]) for i in range(cal.n_trajectories)]
+    assert sum(c.n_violations for c in checks) == 0  # clean by construction on its own held-out data
+    unvalidated = KDReachTube(min_train=40).fit(None, fitted[1])
+    assert unvalidated.margin_source_.startswith("default")
+    x, u = cal.x[0], cal.u[0]
+    assert "margin not validated on held-out data" in unvalidated.radius(None, x[0], u, _roll(x)).warnings
+
+
+def test_bad_input():
+    with pytest.raises(NotFittedError):
+        KDReachTube().check_assumption(None, np.zeros((3, 3)), np.zeros((2, 1)))
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=40, n_steps=30, dt=0.02)
+    with pytest.raises(ConfigError, match="rebox_every"):
+        KDReachTube(rebox_every=0).fit(None, train)
+    with pytest.raises(ConfigError, match="pool"):
+        KDReachTube(pool=-1.0).fit(None, train)
+    tube = KDReachTube(min_train=20).fit(None, train)
+    u = np.zeros((5, 1))
+    with pytest.raises(DimensionError, match="x0_set"):
+        tube.radius(None, np.zeros(3), u, _roll(np.zeros((6, 3))), x0_set=Box(np.zeros(2), np.ones(2)))
+    with pytest.raises(DimensionError, match="rollout"):
+        tube.radius(None, np.zeros(3), u, _roll(np.zeros((4, 3))))
+
+
+def test_cost_grows_gently_with_the_dimension():
+    """6 states: the partition follows the data (leaves ~ pairs / min_train, not (range / h)^6)."""
+    rng = np.random.default_rng(0)
+    A = 0.98 * np.linalg.qr(rng.normal(size=(6, 6)))[0]
+
+    def f6(t, x, u, params):
+        return (x @ (A - np.eye(6)).T) / 0.02 + 0.2 * np.sin(x[..., ::-1]) + u[..., :1]
+
+    sys6 = FunctionSystem(f6, [f"x{i}" for i in range(6)], ["u"], x0_box=(np.full(6, -1.0), np.full(6, 1.0)),
+                          input_box=(np.array([-1.0]), np.array([1.0])))
+    train = random_dataset(sys6, seed=0, n_trajectories=200, n_steps=40, dt=0.02)
+    cal = random_dataset(sys6, seed=1, n_trajectories=100, n_steps=40, dt=0.02)
+    tube = KDReachTube().fit(None, train, cal)
+    assert tube.partition_.n_leaves <= train.n_trajectories * train.n_steps // 50
+    x, u = cal.x[0], cal.u[0]
+    r = tube.radius(None, x[0], u, _roll(x)).radius
+    assert np.isfinite(r[:10]).all()
