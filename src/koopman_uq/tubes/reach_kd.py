@@ -100,10 +100,10 @@ class KDReachTube(AbstractTubeMethod):
     guarantee = SOUND
 
     def __init__(self, min_train: int = 50, min_held: int = 20, margin: float | str = "auto",
-                 safety: float = 1.5, min_margin: float = 0.05, default_margin: float = 1.0,
+                 safety: float = 2.0, min_margin: float = 0.05, default_margin: float = 1.0,
                  rebox_every: int = 50,
                  smooth: float = 1.0, pool: float | str = "auto",
-                 order: int = 8, x_degree: int = 1, u_degree: int = 2,
+                 order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  max_leaves_met: int = 2000):
         self.min_train = min_train
         self.min_held = min_held
@@ -115,6 +115,7 @@ class KDReachTube(AbstractTubeMethod):
         self.smooth = smooth
         self.pool = pool
         self.order = order
+        self.reliable = reliable
         self.x_degree = x_degree
         self.u_degree = u_degree
         self.max_leaves_met = max_leaves_met
@@ -226,7 +227,9 @@ class KDReachTube(AbstractTubeMethod):
         L = self.partition_.n_leaves
         need = np.zeros(L)
         np.maximum.at(need, leaf[ok], need_pair)
-        seen = np.bincount(leaf[ok], minlength=L) > 0
+        count = np.bincount(leaf[ok], minlength=L)
+        seen = count > 0
+        own = need.copy()
         q = float(self.smooth)
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
             part = self.partition_
@@ -234,11 +237,17 @@ class KDReachTube(AbstractTubeMethod):
             around = np.nanquantile(np.where(near & seen[None], need[None], np.nan), q, axis=1)
             need = np.maximum(need, np.nan_to_num(around))
         safety, floor = float(self.safety), float(self.min_margin)
-        base = max(floor, safety * float(np.quantile(need[seen], 0.9))) if seen.any() else floor
+        # the base for leaves with few held-out pairs: the 90th percentile over the leaves with many
+        # (their own needs are the better estimate of what a leaf needs), else over all that have any
+        judged = count >= int(self.reliable)
+        pool_of = judged if judged.sum() >= 10 else seen
+        base = max(floor, safety * float(np.quantile(own[pool_of], 0.9))) if pool_of.any() else floor
         if not seen.all():
             logger.info("%d of %d leaves have no held-out pair: they get the base margin",
                         int((~seen).sum()), L)
-        return base, np.maximum(base, safety * need), float(need.max()), int(ok.sum())
+        # a leaf with `reliable` held-out pairs or more is judged on its own
+        margin = np.maximum(base, safety * need)
+        return base, margin, float(need.max()), int(ok.sum())
 
     def _scaled_residuals(self, x, u, x_next, half):
         """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
@@ -451,7 +460,7 @@ class KDReachTube(AbstractTubeMethod):
 
 
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
-            "order", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met")
+            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
