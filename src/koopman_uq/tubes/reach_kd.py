@@ -1,34 +1,65 @@
-"""Data-driven reachability tube of the TRUE state on a k-d tree, with zonotope reach sets.
+"""Data-driven reachability tube of the TRUE state on a k-d tree partition (any state dimension).
 
 Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
 least ``min_train`` training and ``min_held`` held-out pairs, so the number of leaves follows the
-data, not ``(range / h)^n``. In every leaf c a one-step model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``,
-``phi = [x, x (x) u, u, u^2, 1]`` (affine in x for a known input), is fit by least squares on its
-training pairs. Its training residuals ``r = x+ - f_c(x, u)`` are enclosed in an oriented box (the
-residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c) a_ci}``, where
-``a_c`` are the half-widths of the training residuals in that frame and ``m_c`` the leaf's margin.
+data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
+model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1]`` (affine in x for a
+known input), is fit by least squares on the training pairs in the leaf grown by ``pool`` x its
+width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an oriented box (the
+residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c) a_ci}``, ``a_c`` the
+half-widths of the residuals in that frame (at least 1% of the largest) and ``m_c`` the leaf's margin.
 
 Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
 in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
-``x0`` (or lies in ``x0_set``). Under it ``x_k`` lies in the zonotope ``X_k``: with ``r`` the leaf
-of ``X_k``'s centre and every leaf t that ``X_k``'s bounding box meets,
+``x0`` (or lies in the box ``x0_set``). Under it the true state lies in a union of zonotope pieces.
+A piece ``X`` steps with the model of the leaf r of its centre: for every leaf t its bounding box meets,
 
-    x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X_k) (+) P_k,
+    x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X) (+) P,
 
-where ``P_k`` is the box, in the frame ``Q_r``, that holds ``(f_t - f_r)(X_k n leaf_t) (+) W_t`` for
-every such t (the affine difference is bounded on the intersection of the zonotope's and the box's
-enclosures, exactly for each). Every step is exact but for ``P_k`` and the order reduction
-(Girard's: the generators beyond ``order * n`` are boxed, which only enlarges the set). The radius is
-a sound upper bound on the farthest point of ``X_k`` from the prediction (exact over the 14 longest
-generators plus the lengths of the others). Once the bounding box leaves the root box, the radius
-is infinite. Cost per step: O(L n^2 + p n^2) for L leaves met and p generators: it grows gently with n.
+where ``P`` is the box, in the frame ``Q_r``, that holds ``(f_t - f_r)(X n leaf_t) (+) W_t`` for every
+such t (the affine difference is bounded both on the zonotope and on its bounding box cut by the
+leaf, and the tighter kept). Every ``rebox_every`` steps the pieces' bounding boxes are cut into
+leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference terms grow with
+the square of its size), and the generators beyond ``order * n`` are boxed (Girard's reduction): both
+only enlarge the set. The radius is the farthest corner of the pieces' bounding boxes from the
+prediction; once a box leaves the data's bounding box (where no leaf has data) it is infinite.
+Floating-point rounding of the set arithmetic is not bounded (relative 1e-15, far below the boxes).
+Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid, gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
-per leaf, the smallest margin that puts all its held-out residuals inside, times ``safety``, and at
-least ``safety`` x the 90th percentile of those over the leaves (and ``min_margin``).
+per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
+its neighbours' (``smooth``: the quantile of the neighbours taken), times ``safety``, and at least a
+base: ``safety`` x the 90th percentile of the own needs of the leaves with ``reliable`` held-out
+pairs or more. ``pool="auto"`` fits the leaf models both on their own leaves and grown by half a
+leaf, and keeps the one whose validated boxes, averaged over the held-out pairs, are smaller.
 
-Measured (2 cores shared; EDMD seed 0; see ``benchmarks/dimension.py`` for the table of 2-6 states):
-what was tried and what was kept is listed in the notes at the end of this docstring.
+Measured while building it (EDMD seed 0 on the paper's data unless said; 2 shared cores; horizon =
+radius <= 1 on the paper's test). "val" = the validation split held out (200 trajectories x 200
+steps); "sim" = 1000 fresh trajectories x 700 steps, as `reproduce` and `certify` draw them.
+
+========================================================  =========================================
+variant                                                   result
+========================================================  =========================================
+grid tube (tubes/reach.py), val                           3.39 s, 0 of 19 940 held-out steps violated
+one zonotope, never re-boxed, val                         2.48 s (the difference terms take over)
+pieces halved while they meet > 4 leaves (<= 16), val     2.51 s, 63 s per prediction
+boxes per leaf every step (a subpaving), val              2.64 s (wrapping)
+re-boxed every 1 / 5 / 10 / 25 / 50 / 60 / 100 steps      2.47 / 2.66 / 2.95 / 4.54 / 4.5-4.8 / 4.93 / 3.05 s
+margins without / with neighbour smoothing, val           28 / 1 of 20 000 held-out steps violated
+residual box's smallest half-width 1e-9 / 1% of largest   20 of those 28 violations on the flat axis
+leaves of 100 / 50 / 30 pairs, sim                        -  / 4.99 s, 0 of 34 988 / 7.0 s, 2 of 34 988
+own leaf / pooled 0.5: largest needed margin              Lorenz 17.2 / 1.16, cart-pole 3.7 / 0.21
+own leaf / pooled 0.5: Van der Pol horizon, val           4.47 / 1.97 s (hence ``pool="auto"``)
+cut the leaf box's longest side, not the points' spread   Lorenz largest needed margin 17 -> 49: dropped
+outer leaves extended 25% beyond the data                 Lorenz +0.08 s: dropped
+pieces halved instead of re-boxed (cart-pole, val)        no gain, 3-6x slower: dropped
+order 4 / 8 / 16 (cart-pole, val, 3 tests)                0.75-1.52 / 0.81-1.57 / 0.84-1.62 s
+margins of leaves with >= 100 held-out pairs unsmoothed   cart-pole (sim) 1.15-2.0 s but 9 of 19 994
+                                                          violated; Van der Pol 13 of 34 988: dropped
+final (safety 2, smoothed, base over >= 200 pairs), sim   Van der Pol 4.69 s, 0 of 34 988 violated
+========================================================  =========================================
+
+The 3- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py``.
 """
 
 from __future__ import annotations
@@ -88,8 +119,17 @@ class KDReachTube(AbstractTubeMethod):
         ``default_margin``, flagged as not validated.
     safety, min_margin, default_margin : float
         See ``margin``.
+    rebox_every : int
+        Steps between re-boxing the pieces per leaf.
     order : int
-        The reach set keeps at most ``order * n`` generators.
+        Every piece keeps at most ``order * n`` generators.
+    reliable : int
+        Held-out pairs a leaf needs for its own need to count in the base margin.
+    smooth : float
+        Quantile of the neighbours' needed margins a leaf's margin is raised to (0: none, 1: max).
+    pool : float or "auto"
+        Leaf models and residual boxes from the leaf grown by this fraction of its width on every
+        side; "auto": 0 or 0.5, whichever gives the smaller validated boxes on the held-out data.
     x_degree, u_degree : int
         Features of the leaf model (`koopman_uq.tubes.reach.features`).
     max_leaves_met : int
