@@ -150,3 +150,12 @@ def test_cost_grows_gently_with_the_dimension():
     x, u = cal.x[0], cal.u[0]
     r = tube.radius(None, x[0], u, _roll(x)).radius
     assert np.isfinite(r[:10]).all()
+
+
+def test_a_fit_on_the_same_data_is_reused_for_another_model(fitted):
+    tube, train, cal = fitted
+    again = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2).fit("another model", train, cal)
+    assert np.array_equal(again.theta_, tube.theta_) and again.theta_ is not tube.theta_
+    assert again.fit_time_s_ < tube.fit_time_s_
+    other = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=3).fit(None, train, cal)
+    assert other._fingerprint() != tube._fingerprint()  # another option: another fit

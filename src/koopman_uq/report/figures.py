@@ -19,7 +19,7 @@ GROUP_TITLES = {"edmd": "EDMD (Korda & Mezic)", "reconstruction": "Autoencoders,
                 "koopman": "Autoencoders, prediction-trained"}
 PALETTE = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 METHOD_STYLE = {"paper-mrpi": ("#7f7f7f", ":"), "paper-box": ("#8c564b", "--"), "hull": ("#1f77b4", "-"),
-                "reach": ("#2ca02c", "-"), "conformal-step": ("#ff7f0e", "-."),
+                "reach": ("#2ca02c", "-"), "reach-kd": ("#17becf", "-"), "conformal-step": ("#ff7f0e", "-."),
                 "conformal-path": ("#d62728", "-.")}
 
 

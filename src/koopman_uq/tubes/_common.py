@@ -7,6 +7,9 @@ bound on ``max_{y in S} ||y||_2`` follows (`norm_bound_from_support`).
 
 from __future__ import annotations
 
+import hashlib
+import inspect
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +46,51 @@ class AssumptionCheck:
         return {"method": self.method, "n_checked": self.n_checked, "n_violations": self.n_violations,
                 "first_violation": self.first_violation, "n_unchecked": self.n_unchecked,
                 "exact": self.exact, "description": self.description}
+
+
+class StateCache:
+    """A per-process LRU of fitted states ``(meta, arrays)`` of tube methods that describe the true
+    system and ignore the model (the reach tubes): every model of a reproduction fitted on the same
+    data reuses one fit. Keys from `fit_key`."""
+
+    def __init__(self, size: int = 8):
+        self.size = int(size)
+        self._store: OrderedDict = OrderedDict()
+
+    def get(self, key: str):
+        state = self._store.get(key)
+        if state is not None:
+            self._store.move_to_end(key)
+        return state
+
+    def put(self, key: str, state) -> None:
+        meta, arrays = state
+        self._store[key] = (meta, {k: np.array(v, copy=True) for k, v in arrays.items()})
+        while len(self._store) > self.size:
+            self._store.popitem(last=False)
+
+    def clear(self) -> None:
+        self._store.clear()
+
+
+FITTED_STATES = StateCache()
+
+
+def fit_key(method, *datasets) -> str:
+    """Digest of a method's class, its ``__init__`` options and the TrajectorySets (or None) it is
+    fitted on."""
+    options = {k: getattr(method, k) for k in inspect.signature(type(method).__init__).parameters
+               if k != "self"}
+    h = hashlib.sha1(f"{type(method).__qualname__}{sorted(options.items())!r}".encode())
+    for data in datasets:
+        if data is None:
+            h.update(b"none")
+            continue
+        h.update(np.float64(data.dt).tobytes())
+        for a in (data.x, data.u):
+            h.update(repr(a.shape).encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 def directions(n: int, n_directions: int = 16) -> tuple[np.ndarray, float]:

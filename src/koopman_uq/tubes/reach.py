@@ -45,7 +45,6 @@ its grown neighbourhood removes them but costs the horizon.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import itertools
 import logging
 import math
@@ -60,15 +59,13 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
-from koopman_uq.tubes._common import AssumptionCheck
+from koopman_uq.tubes._common import FITTED_STATES, AssumptionCheck, fit_key
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
 
 _CACHE: OrderedDict = OrderedDict()
 _CACHE_STEPS = 200_000  # bound on the cached steps in all (a step holds ~30 vertices: ~100 MB at most)
-_FITS: OrderedDict = OrderedDict()  # fitted states by (options, data) digest: the tube ignores the model
-_FITS_MAX = 4
 _MARGIN_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
 
 
@@ -235,34 +232,17 @@ class ReachTube(AbstractTubeMethod):
         """
         t0 = time.perf_counter()
         self._fp = None
-        key = self._fit_key(train, calibration)
-        if key in _FITS:
-            _FITS.move_to_end(key)
-            self.__dict__.update(type(self).from_state(*_FITS[key]).__dict__)
+        key = fit_key(self, train, calibration)
+        state = FITTED_STATES.get(key)
+        if state is not None:
+            self.__dict__.update(type(self).from_state(*state).__dict__)
             self._fp = None
             self.fit_time_s_ = time.perf_counter() - t0
             return self
         self._fit(train, calibration)
         self.fit_time_s_ = time.perf_counter() - t0
-        meta, arrays = self.state()
-        _FITS[key] = (meta, {k: v.copy() for k, v in arrays.items()})
-        while len(_FITS) > _FITS_MAX:
-            _FITS.popitem(last=False)
+        FITTED_STATES.put(key, self.state())
         return self
-
-    def _fit_key(self, train, calibration) -> str:
-        options = {k: getattr(self, k) for k in inspect.signature(type(self).__init__).parameters
-                   if k != "self"}
-        h = hashlib.sha1(repr(sorted(options.items())).encode())
-        for data in (train, calibration):
-            if data is None:
-                h.update(b"none")
-                continue
-            h.update(np.float64(data.dt).tobytes())
-            for a in (data.x, data.u):
-                h.update(repr(a.shape).encode())
-                h.update(np.ascontiguousarray(a).tobytes())
-        return h.hexdigest()
 
     def _fit(self, train, calibration) -> None:
         t0 = time.perf_counter()

@@ -75,7 +75,7 @@ from koopman_uq.bounds.lifting import check_box
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
-from koopman_uq.tubes._common import AssumptionCheck
+from koopman_uq.tubes._common import FITTED_STATES, AssumptionCheck, fit_key
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 from koopman_uq.tubes.partition import KDPartition, kd_partition
 from koopman_uq.tubes.reach import features
@@ -165,9 +165,16 @@ class KDReachTube(AbstractTubeMethod):
     def fit(self, model, train, calibration=None):
         """Partition, leaf models and residual boxes on ``train``; margins on ``calibration``.
 
-        The tube describes the true system, not ``model`` (which is ignored).
+        The tube describes the true system, not ``model`` (which is ignored): a fit on the same data
+        and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
         t0 = time.perf_counter()
+        key = fit_key(self, train, calibration)
+        state = FITTED_STATES.get(key)
+        if state is not None:
+            self.__dict__.update(type(self).from_state(*state).__dict__)
+            self.fit_time_s_ = time.perf_counter() - t0
+            return self
         if int(self.rebox_every) < 1:
             raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
         p = train.pairs()
@@ -200,6 +207,7 @@ class KDReachTube(AbstractTubeMethod):
                                     "residual boxes on the held-out pairs)")
         self._prepare()
         self.fit_time_s_ = time.perf_counter() - t0
+        FITTED_STATES.put(key, self.state())
         logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves,
                     self.margin_, self.margin_source_, self.fit_time_s_)
         return self
