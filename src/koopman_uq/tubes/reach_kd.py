@@ -142,7 +142,7 @@ class KDReachTube(AbstractTubeMethod):
     def __init__(self, min_train: int = 50, min_held: int = 20, margin: float | str = "auto",
                  safety: float = 2.0, min_margin: float = 0.05, default_margin: float = 1.0,
                  rebox_every: int = 50,
-                 smooth: float = 1.0, pool: float | str = "auto",
+                 smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  max_leaves_met: int = 2000):
         self.min_train = min_train
@@ -259,10 +259,9 @@ class KDReachTube(AbstractTubeMethod):
             self.margin_source_ = "user"
 
     def _box_size(self, held) -> float:
-        """Mean over the held-out pairs of the 2-norm of their leaf's widened box's half-widths."""
-        leaf = self.partition_.locate(held.x)
-        size = np.linalg.norm(self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None]), axis=1)
-        return float(size[leaf[leaf >= 0]].mean())
+        """Mean over the leaves of the 2-norm of their widened boxes' half-widths (every leaf counts
+        alike: a prediction may cross leaves the held-out data seldom visit)."""
+        return float(np.linalg.norm(self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None]), axis=1).mean())
 
     def _auto_margin(self, held):
         """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
