@@ -134,6 +134,8 @@ class KDReachTube(AbstractTubeMethod):
         Features of the leaf model (`koopman_uq.tubes.reach.features`).
     max_leaves_met : int
         Propagation stops when the reach set's bounding box meets more leaves than this.
+    max_pairs : int
+        The pieces are re-boxed early when they meet more (piece, leaf) pairs than this in all.
     """
 
     name = "reach-kd"
@@ -144,7 +146,7 @@ class KDReachTube(AbstractTubeMethod):
                  rebox_every: int = 50,
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
-                 max_leaves_met: int = 2000):
+                 max_leaves_met: int = 2000, max_pairs: int = 5000):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -159,6 +161,7 @@ class KDReachTube(AbstractTubeMethod):
         self.x_degree = x_degree
         self.u_degree = u_degree
         self.max_leaves_met = max_leaves_met
+        self.max_pairs = max_pairs
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -344,7 +347,9 @@ class KDReachTube(AbstractTubeMethod):
         k = 0
         while boxes is not None:
             # a period: the boxes become zonotopes and are mapped, each with the model of the leaf of
-            # its centre and the differences to the other leaves it meets, for `every` steps
+            # its centre and the differences to the other leaves it meets, for `every` steps, or until
+            # the pieces meet more than `max_pairs` leaves in all (then they are re-boxed early: the
+            # cost of a step is proportional to that number)
             _, b_lo, b_hi = boxes
             c = (b_lo + b_hi) / 2
             G = np.einsum("ki,ij->kij", (b_hi - b_lo) / 2, np.eye(n))
@@ -353,20 +358,23 @@ class KDReachTube(AbstractTubeMethod):
                 if j and not self._inside_root(c - r, c + r):
                     boxes = None
                     break
-                out.append((c - r, c + r))
                 if k == T:
+                    out.append((c - r, c + r))
                     break
-                c, G = self._step(c, G, c - r, c + r, u[k])
+                pairs = self.partition_.overlapping_many(c - r, c + r)
+                if j and pairs[0].size > int(self.max_pairs):
+                    break
+                out.append((c - r, c + r))
+                c, G = self._step(c, G, c - r, c + r, u[k], pairs)
                 k += 1
-            else:
-                r = np.abs(G).sum(axis=2)
-                boxes = self._distribute(c - r, c + r)
-                if boxes is not None and boxes[0].size > int(self.max_leaves_met):
-                    message = (f"propagation stopped at step {k}: the reach set meets more than "
-                               f"max_leaves_met={self.max_leaves_met} leaves")
-                    break
-                continue
-            break
+            if boxes is None or k == T and len(out) == T + 1:
+                break
+            r = np.abs(G).sum(axis=2)
+            boxes = self._distribute(c - r, c + r)
+            if boxes is not None and boxes[0].size > int(self.max_leaves_met):
+                message = (f"propagation stopped at step {k}: the reach set meets more than "
+                           f"max_leaves_met={self.max_leaves_met} leaves")
+                break
         if len(out) < T + 1 and message is None:
             message = (f"the reach set leaves the data's bounding box at step {len(out)} "
                        f"(t = {len(out) * self.dt_:.3g} s): no bound from there on")
@@ -378,12 +386,13 @@ class KDReachTube(AbstractTubeMethod):
         part = self.partition_
         return not (np.any(lo < part.root_lo) or np.any(hi > part.root_hi))
 
-    def _step(self, c, G, lo, hi, u_k):
+    def _step(self, c, G, lo, hi, u_k, pairs):
         """One step of the module docstring's recursion for every piece: zonotopes ``c (K, n)``,
-        ``G (K, n, p)`` with bounding boxes ``[lo, hi] (K, n)``; returns ``(K, n)``, ``(K, n, p + n)``."""
+        ``G (K, n, p)`` with bounding boxes ``[lo, hi] (K, n)`` meeting the leaves ``pairs`` (from
+        `KDPartition.overlapping_many`); returns ``(K, n)``, ``(K, n, q)``."""
         part = self.partition_
         n = self.n_states_
-        ki, li = part.overlapping_many(lo, hi)
+        ki, li = pairs
         K = c.shape[0]
         starts = np.searchsorted(ki, np.arange(K))  # every piece lies in the root: it meets a leaf
         M_all, v_all = _affine(self.theta_, u_k, n, self.n_inputs_, self.x_degree, self.u_degree)
@@ -430,7 +439,8 @@ class KDReachTube(AbstractTubeMethod):
             h = hashlib.sha1()
             for a in (self.theta_, self.offset_, self.frame_, self.widened_, self.partition_.lo,
                       self.partition_.hi,
-                      np.array([float(self.rebox_every), float(self.order)])):
+                      np.array([float(self.rebox_every), float(self.order), float(self.max_pairs),
+                                float(self.max_leaves_met)])):
                 h.update(np.ascontiguousarray(a).tobytes())
             self._fp = h.hexdigest()
         return self._fp
@@ -493,7 +503,7 @@ class KDReachTube(AbstractTubeMethod):
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(**{k: meta[k] for k in _OPTIONS})
+        obj = cls(**{k: meta[k] for k in _OPTIONS if k in meta})  # options added later: defaults
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
@@ -507,7 +517,8 @@ class KDReachTube(AbstractTubeMethod):
 
 
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
-            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met")
+            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met",
+            "max_pairs")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
