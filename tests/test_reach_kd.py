@@ -159,3 +159,11 @@ def test_a_fit_on_the_same_data_is_reused_for_another_model(fitted):
     assert again.fit_time_s_ < tube.fit_time_s_
     other = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=3).fit(None, train, cal)
     assert other._fingerprint() != tube._fingerprint()  # another option: another fit
+
+
+def test_the_grid_tube_refuses_a_grid_too_large_for_its_cost():
+    from koopman_uq.tubes.reach import ReachTube
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=60, n_steps=30, dt=0.02)
+    with pytest.raises(ConfigError, match="max_cells=50.*reach-kd"):
+        ReachTube(cell_size=0.1, max_cells=50).fit(None, train)

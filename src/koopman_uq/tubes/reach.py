@@ -191,7 +191,9 @@ class ReachTube(AbstractTubeMethod):
         Propagation stops when the reach set spans more cells than this.
     max_cells : int
         ``fit`` raises ConfigError when the training states occupy more grid cells than this (the
-        grid grows as ``(range / h)^n``: 550 cells on Van der Pol, 77 000 on a 4-state cart-pole).
+        grid grows as ``(range / h)^n``: 550 cells on Van der Pol, 3 800 on the 3-state Lorenz system
+        (a 156 s fit and 4.4 s to load on a loaded machine, for a 0.08 s horizon), 77 000 on the
+        4-state cart-pole).
     """
 
     name = "reach"
@@ -203,7 +205,7 @@ class ReachTube(AbstractTubeMethod):
                  pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
                  simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2,
                  min_own_points: int | None = 1, validate_points: int = 20, validate_grow: float = 0.0,
-                 max_cells: int = 20000):
+                 max_cells: int = 2000):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
@@ -771,7 +773,7 @@ class ReachTube(AbstractTubeMethod):
                   x_degree=meta["x_degree"], u_degree=meta["u_degree"],
                   min_own_points=meta.get("min_own_points", 1),
                   validate_points=meta.get("validate_points", 0),
-                  validate_grow=meta.get("validate_grow", 0.0), max_cells=meta.get("max_cells", 20000))
+                  validate_grow=meta.get("validate_grow", 0.0), max_cells=meta.get("max_cells", 2000))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
