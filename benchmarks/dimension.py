@@ -137,9 +137,17 @@ def main() -> None:
     rows = []
     for name in args.systems.split(","):
         t0 = time.perf_counter()
-        rows.extend(run(name, args))
+        new = run(name, args)
+        rows.extend(new)
         print(f"{name}: {time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f}", flush=True)
-    print()
+        _table(new)
+    print("\nall systems:")
+    _table(rows)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\npeak memory {peak:.0f} MB; load after: {os.getloadavg()}")
+
+
+def _table(rows: list[dict]) -> None:
     print("| system (n) | method | certify s (method fit s) | predict s | finite / r <= D/4 / r <= 1 (s) "
           "| truth inside | r 0.2 / 1 / 3 s | D/4 | check violations | path coverage | median tightness |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -153,9 +161,7 @@ def main() -> None:
               f"| {r['predict_s']:.2f} | {r['finite_s']:.2f} / {r['horizon_q']:.2f} / {r['horizon_1']:.2f} "
               f"| {r['inside']} "
               f"| {' / '.join(r['r'])} | {r['quarter']:.2f} | {viol} "
-              f"| {r['path_coverage']:.3f} ({r['n_traj']} traj.) | {r['tightness']:.3g} |")
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\npeak memory {peak:.0f} MB; load after: {os.getloadavg()}")
+              f"| {r['path_coverage']:.3f} ({r['n_traj']} traj.) | {r['tightness']:.3g} |", flush=True)
 
 
 if __name__ == "__main__":
