@@ -56,10 +56,17 @@ pieces halved instead of re-boxed (cart-pole, val)        no gain, 3-6x slower: 
 order 4 / 8 / 16 (cart-pole, val, 3 tests)                0.75-1.52 / 0.81-1.57 / 0.84-1.62 s
 margins of leaves with >= 100 held-out pairs unsmoothed   cart-pole (sim) 1.15-2.0 s but 9 of 19 994
                                                           violated; Van der Pol 13 of 34 988: dropped
-final (safety 2, smoothed, base over >= 200 pairs), sim   Van der Pol 4.69 s, 0 of 34 988 violated
+safety 2, max of neighbours, base over >= 200 pairs, sim  Van der Pol 4.69 s, 0 of 34 988 violated;
+                                                          cart-pole 0.55-2.0 s (4 tests)
+median of neighbours, pool by the leaves' mean box, sim   Van der Pol 7.0 s, 0 of 34 988; cart-pole
+                                                          1.16-2.0 s; Lorenz 0.73-1.24 s (kept)
+re-boxed early above 5000 (piece, leaf) pairs             Lorenz prediction 18 s -> 3.5 s, 0.99 ->
+                                                          1.2 s finite (kept)
 ========================================================  =========================================
 
-The 3- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py``.
+The 2- to 6-state figures of the final tube (and where it falls short: a Lorenz test at 0.97 s, a
+cart-pole test at 0.55 s, 10 of 39 945 cart-pole check steps violated) are printed by
+``benchmarks/dimension.py``.
 """
 
 from __future__ import annotations
