@@ -60,6 +60,8 @@ safety 2, max of neighbours, base over >= 200 pairs, sim  Van der Pol 4.69 s, 0 
                                                           cart-pole 0.55-2.0 s (4 tests)
 median of neighbours, pool by the leaves' mean box, sim   Van der Pol 7.0 s, 0 of 34 988; cart-pole
                                                           1.16-2.0 s; Lorenz 0.73-1.24 s (kept)
+base at the 99th percentile instead of the 90th          cart-pole 0.12-0.85 s: dropped (its 10
+                                                          violations sit in leaves at the base)
 re-boxed early above 5000 (piece, leaf) pairs             Lorenz prediction 18 s -> 3.5 s, 0.99 ->
                                                           1.2 s finite (kept)
 ========================================================  =========================================
