@@ -45,7 +45,6 @@ its grown neighbourhood removes them but costs the horizon.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import itertools
 import logging
 import math
@@ -60,15 +59,13 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
-from koopman_uq.tubes._common import AssumptionCheck
+from koopman_uq.tubes._common import FITTED_STATES, AssumptionCheck, fit_key
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
 
 _CACHE: OrderedDict = OrderedDict()
 _CACHE_STEPS = 200_000  # bound on the cached steps in all (a step holds ~30 vertices: ~100 MB at most)
-_FITS: OrderedDict = OrderedDict()  # fitted states by (options, data) digest: the tube ignores the model
-_FITS_MAX = 4
 _MARGIN_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
 
 
@@ -192,6 +189,11 @@ class ReachTube(AbstractTubeMethod):
         passes this value (state units).
     max_pieces : int
         Propagation stops when the reach set spans more cells than this.
+    max_cells : int
+        ``fit`` raises ConfigError when the training states occupy more grid cells than this (the
+        grid grows as ``(range / h)^n``: 550 cells on Van der Pol, 3 800 on the 3-state Lorenz system
+        (a 156 s fit and 4.4 s to load on a loaded machine, for a 0.08 s horizon), 77 000 on the
+        4-state cart-pole).
     """
 
     name = "reach"
@@ -202,7 +204,8 @@ class ReachTube(AbstractTubeMethod):
                  min_points: int = 30,
                  pool_points: int = 200, stop_radius: float = 3.0, max_pieces: int = 5000,
                  simplify_tol: float = 1e-6, x_degree: int = 1, u_degree: int = 2,
-                 min_own_points: int | None = 1, validate_points: int = 20, validate_grow: float = 0.0):
+                 min_own_points: int | None = 1, validate_points: int = 20, validate_grow: float = 0.0,
+                 max_cells: int = 2000):
         self.cell_size = cell_size
         self.margin = margin
         self.safety = safety
@@ -219,6 +222,7 @@ class ReachTube(AbstractTubeMethod):
         self.u_degree = u_degree
         self.validate_points = validate_points
         self.validate_grow = validate_grow
+        self.max_cells = max_cells
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -230,34 +234,17 @@ class ReachTube(AbstractTubeMethod):
         """
         t0 = time.perf_counter()
         self._fp = None
-        key = self._fit_key(train, calibration)
-        if key in _FITS:
-            _FITS.move_to_end(key)
-            self.__dict__.update(type(self).from_state(*_FITS[key]).__dict__)
+        key = fit_key(self, train, calibration)
+        state = FITTED_STATES.get(key)
+        if state is not None:
+            self.__dict__.update(type(self).from_state(*state).__dict__)
             self._fp = None
             self.fit_time_s_ = time.perf_counter() - t0
             return self
         self._fit(train, calibration)
         self.fit_time_s_ = time.perf_counter() - t0
-        meta, arrays = self.state()
-        _FITS[key] = (meta, {k: v.copy() for k, v in arrays.items()})
-        while len(_FITS) > _FITS_MAX:
-            _FITS.popitem(last=False)
+        FITTED_STATES.put(key, self.state())
         return self
-
-    def _fit_key(self, train, calibration) -> str:
-        options = {k: getattr(self, k) for k in inspect.signature(type(self).__init__).parameters
-                   if k != "self"}
-        h = hashlib.sha1(repr(sorted(options.items())).encode())
-        for data in (train, calibration):
-            if data is None:
-                h.update(b"none")
-                continue
-            h.update(np.float64(data.dt).tobytes())
-            for a in (data.x, data.u):
-                h.update(repr(a.shape).encode())
-                h.update(np.ascontiguousarray(a).tobytes())
-        return h.hexdigest()
 
     def _fit(self, train, calibration) -> None:
         t0 = time.perf_counter()
@@ -273,6 +260,10 @@ class ReachTube(AbstractTubeMethod):
         keys = self._keys(p.x)
         order = np.argsort(keys, kind="stable")
         uniq, start, counts = np.unique(keys[order], return_index=True, return_counts=True)
+        if uniq.size > int(self.max_cells):
+            raise ConfigError(f"the training states occupy {uniq.size} grid cells of size {h:g} (more than "
+                              f"max_cells={self.max_cells}: fitting would take minutes); use the reach-kd "
+                              "tube, whose cost follows the data, or a larger cell_size")
         F_all = features(p.x, p.u, self.x_degree, self.u_degree)
         n_feat = F_all.shape[1]
         need = max(int(self.min_points), 2 * n_feat, n + 2)
@@ -760,7 +751,7 @@ class ReachTube(AbstractTubeMethod):
                 "max_pieces": int(self.max_pieces), "simplify_tol": float(self.simplify_tol),
                 "x_degree": int(self.x_degree), "u_degree": int(self.u_degree),
                 "min_own_points": self.min_own_points, "validate_points": int(self.validate_points),
-                "validate_grow": float(self.validate_grow),
+                "validate_grow": float(self.validate_grow), "max_cells": int(self.max_cells),
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "grid_shape": list(self.grid_shape_), "margin_value": self.margin_,
                 "margin_source": self.margin_source_, "needed_margin": self.needed_margin_,
@@ -782,7 +773,7 @@ class ReachTube(AbstractTubeMethod):
                   x_degree=meta["x_degree"], u_degree=meta["u_degree"],
                   min_own_points=meta.get("min_own_points", 1),
                   validate_points=meta.get("validate_points", 0),
-                  validate_grow=meta.get("validate_grow", 0.0))
+                  validate_grow=meta.get("validate_grow", 0.0), max_cells=meta.get("max_cells", 2000))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_ = float(meta["dt"])
         obj.grid_shape_ = tuple(int(s) for s in meta["grid_shape"])
