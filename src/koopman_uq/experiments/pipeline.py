@@ -418,8 +418,15 @@ class Section:
     select: Callable[[ModelSpec], bool] = field(default=lambda spec: True)
 
 
+def _noise_section(config: dict):
+    from koopman_uq.experiments.noise import noise_section
+
+    return noise_section(config)
+
+
 # --- hooks: the extra sections of other issues, one line each (``SECTIONS.append(Section(...))``) ---
 SECTIONS: list[Section] = []
+SECTIONS.append(Section("noise", _noise_section, enabled=lambda c: c["noise"]["enabled"]))  # issue 11
 # --- end of hooks ---
 
 

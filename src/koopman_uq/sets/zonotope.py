@@ -122,6 +122,11 @@ class Zonotope(AbstractSet):
             return float(abs(self.center[0]) + np.abs(self.generators).sum())
         return norm2_upper_planar(self.support)
 
+    def reduce_order(self, max_generators: int) -> Zonotope:
+        """An enclosing zonotope with at most ``max_generators`` (>= dim) generators (Girard 2005):
+        the generators with the least ``||g||_1 - ||g||_inf`` are replaced by their box hull."""
+        return Zonotope(self.center, reduce_generators(self.generators, max_generators))
+
     def norm2_lower(self, n_random: int = 64, n_ascent: int = 20, random_state: int = 0) -> float:
         """Lower bound ``max ||v||_2`` over vertices ``v`` found from the signed axes and random
         directions, each improved by ascent ``d <- v / ||v||`` (every ``v`` is in the set)."""
@@ -138,6 +143,26 @@ class Zonotope(AbstractSet):
         signs = np.array(list(itertools.product((-1.0, 1.0), repeat=q)))
         V = self.center + signs @ self.generators.T
         return float(np.linalg.norm(V, axis=1).max())
+
+
+def reduce_generators(G: np.ndarray, max_generators: int) -> np.ndarray:
+    """Generators ``(..., n, q <= max_generators)`` of zonotopes that contain ``c + G [-1, 1]^p`` for any
+    centre c (``G (..., n, p)``, a batch in the leading axes): the ``max_generators - n`` generators
+    with the largest ``||g||_1 - ||g||_inf`` are kept, the rest summed into their box hull
+    ``diag(sum |g|)`` (Girard 2005; the box of a set of generators contains their zonotope, so the
+    result only ever enlarges the set)."""
+    n, p = G.shape[-2:]
+    q = int(max_generators)
+    if q < n:
+        raise ConfigError(f"max_generators must be >= the dimension {n}, got {q}")
+    if p <= q:
+        return G
+    a = np.abs(G)
+    order = np.argsort(a.sum(axis=-2) - a.max(axis=-2), axis=-1)
+    rest, keep = order[..., :p - (q - n)], order[..., p - (q - n):]
+    kept = np.take_along_axis(G, keep[..., None, :], axis=-1)
+    boxed = np.take_along_axis(a, rest[..., None, :], axis=-1).sum(axis=-1)
+    return np.concatenate([kept, boxed[..., :, None] * np.eye(n)], axis=-1)
 
 
 def _ascent_norm_lower(zonotope, n_random: int, n_ascent: int, random_state: int, best: float) -> float:

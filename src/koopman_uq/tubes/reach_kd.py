@@ -1,0 +1,556 @@
+"""Data-driven reachability tube of the TRUE state on a k-d tree partition (any state dimension).
+
+Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
+least ``min_train`` training and ``min_held`` held-out pairs, so the number of leaves follows the
+data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
+model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1]`` (affine in x for a
+known input), is fit by least squares on the training pairs in the leaf grown by ``pool`` x its
+width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an oriented box (the
+residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c) a_ci}``, ``a_c`` the
+half-widths of the residuals in that frame (at least 1% of the largest) and ``m_c`` the leaf's margin.
+
+Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
+in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
+``x0`` (or lies in the box ``x0_set``). Under it the true state lies in a union of zonotope pieces.
+A piece ``X`` steps with the model of the leaf r of its centre: for every leaf t its bounding box meets,
+
+    x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X) (+) P,
+
+where ``P`` is the box, in the frame ``Q_r``, that holds ``(f_t - f_r)(X n leaf_t) (+) W_t`` for every
+such t (the affine difference is bounded both on the zonotope and on its bounding box cut by the
+leaf, and the tighter kept). Every ``rebox_every`` steps the pieces' bounding boxes are cut into
+leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference terms grow with
+the square of its size), and the generators beyond ``order * n`` are boxed (Girard's reduction): both
+only enlarge the set. The radius is the farthest corner of the pieces' bounding boxes from the
+prediction; once a box leaves the data's bounding box (where no leaf has data) it is infinite.
+Floating-point rounding of the set arithmetic is not bounded (relative 1e-15, far below the boxes).
+Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid, gentle in n.
+
+The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
+per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
+its neighbours' (``smooth``: the quantile of the neighbours taken), times ``safety``, and at least a
+base: ``safety`` x the 90th percentile of the own needs of the leaves with ``reliable`` held-out
+pairs or more. ``pool="auto"`` fits the leaf models both on their own leaves and grown by half a
+leaf, and keeps the one whose validated boxes, averaged over the held-out pairs, are smaller.
+
+Measured while building it (EDMD seed 0 on the paper's data unless said; 2 shared cores; horizon =
+radius <= 1 on the paper's test). "val" = the validation split held out (200 trajectories x 200
+steps); "sim" = 1000 fresh trajectories x 700 steps, as `reproduce` and `certify` draw them.
+
+========================================================  =========================================
+variant                                                   result
+========================================================  =========================================
+grid tube (tubes/reach.py), val                           3.39 s, 0 of 19 940 held-out steps violated
+one zonotope, never re-boxed, val                         2.48 s (the difference terms take over)
+pieces halved while they meet > 4 leaves (<= 16), val     2.51 s, 63 s per prediction
+boxes per leaf every step (a subpaving), val              2.64 s (wrapping)
+re-boxed every 1 / 5 / 10 / 25 / 50 / 60 / 100 steps      2.47 / 2.66 / 2.95 / 4.54 / 4.5-4.8 / 4.93 / 3.05 s
+margins without / with neighbour smoothing, val           28 / 1 of 20 000 held-out steps violated
+residual box's smallest half-width 1e-9 / 1% of largest   20 of those 28 violations on the flat axis
+leaves of 100 / 50 / 30 pairs, sim                        -  / 4.99 s, 0 of 34 988 / 7.0 s, 2 of 34 988
+own leaf / pooled 0.5: largest needed margin              Lorenz 17.2 / 1.16, cart-pole 3.7 / 0.21
+own leaf / pooled 0.5: Van der Pol horizon, val           4.47 / 1.97 s (hence ``pool="auto"``)
+cut the leaf box's longest side, not the points' spread   Lorenz largest needed margin 17 -> 49: dropped
+outer leaves extended 25% beyond the data                 Lorenz +0.08 s: dropped
+pieces halved instead of re-boxed (cart-pole, val)        no gain, 3-6x slower: dropped
+order 4 / 8 / 16 (cart-pole, val, 3 tests)                0.75-1.52 / 0.81-1.57 / 0.84-1.62 s
+margins of leaves with >= 100 held-out pairs unsmoothed   cart-pole (sim) 1.15-2.0 s but 9 of 19 994
+                                                          violated; Van der Pol 13 of 34 988: dropped
+safety 2, max of neighbours, base over >= 200 pairs, sim  Van der Pol 4.69 s, 0 of 34 988 violated;
+                                                          cart-pole 0.55-2.0 s (4 tests)
+median of neighbours, pool by the leaves' mean box, sim   Van der Pol 7.0 s, 0 of 34 988; cart-pole
+                                                          1.16-2.0 s; Lorenz 0.73-1.24 s (kept)
+base at the 99th percentile instead of the 90th          cart-pole 0.12-0.85 s: dropped (its 10
+                                                          violations sit in leaves at the base)
+re-boxed early above 5000 (piece, leaf) pairs             Lorenz prediction 18 s -> 3.5 s, 0.99 ->
+                                                          1.2 s finite (kept)
+========================================================  =========================================
+
+The 2- to 6-state figures of the final tube (and where it falls short: a Lorenz test at 0.97 s, a
+cart-pole test at 0.55 s, 10 of 39 945 cart-pole check steps violated) are printed by
+``benchmarks/dimension.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections import OrderedDict
+
+import numpy as np
+
+from koopman_uq.bounds.lifting import check_box
+from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
+from koopman_uq.sets import Box
+from koopman_uq.sets.zonotope import reduce_generators
+from koopman_uq.tubes._common import FITTED_STATES, AssumptionCheck, fit_key
+from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.tubes.partition import KDPartition, kd_partition
+from koopman_uq.tubes.reach import features
+
+logger = logging.getLogger(__name__)
+
+_CACHE: OrderedDict = OrderedDict()  # per-process LRU of propagated zonotopes (the sets ignore the model)
+_CACHE_STEPS = 200_000
+_POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller validated boxes
+# smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
+# hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
+# round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
+_REL_FLOOR = 1e-2
+
+
+def _assumption(margin: float) -> str:
+    return ("the initial state is x0 (or lies in the given initial box), and whenever the true state "
+            "x_k lies in a leaf c of the k-d partition the true one-step residual x_{k+1} - f_c(x_k, u_k) "
+            "of that leaf's affine model lies in the leaf's oriented box {o_c + Q_c y : |y_i| <= "
+            f"(1 + 2 m_c) a_ci}} of its training residuals (m_c >= {margin:.4g}: the leaf's margin)")
+
+
+def _cache_store(key, result) -> None:
+    _CACHE[key] = result
+    total = sum(len(v[0]) for v in _CACHE.values())
+    while total > _CACHE_STEPS and len(_CACHE) > 1:
+        total -= len(_CACHE.popitem(last=False)[1][0])
+
+
+class KDReachTube(AbstractTubeMethod):
+    """Reachability tube of the true state on a data-adapted partition (sound under the per-leaf
+    residual assumption; see the module docstring).
+
+    Parameters
+    ----------
+    min_train, min_held : int
+        Training and held-out pairs every leaf keeps (held-out: only when ``fit`` gets any).
+    margin : float or "auto"
+        Widening of each leaf's residual box (half-widths times ``1 + 2 margin``). "auto": chosen on
+        the ``calibration`` data of ``fit`` (see the module docstring); without it
+        ``default_margin``, flagged as not validated.
+    safety, min_margin, default_margin : float
+        See ``margin``.
+    rebox_every : int
+        Steps between re-boxing the pieces per leaf.
+    order : int
+        Every piece keeps at most ``order * n`` generators.
+    reliable : int
+        Held-out pairs a leaf needs for its own need to count in the base margin.
+    smooth : float
+        Quantile of the neighbours' needed margins a leaf's margin is raised to (0: none, 1: max).
+    pool : float or "auto"
+        Leaf models and residual boxes from the leaf grown by this fraction of its width on every
+        side; "auto": 0 or 0.5, whichever gives the smaller validated boxes on the held-out data.
+    x_degree, u_degree : int
+        Features of the leaf model (`koopman_uq.tubes.reach.features`).
+    max_leaves_met : int
+        Propagation stops when the reach set's bounding box meets more leaves than this.
+    max_pairs : int
+        The pieces are re-boxed early when they meet more (piece, leaf) pairs than this in all.
+    """
+
+    name = "reach-kd"
+    guarantee = SOUND
+
+    def __init__(self, min_train: int = 50, min_held: int = 20, margin: float | str = "auto",
+                 safety: float = 2.0, min_margin: float = 0.05, default_margin: float = 1.0,
+                 rebox_every: int = 50,
+                 smooth: float = 0.5, pool: float | str = "auto",
+                 order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
+                 max_leaves_met: int = 2000, max_pairs: int = 5000):
+        self.min_train = min_train
+        self.min_held = min_held
+        self.margin = margin
+        self.safety = safety
+        self.min_margin = min_margin
+        self.default_margin = default_margin
+        self.rebox_every = rebox_every
+        self.smooth = smooth
+        self.pool = pool
+        self.order = order
+        self.reliable = reliable
+        self.x_degree = x_degree
+        self.u_degree = u_degree
+        self.max_leaves_met = max_leaves_met
+        self.max_pairs = max_pairs
+
+    # --- fitting -----------------------------------------------------------------------------------
+
+    def fit(self, model, train, calibration=None):
+        """Partition, leaf models and residual boxes on ``train``; margins on ``calibration``.
+
+        The tube describes the true system, not ``model`` (which is ignored): a fit on the same data
+        and options (e.g. for every model of a reproduction) is reused from a per-process cache.
+        """
+        t0 = time.perf_counter()
+        key = fit_key(self, train, calibration)
+        state = FITTED_STATES.get(key)
+        if state is not None:
+            self.__dict__.update(type(self).from_state(*state).__dict__)
+            self.fit_time_s_ = time.perf_counter() - t0
+            return self
+        if int(self.rebox_every) < 1:
+            raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
+        p = train.pairs()
+        held = calibration.pairs() if calibration is not None else None
+        n, m = train.n_states, train.n_inputs
+        if held is not None and held.x.shape[1] != n:
+            raise DimensionError(f"calibration has {held.x.shape[1]} states, train {n}")
+        self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
+        F = features(p.x, p.u, self.x_degree, self.u_degree)
+        n_feat = F.shape[1]
+        min_train = max(int(self.min_train), 2 * n_feat, n + 2)
+        use_held = held is not None and self.margin == "auto"
+        self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held))
+        pools = _POOLS if self.pool == "auto" else (float(self.pool),)
+        if not all(q >= 0 for q in pools):
+            raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
+        best = None
+        for q in pools:
+            self.pool_ = q
+            self.theta_, self.offset_, self.frame_, self.half_ = self._leaf_models(p, F, q)
+            self._set_margins(held)
+            # the average size of the validated residual boxes the held-out pairs meet: what every
+            # step adds to the reach set
+            score = self._box_size(held) if held is not None else 0.0
+            if best is None or score < best[0]:
+                best = (score, dict(self.__dict__))
+        self.__dict__.update(best[1])
+        if len(pools) > 1:
+            self.margin_source_ += (f"; pool {self.pool_:g} (of {list(pools)}: the smaller validated "
+                                    "residual boxes on the held-out pairs)")
+        self._prepare()
+        self.fit_time_s_ = time.perf_counter() - t0
+        FITTED_STATES.put(key, self.state())
+        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves,
+                    self.margin_, self.margin_source_, self.fit_time_s_)
+        return self
+
+    def _leaf_models(self, p, F, pool: float):
+        """Per leaf: the model ``theta (L, n_feat, n)`` and its residual box (offsets ``(L, n)``, frames
+        ``(L, n, n)``, half-widths ``(L, n)``), both from the training pairs in the leaf grown by
+        ``pool`` x its width on every side (a model must hold in all of its leaf, not only where its
+        own pairs happen to lie)."""
+        part = self.partition_
+        n = p.x.shape[1]
+        leaf = part.locate(p.x)
+        L = part.n_leaves
+        theta = np.zeros((L, F.shape[1], n))
+        offset, frame, half = np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n))
+        order = np.argsort(leaf, kind="stable")
+        bounds = np.searchsorted(leaf[order], np.arange(L + 1))
+        for c in range(L):
+            grow = pool * (part.hi[c] - part.lo[c])
+            g_lo, g_hi = part.lo[c] - grow, part.hi[c] + grow
+            cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
+            idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
+            theta[c] = np.linalg.lstsq(F[idx], p.x_next[idx], rcond=None)[0]
+            r = p.x_next[idx] - F[idx] @ theta[c]
+            frame[c] = _principal_axes(r)
+            y = r @ frame[c]
+            lo, hi = y.min(axis=0), y.max(axis=0)
+            offset[c] = frame[c] @ ((lo + hi) / 2)
+            half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
+        return theta, offset, frame, half
+
+    def _set_margins(self, held) -> None:
+        L = self.partition_.n_leaves
+        self.needed_margin_ = None
+        if self.margin == "auto" and held is not None:
+            self.margin_, self.leaf_margin_, self.needed_margin_, n_held = self._auto_margin(held)
+            self.margin_source_ = (f"auto: clean check on {n_held} held-out pairs (largest needed "
+                                   f"{self.needed_margin_:.4g}) x {self.safety:g}; base {self.margin_:.4g}, "
+                                   f"largest leaf margin {float(self.leaf_margin_.max()):.4g}")
+        elif self.margin == "auto":
+            self.margin_ = float(self.default_margin)
+            self.leaf_margin_ = np.full(L, self.margin_)
+            self.margin_source_ = "default (NOT validated: no held-out data was given to fit)"
+        else:
+            self.margin_ = float(self.margin)
+            if not self.margin_ >= 0:
+                raise ConfigError(f"margin must be >= 0 or 'auto', got {self.margin}")
+            self.leaf_margin_ = np.full(L, self.margin_)
+            self.margin_source_ = "user"
+
+    def _box_size(self, held) -> float:
+        """Mean over the leaves of the 2-norm of their widened boxes' half-widths (every leaf counts
+        alike: a prediction may cross leaves the held-out data seldom visit)."""
+        return float(np.linalg.norm(self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None]), axis=1).mean())
+
+    def _auto_margin(self, held):
+        """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
+        ``safety`` x the 90th percentile of those (and ``min_margin``). Returns (base, per-leaf margins,
+        largest needed margin, number of held-out pairs used)."""
+        leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_)
+        ok = leaf >= 0
+        # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
+        need_pair = np.maximum((np.abs(y[ok]).max(axis=1) - 1.0) / 2.0, 0.0)
+        L = self.partition_.n_leaves
+        need = np.zeros(L)
+        np.maximum.at(need, leaf[ok], need_pair)
+        count = np.bincount(leaf[ok], minlength=L)
+        seen = count > 0
+        own = need.copy()
+        q = float(self.smooth)
+        if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
+            part = self.partition_
+            near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
+            around = np.nanquantile(np.where(near & seen[None], need[None], np.nan), q, axis=1)
+            need = np.maximum(need, np.nan_to_num(around))
+        safety, floor = float(self.safety), float(self.min_margin)
+        # the base for leaves with few held-out pairs: the 90th percentile over the leaves with many
+        # (their own needs are the better estimate of what a leaf needs), else over all that have any
+        judged = count >= int(self.reliable)
+        pool_of = judged if judged.sum() >= 10 else seen
+        base = max(floor, safety * float(np.quantile(own[pool_of], 0.9))) if pool_of.any() else floor
+        if not seen.all():
+            logger.info("%d of %d leaves have no held-out pair: they get the base margin",
+                        int((~seen).sum()), L)
+        # a leaf with `reliable` held-out pairs or more is judged on its own
+        margin = np.maximum(base, safety * need)
+        return base, margin, float(need.max()), int(ok.sum())
+
+    def _scaled_residuals(self, x, u, x_next, half):
+        """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
+        by ``half (L, n)``: ``(P,)``, ``(P, n)`` (rows of pairs outside the root are NaN)."""
+        leaf = self.partition_.locate(x)
+        ok = leaf >= 0
+        y = np.full(x.shape, np.nan)
+        F = features(x[ok], u[ok], self.x_degree, self.u_degree)
+        li = leaf[ok]
+        r = x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[li]) - self.offset_[li]
+        y[ok] = np.einsum("pn,pnj->pj", r, self.frame_[li]) / half[li]
+        return leaf, y
+
+    def _prepare(self) -> None:
+        """Per-leaf affine maps are built per input at propagation; here the widened half-widths."""
+        self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
+        self._fp = None
+
+    def _check(self):
+        if not hasattr(self, "theta_"):
+            raise NotFittedError("this KDReachTube is not fitted yet; call fit(model, train, calibration)")
+
+    # --- propagation -------------------------------------------------------------------------------
+
+    def reach_boxes(self, x0: np.ndarray, u: np.ndarray, x0_set: Box | None = None):
+        """Reach sets as unions of boxes, one per leaf: per step k = 0.. a tuple ``(leaf (K,), lo (K, n),
+        hi (K, n))`` until propagation stops, and the stop message (None if it ran all ``T`` steps).
+        ``u (T, m)``; cached per process."""
+        self._check()
+        n = self.n_states_
+        x0 = np.asarray(x0, dtype=float).reshape(n)
+        u = np.asarray(u, dtype=float)
+        if x0_set is None:
+            lo, hi = x0.copy(), x0.copy()
+        else:
+            box = check_box(x0_set, n)
+            lo, hi = box.lower, box.upper
+        key = (self._fingerprint(), lo.tobytes(), hi.tobytes(), u.tobytes(), u.shape)
+        hit = _CACHE.get(key)
+        if hit is not None:
+            _CACHE.move_to_end(key)
+            return hit
+        out, message = [], None
+        boxes = self._distribute(lo[None], hi[None])
+        every = max(1, int(self.rebox_every))
+        T = u.shape[0]
+        k = 0
+        while boxes is not None:
+            # a period: the boxes become zonotopes and are mapped, each with the model of the leaf of
+            # its centre and the differences to the other leaves it meets, for `every` steps, or until
+            # the pieces meet more than `max_pairs` leaves in all (then they are re-boxed early: the
+            # cost of a step is proportional to that number)
+            _, b_lo, b_hi = boxes
+            c = (b_lo + b_hi) / 2
+            G = np.einsum("ki,ij->kij", (b_hi - b_lo) / 2, np.eye(n))
+            for j in range(every):
+                r = np.abs(G).sum(axis=2)
+                if j and not self._inside_root(c - r, c + r):
+                    boxes = None
+                    break
+                if k == T:
+                    out.append((c - r, c + r))
+                    break
+                pairs = self.partition_.overlapping_many(c - r, c + r)
+                if j and pairs[0].size > int(self.max_pairs):
+                    break
+                out.append((c - r, c + r))
+                c, G = self._step(c, G, c - r, c + r, u[k], pairs)
+                k += 1
+            if boxes is None or k == T and len(out) == T + 1:
+                break
+            r = np.abs(G).sum(axis=2)
+            boxes = self._distribute(c - r, c + r)
+            if boxes is not None and boxes[0].size > int(self.max_leaves_met):
+                message = (f"propagation stopped at step {k}: the reach set meets more than "
+                           f"max_leaves_met={self.max_leaves_met} leaves")
+                break
+        if len(out) < T + 1 and message is None:
+            message = (f"the reach set leaves the data's bounding box at step {len(out)} "
+                       f"(t = {len(out) * self.dt_:.3g} s): no bound from there on")
+        result = (out, message)
+        _cache_store(key, result)
+        return result
+
+    def _inside_root(self, lo: np.ndarray, hi: np.ndarray) -> bool:
+        part = self.partition_
+        return not (np.any(lo < part.root_lo) or np.any(hi > part.root_hi))
+
+    def _step(self, c, G, lo, hi, u_k, pairs):
+        """One step of the module docstring's recursion for every piece: zonotopes ``c (K, n)``,
+        ``G (K, n, p)`` with bounding boxes ``[lo, hi] (K, n)`` meeting the leaves ``pairs`` (from
+        `KDPartition.overlapping_many`); returns ``(K, n)``, ``(K, n, q)``."""
+        part = self.partition_
+        n = self.n_states_
+        ki, li = pairs
+        K = c.shape[0]
+        starts = np.searchsorted(ki, np.arange(K))  # every piece lies in the root: it meets a leaf
+        M_all, v_all = _affine(self.theta_, u_k, n, self.n_inputs_, self.x_degree, self.u_degree)
+        ref = part.locate(c)
+        ref = np.where(ref >= 0, ref, li[starts])  # a centre outside the root by rounding
+        Q = self.frame_[ref]  # (K, n, n)
+        QpT = np.swapaxes(Q, 1, 2)[ki]
+        mv = lambda A, x: np.matmul(A, x[..., None])[..., 0]  # noqa: E731 - batched matrix-vector
+        # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t and over the zonotope, per pair
+        D = np.matmul(QpT, M_all[li] - M_all[ref][ki])
+        d = mv(QpT, v_all[li] - v_all[ref][ki])
+        b_lo, b_hi = np.maximum(lo[ki], part.lo[li]), np.minimum(hi[ki], part.hi[li])
+        box_mid = mv(D, (b_lo + b_hi) / 2) + d
+        box_half = mv(np.abs(D), (b_hi - b_lo) / 2)
+        zono_mid = mv(D, c[ki]) + d
+        zono_half = np.abs(np.matmul(D, G[ki])).sum(axis=2)
+        w_mid = mv(QpT, self.offset_[li])
+        w_half = mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
+        p_lo = np.minimum.reduceat(np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half,
+                                   starts, axis=0)
+        p_hi = np.maximum.reduceat(np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half,
+                                   starts, axis=0)
+        M_ref = M_all[ref]
+        c_new = mv(M_ref, c) + v_all[ref] + mv(Q, (p_lo + p_hi) / 2)
+        G_new = np.concatenate([np.matmul(M_ref, G), Q * ((p_hi - p_lo) / 2)[:, None, :]], axis=2)
+        return c_new, reduce_generators(G_new, int(self.order) * n)
+
+    def _distribute(self, lo: np.ndarray, hi: np.ndarray):
+        """The union of boxes ``[lo, hi] (K, n)`` cut into leaves and re-boxed per leaf: ``(leaf, lo,
+        hi)`` (it contains the union), or None when a box leaves the root."""
+        part = self.partition_
+        if np.any(lo < part.root_lo) or np.any(hi > part.root_hi):
+            return None
+        ki, li = part.overlapping_many(lo, hi)
+        L, n = part.n_leaves, lo.shape[1]
+        new_lo, new_hi = np.full((L, n), np.inf), np.full((L, n), -np.inf)
+        np.minimum.at(new_lo, li, np.maximum(lo[ki], part.lo[li]))
+        np.maximum.at(new_hi, li, np.minimum(hi[ki], part.hi[li]))
+        leaf = np.unique(li)
+        return leaf, new_lo[leaf], new_hi[leaf]
+
+    def _fingerprint(self) -> str:
+        if getattr(self, "_fp", None) is None:
+            h = hashlib.sha1()
+            for a in (self.theta_, self.offset_, self.frame_, self.widened_, self.partition_.lo,
+                      self.partition_.hi,
+                      np.array([float(self.rebox_every), float(self.order), float(self.max_pairs),
+                                float(self.max_leaves_met)])):
+                h.update(np.ascontiguousarray(a).tobytes())
+            self._fp = h.hexdigest()
+        return self._fp
+
+    def radius(self, model, x0, u, rollout, x0_set: Box | None = None) -> TubeRadius:
+        """Sound bound on the farthest point of the reach set from ``rollout.x`` at every step,
+        ``(T+1,)`` (inf once propagation stopped). ``x0_set``: a Box of possible true initial states."""
+        self._check()
+        u = np.asarray(u, dtype=float)
+        x_hat = np.asarray(rollout.x, dtype=float)
+        T = u.shape[0]
+        if x_hat.shape != (T + 1, self.n_states_):
+            raise DimensionError(f"rollout.x must be ({T + 1}, {self.n_states_}), got {x_hat.shape}")
+        radius = np.full(T + 1, np.inf)
+        sets, message = self.reach_boxes(x0, u, x0_set)
+        for k, (lo, hi) in enumerate(sets):
+            # farthest point of a box from x_hat is a corner: exact for the union
+            far = np.maximum(np.abs(lo - x_hat[k]), np.abs(hi - x_hat[k]))
+            radius[k] = float(np.sqrt((far**2).sum(axis=1)).max())
+        warnings = [message] if message else []
+        if self.margin_source_.startswith("default"):
+            warnings.append("margin not validated on held-out data")
+        return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
+                          assumption=_assumption(self.margin_), warnings=tuple(warnings))
+
+    @property
+    def assumption(self) -> str:
+        return _assumption(getattr(self, "margin_", float(self.min_margin)))
+
+    # --- assumption check --------------------------------------------------------------------------
+
+    def check_assumption(self, model, x_true: np.ndarray, u: np.ndarray) -> AssumptionCheck:
+        """Exact check along ``x_true (T+1, n)``, ``u (T, m)``: every residual of the visited leaf's
+        model must lie in its widened box. Steps outside the root box are counted as unchecked."""
+        self._check()
+        x_true = np.asarray(x_true, dtype=float)
+        u = np.asarray(u, dtype=float)
+        leaf, y = self._scaled_residuals(x_true[:-1], u, x_true[1:], self.widened_)
+        ok = leaf >= 0
+        bad = np.zeros_like(ok)
+        bad[ok] = np.abs(y[ok]).max(axis=1) > 1.0 + 1e-12
+        first = int(np.flatnonzero(bad)[0]) if bad.any() else None
+        return AssumptionCheck(self.name, int(ok.sum()), int(bad.sum()), first, int((~ok).sum()), True,
+                               "residual of the visited leaf's model inside its widened box (exact)")
+
+    # --- serialisation ------------------------------------------------------------------------------
+
+    def state(self):
+        self._check()
+        meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
+                "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
+                "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
+                "margin_value": self.margin_, "margin_source": self.margin_source_,
+                "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
+                "assumption": _assumption(self.margin_)}
+        arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
+                  "leaf_margin": self.leaf_margin_}
+        arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
+        return meta, arrays
+
+    @classmethod
+    def from_state(cls, meta, arrays):
+        obj = cls(**{k: meta[k] for k in _OPTIONS if k in meta})  # options added later: defaults
+        obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
+        obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
+        obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
+        obj.needed_margin_, obj.fit_time_s_ = meta["needed_margin"], float(meta["fit_time_s"])
+        for k in ("theta", "offset", "frame", "half", "leaf_margin"):
+            setattr(obj, f"{k}_", np.asarray(arrays[k], dtype=float))
+        obj.partition_ = KDPartition.from_arrays(
+            {k[len("partition_"):]: v for k, v in arrays.items() if k.startswith("partition_")})
+        obj._prepare()
+        return obj
+
+
+_OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
+            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met",
+            "max_pairs")
+
+
+def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
+    """``x+ = M_c x + v_c`` of leaf models ``theta (L, n_feat, n)`` at input ``u (m,)``: ``M (L, n, n)``,
+    ``v (L, n)`` (the feature layout of `koopman_uq.tubes.reach.features`)."""
+    M = np.transpose(theta[:, :n], (0, 2, 1)).copy()
+    o = n
+    for j in range(1, int(x_degree) + 1):
+        blk = theta[:, o:o + n * m].reshape(-1, n, m, n)  # feature x_a u_i^j -> row a*m + i
+        M += np.einsum("caib,i->cba", blk, u**j)
+        o += n * m
+    v = theta[:, -1].copy()
+    for j in range(1, int(u_degree) + 1):
+        v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
+        o += m
+    return M, v
+
+
+def _principal_axes(r: np.ndarray) -> np.ndarray:
+    """Orthonormal ``(n, n)`` principal axes (columns) of the residuals ``r (P, n)``; the identity when
+    they are too few to orient. Any orthonormal frame is sound; this one makes the box tight."""
+    n = r.shape[1]
+    if r.shape[0] <= n:
+        return np.eye(n)
+    _, _, Vt = np.linalg.svd(r - r.mean(axis=0), full_matrices=False)
+    return Vt.T
