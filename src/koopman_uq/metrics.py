@@ -30,3 +30,16 @@ def prediction_errors(x_true: np.ndarray, x_hat: np.ndarray, state_names=None) -
         me = np.max(np.abs(err), axis=0)
         mse = np.mean(err * err, axis=0)
     return {"ME": me.tolist(), "MSE": mse.tolist(), "state_names": names, "n_steps": a.shape[0] - 1}
+
+
+def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) two-sided interval of a binomial proportion: k successes in n trials."""
+    from scipy.stats import beta
+
+    k, n = int(k), int(n)
+    if n < 1 or not 0 <= k <= n:
+        raise DimensionError(f"need 0 <= k <= n and n >= 1, got k={k}, n={n}")
+    a = (1.0 - float(confidence)) / 2.0
+    lo = 0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1.0 - a, k + 1, n - k))
+    return lo, hi

@@ -1,0 +1,50 @@
+"""Metrics of a set of closed-loop episodes (the fields of ``summary.json``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from koopman_uq.exceptions import DataError
+from koopman_uq.metrics import clopper_pearson
+
+# a true state counts as violating when a^T x - b exceeds this (float noise of an active constraint)
+VIOLATION_TOL = 1e-9
+
+
+def summarise(episodes, track) -> dict:
+    """Violations (of the true state, steps 1..T), tracking RMSE (tracked states vs reference, steps
+    1..T), solve times and solver outcomes over ``episodes`` (a list of `Episode`)."""
+    if not episodes:
+        raise DataError("no episodes to summarise")
+    track = list(np.atleast_1d(track))
+    viol = np.stack([e.violation[1:] for e in episodes])  # (E, T, nc)
+    worst_step = viol.max(axis=2) if viol.shape[2] else np.full(viol.shape[:2], -np.inf)
+    step_bad = worst_step > VIOLATION_TOL
+    ep_bad = step_bad.any(axis=1)
+    err = np.stack([e.x[1:, track] - e.reference[1:] for e in episodes])
+    st = np.concatenate([e.solve_time for e in episodes]) * 1e3
+    status = np.concatenate([e.status for e in episodes])
+    fallback = np.concatenate([e.fallback for e in episodes])
+    relaxed = np.concatenate([e.relaxed for e in episodes])
+    names, counts = np.unique(status, return_counts=True)
+    n_ep = len(episodes)
+    lo, hi = clopper_pearson(int(ep_bad.sum()), n_ep)
+    worst = float(np.max(worst_step)) if np.isfinite(np.max(worst_step)) else 0.0
+    return {
+        "episodes": n_ep,
+        "steps": int(step_bad.size),
+        "episodes_violating": int(ep_bad.sum()),
+        "episodes_violating_fraction": float(ep_bad.mean()),
+        "episodes_violating_ci95": [lo, hi],
+        "steps_violating_fraction": float(step_bad.mean()),
+        "worst_violation": max(worst, 0.0),
+        "rmse": float(np.sqrt(np.mean(err ** 2))),
+        "solve_time_median_ms": float(np.median(st)),
+        "solve_time_p99_ms": float(np.percentile(st, 99)),
+        "solve_time_max_ms": float(np.max(st)),
+        "infeasible_steps": int(np.sum((status == "infeasible") | relaxed)),
+        "fallback_steps": int(np.sum(fallback != "")),
+        "fallbacks": {str(k): int(v) for k, v in zip(*np.unique(fallback[fallback != ""], return_counts=True),
+                                                       strict=True)},
+        "solver_status": {str(k): int(v) for k, v in zip(names, counts, strict=True)},
+    }
