@@ -231,7 +231,7 @@ class KoopmanMPC:
         """``(Np nc, Np m)`` rows ``a_i^T S_j`` ordered step-major (j, then i)."""
         Np, n = int(self.horizon), self.n_states_
         rows = np.einsum("cn,jnk->jck", self.con_A_, S.reshape(Np, n, -1))
-        return rows.reshape(Np * self.n_constraints, -1)
+        return rows.reshape(Np * self.n_constraints, S.shape[1])
 
     # --- the QP of one step ---------------------------------------------------------------------
 
