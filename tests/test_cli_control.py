@@ -23,8 +23,8 @@ def files(tmp_path_factory):
                "--out", d / "model")[0] == 0
     assert run("fit", "--data", d / "data.npz", "--model", "edmd", "--centers", 12, "--threads", 1,
                "--out", d / "bare")[0] == 0
-    rc, out, err = run("certify", "--model", d / "model", "--data", d / "data.npz", "--method", "conformal-path",
-                       "--method", "hull", "--max-steps", 60, "--no-progress")
+    rc, out, err = run("certify", "--model", d / "model", "--data", d / "data.npz",
+                       "--method", "conformal-path", "--method", "hull", "--max-steps", 60, "--no-progress")
     assert rc == 0, err
     return d
 
@@ -38,7 +38,8 @@ def base(files, *extra):
 def test_control_writes_a_complete_run_folder(files, tmp_path):
     out = tmp_path / "run"
     rc, text, err = run(*base(files, "--tube", "conformal-path", "--level", 0.8, "--tighten-steps", 5,
-                              "--process-noise", 0.005, "--noise-states", "x2", "--compare-plain", "--out", out))
+                              "--process-noise", 0.005, "--noise-states", "x2", "--compare-plain",
+                              "--out", out))
     assert rc == 0, err
     assert "RMSE ratio" in text
     s = json.loads((out / "summary.json").read_text())

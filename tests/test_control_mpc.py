@@ -50,7 +50,8 @@ def direct_solve(model, mpc, x, ref, margins, soft):
 @pytest.mark.parametrize("case", ["active", "inactive"])
 def test_condensed_qp_matches_the_direct_problem(model, soft, case):
     bound = "x2>=-0.15" if case == "active" else "x2>=-5"
-    cons = [parse_constraint(bound, model.state_names_), parse_constraint("x1 + x2 <= 0.9", model.state_names_)]
+    names = model.state_names_
+    cons = [parse_constraint(bound, names), parse_constraint("x1 + x2 <= 0.9", names)]
     mpc = KoopmanMPC(horizon=12, constraints=cons, soft=soft, r=0.05).fit(model)
     x = np.array([0.4, 0.05])
     ref = np.full((12, 1), -0.5)
@@ -96,8 +97,13 @@ def test_infeasible_hard_problem_falls_back_and_records_it(model):
     assert first.status == "infeasible" and first.infeasible
     assert first.fallback == "min_violation"
     assert np.all(np.abs(first.plan) <= 1.0 + 1e-12)
-    # the minimum-violation input pushes x2 up as far as the model allows: u = -1 for the paper's -u
-    assert np.all(first.x_pred[1:, 1] >= mpc.session().step(np.zeros(2), np.zeros((10, 1))).x_pred[1:, 1] - 1e-9)
+    # no input sequence has a smaller worst predicted violation
+    def worst(plan):
+        return float(np.max(3.0 - model.predict(np.zeros(2), plan).x[1:, 1]))
+
+    rng = np.random.default_rng(0)
+    others = [np.full((10, 1), v) for v in (-1.0, 0.0, 1.0)] + [rng.uniform(-1, 1, (10, 1)) for _ in range(20)]
+    assert worst(first.plan) <= min(worst(p) for p in others) + 1e-6
     second = s.step(np.zeros(2), np.zeros((10, 1)))
     assert second.status == "infeasible" and second.fallback == "shifted"
     np.testing.assert_allclose(second.plan[:-1], first.plan[1:])

@@ -31,7 +31,7 @@ def fitted():
 
 def test_margins_are_the_support_of_the_tube_in_each_direction(fitted):
     model, cert = fitted
-    cons = [parse_constraint("x2>=-0.4", model.state_names_), parse_constraint("x1 + 2*x2 <= 1", ("x1", "x2"))]
+    cons = [parse_constraint("x2>=-0.4", ("x1", "x2")), parse_constraint("x1 + 2*x2 <= 1", ("x1", "x2"))]
     for method in ("hull", "conformal-step", "conformal-path"):
         tt = TubeTightening(method, level=0.8, steps=6).fit(model, cert, cons, horizon=15)
         x, plan = np.array([0.2, -0.1]), np.full((15, 1), 0.3)
@@ -77,8 +77,8 @@ def test_parse_constraints_and_references(tmp_path):
         with pytest.raises(ConfigError, match=match):
             parse_constraint(bad, ("x1", "x2"))
     with pytest.raises(ConfigError, match="infeasible"):
-        check_constraint_set([parse_constraint("x2>=1", ("x1", "x2")), parse_constraint("x2<=0", ("x1", "x2"))], 2)
-    check_constraint_set([parse_constraint("x2>=-1", ("x1", "x2")), parse_constraint("x2<=0", ("x1", "x2"))], 2)
+        check_constraint_set([parse_constraint(t, ("x1", "x2")) for t in ("x2>=1", "x2<=0")], 2)
+    check_constraint_set([parse_constraint(t, ("x1", "x2")) for t in ("x2>=-1", "x2<=0")], 2)
     ref = parse_reference("square:0.5,6", 1201, 0.01, 1)
     assert ref.shape == (1201, 1) and ref[0, 0] == 0.5 and ref[300, 0] == -0.5 and ref[600, 0] == 0.5
     f = tmp_path / "ref.csv"
