@@ -102,7 +102,8 @@ def test_infeasible_hard_problem_falls_back_and_records_it(model):
         return float(np.max(3.0 - model.predict(np.zeros(2), plan).x[1:, 1]))
 
     rng = np.random.default_rng(0)
-    others = [np.full((10, 1), v) for v in (-1.0, 0.0, 1.0)] + [rng.uniform(-1, 1, (10, 1)) for _ in range(20)]
+    others = [np.full((10, 1), v) for v in (-1.0, 0.0, 1.0)]
+    others += [rng.uniform(-1, 1, (10, 1)) for _ in range(20)]
     assert worst(first.plan) <= min(worst(p) for p in others) + 1e-6
     second = s.step(np.zeros(2), np.zeros((10, 1)))
     assert second.status == "infeasible" and second.fallback == "shifted"
