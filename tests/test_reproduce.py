@@ -152,3 +152,14 @@ def test_refuses_to_replace_a_folder_that_is_not_a_run(tmp_path):
         run_reproduction(_tiny_config(), keep)
     assert (keep / "thesis.tex").read_text() == "precious"
     assert main(["reproduce", "--quick", "--out", str(keep), "--no-progress"]) == 2
+
+
+def test_quick_run_has_the_closed_loop_page(quick_run):
+    out, _ = quick_run
+    rec = _results(out)["control"]
+    assert rec["model"] == "edmd-r2logr" and rec["options"]["tube"] == "conformal-path"
+    s = rec["summary"]
+    assert s["episodes"] == 2 and s["plain"]["episodes"] == 2 and "rmse_ratio_vs_plain" in s
+    assert "conformal-path tube (calibrated at level 0.95" in s["controller"]
+    report = (out / "report.md").read_text()
+    assert "## Closed loop: Koopman MPC with a tube-tightened constraint" in report

@@ -70,6 +70,7 @@ class QPData:
     n_inputs_total: int
     x_free: np.ndarray
     S: np.ndarray
+    z0: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -237,10 +238,10 @@ class KoopmanMPC:
 
     def _decoded_map(self, z0: np.ndarray, guess: np.ndarray | None):
         """``X = x_free + S U`` (decoded states at steps 1..Np) about ``guess`` (Np, m)."""
-        Np, n = int(self.horizon), self.n_states_
-        z_free = self.A_pow_ @ z0  # (Np, N)
         if self.linear_decoder_:
             return (self.P_ @ z0), self.S_
+        Np, n = int(self.horizon), self.n_states_
+        z_free = self.A_pow_ @ z0  # (Np, N)
         U = np.zeros(Np * self.n_inputs_) if guess is None else np.asarray(guess, dtype=float).ravel()
         zbar = z_free + self.B_conv_ @ U  # (Np, N)
         J, xbar = _decoder_jacobian(self.model_, zbar)  # (Np, n, N), (Np, n)
@@ -276,7 +277,7 @@ class KoopmanMPC:
         nU = Np * m
         lo_u, hi_u = np.tile(self.u_low_, Np), np.tile(self.u_high_, Np)
         if nc == 0:
-            return QPData(H, f, np.zeros((0, nU)), hi_u, lo_u, nU, x_free, S)
+            return QPData(H, f, np.zeros((0, nU)), hi_u, lo_u, nU, x_free, S, z0)
         mg = np.zeros((Np, nc)) if margins is None else np.asarray(margins, dtype=float)
         if mg.shape != (Np, nc):
             raise DimensionError(f"margins must be (horizon, n_constraints) = ({Np}, {nc}), got {mg.shape}")
@@ -285,7 +286,7 @@ class KoopmanMPC:
         h = np.where(np.isfinite(h), h, -1e20)  # an infinite margin: the row cannot be met
         if not self.soft:
             return QPData(H, f, Gc, np.concatenate([hi_u, h]),
-                          np.concatenate([lo_u, np.full(h.size, -np.inf)]), nU, x_free, S)
+                          np.concatenate([lo_u, np.full(h.size, -np.inf)]), nU, x_free, S, z0)
         ns = Np * nc
         Hs = np.zeros((nU + ns, nU + ns))
         Hs[:nU, :nU] = H
@@ -294,7 +295,7 @@ class KoopmanMPC:
         G = np.hstack([Gc, -np.eye(ns)])
         upper = np.concatenate([hi_u, np.full(ns, np.inf), h])
         lower = np.concatenate([lo_u, np.zeros(ns), np.full(ns, -np.inf)])
-        return QPData(Hs, fs, G, upper, lower, nU, x_free, S)
+        return QPData(Hs, fs, G, upper, lower, nU, x_free, S, z0)
 
     def session(self) -> MPCSession:
         """A fresh closed-loop session (own solver workspace, no previous plan)."""
@@ -352,7 +353,7 @@ class MPCSession:
             plan, fallback = self._fallback(qp)
         solve_time = time.perf_counter() - t0
         self._plan = plan
-        x_pred = np.vstack([mpc.model_.decode(mpc.model_.lift(np.asarray(x, dtype=float))),
+        x_pred = np.vstack([mpc.model_.decode(qp.z0),
                             (qp.x_free + qp.S @ plan.ravel()).reshape(Np, -1)])
         if status != OPTIMAL:
             logger.debug("MPC step: solver status %s, fallback %s", status, fallback or "none")

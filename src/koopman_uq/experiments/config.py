@@ -117,6 +117,21 @@ SCHEMA: dict[str, Any] = {
         "seed": (int, _nonneg),
         "options": (dict, None),
     },
+    "control": {  # the closed-loop page (experiments/control.py)
+        "enabled": (bool, None),
+        "track": (str, _nonempty),
+        "reference": (str, _nonempty),
+        "constraints": ("list[str]", None),
+        "horizon": (int, _positive),
+        "tube": (str, _nonempty),
+        "level": (float, lambda v: 0 < v < 1),
+        "tighten_steps": (int, _positive),
+        "episodes": (int, _positive),
+        "seconds": (float, _positive),
+        "process_noise": (float, _nonneg),
+        "noise_states": ("list[str]", None),
+        "seed": (int, _nonneg),
+    },
 }
 for _key in ("input_sign",):
     SCHEMA["data"][_key][1].__doc__ = "-1.0 or 1.0"

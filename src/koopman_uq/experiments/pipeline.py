@@ -407,6 +407,7 @@ class _Runner:
                     self._stage_certify(spec, seed)
                     if evaluate:
                         self._stage_evaluate(spec, seed)
+                    self._stage_control(spec, seed)  # issue 12: the closed-loop page
                     self.certificates.pop((spec.name, seed), None)
         else:
             for spec in self.specs:
@@ -650,6 +651,19 @@ class _Runner:
         if st["status"] != "ok":
             entry["error"] = st["error"]
         self._tick(f"evaluate {spec.name}")
+
+    def _stage_control(self, spec: ModelSpec, seed: int) -> None:
+        """The closed-loop page (experiments/control.py) on the first certified EDMD model."""
+        c = self.config["control"]
+        if not c["enabled"] or spec.kind != "edmd" or "control" in self.results \
+                or (spec.name, seed) not in self.certificates:
+            return
+        with self.stages.run(f"control/{spec.name}/seed{seed}"):
+            from koopman_uq.experiments.control import control_record
+
+            model, cert = self.models[(spec.name, seed)][0], self.certificates[(spec.name, seed)]
+            record = control_record(model, cert, c, input_sign=self.config["data"]["input_sign"])
+            self.results["control"] = {"model": spec.name, "seed": seed, **record}
 
     def _save_arrays(self) -> None:
         def write(tmp: Path) -> None:

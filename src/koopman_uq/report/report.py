@@ -260,6 +260,11 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["Sets that provably do not exist for a model (a finding, not a failure of the run):", ""]
         out += [f"- `{k}`: {s.get('error')}" for k, s in no_set] + [""]
 
+    if results.get("control"):  # issue 12: the closed-loop page
+        from koopman_uq.report.control import render_control_section
+
+        out += render_control_section(results["control"])
+
     # failures
     out += ["## Failures", ""]
     if failures:
