@@ -206,8 +206,12 @@ class KoopmanMPC:
             C = np.asarray(C, dtype=float)
             self.S_ = np.einsum("in,jnk->jik", C, B_conv).reshape(Np * n, Np * m)
             self.P_ = np.einsum("in,jnk->jik", C, A_pow).reshape(Np * n, N)
-            self._H_lin, self._SyT_Q, self._Sy = self._cost_parts(self.S_)
-            self._Gc_lin = self._constraint_rows(self.S_)
+            H, self._SyT_Q, self._Sy = self._cost_parts(self.S_)
+            self._HG_lin = self._assemble(H, self._constraint_rows(self.S_))
+        ns = Np * self.n_constraints if self.soft else 0
+        # bounds of the variables v = [U; slacks]: the input box, slacks >= 0
+        self._var_bounds = (np.concatenate([np.tile(self.u_low_, Np), np.zeros(ns)]),
+                            np.concatenate([np.tile(self.u_high_, Np), np.full(ns, np.inf)]))
         return self
 
     def _check(self):
@@ -269,33 +273,35 @@ class KoopmanMPC:
         z0 = np.asarray(self.model_.lift(x), dtype=float)
         x_free, S = self._decoded_map(z0, guess)
         if self.linear_decoder_:
-            H, SyT_Q, rows, Gc = self._H_lin, self._SyT_Q, self._Sy, self._Gc_lin
+            SyT_Q, rows, (H, G) = self._SyT_Q, self._Sy, self._HG_lin
         else:
             H, SyT_Q, rows = self._cost_parts(S)
-            Gc = self._constraint_rows(S)
+            H, G = self._assemble(H, self._constraint_rows(S))
         f = 2.0 * SyT_Q @ (x_free[rows] - reference.ravel())
         nU = Np * m
-        lo_u, hi_u = np.tile(self.u_low_, Np), np.tile(self.u_high_, Np)
+        lo_v, hi_v = self._var_bounds
         if nc == 0:
-            return QPData(H, f, np.zeros((0, nU)), hi_u, lo_u, nU, x_free, S, z0)
+            return QPData(H, f, G, hi_v, lo_v, nU, x_free, S, z0)
         mg = np.zeros((Np, nc)) if margins is None else np.asarray(margins, dtype=float)
         if mg.shape != (Np, nc):
             raise DimensionError(f"margins must be (horizon, n_constraints) = ({Np}, {nc}), got {mg.shape}")
         h = (self.con_b_[None, :] - mg).ravel() - np.einsum("cn,jn->jc", self.con_A_,
                                                              x_free.reshape(Np, n)).ravel()
         h = np.where(np.isfinite(h), h, -1e20)  # an infinite margin: the row cannot be met
-        if not self.soft:
-            return QPData(H, f, Gc, np.concatenate([hi_u, h]),
-                          np.concatenate([lo_u, np.full(h.size, -np.inf)]), nU, x_free, S, z0)
-        ns = Np * nc
+        if self.soft:
+            f = np.concatenate([f, np.full(Np * nc, float(self.penalty))])
+        return QPData(H, f, G, np.concatenate([hi_v, h]), np.concatenate([lo_v, np.full(h.size, -np.inf)]),
+                      nU, x_free, S, z0)
+
+    def _assemble(self, H: np.ndarray, Gc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The QP's Hessian and constraint rows over v = [U; slacks] (slacks only when soft)."""
+        nU, ns = H.shape[0], Gc.shape[0]
+        if not self.soft or ns == 0:
+            return H, Gc
         Hs = np.zeros((nU + ns, nU + ns))
         Hs[:nU, :nU] = H
         Hs[nU:, nU:] = float(self.slack_weight) * np.eye(ns)
-        fs = np.concatenate([f, np.full(ns, float(self.penalty))])
-        G = np.hstack([Gc, -np.eye(ns)])
-        upper = np.concatenate([hi_u, np.full(ns, np.inf), h])
-        lower = np.concatenate([lo_u, np.zeros(ns), np.full(ns, -np.inf)])
-        return QPData(Hs, fs, G, upper, lower, nU, x_free, S, z0)
+        return Hs, np.hstack([Gc, -np.eye(ns)])
 
     def session(self) -> MPCSession:
         """A fresh closed-loop session (own solver workspace, no previous plan)."""
