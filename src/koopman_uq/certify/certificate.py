@@ -97,8 +97,10 @@ class Certificate:
 
     # --- radii ---------------------------------------------------------------------------------------
 
-    def radii(self, model, x0, u, rollout, method: str | list[str] | None = None) -> dict[str, TubeRadius]:
-        """Radii of the fitted methods (all, one name, or a list of names) along one prediction."""
+    def radii(self, model, x0, u, rollout, method: str | list[str] | None = None,
+              x0_set=None) -> dict[str, TubeRadius]:
+        """Radii of the fitted methods (all, one name, or a list of names) along one prediction;
+        ``x0_set`` (a `koopman_uq.sets.Box` of true initial states) is passed on to each method."""
         self.check_model(model)
         if method is None:
             names = list(self.methods)
@@ -110,7 +112,7 @@ class Certificate:
                 why = self.method_errors.get(name, "it was not requested at certification")
                 raise ConfigError(f"method {name!r} is not in this certificate ({why}); fitted: "
                                   f"{sorted(self.methods)}; re-run `koopman-uq certify --method {name}`")
-            out[name] = self.methods[name].radius(model, x0, u, rollout)
+            out[name] = self.methods[name].radius(model, x0, u, rollout, x0_set=x0_set)
         return out
 
     def check_model(self, model) -> None:
@@ -245,7 +247,8 @@ def _instantiate(cls: type, context: dict) -> AbstractTubeMethod:
 
 def certify(model, train, validation=None, calibration=None, methods=None, lipschitz_solver: str = "auto",
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
-            s_max: int = 1000, default_method: str | None = None) -> Certificate:
+            s_max: int = 1000, default_method: str | None = None,
+            calibration_record: dict | None = None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -260,6 +263,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     progress : None or ``progress(n_done, n_total, message)``.
     kind, eps, s_max : residual box kind ("inf" = the paper's, "box") and `outer_mrpi` options.
     default_method : the default sound method (default: the first fitted of DEFAULT_PREFERENCE).
+    calibration_record : where ``calibration`` came from (`koopman_uq.certify.calibration`), written
+        into ``splits["calibration_data"]``.
     """
     model.check_fitted()
     names = list(TUBE_METHODS) if methods is None else list(methods)
@@ -326,6 +331,9 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             assumption = getattr(method, "assumption", "")
             info[name] = {"guarantee": guarantee, "assumption": assumption if isinstance(assumption, str)
                           else "", "fit_time_s": time.perf_counter() - t0}
+            held = _heldout_use(method, guarantee, cal)
+            if held is not None:
+                info[name]["held_out"] = held
         timings[f"method_{name}_s"] = time.perf_counter() - t0
         tick(f"tube method {name}")
 
@@ -348,13 +356,31 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                 "validation": None if validation is None else validation.n_trajectories,
                 "calibration": None if cal is None else cal.n_trajectories,
                 "calibration_source": ("calibration" if calibration is not None
-                                       else "validation" if validation is not None else None)},
+                                       else "validation" if validation is not None else None),
+                "calibration_data": calibration_record},
         timings=timings, Phi=np.array(model.A_, dtype=float),
         created={"utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                  "koopman_uq": _version()})
     reference = _reference(cert, model, validation if validation is not None else train,
                            "validation" if validation is not None else "train")
     return _replace(cert, reference=reference)
+
+
+def _heldout_use(method, guarantee: str, cal) -> dict | None:
+    """How many held-out trajectories and steps calibrated a calibrated tube, or validated a sound
+    tube's margins (a method with an ``auto`` ``margin_source_``); None for a method that used none."""
+    if cal is None:
+        return None
+    size = {"n_trajectories": int(cal.n_trajectories), "n_steps": int(cal.n_steps),
+            "n_pairs": int(cal.n_pairs)}
+    if guarantee == CALIBRATED:
+        scored = getattr(method, "n_calibration_", None)
+        return {"role": "calibrated", **size,
+                "n_scored_trajectories": None if scored is None else int(scored)}
+    source = getattr(method, "margin_source_", None)
+    if isinstance(source, str) and source.startswith("auto"):
+        return {"role": "margins validated", **size, "margin_source": source}
+    return None
 
 
 def _replace(cert: Certificate, **changes) -> Certificate:
@@ -394,13 +420,17 @@ def _reference(cert: Certificate, model, data, split: str) -> dict | None:
 # --- for `koopman-uq predict` -------------------------------------------------------------------------
 
 def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None,
-                     level: float = 0.95) -> dict[str, np.ndarray]:
+                     level: float = 0.95, x0_set=None) -> dict[str, np.ndarray]:
     """Radii for one prediction from the certificate in ``model_dir``.
 
     Returns {} without a certificate; else ``"radius"`` (T+1,): the sound radius of ``method`` (if
     it is sound, or an estimate asked for by name) or of the default sound method (``inf`` where
     none exists), and ``"radius_calibrated"`` when a calibrated method is fitted (``method`` if it
     is calibrated, else the first of CALIBRATED_PREFERENCE), at ``level`` where the method accepts it.
+
+    ``x0_set`` (a `koopman_uq.sets.Box` of true initial states) is passed on: the sound radius then
+    bounds every truth from the box. A calibrated method that does not take an initial set is
+    left out (no ``"radius_calibrated"``) unless it was asked for by name, when its error is raised.
     """
     cert = load_certificate(model_dir)
     if cert is None:
@@ -417,17 +447,26 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
         logger.warning("method %s is an estimate, not a sound bound", method)
     out = {"radius": np.full(T + 1, np.inf)}
     if sound is not None:
-        out["radius"] = np.asarray(cert.methods[sound].radius(model, x0, u, rollout).radius, dtype=float)
+        out["radius"] = np.asarray(cert.methods[sound].radius(model, x0, u, rollout, x0_set=x0_set).radius,
+                                   dtype=float)
     calibrated = method if guarantee == CALIBRATED else next(
         (n for n in CALIBRATED_PREFERENCE if n in cert.calibrated_methods()),
         (cert.calibrated_methods() or [None])[0])
     if calibrated is not None:
         m = cert.methods[calibrated]
         params = inspect.signature(m.radius).parameters
-        tr = (m.radius(model, x0, u, rollout, level=level) if "level" in params
-              else m.radius(model, x0, u, rollout))
+        try:
+            tr = (m.radius(model, x0, u, rollout, x0_set=x0_set, level=level) if "level" in params
+                  else m.radius(model, x0, u, rollout, x0_set=x0_set))
+        except ConfigError as exc:
+            if x0_set is None or method == calibrated:
+                raise
+            logger.warning("no calibrated radius from an initial set: %s", exc)
+            return out
         if tr.level is not None and not np.isclose(tr.level, level):
             raise ConfigError(f"method {calibrated!r} gives level {tr.level:.3g}, not the requested "
                               f"{level:.3g}; pass --level {tr.level:.3g} or re-run certify at that level")
         out["radius_calibrated"] = np.asarray(tr.radius, dtype=float)
+        for text in tr.warnings:  # e.g. too few calibration trajectories, or a horizon beyond them
+            logger.warning("%s: %s", calibrated, text)
     return out
