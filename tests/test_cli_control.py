@@ -91,4 +91,6 @@ def test_bad_input_gives_one_line_errors(files, tmp_path):
     fails(*base(files, "--track", "x9", "--out", out), match="--track")
     fails(*base(files, "--process-noise", "0.1,0.2,0.3", "--out", out), match="process-noise")
     fails(*base(files, "--x0-box", "1,2,3", "--out", out), match="x0-box")
+    fails(*base(files, "--x0-box", "1:0", "--out", out), match="x0_box needs low < high")
+    fails(*base(files, "--system", "nosuch", "--out", out), match="unknown system")
     assert not out.exists()

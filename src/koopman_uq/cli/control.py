@@ -6,38 +6,26 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import numpy as np
 
-from koopman_uq.cli._common import parse_vector
-from koopman_uq.systems import SYSTEMS
+from koopman_uq.cli._common import parse_box, parse_levels, parse_params
 
 RUN_TOOL = "koopman-uq control"
 
 
-def _vector_or_scalar(text: str, name: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in parse_vector(text, name))
-
-
-def _parse_box(text: str | None, name: str):
-    """``LOW,HIGH`` (every entry) or ``l1,..,ln:h1,..,hn``."""
-    if text is None:
-        return None
-    if ":" in text:
-        lo, hi = text.split(":", 1)
-        return parse_vector(lo, name), parse_vector(hi, name)
-    v = parse_vector(text, name)
-    if v.size != 2:
-        raise click.BadParameter(f"{text!r}: give LOW,HIGH (for every entry) or l1,..,ln:h1,..,hn",
-                                 param_hint=name)
-    return v[0], v[1]
+def _levels(text: str, name: str) -> tuple[float, ...]:
+    return tuple(np.atleast_1d(parse_levels(text, name)).tolist())
 
 
 @click.command("control")
 @click.option("--model", "model_dir", required=True, type=click.Path(file_okay=False),
               help="Model folder written by `koopman-uq fit` (with certificate.json for --tube).")
-@click.option("--system", default="vanderpol", show_default=True, type=click.Choice(sorted(SYSTEMS)),
-              help="The true system in the loop.")
-@click.option("--input-sign", type=float, default=-1.0, show_default=True,
-              help="Van der Pol's input sign (must match the data the model was fitted on).")
+@click.option("--system", default="vanderpol", show_default=True,
+              help="The true system in the loop: a built-in or package.module:function (as in simulate).")
+@click.option("--param", "param_items", multiple=True, metavar="NAME=VALUE",
+              help="A parameter of the system (repeatable), as in simulate.")
+@click.option("--input-sign", type=float, default=None,
+              help="Van der Pol's input sign (default -1, the paper's; must match the model's data).")
 @click.option("--reference", required=True,
               help="square:AMPLITUDE,PERIOD (seconds) or a CSV (one row per step, one column per "
                    "tracked state).")
@@ -69,10 +57,11 @@ def _parse_box(text: str | None, name: str):
               help="Gaussian measurement noise std (one value or one per state).")
 @click.option("--noise-bound", default="0", show_default=True,
               help="Uniform measurement noise half-width (one value or one per state).")
-@click.option("--x0-box", default=None, help="Initial states uniform in LOW,HIGH or l1,..,ln:h1,..,hn "
-                                              "(default -0.1,0.1).")
-@click.option("--input-box", default=None, help="Input bounds LOW,HIGH or l1,..:h1,.. (default the system's, "
-                                                 "else -1,1).")
+@click.option("--x0-box", default=None, metavar="L1:H1,L2:H2,...",
+              help="Initial states uniform in this box, one low:high per state or one for all "
+                   "(default -0.1:0.1).")
+@click.option("--input-box", default=None, metavar="L1:H1,...",
+              help="Input bounds of the MPC, one low:high per input (default: the system's input box).")
 @click.option("--soft/--hard", default=True, show_default=True,
               help="Soft constraints (exact L1 penalty) or hard ones (infeasible solves fall back).")
 @click.option("--penalty", type=click.FloatRange(min=0, min_open=True), default=1e3, show_default=True,
@@ -81,15 +70,15 @@ def _parse_box(text: str | None, name: str):
 @click.option("--compare-plain", is_flag=True, help="Also run the plain controller on the same episodes.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Run folder.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
-def command(model_dir, system, input_sign, reference, track, q, r, constraints, horizon, tube, level,
-            tighten_steps, calibrate_episodes, episodes, seconds, process_noise, noise_states, noise_std,
-            noise_bound, x0_box, input_box, soft, penalty, seed, compare_plain, out_dir, progress) -> None:
+def command(model_dir, system, param_items, input_sign, reference, track, q, r, constraints, horizon,
+            tube, level, tighten_steps, calibrate_episodes, episodes, seconds, process_noise, noise_states,
+            noise_std, noise_bound, x0_box, input_box, soft, penalty, seed, compare_plain, out_dir,
+            progress) -> None:
     """Closed-loop Koopman MPC of SYSTEM with MODEL; writes episodes, summary.json and figures to OUT."""
-    import inspect
-
     from koopman_uq.certify.certificate import load_certificate
     from koopman_uq.control.run import ControlSetup, run_control
     from koopman_uq.models import load_model
+    from koopman_uq.systems import make_system
     from koopman_uq.tubes.base import TUBE_METHODS
 
     tube_name = None if tube.lower() == "none" else tube
@@ -100,16 +89,20 @@ def command(model_dir, system, input_sign, reference, track, q, r, constraints, 
                           f"{sorted(TUBE_METHODS)}")
     model = load_model(Path(model_dir))
     cert = load_certificate(Path(model_dir)) if tube_name is not None else None
-    cls = SYSTEMS[system]
-    sys_ = cls(input_sign=input_sign) if "input_sign" in inspect.signature(cls).parameters else cls()
+    n, m = int(model.n_states_), int(model.n_inputs_)
+    x0 = parse_box(x0_box, "--x0-box", n) if x0_box else None
+    ubox = parse_box(input_box, "--input-box", m) if input_box else None
+    params = parse_params(param_items)
+    if input_sign is not None:
+        params["input_sign"] = input_sign
+    sys_ = make_system(system, params, x0, ubox)
     setup = ControlSetup(
         track=tuple(track), reference=reference, constraints=tuple(constraints), horizon=horizon, q=q, r=r,
         tube=tube_name, level=level, tighten_steps=tighten_steps, calibrate_episodes=calibrate_episodes,
-        episodes=episodes, seconds=seconds, process_noise=_vector_or_scalar(process_noise, "--process-noise"),
+        episodes=episodes, seconds=seconds, process_noise=_levels(process_noise, "--process-noise"),
         noise_states=tuple(s.strip() for s in noise_states.split(",")) if noise_states else (),
-        noise_std=_vector_or_scalar(noise_std, "--noise-std"),
-        noise_bound=_vector_or_scalar(noise_bound, "--noise-bound"),
-        x0_box=_parse_box(x0_box, "--x0-box"), input_box=_parse_box(input_box, "--input-box"), soft=soft,
+        noise_std=_levels(noise_std, "--noise-std"), noise_bound=_levels(noise_bound, "--noise-bound"),
+        x0_box=x0, input_box=ubox, soft=soft,
         penalty=penalty, seed=seed, compare_plain=compare_plain)
 
     bar = None

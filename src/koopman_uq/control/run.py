@@ -20,7 +20,7 @@ from koopman_uq.control.simulate import Disturbance, Episode, run_episodes
 from koopman_uq.control.summary import summarise
 from koopman_uq.control.tightening import TubeTightening, closed_loop_scale, closed_loop_scores
 from koopman_uq.exceptions import ConfigError, DimensionError
-from koopman_uq.systems.base import rk4_step
+from koopman_uq.systems.base import noise_vector, rk4_step
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ class ControlSetup:
     calibration episodes (0: the open-loop tube as certified); process_noise, noise_std,
     noise_bound : scalars or one value per state; noise_states : names the scalar process noise is
     restricted to (empty: all states); x0_box, input_box : (low, high) arrays or None (defaults:
-    +-0.1 around the origin, and the system's ``default_input_box`` or [-1, 1]).
+    +-0.1 around the origin, and the system's input box).
     """
 
     track: tuple[str, ...]
@@ -98,15 +98,6 @@ class ControlRun:
     input_names: tuple[str, ...]
 
 
-def _per_state(values, n: int, name: str) -> np.ndarray:
-    a = np.asarray(values, dtype=float).ravel()
-    if a.size == 1:
-        return np.full(n, float(a[0]))
-    if a.size != n:
-        raise DimensionError(f"{name} needs one value or one per state ({n}), got {a.size}: {a.tolist()}")
-    return a
-
-
 def _box(box, size: int, default, name: str) -> tuple[np.ndarray, np.ndarray]:
     low, high = default if box is None else box
     low = np.broadcast_to(np.asarray(low, dtype=float), (size,)).copy()
@@ -164,8 +155,8 @@ def run_control(model, certificate, system, setup: ControlSetup, progress=None) 
         raise ConfigError(f"--seconds {setup.seconds} is shorter than one step of {dt} s")
     reference = parse_reference(setup.reference, T + 1, dt, len(track))
     x0_box = _box(setup.x0_box, n, (-0.1, 0.1), "--x0-box")
-    input_box = _box(setup.input_box, m, getattr(system, "default_input_box", (-1.0, 1.0)), "--input-box")
-    process = _per_state(setup.process_noise, n, "--process-noise")
+    input_box = _box(setup.input_box, m, system.input_box, "--input-box")
+    process = noise_vector(np.asarray(setup.process_noise, dtype=float).squeeze(), n, "--process-noise")
     if setup.noise_states:
         bad = [s for s in setup.noise_states if s not in names]
         if bad:
@@ -174,8 +165,9 @@ def run_control(model, certificate, system, setup: ControlSetup, progress=None) 
             raise ConfigError("--noise-states restricts a scalar --process-noise; give one value, not one "
                               "per state")
         process = np.where([s in setup.noise_states for s in names], process, 0.0)
-    disturbance = Disturbance.build(n, process, _per_state(setup.noise_std, n, "--noise-std"),
-                                    _per_state(setup.noise_bound, n, "--noise-bound"))
+    disturbance = Disturbance(process,
+                              noise_vector(np.asarray(setup.noise_std).squeeze(), n, "--noise-std"),
+                              noise_vector(np.asarray(setup.noise_bound).squeeze(), n, "--noise-bound"))
     mpc = KoopmanMPC(horizon=setup.horizon, track=track, q=setup.q, r=setup.r, u_low=input_box[0],
                      u_high=input_box[1], constraints=constraints, soft=setup.soft,
                      penalty=setup.penalty).fit(model)

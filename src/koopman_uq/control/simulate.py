@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from koopman_uq.exceptions import ConfigError, DataError, DimensionError
-from koopman_uq.systems.base import rk4_step
+from koopman_uq.exceptions import DataError, DimensionError
+from koopman_uq.systems.base import noise_vector, rk4_step
 
 logger = logging.getLogger(__name__)
 
@@ -39,17 +39,9 @@ class Disturbance:
 
     @classmethod
     def build(cls, n: int, process=0.0, noise_std=0.0, noise_bound=0.0) -> Disturbance:
-        out = {}
-        for name, v in (("process_noise", process), ("noise_std", noise_std), ("noise_bound", noise_bound)):
-            a = np.asarray(v, dtype=float)
-            if a.ndim == 0:
-                a = np.full(n, float(a))
-            if a.shape != (n,):
-                raise DimensionError(f"{name} must be a scalar or one value per state ({n}), got {a.shape}")
-            if not (np.all(np.isfinite(a)) and np.all(a >= 0)):
-                raise ConfigError(f"{name} must be finite and >= 0, got {a.tolist()}")
-            out[name] = a
-        return cls(out["process_noise"], out["noise_std"], out["noise_bound"])
+        """Each level a scalar (every state) or one value per state, finite and >= 0."""
+        return cls(noise_vector(process, n, "process_noise"), noise_vector(noise_std, n, "noise_std"),
+                   noise_vector(noise_bound, n, "noise_bound"))
 
     def to_dict(self) -> dict:
         return {"process_noise": self.process.tolist(), "noise_std": self.noise_std.tolist(),
