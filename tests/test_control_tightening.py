@@ -145,3 +145,29 @@ def test_measurement_noise_reaches_the_controller_only(fitted):
         Disturbance.build(2, process=[0.1, 0.1, 0.1])
     with pytest.raises(ConfigError, match="noise_std"):
         Disturbance.build(2, noise_std=-1.0)
+
+
+def test_the_margin_is_the_support_of_the_ball_10000_samples():
+    # a^T x <= a^T x_hat + ||a|| r for every x in the ball of radius r around x_hat: the tightened
+    # constraint on the prediction keeps every state the tube allows inside the constraint
+    rng = np.random.default_rng(3)
+    a, x_hat, r = rng.normal(size=3), rng.normal(size=3), 0.37
+    d = rng.normal(size=(10_000, 3))
+    x = x_hat + r * rng.uniform(0, 1, (10_000, 1)) ** (1 / 3) * d / np.linalg.norm(d, axis=1, keepdims=True)
+    assert np.all(x @ a <= x_hat @ a + np.linalg.norm(a) * r + 1e-12)
+    assert np.max(x @ a) > x_hat @ a + 0.9 * np.linalg.norm(a) * r  # and the support is nearly reached
+
+
+def test_bounded_measurement_noise_gives_sound_tubes_the_initial_box(fitted):
+    model, cert = fitted
+    cons = [parse_constraint("x2>=-0.4", ("x1", "x2"))]
+    x, plan = np.array([0.2, -0.1]), np.full((10, 1), 0.3)
+    exact = TubeTightening("hull", steps=5).fit(model, cert, cons, 10)
+    boxed = TubeTightening("hull", steps=5, x0_bound=[0.01, 0.01]).fit(model, cert, cons, 10)
+    assert np.all(boxed.margins(x, plan).margins >= exact.margins(x, plan).margins - 1e-12)
+    assert boxed.margins(x, plan).margins[0, 0] > exact.margins(x, plan).margins[0, 0]
+    assert "bounded measurement noise" in boxed.label()
+    cal = TubeTightening("conformal-path", level=0.8, steps=5, x0_bound=0.01).fit(model, cert, cons, 10)
+    np.testing.assert_allclose(cal.margins(x, plan).margins, TubeTightening(
+        "conformal-path", level=0.8, steps=5).fit(model, cert, cons, 10).margins(x, plan).margins)
+    assert "certify --noise-bound" in cal.label()

@@ -194,14 +194,15 @@ def run_control(model, certificate, system, setup: ControlSetup, progress=None) 
     controllers = {}
     if setup.tube is not None:
         K = min(int(setup.tighten_steps), int(setup.horizon))
-        tt = TubeTightening(setup.tube, setup.level, steps=K).fit(model, certificate, constraints,
-                                                                  setup.horizon)
+        x0_bound = disturbance.noise_bound if np.any(disturbance.noise_bound > 0) else None
+        tt = TubeTightening(setup.tube, setup.level, steps=K, x0_bound=x0_bound).fit(
+            model, certificate, constraints, setup.horizon)
         extra = {"tighten_steps": K, "scale": 1.0}
         if n_cal > 0:
             cal = episodes(tt, CALIBRATION_STREAM, n_cal, "calibration")
             scores = [float(np.max(closed_loop_scores(tt, e.y, e.x, e.u, stride=1))) for e in cal]
             gamma = closed_loop_scale(scores, setup.level)
-            tt = TubeTightening(setup.tube, setup.level, steps=K, scale=gamma).fit(
+            tt = TubeTightening(setup.tube, setup.level, steps=K, scale=gamma, x0_bound=x0_bound).fit(
                 model, certificate, constraints, setup.horizon)
             extra.update(scale=gamma, calibration={
                 "episodes": n_cal, "level": setup.level, "stream": CALIBRATION_STREAM,

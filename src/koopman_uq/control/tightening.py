@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from koopman_uq.exceptions import ConfigError, DataError
+from koopman_uq.sets import Box
 from koopman_uq.tubes.base import CALIBRATED, SOUND
 from koopman_uq.tubes.conformal import conformal_rank
 
@@ -68,17 +69,23 @@ class TubeTightening:
     scale : float
         gamma, a multiplier on the radii (1: the tube as certified; `closed_loop_scale` gives a
         closed-loop calibrated one).
+    x0_bound : (n,) array or None
+        Bounded measurement noise: a sound method gets the box ``y +- x0_bound`` around the measured
+        state as its initial set (``radius(..., x0_set=Box)``), so its tube covers the true state;
+        a calibrated method covers the true state only if its certificate was calibrated with that
+        noise (``certify --noise-bound``), which the label says.
 
     Learned attributes (``fit``): ``tube_`` (the fitted method), ``guarantee_`` (sound / calibrated /
     estimate), ``assumption_``, ``norms_ (nc,)`` = ``||a_i||_2``, ``steps_`` (K), ``horizon_``.
     """
 
     def __init__(self, method: str = "conformal-path", level: float = 0.95, steps: int | None = None,
-                 scale: float = 1.0):
+                 scale: float = 1.0, x0_bound=None):
         self.method = method
         self.level = level
         self.steps = steps
         self.scale = scale
+        self.x0_bound = x0_bound
 
     def fit(self, model, certificate, constraints, horizon: int):
         """Take the method from ``certificate`` (a `Certificate`, or None: ConfigError). Returns self."""
@@ -101,6 +108,10 @@ class TubeTightening:
         self.guarantee_ = info.get("guarantee", getattr(self.tube_, "guarantee", SOUND))
         self.assumption_ = info.get("assumption", "")
         self._takes_level = "level" in inspect.signature(self.tube_.radius).parameters
+        self.x0_bound_ = None
+        if self.x0_bound is not None and np.any(np.asarray(self.x0_bound, dtype=float) > 0):
+            bound = np.asarray(self.x0_bound, dtype=float)
+            self.x0_bound_ = np.broadcast_to(bound, (model.n_states_,)).copy()
         self.norms_ = np.array([np.linalg.norm(c.a) for c in constraints], dtype=float)
         self.steps_ = min(K, int(horizon))
         self.horizon_ = int(horizon)
@@ -110,10 +121,10 @@ class TubeTightening:
     def radius(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The tube's radii ``(T+1,)`` times gamma from the state ``x (n,)`` under inputs ``u (T, m)``."""
         roll = self.model_.predict(x, u)
-        if self._takes_level:
-            tr = self.tube_.radius(self.model_, x, u, roll, level=self.level)
-        else:
-            tr = self.tube_.radius(self.model_, x, u, roll)
+        kw = {"level": self.level} if self._takes_level else {}
+        if self.x0_bound_ is not None and self.guarantee_ == SOUND:
+            kw["x0_set"] = Box(np.asarray(x, dtype=float), self.x0_bound_)
+        tr = self.tube_.radius(self.model_, x, u, roll, **kw)
         return float(self.scale) * np.asarray(tr.radius, dtype=float)
 
     def margins(self, x: np.ndarray, plan: np.ndarray) -> Margins:
@@ -129,9 +140,14 @@ class TubeTightening:
                                                                                     self.guarantee_)
         scale = ("" if self.scale == 1.0 else
                  f", radii scaled by gamma = {self.scale:.4g} (closed-loop calibration)")
-        return (f"{self.method} tube ({what}: {self.assumption_}){scale}; restarted from every measured "
-                f"state; steps 1..{self.steps_} of the {self.horizon_}-step horizon tightened by ||a|| r_j, "
-                f"later steps hold the step-{self.steps_} margin")
+        noise = ""
+        if self.x0_bound_ is not None:
+            noise = ("; from the box of the bounded measurement noise around every measurement" if
+                     self.guarantee_ == SOUND else "; bounded measurement noise is covered only if the "
+                     "certificate was calibrated with it (certify --noise-bound)")
+        return (f"{self.method} tube ({what}: {self.assumption_}){scale}{noise}; restarted from every "
+                f"measured state; steps 1..{self.steps_} of the {self.horizon_}-step horizon tightened by "
+                f"||a|| r_j, later steps hold the step-{self.steps_} margin")
 
 
 def closed_loop_scores(tightening: TubeTightening, x_measured: np.ndarray, x_true: np.ndarray,
