@@ -212,7 +212,13 @@ def run_control(model, certificate, system, setup: ControlSetup, progress=None) 
                 "calibration_summary": summarise(cal, track)})
         eps = episodes(tt, EVAL_STREAM, int(setup.episodes), "tube")
         extra["closed_loop_coverage"] = closed_loop_coverage(tt, eps, setup.coverage_stride)
-        controllers["tube"] = ControllerRun("tube", eps, summarise(eps, track), tt.label(), tt, extra)
+        label = tt.label()
+        if n_cal > 0:
+            label += (f"; gamma is calibrated at level {setup.level:g} on {n_cal} closed-loop episodes "
+                      f"(own seed stream) of the controller tightened by the unscaled tube: with probability >= "
+                      f"{setup.level:g} an episode exchangeable with those has every {K}-step window inside "
+                      "gamma times the tube (this controller's own coverage is measured below)")
+        controllers["tube"] = ControllerRun("tube", eps, summarise(eps, track), label, tt, extra)
     if setup.tube is None or setup.compare_plain:
         eps = episodes(None, EVAL_STREAM, int(setup.episodes), "plain")
         controllers["plain"] = ControllerRun("plain", eps, summarise(eps, track),

@@ -13,7 +13,16 @@ VIOLATION_TOL = 1e-9
 
 def summarise(episodes, track) -> dict:
     """Violations (of the true state, steps 1..T), tracking RMSE (tracked states vs reference, steps
-    1..T), solve times and solver outcomes over ``episodes`` (a list of `Episode`)."""
+    1..T), solve times and solver outcomes over ``episodes`` (a list of `Episode`).
+
+    episodes_violating: episodes with ``a^T x_k - b > VIOLATION_TOL`` at some step k >= 1 (with a
+    Clopper-Pearson 95% interval); steps_violating_fraction: the fraction of all steps k >= 1 that
+    violate; worst_violation: the largest ``a^T x_k - b`` (0 when none is positive); rmse: over all
+    tracked states, steps and episodes; solve times: the QP solver(s) per step, in ms;
+    infeasible_steps: steps whose constraints could not be met as posed (hard: the solver proved
+    infeasibility; soft: a positive slack was needed); fallback_steps: steps whose input is not the
+    solver's solution (by kind in ``fallbacks``); solver_status: counts of the solver's status.
+    """
     if not episodes:
         raise DataError("no episodes to summarise")
     track = list(np.atleast_1d(track))
