@@ -215,8 +215,8 @@ def run_control(model, certificate, system, setup: ControlSetup, progress=None) 
         label = tt.label()
         if n_cal > 0:
             label += (f"; gamma is calibrated at level {setup.level:g} on {n_cal} closed-loop episodes "
-                      f"(own seed stream) of the controller tightened by the unscaled tube: with probability >= "
-                      f"{setup.level:g} an episode exchangeable with those has every {K}-step window inside "
+                      "(own seed stream) of the controller tightened by the unscaled tube: with "
+                      f"probability >= {setup.level:g} an episode exchangeable with those has every {K}-step window inside "
                       "gamma times the tube (this controller's own coverage is measured below)")
         controllers["tube"] = ControllerRun("tube", eps, summarise(eps, track), label, tt, extra)
     if setup.tube is None or setup.compare_plain:
