@@ -217,7 +217,8 @@ def run_control(model, certificate, system, setup: ControlSetup, progress=None) 
             label += (f"; gamma is calibrated at level {setup.level:g} on {n_cal} closed-loop episodes "
                       "(own seed stream) of the controller tightened by the unscaled tube: with "
                       f"probability >= {setup.level:g} an episode exchangeable with those has every "
-                      f"{K}-step window inside gamma times the tube (this controller's own coverage is measured below)")
+                      f"{K}-step window inside gamma times the tube (this controller's own coverage is "
+                      "measured below)")
         controllers["tube"] = ControllerRun("tube", eps, summarise(eps, track), label, tt, extra)
     if setup.tube is None or setup.compare_plain:
         eps = episodes(None, EVAL_STREAM, int(setup.episodes), "plain")
