@@ -132,7 +132,8 @@ def _summary_text(s: dict, out_dir) -> str:
         return (f"  {name:6s}: {d['episodes_violating']}/{d['episodes']} episodes violate "
                 f"({100 * d['steps_violating_fraction']:.2f}% of steps, worst {d['worst_violation']:.3g}), "
                 f"RMSE {d['rmse']:.4g}, solve median {d['solve_time_median_ms']:.3f} ms / p99 "
-                f"{d['solve_time_p99_ms']:.3f} ms, infeasible {d['infeasible_steps']}, "
+                f"{d['solve_time_p99_ms']:.3f} ms (CPU {d['solve_cpu_time_median_ms']:.3f} / "
+                f"{d['solve_cpu_time_p99_ms']:.3f} ms), infeasible {d['infeasible_steps']}, "
                 f"fallback {d['fallback_steps']}")
     lines = [f"wrote {out_dir}", line("tube" if "tighten_steps" in s else "plain", s)]
     if "plain" in s:

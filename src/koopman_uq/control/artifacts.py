@@ -27,7 +27,7 @@ def episode_csv(ep, state_names, input_names, track_names, constraints) -> str:
     """One episode as CSV text (T+1 rows; the input and solver columns of the last row are empty)."""
     cols = (["t"] + list(state_names) + [f"measured_{s}" for s in state_names] + list(input_names)
             + [f"reference_{s}" for s in track_names] + [f"tightening_{i}" for i in range(len(constraints))]
-            + ["tube_radius_step1", "solve_time_ms", "status", "fallback", "relaxed"]
+            + ["tube_radius_step1", "solve_time_ms", "solve_cpu_time_ms", "status", "fallback", "relaxed"]
             + [f"constraint_{i}" for i in range(len(constraints))])
     buf = io.StringIO()
     buf.write(",".join(cols) + "\n")
@@ -38,11 +38,12 @@ def episode_csv(ep, state_names, input_names, track_names, constraints) -> str:
             row += [repr(float(v)) for v in ep.u[k]] + [repr(float(v)) for v in ep.reference[k]]
             row += [repr(float(v)) for v in ep.margin[k]]
             row += ["" if np.isnan(ep.radius1[k]) else repr(float(ep.radius1[k])),
-                    f"{1e3 * ep.solve_time[k]:.4f}", ep.status[k], ep.fallback[k],
+                    f"{1e3 * ep.solve_time[k]:.4f}", f"{1e3 * ep.solve_cpu_time[k]:.4f}", ep.status[k],
+                    ep.fallback[k],
                     str(bool(ep.relaxed[k])).lower()]
         else:
             row += [""] * len(input_names) + [repr(float(v)) for v in ep.reference[k]]
-            row += [""] * len(constraints) + ["", "", "", "", ""]
+            row += [""] * len(constraints) + ["", "", "", "", "", ""]
         row += [repr(float(v)) for v in ep.violation[k]]
         buf.write(",".join(row) + "\n")
     return buf.getvalue()

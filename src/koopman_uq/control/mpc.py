@@ -82,7 +82,9 @@ class MPCSolution:
     reconstruction). status : the solver's status text (``"optimal"``, ``"infeasible"``, ...);
     fallback : "" when the solver's solution is applied, else which fallback gave ``u``;
     relaxed : the soft QP needed a positive slack (the hard problem with these margins has no
-    solution, or the penalty is too small to be exact); solve_time : seconds in the QP solver(s).
+    solution, or the penalty is too small to be exact); solve_time, solve_cpu_time : wall-clock and
+    CPU (this thread's) seconds in the QP solver(s); on a loaded machine the wall time includes the
+    time the process waited for a core.
     """
 
     u: np.ndarray
@@ -94,6 +96,7 @@ class MPCSolution:
     relaxed: bool
     max_slack: float
     solve_time: float
+    solve_cpu_time: float
     iterations: int
 
     @property
@@ -334,7 +337,7 @@ class MPCSession:
         Np, m = int(mpc.horizon), mpc.n_inputs_
         guess = self.guess()
         qp = mpc.condensed_qp(x, reference, margins, guess)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         shape = (qp.H.shape[0], qp.G.shape[0])
         if self._daqp is None or self._shape != shape or not mpc.linear_decoder_:
             self._daqp = daqp.Model()
@@ -357,7 +360,7 @@ class MPCSession:
         else:
             self._daqp = None  # cold start after a failure: the working set may be corrupt
             plan, fallback = self._fallback(qp)
-        solve_time = time.perf_counter() - t0
+        solve_time, solve_cpu_time = time.perf_counter() - t0, time.thread_time() - c0
         self._plan = plan
         x_pred = np.vstack([mpc.model_.decode(qp.z0),
                             (qp.x_free + qp.S @ plan.ravel()).reshape(Np, -1)])
@@ -365,7 +368,7 @@ class MPCSession:
             logger.debug("MPC step: solver status %s, fallback %s", status, fallback or "none")
         return MPCSolution(u=plan[0].copy(), plan=plan, x_pred=x_pred, status=status, solver_flag=int(flag),
                            fallback=fallback, relaxed=relaxed, max_slack=max_slack, solve_time=solve_time,
-                           iterations=iterations)
+                           solve_cpu_time=solve_cpu_time, iterations=iterations)
 
     def _fallback(self, qp: QPData) -> tuple[np.ndarray, str]:
         mpc = self.mpc

@@ -55,8 +55,9 @@ class Episode:
     t (T+1,); x (T+1, n) true states; y (T+1, n) measurements; u (T, m) applied inputs;
     reference (T+1, nt); margin (T, nc) the tightening of step 1 at every step; radius1 (T,) the
     tube's radius at step 1 (nan without a tube); x_pred1 (T, n) the one-step prediction;
-    solve_time (T,) s; status (T,) str; fallback (T,) str ("" = the solver's solution);
-    relaxed (T,) bool (soft QP needed a slack); violation (T+1, nc) ``a^T x - b`` of the true state.
+    solve_time, solve_cpu_time (T,) s (wall clock, CPU); status (T,) str; fallback (T,) str ("" = the
+    solver's solution); relaxed (T,) bool (soft QP needed a slack); violation (T+1, nc) ``a^T x - b``
+    of the true state.
     """
 
     t: np.ndarray
@@ -68,6 +69,7 @@ class Episode:
     radius1: np.ndarray
     x_pred1: np.ndarray
     solve_time: np.ndarray
+    solve_cpu_time: np.ndarray
     status: np.ndarray
     fallback: np.ndarray
     relaxed: np.ndarray
@@ -107,6 +109,7 @@ def run_episode(system, mpc, reference: np.ndarray, n_steps: int, dt: float, x0_
     radius1 = np.full(T, np.nan)
     x_pred1 = np.empty((T, n))
     solve_time = np.empty(T)
+    solve_cpu = np.empty(T)
     status = np.empty(T, dtype=object)
     fallback = np.empty(T, dtype=object)
     relaxed = np.zeros(T, dtype=bool)
@@ -123,7 +126,7 @@ def run_episode(system, mpc, reference: np.ndarray, n_steps: int, dt: float, x0_
         sol = session.step(y[k], ref_ext[k + 1:k + 1 + Np], mg)
         u[k] = sol.u
         x_pred1[k] = sol.x_pred[1]
-        solve_time[k], status[k] = sol.solve_time, sol.status
+        solve_time[k], solve_cpu[k], status[k] = sol.solve_time, sol.solve_cpu_time, sol.status
         fallback[k], relaxed[k] = sol.fallback, sol.relaxed
         with np.errstate(over="ignore", invalid="ignore"):
             nxt = rk4_step(system, k * dt, x[k], u[k], dt)
@@ -137,7 +140,8 @@ def run_episode(system, mpc, reference: np.ndarray, n_steps: int, dt: float, x0_
     A = mpc.con_A_
     violation = x @ A.T - mpc.con_b_[None, :]
     return Episode(t=np.arange(T + 1) * float(dt), x=x, y=y, u=u, reference=reference, margin=margin,
-                   radius1=radius1, x_pred1=x_pred1, solve_time=solve_time, status=status.astype(str),
+                   radius1=radius1, x_pred1=x_pred1, solve_time=solve_time, solve_cpu_time=solve_cpu,
+                   status=status.astype(str),
                    fallback=fallback.astype(str), relaxed=relaxed, violation=violation,
                    index=int(seed_seq.spawn_key[-1]) if seed_seq.spawn_key else 0)
 

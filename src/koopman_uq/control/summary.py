@@ -18,7 +18,8 @@ def summarise(episodes, track) -> dict:
     episodes_violating: episodes with ``a^T x_k - b > VIOLATION_TOL`` at some step k >= 1 (with a
     Clopper-Pearson 95% interval); steps_violating_fraction: the fraction of all steps k >= 1 that
     violate; worst_violation: the largest ``a^T x_k - b`` (0 when none is positive); rmse: over all
-    tracked states, steps and episodes; solve times: the QP solver(s) per step, in ms;
+    tracked states, steps and episodes; solve times: the QP solver(s) per step, in ms, wall clock
+    (``solve_time_*``: includes waiting for a core on a loaded machine) and CPU (``solve_cpu_time_*``);
     infeasible_steps: steps whose constraints could not be met as posed (hard: the solver proved
     infeasibility; soft: a positive slack was needed); fallback_steps: steps whose input is not the
     solver's solution (by kind in ``fallbacks``); solver_status: counts of the solver's status.
@@ -32,6 +33,7 @@ def summarise(episodes, track) -> dict:
     ep_bad = step_bad.any(axis=1)
     err = np.stack([e.x[1:, track] - e.reference[1:] for e in episodes])
     st = np.concatenate([e.solve_time for e in episodes]) * 1e3
+    sc = np.concatenate([e.solve_cpu_time for e in episodes]) * 1e3
     status = np.concatenate([e.status for e in episodes])
     fallback = np.concatenate([e.fallback for e in episodes])
     relaxed = np.concatenate([e.relaxed for e in episodes])
@@ -51,6 +53,8 @@ def summarise(episodes, track) -> dict:
         "solve_time_median_ms": float(np.median(st)),
         "solve_time_p99_ms": float(np.percentile(st, 99)),
         "solve_time_max_ms": float(np.max(st)),
+        "solve_cpu_time_median_ms": float(np.median(sc)),
+        "solve_cpu_time_p99_ms": float(np.percentile(sc, 99)),
         "infeasible_steps": int(np.sum((status == "infeasible") | relaxed)),
         "fallback_steps": int(np.sum(fallback != "")),
         "fallbacks": {str(k): int(v) for k, v in zip(*np.unique(fallback[fallback != ""], return_counts=True),
