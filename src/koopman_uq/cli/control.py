@@ -43,9 +43,9 @@ def _levels(text: str, name: str) -> tuple[float, ...]:
               help="Coverage level of a calibrated tube (and of the closed-loop calibration).")
 @click.option("--tighten-steps", type=click.IntRange(min=1), default=10, show_default=True,
               help="Horizon steps the tube covers (K); later steps hold the step-K margin.")
-@click.option("--calibrate-episodes", type=click.IntRange(min=0), default=0, show_default=True,
-              help="Closed-loop calibration: scale the tube by the split-conformal factor from this many "
-                   "extra episodes (0: the tube as certified).")
+@click.option("--calibrate-episodes", type=click.IntRange(min=0), default=50, show_default=True,
+              help="Closed-loop calibration: scale the tube by the split-conformal factor (at --level) from "
+                   "this many extra episodes of their own seed stream (0: the tube as certified).")
 @click.option("--episodes", type=click.IntRange(min=1), default=200, show_default=True)
 @click.option("--seconds", type=click.FloatRange(min=0, min_open=True), default=12.0, show_default=True,
               help="Length of each episode.")

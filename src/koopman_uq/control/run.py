@@ -50,7 +50,7 @@ class ControlSetup:
     tube: str | None = None
     level: float = 0.95
     tighten_steps: int = 10
-    calibrate_episodes: int = 0
+    calibrate_episodes: int = 50
     episodes: int = 200
     seconds: float = 12.0
     process_noise: tuple[float, ...] = (0.0,)

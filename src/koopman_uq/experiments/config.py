@@ -126,6 +126,7 @@ SCHEMA: dict[str, Any] = {
         "tube": (str, _nonempty),
         "level": (float, lambda v: 0 < v < 1),
         "tighten_steps": (int, _positive),
+        "calibrate_episodes": (int, _nonneg),
         "episodes": (int, _positive),
         "seconds": (float, _positive),
         "process_noise": (float, _nonneg),

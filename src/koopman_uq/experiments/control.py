@@ -20,7 +20,8 @@ def control_record(model, certificate, options: dict, input_sign: float = -1.0) 
     setup = ControlSetup(
         track=(o["track"],), reference=o["reference"], constraints=tuple(o["constraints"]),
         horizon=int(o["horizon"]), tube=o["tube"], level=float(o["level"]),
-        tighten_steps=int(o["tighten_steps"]), episodes=int(o["episodes"]), seconds=float(o["seconds"]),
+        tighten_steps=int(o["tighten_steps"]), calibrate_episodes=int(o["calibrate_episodes"]),
+        episodes=int(o["episodes"]), seconds=float(o["seconds"]),
         process_noise=(float(o["process_noise"]),), noise_states=tuple(o["noise_states"]),
         seed=int(o["seed"]), compare_plain=True)
     run = run_control(model, certificate, VanDerPol(input_sign=input_sign), setup)
