@@ -22,11 +22,17 @@ The matrices that depend only on (model, horizon) are built once in ``fit``; per
 linear term and the bounds change (and, for a nonlinear decoder, the linearised rows).
 
 Solver: DAQP (dual active set, dense), warm-started by keeping its workspace and working set from
-the previous step. Chosen by measurement (``benchmarks/control.py``, Van der Pol, EDMD N = 102):
-the issue's independent figures are DAQP 0.04 ms (Np = 30) / 0.49 ms (Np = 100) median per solve
-against OSQP warm-started 0.38 / 1.6 ms with a p99 of 119 ms on infeasible problems; an active-set
-method also returns an exact vertex solution and a definite infeasibility certificate, which the
-fallback logic branches on, where an ADMM solver returns an approximate iterate and a tolerance flag.
+the previous step. Chosen by measurement: the issue's independent figures are DAQP 0.04 ms (Np = 30)
+/ 0.49 ms (Np = 100) median per solve against OSQP warm-started 0.38 / 1.6 ms with a p99 of 119 ms on
+infeasible problems. Ours (``benchmarks/control.py --solvers``: the 1200 QPs of one closed-loop
+Van der Pol episode, EDMD N = 102, one constraint, wall clock on 2 shared cores at load 8-10):
+soft constraints, DAQP warm 0.020 / 0.13 ms median at Np = 30 / 100 (cold, one call per QP: 0.13 /
+36 ms: the warm start is what makes the long horizon cheap), OSQP warm-started (eps 1e-6) 1.2 / 79 ms
+with 191 / 494 of the 1200 not solved to tolerance; hard constraints with a margin that makes 21-26%
+of the QPs infeasible, DAQP 0.011 / 0.032 ms (it proves infeasibility exactly), OSQP 0.11 / 32 ms.
+OSQP's solutions differ from DAQP's by at most 3e-5 where both solve. An active-set method also
+returns an exact vertex solution and a definite infeasibility status, which the fallback logic
+branches on, where an ADMM solver returns an approximate iterate and a tolerance flag.
 
 Solver status is data: every step records it; a failed or infeasible solve is counted and replaced by
 a recorded fallback: the previous plan shifted by one step (if there is one), else the input that
