@@ -30,7 +30,8 @@ soft constraints, DAQP warm 0.020 / 0.13 ms median at Np = 30 / 100 (cold, one c
 36 ms: the warm start is what makes the long horizon cheap), OSQP warm-started (eps 1e-6) 1.2 / 79 ms
 with 191 / 494 of the 1200 not solved to tolerance; hard constraints with a margin that makes 21-26%
 of the QPs infeasible, DAQP 0.011 / 0.032 ms (it proves infeasibility exactly), OSQP 0.11 / 32 ms.
-OSQP's solutions differ from DAQP's by at most 3e-5 where both solve. An active-set method also
+OSQP's solutions differ from DAQP's by up to 3e-5 (hard) and 4e-3 (soft, Np = 100) where both
+solve. An active-set method also
 returns an exact vertex solution and a definite infeasibility status, which the fallback logic
 branches on, where an ADMM solver returns an approximate iterate and a tolerance flag.
 
