@@ -31,9 +31,9 @@ soft constraints, DAQP warm 0.020 / 0.13 ms median at Np = 30 / 100 (cold, one c
 with 191 / 494 of the 1200 not solved to tolerance; hard constraints with a margin that makes 21-26%
 of the QPs infeasible, DAQP 0.011 / 0.032 ms (it proves infeasibility exactly), OSQP 0.11 / 32 ms.
 OSQP's solutions differ from DAQP's by up to 3e-5 (hard) and 4e-3 (soft, Np = 100) where both
-solve. An active-set method also
-returns an exact vertex solution and a definite infeasibility status, which the fallback logic
-branches on, where an ADMM solver returns an approximate iterate and a tolerance flag.
+solve. An active-set method also returns an exact vertex solution and a definite infeasibility
+status, which the fallback logic branches on, where an ADMM solver returns an approximate iterate
+and a tolerance flag.
 
 Solver status is data: every step records it; a failed or infeasible solve is counted and replaced by
 a recorded fallback: the previous plan shifted by one step (if there is one), else the input that
