@@ -171,3 +171,14 @@ def test_bounded_measurement_noise_gives_sound_tubes_the_initial_box(fitted):
     np.testing.assert_allclose(cal.margins(x, plan).margins, TubeTightening(
         "conformal-path", level=0.8, steps=5).fit(model, cert, cons, 10).margins(x, plan).margins)
     assert "certify --noise-bound" in cal.label()
+
+
+def test_model_check_flags_a_model_of_another_system(fitted):
+    from koopman_uq.control.run import model_check
+
+    model, _ = fitted
+    box, ubox = (np.full(2, -0.5), np.full(2, 0.5)), (np.full(1, -1.0), np.full(1, 1.0))
+    right = model_check(model, VanDerPol(input_sign=-1.0), box, ubox)
+    wrong = model_check(model, VanDerPol(input_sign=1.0), box, ubox)
+    assert wrong["one_step_error_median"] > 10 * right["one_step_error_median"]
+    assert wrong["one_step_relative_error_median"] > 0.5 > right["one_step_relative_error_median"]
