@@ -29,14 +29,14 @@ calibration episodes has every window inside gamma times the tube (a statement a
 controller that produced the calibration episodes; the controller then deployed with gamma r differs
 from it, which is why its coverage is measured again on its own episodes and reported).
 
-Measured (Van der Pol, EDMD, x2 >= -0.4, process noise +-0.005 on x2, conformal-path at 95%;
-first 4 or 8 episodes of seed 0, while choosing K): with the tube of a certificate calibrated on the validation
-split (step-1 radius 0.087) and Np = 100, K = 100 / 30 / 10 gave a tracking RMSE 3.5 / 1.29 / 1.19 times
-the plain controller's, none of 4 episodes violating in each; closed-loop calibration on 20 episodes
-then gave gamma = 0.54 and 1.09 times, 0 of 8 violating, every window covered. The default
-certificate (1000 x 700-step simulated calibration, half square waves) has a step-1 radius of
-0.16-0.24: the open-loop tube's scale is set by long open-loop horizons the loop never runs, which is
-what the closed-loop factor corrects.
+Measured (Van der Pol, EDMD, x2 >= -0.4, process noise +-0.005 on x2, conformal-path at 95%; the
+first 4 or 8 episodes of seed 0, while choosing K): with the tube of a certificate calibrated on the
+validation split (step-1 radius 0.087) and Np = 100, K = 100 / 30 / 10 gave a tracking RMSE 3.5 /
+1.29 / 1.19 times the plain controller's, none of 4 episodes violating in each; closed-loop
+calibration on 20 episodes then gave gamma = 0.54 and 1.09 times, 0 of 8 violating, every window
+covered. The default certificate (1000 x 700-step simulated calibration, half square waves) has a
+step-1 radius of 0.16-0.24: the open-loop tube's scale is set by long open-loop horizons the loop
+never runs, which is what the closed-loop factor corrects.
 """
 
 from __future__ import annotations
