@@ -110,15 +110,16 @@ def _box(box, size: int, default, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 def model_check(model, system, x0_box, input_box, seed: int = 0, n: int = 256) -> dict:
     """One-step prediction of the model against the true system at states and inputs drawn from the
-    boxes: the median error relative to the step's own size (large: the model is not of this system,
-    e.g. a different Van der Pol input sign)."""
+    boxes: the median of the error beyond the model's own reconstruction error, relative to the step's
+    size (large: the model is not of this system, e.g. a different Van der Pol input sign)."""
     rng = np.random.default_rng(seed)
     x = rng.uniform(x0_box[0], x0_box[1], size=(n, system.n_states))
     u = rng.uniform(input_box[0], input_box[1], size=(n, system.n_inputs))
     nxt = rk4_step(system, 0.0, x, u, model.dt_)
     pred = model.decode(model.lift(x) @ model.A_.T + u @ model.B_.T)
     err = np.linalg.norm(pred - nxt, axis=1)
-    rel = err / np.maximum(np.linalg.norm(nxt - x, axis=1), 1e-12)
+    recon = np.linalg.norm(model.decode(model.lift(nxt)) - nxt, axis=1)
+    rel = np.maximum(err - recon, 0.0) / np.maximum(np.linalg.norm(nxt - x, axis=1), 1e-12)
     out = {"one_step_error_median": float(np.median(err)),
            "one_step_relative_error_median": float(np.median(rel))}
     if out["one_step_relative_error_median"] > 0.5:
