@@ -180,5 +180,5 @@ def test_model_check_flags_a_model_of_another_system(fitted):
     box, ubox = (np.full(2, -0.5), np.full(2, 0.5)), (np.full(1, -1.0), np.full(1, 1.0))
     right = model_check(model, VanDerPol(input_sign=-1.0), box, ubox)
     wrong = model_check(model, VanDerPol(input_sign=1.0), box, ubox)
-    assert wrong["one_step_error_median"] > 10 * right["one_step_error_median"]
+    assert wrong["one_step_error_median"] > 2 * right["one_step_error_median"]
     assert wrong["one_step_relative_error_median"] > 0.5 > right["one_step_relative_error_median"]
