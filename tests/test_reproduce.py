@@ -66,6 +66,16 @@ def test_quick_run_writes_the_run_folder(quick_run):
     assert not list(out.parent.glob("run.partial-*"))
 
 
+def test_quick_run_has_the_noise_section(quick_run):
+    out, _ = quick_run
+    noise = _results(out)["noise"]
+    assert noise["sigma"] == 0.02 and set(noise["fits"]) == {"lstsq", "tls"}
+    assert noise["fits"]["lstsq"]["rmse_from_clean_x0"] > 0
+    declared = noise["tubes"]["calibrated with the declared noise"]
+    assert 0 <= declared["path_coverage"] <= 1 and "TRUE state" in declared["assumption"]
+    assert "## Measurement noise (issue 11)" in (out / "report.md").read_text()
+
+
 def test_same_config_same_numbers(quick_run, tmp_path):
     """A second run of a subset of the quick configuration reproduces the first run's numbers exactly."""
     out, _ = quick_run
@@ -163,3 +173,21 @@ def test_quick_run_has_the_closed_loop_page(quick_run):
     assert "conformal-path tube (calibrated at level 0.95" in s["controller"]
     report = (out / "report.md").read_text()
     assert "## Closed loop: Koopman MPC with a tube-tightened constraint" in report
+
+
+def test_reproduce_calibrates_with_the_function_certify_uses(quick_run):
+    # `koopman-uq certify` without --calibration and `reproduce` draw calibration trajectories with one
+    # function (certify/calibration.py): same system, seed, count and length give the same record
+    from koopman_uq.certify.calibration import simulated_calibration
+    from koopman_uq.systems import VanDerPol
+
+    out, _ = quick_run
+    results = _results(out)
+    c = load_config(quick=True)
+    expected = simulated_calibration(VanDerPol(input_sign=c["data"]["input_sign"]), c["test"]["n_steps"],
+                                     seed=c["certify"]["calibration_seed"],
+                                     n_trajectories=c["certify"]["calibration_trajectories"]).record
+    assert results["calibration_data"] == expected
+    model_dir = results["models"]["edmd-r2logr"]["seeds"]["0"]["model_dir"]
+    cert = json.loads((out / model_dir / "certificate.json").read_text())
+    assert cert["splits"]["calibration_data"] == expected
