@@ -292,6 +292,17 @@ def test_extra_sections_run_as_tasks_into_results(tmp_path, monkeypatch):
     assert "off" not in results and "closed_loop/edmd-r2logr/seed0" in results["stages"]
 
 
+def test_quick_run_has_the_closed_loop_page(quick_run):
+    out, _ = quick_run
+    rec = _results(out)["control"]
+    assert rec["model"] == "edmd-r2logr" and rec["options"]["tube"] == "conformal-path"
+    s = rec["summary"]
+    assert s["episodes"] == 2 and s["plain"]["episodes"] == 2 and "rmse_ratio_vs_plain" in s
+    assert "conformal-path tube (calibrated at level 0.95" in s["controller"]
+    report = (out / "report.md").read_text()
+    assert "## Closed loop: Koopman MPC with a tube-tightened constraint" in report
+
+
 def test_reproduce_calibrates_with_the_function_certify_uses(quick_run):
     # `koopman-uq certify` without --calibration and `reproduce` draw calibration trajectories with one
     # function (certify/calibration.py): same system, seed, count and length give the same record

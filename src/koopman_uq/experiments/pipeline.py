@@ -424,9 +424,17 @@ def _noise_section(config: dict):
     return noise_section(config)
 
 
+def _control_section(config: dict, spec, seed: int, model, cert) -> dict:
+    from koopman_uq.experiments.control import control_record
+
+    return control_record(model, cert, config["control"], input_sign=config["data"]["input_sign"])
+
+
 # --- hooks: the extra sections of other issues, one line each (``SECTIONS.append(Section(...))``) ---
 SECTIONS: list[Section] = []
 SECTIONS.append(Section("noise", _noise_section, enabled=lambda c: c["noise"]["enabled"]))  # issue 11
+SECTIONS.append(Section("control", _control_section, enabled=lambda c: c["control"]["enabled"], model=True,
+                        select=lambda spec: spec.kind == "edmd"))  # issue 12: the closed-loop page
 # --- end of hooks ---
 
 
