@@ -261,7 +261,10 @@ def test_a_lost_task_is_a_failed_stage_and_so_are_its_dependents(tmp_path, monke
     c["evaluation"].update(enabled=True, n_trajectories=2)
     result = run_reproduction(c, tmp_path / "run", workers=1)
     stages = {f["stage"]: f["error"] for f in result.failures}
-    assert set(stages) == {"certify/edmd-r2logr/seed0", "evaluation/edmd-r2logr/seed0"}
+    # the certificate's dependents: its evaluation (and the control page where the config has one)
+    assert {"certify/edmd-r2logr/seed0", "evaluation/edmd-r2logr/seed0"} <= set(stages)
+    assert set(stages) <= {"certify/edmd-r2logr/seed0", "evaluation/edmd-r2logr/seed0",
+                           "control/edmd-r2logr/seed0"}
     assert all("task lost: MemoryError: worker killed" in e for e in stages.values())
     results = _results(result.path)
     assert results["models"]["edmd-r2logr"]["seeds"]["0"]["status"] == "ok"

@@ -291,6 +291,7 @@ def run_reproduction(config: dict, out: str | os.PathLike, progress: Progress | 
         manifest.update({
             "environment": environment(),  # again: torch's thread count is known once it is imported
             "engine": graph.engine_info,
+            "section_timings": graph.section_timings,
             "seeds": graph.seeds_record(),
             "stages": ledger.status,
             "timings_s": ledger.timings,
@@ -470,6 +471,7 @@ class _Graph:
         self.specs = model_specs(config)
         self.ledger = _Ledger()
         self.order: list[str] = []  # stage names in the graph's order
+        self.section_timings: dict[str, dict] = {}
         self.outcomes: dict[str, StageOutcome] = {}  # without values (those are written or passed on)
         self.fit_info: dict[str, dict] = {}
         self.arrays: dict[str, np.ndarray] = {}
@@ -663,11 +665,16 @@ class _Graph:
                 results[key] = o.record
         for name in self.order:  # the sections, in the graph's order
             key, o = name.split("/", 1)[0], self.outcomes[name]
-            if any(key == s.key for s in SECTIONS):
+            if any(key == s.key for s in SECTIONS) and o.status != st.SKIPPED:
                 rest = name.split("/")
                 where = {"model": rest[1], "seed": int(rest[2][4:])} if len(rest) == 3 else {}
-                results[key] = ({**where, **o.record} if o.ok and isinstance(o.record, dict) else
-                                o.record if o.ok else {**where, "status": o.status, "error": o.error})
+                record = ({**where, **o.record} if o.ok and isinstance(o.record, dict) else
+                          o.record if o.ok else {**where, "status": o.status, "error": o.error})
+                # results.json stays a function of the configuration and the seeds: timings go to the
+                # manifest (section_timings), from where the report puts them back
+                results[key], timings = st.split_timings(record)
+                if timings:
+                    self.section_timings[key] = timings
         results["stages"] = {k: dict(v) for k, v in self.ledger.status.items()}
         results["failures"] = self.ledger.failures
         return results
@@ -693,7 +700,8 @@ class _Graph:
         self._write_results()
         write_json(self.folder / "manifest.json", jsonable({
             **json.loads((self.folder / "manifest.json").read_text(encoding="utf-8")),
-            "engine": self.engine_info, "stages": self.ledger.status, "timings_s": self.ledger.timings,
+            "engine": self.engine_info, "section_timings": self.section_timings,
+            "stages": self.ledger.status, "timings_s": self.ledger.timings,
             "cpu_timings_s": self.ledger.cpu_timings, "stage_totals_s": self.ledger.totals(),
             "load_average": {"start": None, "end": _load()}, "seeds": self.seeds_record(),
             "wall_s": round(time.perf_counter() - self.t_start, 3)}))

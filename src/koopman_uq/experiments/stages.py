@@ -399,6 +399,38 @@ def _without_timings(obj):
     return obj
 
 
+def _volatile(key: str) -> bool:
+    k = key.lower()
+    return "time" in k or k.endswith("_s") or k.endswith("_ms")
+
+
+def split_timings(obj):
+    """``(obj without its wall-clock fields, those fields)``, nested alike: a record for results.json
+    and its timings for manifest.json (a field is a timing if its name has "time" or ends in _s/_ms)."""
+    if not isinstance(obj, dict):
+        return obj, None
+    clean, timings = {}, {}
+    for k, v in obj.items():
+        if _volatile(str(k)) and not isinstance(v, dict):
+            timings[k] = v
+            continue
+        c, t = split_timings(v)
+        clean[k] = c
+        if t:
+            timings[k] = t
+    return clean, timings
+
+
+def with_timings(record, timings):
+    """Inverse of `split_timings`: the record with its timings put back (for rendering)."""
+    if not isinstance(record, dict) or not isinstance(timings, dict):
+        return record
+    out = dict(record)
+    for k, v in timings.items():
+        out[k] = with_timings(out[k], v) if isinstance(v, dict) and k in out else v
+    return out
+
+
 def check_keywords(fn, keywords: dict, where: str) -> None:
     """ConfigError naming ``where`` if ``keywords`` holds a name ``fn`` does not accept."""
     sig = inspect.signature(fn)

@@ -250,9 +250,11 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["What each set guarantees, and under which assumption:", ""]
         out += [f"- **{k}**: {a}" for k, a in assumptions.items()] + [""]
 
+    from koopman_uq.experiments.stages import with_timings
     from koopman_uq.report.noise import noise_markdown
 
-    out += noise_markdown(results.get("noise"))  # --- hook: issue 11's noise section ---
+    noise_timings = (manifest.get("section_timings") or {}).get("noise")
+    out += noise_markdown(with_timings(results.get("noise"), noise_timings))  # --- hook: issue 11 ---
 
     # deviations
     out += ["## Deviations from the paper, and why", ""]
@@ -269,10 +271,12 @@ def render_report(run_dir: str | os.PathLike) -> str:
         out += ["Sets that provably do not exist for a model (a finding, not a failure of the run):", ""]
         out += [f"- `{k}`: {s.get('error')}" for k, s in no_set] + [""]
 
-    if results.get("control"):  # issue 12: the closed-loop page
+    if (results.get("control") or {}).get("summary"):  # issue 12: the closed-loop page (failed: see Failures)
+        from koopman_uq.experiments.stages import with_timings
         from koopman_uq.report.control import render_control_section
 
-        out += render_control_section(results["control"])
+        timings = (manifest.get("section_timings") or {}).get("control")
+        out += render_control_section(with_timings(results["control"], timings))
 
     # failures
     out += ["## Failures", ""]
