@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
 import click
 import numpy as np
 
@@ -83,3 +86,29 @@ def parse_x0_bound(text: str, n: int) -> np.ndarray:
     if np.any(values < 0):
         raise ConfigError(f"--x0-bound {text!r}: half-widths must be >= 0 (e.g. 0.02)")
     return np.broadcast_to(values, (n,)).copy()
+
+
+@contextmanager
+def progress_bar(enabled: bool, desc: str, unit: str) -> Iterator[Callable[[int, int, str], None] | None]:
+    """A ``progress(n_done, n_total, message)`` callback drawing a tqdm bar on stderr (None when not
+    ``enabled``); the bar is closed on leaving, also on error."""
+    if not enabled:
+        yield None
+        return
+    from tqdm import tqdm
+
+    bar = None
+
+    def callback(n_done: int, n_total: int, message: str) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=n_total, desc=desc, unit=unit, leave=False)
+        bar.total = n_total
+        bar.set_postfix_str(message, refresh=False)
+        bar.update(n_done - bar.n)
+
+    try:
+        yield callback
+    finally:
+        if bar is not None:
+            bar.close()

@@ -63,7 +63,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
     """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
     from koopman_uq.certify import calibration as calib
     from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
-    from koopman_uq.cli._common import parse_levels
+    from koopman_uq.cli._common import parse_levels, progress_bar
     from koopman_uq.data import TrajectorySet
     from koopman_uq.models import load_model
     from koopman_uq.noise import measurement_noise
@@ -88,25 +88,10 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
                                     seed=calibration_seed, n_trajectories=calibration_trajectories,
                                     data_name=str(data_path))
 
-    bar = None
-    callback = None
-    if progress:
-        from tqdm import tqdm
-
-        def callback(n_done, n_total, message):
-            nonlocal bar
-            if bar is None:
-                bar = tqdm(total=n_total, desc="certify", unit="step", leave=False)
-            bar.total = n_total
-            bar.set_postfix_str(message)
-            bar.update(n_done - bar.n)
-    try:
+    with progress_bar(progress, "certify", "step") as callback:
         cert = certify(model, train, validation=validation, calibration=cal.data,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
                        progress=callback, calibration_record=cal.record, noise=noise)
-    finally:
-        if bar is not None:
-            bar.close()
     cert.save(model_dir)
     click.echo(summary(cert, model_dir / CERTIFICATE_JSON))
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from koopman_uq.cli._common import parse_box, parse_levels, parse_params
+from koopman_uq.cli._common import parse_box, parse_levels, parse_params, progress_bar
 
 RUN_TOOL = "koopman-uq control"
 
@@ -105,22 +105,8 @@ def command(model_dir, system, param_items, input_sign, reference, track, q, r, 
         x0_box=x0, input_box=ubox, soft=soft,
         penalty=penalty, seed=seed, compare_plain=compare_plain)
 
-    bar = None
-    callback = None
-    if progress:
-        from tqdm import tqdm
-
-        def callback(n_done, n_total, message):
-            nonlocal bar
-            if bar is None:
-                bar = tqdm(total=n_total, desc="control", unit="episode", leave=False)
-            bar.set_postfix_str(message)
-            bar.update(n_done - bar.n)
-    try:
+    with progress_bar(progress, "control", "episode") as callback:
         run = run_control(model, cert, sys_, setup, progress=callback)
-    finally:
-        if bar is not None:
-            bar.close()
     from koopman_uq.control.artifacts import write_run
 
     write_run(run, out_dir, setup, command_line=None, tool=RUN_TOOL)

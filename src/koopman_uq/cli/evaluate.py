@@ -36,7 +36,7 @@ def command(model_dir, data_path, truth_path, x0_bound, methods, level, threshol
             progress) -> None:
     """Evaluate the certified tubes of MODEL on DATA against the true states; write OUT (JSON)."""
     from koopman_uq.certify.certificate import load_certificate
-    from koopman_uq.cli._common import parse_x0_bound
+    from koopman_uq.cli._common import parse_x0_bound, progress_bar
     from koopman_uq.data import TrajectorySet
     from koopman_uq.evaluation import evaluate_tubes
     from koopman_uq.exceptions import ConfigError, DimensionError
@@ -67,24 +67,10 @@ def command(model_dir, data_path, truth_path, x0_bound, methods, level, threshol
         raise ConfigError(f"method(s) {unknown} are not in the certificate (fitted: {sorted(cert.methods)}); "
                           "choose from those or re-run `koopman-uq certify --method NAME`")
 
-    bar = None
-    callback = None
-    if progress:
-        from tqdm import tqdm
-
-        def callback(n_done, n_total, message):
-            nonlocal bar
-            if bar is None:
-                bar = tqdm(total=n_total, desc="evaluate", unit="traj", leave=False)
-            bar.set_postfix_str(message, refresh=False)
-            bar.update(n_done - bar.n)
-    try:
+    with progress_bar(progress, "evaluate", "traj") as callback:
         table = evaluate_tubes(model, {n: cert.methods[n] for n in names}, data, truth=truth,
                                x0_bound=bound, level=level, threshold=threshold, progress=callback,
                                model_name=model_dir.name)
-    finally:
-        if bar is not None:
-            bar.close()
     doc = table.summary()
     data_noise = noise_from_data(data)
     doc.update(model=str(model_dir), data=str(data_path), level=level,
