@@ -34,11 +34,10 @@ def add_measurement_noise(data: TrajectorySet, rng: np.random.Generator, std=Non
         raise ConfigError("give exactly one of noise std (--noise-std) and noise bound (--noise-bound)")
     if data.x_true is not None:
         raise ConfigError("the data already carry measurement noise (x_true is set); add noise to clean data")
+    from koopman_uq.noise import measurement_noise  # the one noise model (it imports this package)
+
     n = data.n_states
-    if std is not None:
-        level, key = noise_vector(std, n, "noise_std"), "noise_std"
-        noise = rng.standard_normal(data.x.shape) * level
-    else:
-        level, key = noise_vector(bound, n, "noise_bound"), "noise_bound"
-        noise = rng.uniform(-level, level, size=data.x.shape)
+    key = "noise_std" if std is not None else "noise_bound"
+    level = noise_vector(std if std is not None else bound, n, key)
+    noise = measurement_noise(std=std, bound=bound, n_states=n).sample(rng, data.x.shape[:-1])
     return data._replace(x=data.x + noise, x_true=data.x, noise={**data.noise, key: level})
