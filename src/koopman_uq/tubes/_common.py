@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -74,6 +75,22 @@ class StateCache:
 
 
 FITTED_STATES = StateCache()
+
+
+def cached_fit(method, train, calibration, fit) -> None:
+    """Fit ``method`` by ``fit(train, calibration)``, or restore its state from `FITTED_STATES` when a
+    fit with the same class, options and data was made in this process (a model-free tube does not
+    depend on the model), and set ``fit_time_s_``. ``method`` needs ``state``/``from_state``."""
+    t0 = time.perf_counter()
+    key = fit_key(method, train, calibration)
+    state = FITTED_STATES.get(key)
+    if state is not None:
+        method.__dict__.update(type(method).from_state(*state).__dict__)
+        method.fit_time_s_ = time.perf_counter() - t0
+        return
+    fit(train, calibration)
+    method.fit_time_s_ = time.perf_counter() - t0
+    FITTED_STATES.put(key, method.state())
 
 
 def fit_key(method, *datasets) -> str:

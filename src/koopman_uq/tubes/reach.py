@@ -55,7 +55,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
-from koopman_uq.tubes._common import FITTED_STATES, AssumptionCheck, fit_key
+from koopman_uq.tubes._common import AssumptionCheck, cached_fit
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
@@ -228,18 +228,8 @@ class ReachTube(AbstractTubeMethod):
         The tube describes the true system, not ``model``: a fit on the same data and options (e.g.
         for every model of a reproduction) is reused from a small cache.
         """
-        t0 = time.perf_counter()
+        cached_fit(self, train, calibration, self._fit)
         self._fp = None
-        key = fit_key(self, train, calibration)
-        state = FITTED_STATES.get(key)
-        if state is not None:
-            self.__dict__.update(type(self).from_state(*state).__dict__)
-            self._fp = None
-            self.fit_time_s_ = time.perf_counter() - t0
-            return self
-        self._fit(train, calibration)
-        self.fit_time_s_ = time.perf_counter() - t0
-        FITTED_STATES.put(key, self.state())
         return self
 
     def _fit(self, train, calibration) -> None:

@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import time
 from collections import OrderedDict
 
 import numpy as np
@@ -84,7 +83,7 @@ from koopman_uq.bounds.lifting import check_box
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
-from koopman_uq.tubes._common import FITTED_STATES, AssumptionCheck, fit_key
+from koopman_uq.tubes._common import AssumptionCheck, cached_fit
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 from koopman_uq.tubes.partition import KDPartition, kd_partition
 from koopman_uq.tubes.reach import features
@@ -180,13 +179,12 @@ class KDReachTube(AbstractTubeMethod):
         The tube describes the true system, not ``model`` (which is ignored): a fit on the same data
         and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
-        t0 = time.perf_counter()
-        key = fit_key(self, train, calibration)
-        state = FITTED_STATES.get(key)
-        if state is not None:
-            self.__dict__.update(type(self).from_state(*state).__dict__)
-            self.fit_time_s_ = time.perf_counter() - t0
-            return self
+        cached_fit(self, train, calibration, self._fit)
+        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves,
+                    self.margin_, self.margin_source_, self.fit_time_s_)
+        return self
+
+    def _fit(self, train, calibration) -> None:
         if int(self.rebox_every) < 1:
             raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
         p = train.pairs()
@@ -218,11 +216,6 @@ class KDReachTube(AbstractTubeMethod):
             self.margin_source_ += (f"; pool {self.pool_:g} (of {list(pools)}: the smaller validated "
                                     "residual boxes on the held-out pairs)")
         self._prepare()
-        self.fit_time_s_ = time.perf_counter() - t0
-        FITTED_STATES.put(key, self.state())
-        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves,
-                    self.margin_, self.margin_source_, self.fit_time_s_)
-        return self
 
     def _leaf_models(self, p, F, pool: float):
         """Per leaf: the model ``theta (L, n_feat, n)`` and its residual box (offsets ``(L, n)``, frames
