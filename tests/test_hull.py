@@ -16,13 +16,13 @@ def _small_system(seed=0, N=2):
     return A, B, rng
 
 
-@pytest.mark.parametrize("fast", [False, True])
-def test_support_table_equals_brute_force_enumeration(fast):
+@pytest.mark.parametrize(("fast", "prune"), [(False, False), (True, False), (True, True)])
+def test_support_table_equals_brute_force_enumeration(fast, prune):
     A, _, rng = _small_system(0, N=3)
     W = rng.normal(size=(5, 3)) * 0.1
     G0 = rng.normal(size=(4, 3))
     K = 5
-    hi, lo = hull_support_table(A, G0, W, K, fast=fast, want_min=True, block=2)
+    hi, lo = hull_support_table(A, G0, W, K, fast=fast, want_min=True, block=2, prune=prune)
     for k in range(1, K + 1):
         # all 5^k vertex sequences: the max of a linear functional over R_k is at a vertex sequence
         best_hi = np.full(4, -np.inf)
@@ -34,7 +34,7 @@ def test_support_table_equals_brute_force_enumeration(fast):
             v = G0 @ e
             best_hi = np.maximum(best_hi, v)
             best_lo = np.minimum(best_lo, v)
-        tol = 1e-5 if fast else 1e-12
+        tol = 1e-5 if fast and not prune else 1e-12
         assert np.all(hi[k] >= best_hi - 1e-14) and np.all(lo[k] <= best_lo + 1e-14)  # sound
         np.testing.assert_allclose(hi[k], best_hi, atol=tol)  # and exact
         np.testing.assert_allclose(lo[k], best_lo, atol=tol)

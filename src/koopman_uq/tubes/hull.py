@@ -50,6 +50,7 @@ from koopman_uq.tubes._common import (
     norm_bound_from_support,
 )
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.tubes.support import cluster_points, support_max_min
 
 logger = logging.getLogger(__name__)
 
@@ -59,12 +60,14 @@ ASSUMPTION = ("every true one-step lifted residual lies in the convex hull of th
 
 
 def hull_support_table(Phi: np.ndarray, G0: np.ndarray, W: np.ndarray, n_steps: int, *,
-                       block: int = 64, fast: bool = True, want_min: bool = False):
+                       block: int = 64, fast: bool = True, want_min: bool = False, prune: bool = True):
     """Exact support of ``R_k = sum_{i<k} Phi^i conv(W)`` in the directions ``G0 (q, N)``.
 
     Returns ``hi (n_steps+1, q)`` with ``hi[k, r] = max_{e in R_k} G0[r] @ e`` (and ``lo``, the min,
-    if ``want_min``; else None). ``hi[0] = 0`` (e_0 = 0). With ``fast`` the products are float32,
-    rounded outward (see `max_products`): the result is then an upper bound within ~1e-6 relative.
+    if ``want_min``; else None). ``hi[0] = 0`` (e_0 = 0). With ``prune`` the maxima come from the
+    branch and bound of `tubes.support` (float64, rounded outward: an upper bound within ~1e-15
+    relative, 10-20x faster on a model's residuals); else by enumerating every residual, with ``fast``
+    in float32 rounded outward (see `max_products`: within ~1e-6 relative) or in plain float64.
     """
     Phi = np.asarray(Phi, dtype=float)
     G = np.asarray(G0, dtype=float)
@@ -73,14 +76,27 @@ def hull_support_table(Phi: np.ndarray, G0: np.ndarray, W: np.ndarray, n_steps: 
         raise DimensionError(f"Phi {Phi.shape}, directions {G.shape} and residuals {W.shape} do not match")
     hi = np.zeros((n_steps + 1, q))
     lo = np.zeros((n_steps + 1, q)) if want_min else None
+    clusters = cluster_points(W) if prune else None
+    active = None
     i = 0
     while i < n_steps:
         b = min(block, n_steps - i)
         rows = np.empty((b, q, N))
         for s in range(b):  # g_{i+s} = g_{i+s-1} Phi (rows are directions)
             rows[s] = G
-            G = G @ Phi
-        mx, mn = max_products(rows.reshape(b * q, N), W, fast=fast, want_min=want_min)
+            with np.errstate(over="ignore", invalid="ignore"):
+                G = G @ Phi
+        rows = rows.reshape(b * q, N)
+        if clusters is None:
+            mx, mn = max_products(rows, W, fast=fast, want_min=want_min)
+        else:
+            mx, mn, active = support_max_min(clusters, rows, want_min=want_min, active=active)
+            bad = ~np.all(np.isfinite(rows), axis=1)  # overflowed powers of Phi: as the enumeration does
+            if bad.any():
+                bmx, bmn = max_products(rows[bad], W, fast=fast, want_min=want_min)
+                mx[bad] = bmx
+                if want_min:
+                    mn[bad] = bmn
         hi[i + 1:i + b + 1] = mx.reshape(b, q)
         if want_min:
             lo[i + 1:i + b + 1] = mn.reshape(b, q)
@@ -126,7 +142,13 @@ class HullTube(AbstractTubeMethod):
         Directions on the circle for 2-D states (the 2-norm factor is ``1/cos(pi/K)``); other state
         dimensions use the coordinate box.
     fast : bool
-        float32 products with outward rounding (4x faster, sound) instead of float64.
+        Without ``prune``: float32 products with outward rounding (4x faster, sound) instead of float64.
+    prune : bool
+        Branch and bound over groups of residuals (`tubes.support`; the same maxima, 10-20x faster on
+        a model's residuals) instead of enumerating every residual in every direction.
+    r_max : float or None
+        The reconstruction error on the training states when the caller has it (`certify` does);
+        None: computed here.
     lipschitz_solver : str
         Passed to `lipschitz_certificate` for the Lipschitz alternative of a nonlinear decoder.
     block : int
@@ -137,12 +159,15 @@ class HullTube(AbstractTubeMethod):
     guarantee = SOUND
 
     def __init__(self, max_steps: int = 1000, n_directions: int = 16, fast: bool = True,
-                 lipschitz_solver: str = "auto", block: int = 64):
+                 lipschitz_solver: str = "auto", block: int = 64, prune: bool = True,
+                 r_max: float | None = None):
         self.max_steps = max_steps
         self.n_directions = n_directions
         self.fast = fast
         self.lipschitz_solver = lipschitz_solver
         self.block = block
+        self.prune = prune
+        self.r_max = r_max
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -157,21 +182,21 @@ class HullTube(AbstractTubeMethod):
         n = model.n_states_
         self.n_states_ = n
         self.linear_ = dec.n_hidden_layers == 0
-        self.r_max_ = reconstruction_error(model, train)
+        self.r_max_ = float(self.r_max) if self.r_max is not None else reconstruction_error(model, train)
         self.n_residuals_ = int(W.shape[0])
         self.out_dirs_, _ = directions(n, self.n_directions)
         Phi = model.A_
         if self.linear_:
             G0 = self.out_dirs_ @ dec.weights[0]  # d^T C e
             self.hi_, _ = hull_support_table(Phi, G0, W, int(self.max_steps), block=self.block,
-                                             fast=self.fast)
+                                             fast=self.fast, prune=bool(self.prune))
             self.lo_ = None
             self.lipschitz_ = float(np.linalg.norm(dec.weights[0], 2))
             self.w0_pinv_norm_ = float("nan")
         else:
             W0 = dec.weights[0]
             self.hi_, self.lo_ = hull_support_table(Phi, W0, W, int(self.max_steps), block=self.block,
-                                                    fast=self.fast, want_min=True)
+                                                    fast=self.fast, want_min=True, prune=bool(self.prune))
             self.lipschitz_ = _lipschitz(dec, self.lipschitz_solver)
             sv = np.linalg.svd(W0, compute_uv=False)
             full_rank = W0.shape[0] >= W0.shape[1] and sv[-1] > 1e-12 * sv[0]
@@ -280,6 +305,7 @@ class HullTube(AbstractTubeMethod):
         self._check()
         meta = {"name": self.name, "max_steps": int(self.max_steps), "n_directions": int(self.n_directions),
                 "fast": bool(self.fast), "lipschitz_solver": self.lipschitz_solver, "block": int(self.block),
+                "prune": bool(self.prune),
                 "n_states": int(self.n_states_), "linear": bool(self.linear_), "r_max": self.r_max_,
                 "n_residuals": self.n_residuals_, "lipschitz": self.lipschitz_,
                 "w0_pinv_norm": self.w0_pinv_norm_, "fit_time_s": self.fit_time_s_,
@@ -293,7 +319,8 @@ class HullTube(AbstractTubeMethod):
     @classmethod
     def from_state(cls, meta, arrays):
         obj = cls(max_steps=meta["max_steps"], n_directions=meta["n_directions"], fast=meta["fast"],
-                  lipschitz_solver=meta["lipschitz_solver"], block=meta["block"])
+                  lipschitz_solver=meta["lipschitz_solver"], block=meta["block"],
+                  prune=bool(meta.get("prune", False)))
         obj.n_states_ = int(meta["n_states"])
         obj.linear_ = bool(meta["linear"])
         obj.r_max_ = float(meta["r_max"])
