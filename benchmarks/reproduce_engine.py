@@ -27,7 +27,7 @@ RUN = """
 import sys
 from koopman_uq.experiments import load_config, run_reproduction
 config = load_config(sys.argv[1] or None, quick=sys.argv[4] == "1")
-kw = {} if sys.argv[3] == "baseline" else {"workers": int(sys.argv[3])}
+kw = {} if sys.argv[3] == "baseline" else {"workers": int(sys.argv[3].rsplit(":", 1)[-1])}
 run_reproduction(config, sys.argv[2], **kw)
 """
 
@@ -45,10 +45,11 @@ def run(label: str, config: str, out: Path, src: str | None, workers: str, quick
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     manifest = json.loads((out / "manifest.json").read_text())
-    totals: dict[str, float] = {}
-    for name, sec in manifest["timings_s"].items():
-        group = name.split("/", 1)[0]
-        totals[group] = totals.get(group, 0.0) + sec
+    totals: dict[str, float] = dict(manifest.get("stage_totals_s") or {})  # shared stages in their group
+    if not totals:
+        for name, sec in manifest["timings_s"].items():
+            group = name.split("/", 1)[0]
+            totals[group] = totals.get(group, 0.0) + sec
     return {"label": label, "wall": wall, "cpu": cpu, "peak_mib": after.ru_maxrss / 1024, "totals": totals,
             "failures": len(manifest.get("failures", []))}
 
@@ -60,15 +61,23 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="the [quick] sections (like reproduce --quick)")
+    ap.add_argument("--no-serial", action="store_true", help="skip this checkout's --workers 1 run")
+    ap.add_argument("--baseline-workers", type=int, default=None,
+                    help="run the baseline with --workers N (a baseline with the engine; default in-process)")
     args = ap.parse_args()
     print(f"load at start {os.getloadavg()}; cores {len(os.sched_getaffinity(0))}; "
           f"config {args.config or 'default'}")
-    variants = [("baseline (in-process)", args.baseline, "baseline"), ("engine --workers 1", None, "1"),
+    base = ("baseline (in-process)", args.baseline, "baseline") if args.baseline_workers is None else \
+        (f"baseline --workers {args.baseline_workers}", args.baseline, f"baseline:{args.baseline_workers}")
+    variants = [base, ("engine --workers 1", None, "1"),
                 (f"engine --workers {args.workers}", None, str(args.workers))]
+    if args.no_serial:
+        del variants[1]
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for label, src, workers in variants:
-            reps = [run(label, args.config, Path(tmp) / f"{workers}-{i}", src, workers, args.quick)
+            reps = [run(label, args.config, Path(tmp) / f"{workers.replace(':', '-')}-{i}", src, workers,
+                        args.quick)
                     for i in range(args.repeats)]
             med = {k: statistics.median(r[k] for r in reps) for k in ("wall", "cpu", "peak_mib")}
             results.append({**reps[0], **med})

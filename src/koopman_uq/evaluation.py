@@ -216,7 +216,8 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
                    *, times: Sequence[float] = REPORT_TIMES, threshold: float = HORIZON_THRESHOLD,
                    model_name: str | None = None, progress: Callable[[int, int, str], None] | None = None,
                    description: str = "", reanchor_steps: int | None = None, truth=None,
-                   x0_bound=None, level: float | None = None) -> EvaluationTable:
+                   x0_bound=None, level: float | None = None,
+                   propagations: Mapping[str, Sequence] | None = None) -> EvaluationTable:
     """Evaluate fitted tube methods along every trajectory of ``trajectories``.
 
     Parameters
@@ -233,6 +234,9 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
         against (default: ``trajectories.x_true`` where present, else ``trajectories.x``).
     x0_bound : None or ``(n,)`` half-widths: each method gets ``x0_set = Box(x[i, 0], x0_bound)``.
     level : coverage level asked of the methods that take one (calibrated tubes).
+    propagations : ``{name: [result per trajectory]}`` from `propagate_model_free` on these very
+        trajectories (and ``x0_bound``) with these very fitted methods: the model-free tubes' reach
+        sets computed once for every model (else each method propagates here).
     """
     t_all = time.perf_counter()
     if not isinstance(methods, Mapping):
@@ -244,6 +248,14 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
     B, T = U.shape[0], U.shape[1]
     Xt, truth_source = _truth(trajectories, truth)
     boxes = _initial_boxes(X[:, 0], x0_bound)
+    for name, results in (propagations or {}).items():
+        if name not in methods:  # e.g. a method that failed for this model
+            continue
+        if len(results) != B:
+            raise DimensionError(f"propagations[{name!r}] has {len(results)} entries for {B} trajectories; "
+                                 "pass propagate_model_free's output for these trajectories")
+        for i, result in enumerate(results):
+            methods[name].remember(X[i, 0], U[i], result, None if boxes is None else boxes[i])
     roll = model.predict(X[:, 0], U)
     err = np.linalg.norm(Xt - roll.x, axis=-1)  # (B, T+1), against the true states
     dt = float(model.dt_)
@@ -287,6 +299,18 @@ def evaluate_tubes(model, methods: Mapping[str, object] | Sequence[object], traj
                            times=tuple(float(t) for t in times), description=description,
                            time_s=time.perf_counter() - t_all, truth=truth_source,
                            x0_bound=None if boxes is None else tuple(float(v) for v in boxes[0].half_widths))
+
+
+def propagate_model_free(methods: Mapping[str, object], trajectories: TrajectorySet, idx=None,
+                         x0_bound=None) -> dict[str, list]:
+    """The reach sets of the model-free methods among ``methods`` (`tubes.base.AbstractModelFreeTube`)
+    along trajectories ``idx`` (default: all) of ``trajectories``: ``{name: [result per trajectory]}``
+    for `evaluate_tubes`'s ``propagations`` (they are the same for every model: compute them once)."""
+    X, U = trajectories.x, trajectories.u
+    idx = range(X.shape[0]) if idx is None else idx
+    boxes = _initial_boxes(X[:, 0], x0_bound)
+    return {name: [m.propagate(X[i, 0], U[i], None if boxes is None else boxes[i]) for i in idx]
+            for name, m in methods.items() if getattr(m, "model_free", False)}
 
 
 def _radii_part(method, model, X, U, Xt, roll, extras, idx: range) -> list:

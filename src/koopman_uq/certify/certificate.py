@@ -35,6 +35,7 @@ from koopman_uq.tubes.base import (
     TubeRadius,
     tube_method_class,
 )
+from koopman_uq.tubes.conformal import shared_predictions
 
 logger = logging.getLogger(__name__)
 
@@ -324,25 +325,26 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
                "lipschitz_solver": lipschitz_solver, "noise": noise}
     fitted, errors, info = {}, {}, {}
-    for name in names:
-        t0 = time.perf_counter()
-        try:
-            cls = tube_method_class(name)
-            method = _instantiate(cls, context).fit(model, train, calibration=cal)
-        except Exception as exc:  # noqa: BLE001 - a failing method is recorded, never fatal
-            errors[name] = f"{type(exc).__name__}: {exc}"
-            logger.warning("tube method %s failed: %s", name, errors[name])
-        else:
-            fitted[name] = method
-            guarantee = getattr(method, "guarantee", getattr(cls, "guarantee", SOUND))
-            assumption = getattr(method, "assumption", "")
-            info[name] = {"guarantee": guarantee, "assumption": assumption if isinstance(assumption, str)
-                          else "", "fit_time_s": time.perf_counter() - t0}
-            held = _heldout_use(method, guarantee, cal)
-            if held is not None:
-                info[name]["held_out"] = held
-        timings[f"method_{name}_s"] = time.perf_counter() - t0
-        tick(f"tube method {name}")
+    with shared_predictions():  # the conformal tubes predict the calibration data once
+        for name in names:
+            t0 = time.perf_counter()
+            try:
+                cls = tube_method_class(name)
+                method = _instantiate(cls, context).fit(model, train, calibration=cal)
+            except Exception as exc:  # noqa: BLE001 - a failing method is recorded, never fatal
+                errors[name] = f"{type(exc).__name__}: {exc}"
+                logger.warning("tube method %s failed: %s", name, errors[name])
+            else:
+                fitted[name] = method
+                guarantee = getattr(method, "guarantee", getattr(cls, "guarantee", SOUND))
+                assumption = getattr(method, "assumption", "")
+                info[name] = {"guarantee": guarantee, "assumption": assumption if isinstance(assumption, str)
+                              else "", "fit_time_s": time.perf_counter() - t0}
+                held = _heldout_use(method, guarantee, cal)
+                if held is not None:
+                    info[name]["held_out"] = held
+            timings[f"method_{name}_s"] = time.perf_counter() - t0
+            tick(f"tube method {name}")
 
     sound = [n for n in fitted if info[n]["guarantee"] == SOUND]
     if default_method is not None:

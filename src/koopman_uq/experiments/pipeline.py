@@ -56,6 +56,12 @@ from koopman_uq.io import atomic_write, write_json, write_text
 logger = logging.getLogger(__name__)
 
 RUN_MARKER = "koopman-uq reproduce"  # manifest["tool"]: identifies a folder we may replace
+# The model-free tubes (the reach tubes: they ignore the model) are fitted once for all models, and
+# their reach sets along the held-out trajectories are computed once, in parts of REACH_PART
+# trajectories (a fixed size: the stages, hence results.json, do not depend on the workers); their
+# times count in the certify and evaluation totals of the manifest
+MODEL_FREE, REACH_SETS, REACH_PART = "model_free_tubes", "reach_sets", 5
+_TOTAL_OF = {MODEL_FREE: "certify", REACH_SETS: "evaluation"}
 RESULTS_SCHEMA = 1
 Progress = Callable[[int, int, str], None]
 
@@ -241,6 +247,7 @@ class _Ledger:
         out: dict[str, float] = {}
         for name, sec in self.timings.items():
             group = name.split("/", 1)[0]
+            group = _TOTAL_OF.get(group, group)
             out[group] = round(out.get(group, 0.0) + sec, 3)
         return out
 
@@ -331,7 +338,8 @@ def _validate_options(config: dict) -> None:
             from koopman_uq.evaluation import evaluate_tubes
         except ImportError:
             return
-        reserved = {"model", "methods", "trajectories", "times", "model_name"} & set(e["options"])
+        reserved = {"model", "methods", "trajectories", "times", "model_name", "propagations"} \
+            & set(e["options"])
         if reserved:
             raise ConfigError(f"evaluation.options may not set {sorted(reserved)}: the pipeline "
                               "sets them; remove them from the config")
@@ -359,21 +367,31 @@ def _fit_task(spec, seed, data, test, config, progress=None, pretrained=None):
                         pretrained, failed_record=lambda e: {"status": st.FAILED, "error": e})
 
 
-def _certify_task(spec, seed, fit, data, calibration, test, config):
+def _model_free_task(config, data, calibration, test):
+    return st.run_stage(MODEL_FREE, st.model_free_stage, config, data, calibration, test)
+
+
+def _reach_sets_task(name, shared, heldout, idx, config):
+    if not shared.ok or not heldout.ok:
+        return st.skipped(name, "no shared model-free tubes" if not shared.ok else "no held-out trajectories")
+    return st.run_stage(name, st.reach_sets_stage, shared, heldout, idx, config)
+
+
+def _certify_task(spec, seed, fit, data, calibration, test, config, shared=None):
     name = f"certify/{spec.name}/seed{seed}"
     if not fit.ok:
         reason = "the model's fit failed"
         return st.skipped(name, reason, record={"seed": seed, "status": st.FAILED, "error": reason})
-    return st.run_stage(name, st.certify_stage, spec, seed, fit, data, calibration, test, config,
+    return st.run_stage(name, st.certify_stage, spec, seed, fit, data, calibration, test, config, shared,
                         failed_record=lambda e: {"seed": seed, "status": st.FAILED, "error": e})
 
 
-def _evaluate_task(spec, seed, fit, cert, heldout, config):
+def _evaluate_task(spec, seed, fit, cert, heldout, config, *reach_sets):
     name = f"evaluation/{spec.name}/seed{seed}"
     if not cert.ok or not heldout.ok:
         reason = "no certificate for this model" if not cert.ok else "no held-out trajectories"
         return st.skipped(name, reason, record={"seed": seed, "status": st.SKIPPED, "error": reason})
-    return st.run_stage(name, st.evaluate_stage, spec, seed, fit, cert, heldout, config,
+    return st.run_stage(name, st.evaluate_stage, spec, seed, fit, cert, heldout, config, reach_sets,
                         failed_record=lambda e: {"seed": seed, "status": st.FAILED, "error": e})
 
 
@@ -545,6 +563,19 @@ class _Graph:
                                      cc["calibration_seed"], key="calibration_data", priority=1000)
             tasks.append(calibration)
             order.append("calibration_data")
+        shared, reach_sets = None, []
+        if any_cert and st.model_free_names(c):
+            # before the short fits, after the long ones have started (they are the critical path)
+            shared = eng.submit(_model_free_task, c, data, calibration, test, key=MODEL_FREE, priority=250)
+            tasks.append(shared)
+            order.append(MODEL_FREE)
+            if evaluate:
+                for idx in _parts(c["evaluation"]["n_trajectories"], REACH_PART):
+                    name = f"{REACH_SETS}/traj{idx.start}-{idx.stop - 1}"
+                    reach_sets.append(eng.submit(_reach_sets_task, name, shared, heldout, idx, c, key=name,
+                                                 priority=250))
+                    tasks.append(reach_sets[-1])
+                    order.append(name)
         sections: dict[tuple[str, int], list[Section]] = {}  # model sections: on the first selected model
         for section in SECTIONS:
             where = next(((s.name, seed) for s in self.specs if section.model and section.enabled(c)
@@ -555,14 +586,14 @@ class _Graph:
             for seed in spec.certify_seeds:
                 name = f"certify/{spec.name}/seed{seed}"
                 fit = fits[(spec.name, seed)]
-                cert = eng.submit(_certify_task, spec, seed, fit, data, calibration, test, c, key=name,
-                                  priority=2000)
+                cert = eng.submit(_certify_task, spec, seed, fit, data, calibration, test, c, shared,
+                                  key=name, priority=2000)
                 tasks.append(cert)
                 order.append(name)
                 if evaluate:
                     name = f"evaluation/{spec.name}/seed{seed}"
-                    tasks.append(eng.submit(_evaluate_task, spec, seed, fit, cert, heldout, c, key=name,
-                                            priority=3000))
+                    tasks.append(eng.submit(_evaluate_task, spec, seed, fit, cert, heldout, c, *reach_sets,
+                                            key=name, priority=3000))
                     order.append(name)
                 for section in sections.get((spec.name, seed), ()):
                     name = f"{section.key}/{spec.name}/seed{seed}"
@@ -575,7 +606,8 @@ class _Graph:
                 tasks.append(eng.submit(_section_task, section.key, section.compute, c, key=section.key,
                                         priority=1500))
                 order.append(section.key)
-        del fits, heldout, calibration
+        del fits, heldout, calibration, shared, reach_sets
+        self._total = 2 + len(tasks) + 1
         self._collect(tasks, order)
         return order
 
@@ -695,7 +727,8 @@ class _Graph:
         from koopman_uq.report import write_figures, write_report, write_tables
 
         self._local("tables", write_tables)
-        self._local("figures", write_figures)
+        # the figures render on the workers (several at once), from the folder's data
+        self._local("figures", lambda folder: write_figures(folder, map=self.eng.map))
         # the report lists the stages, so it is rendered after the manifest knows them
         self._write_results()
         write_json(self.folder / "manifest.json", jsonable({
@@ -726,6 +759,11 @@ def _lost(name: str, exc: BaseException) -> StageOutcome:
     record = {"status": st.FAILED, "error": error} if kind == "fit" else \
         {"seed": seed, "status": st.FAILED, "error": error} if kind in ("certify", "evaluation") else None
     return StageOutcome(name, st.FAILED, error, 0.0, 0.0, record=record)
+
+
+def _parts(n: int, size: int) -> list[range]:
+    """``range(n)`` in consecutive parts of ``size`` (the last one shorter)."""
+    return [range(a, min(a + size, n)) for a in range(0, n, size)]
 
 
 def _record(outcome: StageOutcome | None):

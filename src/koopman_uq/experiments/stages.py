@@ -226,27 +226,95 @@ def fit_stage(spec, seed: int, data: StageOutcome, test: StageOutcome, config: d
     return Produced(record=record, value=(model, rollout), info={"fit_info": jsonable(info)})
 
 
+def _calibration_set(config: dict, data: StageOutcome, calibration):
+    """The trajectories that calibrate the tubes (config ``certify.calibration``) and their record."""
+    c = config["certify"]
+    _, _, validation, test_split = data.value
+    if c["calibration"] == "test":
+        return test_split, None
+    if c["calibration"] == "validation":
+        return validation, None
+    if calibration is None or not calibration.ok:
+        raise KoopmanUQError("the calibration trajectories are unavailable: "
+                             + (calibration.error if calibration is not None else "not drawn"))
+    return calibration.value, calibration.record
+
+
+def model_free_names(config: dict) -> list[str]:
+    """The tube methods of the configuration that ignore the model (`tubes.base.AbstractModelFreeTube`)."""
+    from koopman_uq.tubes.base import TUBE_METHODS, tube_method_class
+
+    names = config["certify"]["methods"] or list(TUBE_METHODS)
+    out = []
+    for name in names:
+        try:
+            if getattr(tube_method_class(name), "model_free", False):
+                out.append(name)
+        except (KoopmanUQError, ImportError):
+            continue  # unknown or unavailable: the certificates record it
+    return out
+
+
+def model_free_stage(config: dict, data: StageOutcome, calibration, test: StageOutcome) -> Produced:
+    """Fit the model-free tubes once for every model (on the training split and the calibration set
+    the certificates use) and propagate them along the test trajectory. value: ``(methods, test)``,
+    ``{name: fitted method}`` and ``{name: propagation}``. A method that fails here is left to each
+    certificate, which records its error as before."""
+    from koopman_uq.tubes.base import tube_method_class
+
+    _, train, _, _ = data.value
+    cal, _ = _calibration_set(config, data, calibration)
+    x0, u = test.value.x[0, 0], test.value.u[0]
+    methods, test_sets, errors = {}, {}, {}
+    for name in model_free_names(config):
+        try:
+            m = tube_method_class(name)().fit(None, train, calibration=cal)
+            test_sets[name] = m.propagate(x0, u)
+        except Exception as exc:  # noqa: BLE001 - recorded by every certificate that fits it
+            errors[name] = describe(exc)
+            continue
+        methods[name] = m
+    return Produced(record={"methods": sorted(methods), "errors": errors}, value=(methods, test_sets))
+
+
+def share_model_free(shared: StageOutcome | None, train, calibration, test=None) -> None:
+    """Make the model-free tubes of `model_free_stage` (and their test propagation) what this process
+    restores instead of fitting and propagating them again (`tubes._common.remember_fit`)."""
+    from koopman_uq.tubes._common import remember_fit
+
+    if shared is None or not shared.ok:
+        return
+    methods, test_sets = shared.value
+    for name, m in methods.items():
+        remember_fit(m, train, calibration)
+        if test is not None and name in test_sets:
+            m.remember(test.x[0, 0], test.u[0], test_sets[name])
+
+
+def reach_sets_stage(shared: StageOutcome, heldout: StageOutcome, idx: range, config: dict) -> Produced:
+    """The model-free tubes' reach sets along held-out trajectories ``idx``, for every model's
+    evaluation. value: ``{name: [propagation per trajectory]}``."""
+    from koopman_uq.evaluation import propagate_model_free
+
+    methods, _ = shared.value
+    value = propagate_model_free(methods, heldout.value, idx,
+                                 x0_bound=config["evaluation"]["options"].get("x0_bound"))
+    return Produced(record={"trajectories": [idx.start, idx.stop], "methods": sorted(value)}, value=value)
+
+
 def certify_stage(spec, seed: int, fit: StageOutcome, data: StageOutcome, calibration, test: StageOutcome,
-                  config: dict) -> Produced:
+                  config: dict, shared: StageOutcome | None = None) -> Produced:
     """Certify one fitted model and summarise its tubes on the test trajectory. value: Certificate.
 
     calibration : the StageOutcome of the held-out calibration trajectories, or None (config says
-    "test"/"validation": a split is used).
+    "test"/"validation": a split is used). shared : the outcome of `model_free_stage` (or None).
     """
     from koopman_uq.certify.certificate import certify
 
     c = config["certify"]
-    _, train, validation, test_split = data.value
-    record = None
-    if c["calibration"] == "test":
-        cal = test_split
-    elif c["calibration"] == "validation":
-        cal = validation
-    else:
-        if calibration is None or not calibration.ok:
-            raise KoopmanUQError("the calibration trajectories are unavailable: "
-                                 + (calibration.error if calibration is not None else "not drawn"))
-        cal, record = calibration.value, calibration.record
+    _, train, validation, _ = data.value
+    cal, record = _calibration_set(config, data, calibration)
+    share_model_free(shared, train, cal, test.value)
     model, rollout = fit.value
     x_true, u_test = test.value.x[0], test.value.u[0]
     cert = certify(model, train, validation=validation, calibration=cal, methods=c["methods"] or None,
@@ -274,14 +342,18 @@ def certify_stage(spec, seed: int, fit: StageOutcome, data: StageOutcome, calibr
 
 
 def evaluate_stage(spec, seed: int, fit: StageOutcome, cert: StageOutcome, heldout: StageOutcome,
-                   config: dict) -> Produced:
-    """Evaluate every tube of one certificate on the held-out trajectories."""
+                   config: dict, reach_sets: tuple[StageOutcome, ...] = ()) -> Produced:
+    """Evaluate every tube of one certificate on the held-out trajectories; ``reach_sets``: the
+    outcomes of `reach_sets_stage` over all of them, in order (used when every part succeeded)."""
     from koopman_uq.evaluation import evaluate_tubes
 
     model, _ = fit.value
+    propagations = None
+    if reach_sets and all(o.ok for o in reach_sets):
+        propagations = {name: [r for o in reach_sets for r in o.value[name]] for name in reach_sets[0].value}
     table = evaluate_tubes(model, cert.value.methods, heldout.value,
                            times=tuple(config["test"]["report_times_s"]), model_name=spec.label,
-                           **config["evaluation"]["options"])
+                           propagations=propagations, **config["evaluation"]["options"])
     name = f"evaluation/{spec.name}/seed{seed}"
     parts = tuple((f"{name}/{row.method}", FAILED, row.error) for row in table.rows if row.error)
     return Produced(record={"seed": seed, "status": OK, "table": _without_timings(table.to_dict())},

@@ -277,27 +277,59 @@ def plot_evaluation(results: dict) -> Figure | None:
     return fig
 
 
-def write_figures(run_dir: str | os.PathLike) -> list[Path]:
-    """Render every figure from the run folder into ``figures/<name>.png`` and ``.pdf``."""
+def figure_names(results: dict, arrays) -> list[str]:
+    """The figures a run folder has data for, in the order they are written."""
+    names = []
+    if "test/x" in arrays:
+        names.append("predictions")
+        if any(certified_entry(m) for m in results["models"].values()):
+            names += [f"phase_plane_{which}" for which in ("paper", "sound", "calibrated")]
+            names.append("radius_vs_error")
+    return names + ["evaluation"]
+
+
+def render_figure(name: str, results: dict, arrays) -> dict[str, bytes] | None:
+    """Figure ``name`` of `figure_names` as PNG and PDF bytes (None: nothing to draw)."""
+    import io
+
+    if name == "predictions":
+        fig = plot_predictions(results, arrays)
+    elif name.startswith("phase_plane_"):
+        fig = plot_phase_plane(results, arrays, name[len("phase_plane_"):])
+    elif name == "radius_vs_error":
+        fig = plot_radius_vs_error(results)
+    else:
+        fig = plot_evaluation(results)
+    if fig is None:
+        return None
+    out = {}
+    for ext in ("png", "pdf"):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, dpi=130)
+        out[ext] = buf.getvalue()
+    return out
+
+
+def write_figures(run_dir: str | os.PathLike, map=None) -> list[Path]:
+    """Render every figure from the run folder into ``figures/<name>.png`` and ``.pdf``.
+
+    map : ``map(render_figure, names, results, arrays)`` renders them (e.g. `Engine.map`, on the
+    workers of a reproduction: a figure takes a second or two); default: one after another here.
+    """
     from koopman_uq.io import atomic_write
 
     run_dir = Path(run_dir)
     results = json.loads((run_dir / "results.json").read_text(encoding="utf-8"))
-    written: list[Path] = []
     with np.load(run_dir / "arrays.npz", allow_pickle=False) as npz:
         arrays = {k: npz[k] for k in npz.files}
-    figures: dict[str, Figure | None] = {}
-    if "test/x" in arrays:
-        figures["predictions"] = plot_predictions(results, arrays)
-        if any(certified_entry(m) for m in results["models"].values()):
-            for which in ("paper", "sound", "calibrated"):
-                figures[f"phase_plane_{which}"] = plot_phase_plane(results, arrays, which)
-            figures["radius_vs_error"] = plot_radius_vs_error(results)
-    figures["evaluation"] = plot_evaluation(results)
-    for name, fig in figures.items():
-        if fig is None:
-            continue
-        for ext in ("png", "pdf"):
-            path = run_dir / "figures" / f"{name}.{ext}"
-            written.append(atomic_write(path, lambda p, f=fig, e=ext: f.savefig(p, format=e, dpi=130)))
+    names = figure_names(results, arrays)
+    if map is None:
+        rendered = [render_figure(n, results, arrays) for n in names]
+    else:
+        rendered = map(render_figure, names, results, arrays)
+    written: list[Path] = []
+    for name, files in zip(names, rendered, strict=True):
+        for ext, data in (files or {}).items():
+            written.append(atomic_write(run_dir / "figures" / f"{name}.{ext}",
+                                        lambda p, d=data: p.write_bytes(d)))
     return written

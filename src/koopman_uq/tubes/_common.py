@@ -77,6 +77,40 @@ class StateCache:
 FITTED_STATES = StateCache()
 
 
+class PropagationCache:
+    """A per-process LRU of the reach-set propagations ``(steps, message)`` of a model-free tube (they
+    ignore the model: every model evaluated along the same inputs reuses one), ``max_steps`` steps in
+    all; keys from the tube's ``_propagation_key``."""
+
+    def __init__(self, max_steps: int = 200_000):
+        self.max_steps = int(max_steps)
+        self._store: OrderedDict = OrderedDict()
+
+    def get(self, key):
+        hit = self._store.get(key)
+        if hit is not None:
+            self._store.move_to_end(key)
+        return hit
+
+    def put(self, key, result) -> None:
+        self._store[key] = result
+        total = sum(len(v[0]) for v in self._store.values())
+        while total > self.max_steps and len(self._store) > 1:
+            total -= len(self._store.popitem(last=False)[1][0])
+
+    def clear(self) -> None:
+        self._store.clear()
+
+    def __len__(self) -> int:
+        return len(self._store)
+
+
+def remember_fit(method, train, calibration) -> None:
+    """Make a model-free ``method`` fitted elsewhere on ``train`` and ``calibration`` what `cached_fit`
+    restores in this process (a reproduction fits it once and sends it to every model's certificate)."""
+    FITTED_STATES.put(fit_key(method, train, calibration), method.state())
+
+
 def cached_fit(method, train, calibration, fit) -> None:
     """Fit ``method`` by ``fit(train, calibration)``, or restore its state from `FITTED_STATES` when a
     fit with the same class, options and data was made in this process (a model-free tube does not

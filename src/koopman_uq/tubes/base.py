@@ -59,6 +59,7 @@ class AbstractTubeMethod(abc.ABC):
 
     name: str = "abstract"
     guarantee: str = SOUND
+    model_free: bool = False  # see AbstractModelFreeTube
 
     @abc.abstractmethod
     def fit(self, model, train, calibration=None):
@@ -78,6 +79,31 @@ class AbstractTubeMethod(abc.ABC):
     @abc.abstractmethod
     def from_state(cls, meta: dict, arrays: dict[str, np.ndarray]):
         """Rebuild a fitted method from ``state()``'s output."""
+
+
+class AbstractModelFreeTube(AbstractTubeMethod):
+    """A tube of the true state that ignores the model (the reach tubes): its fit and its reach sets
+    along given inputs are the same for every model, so they are computed once and shared.
+
+    ``propagate(x0, u, x0_set=None)`` returns the reach sets ``(steps, message)`` that ``radius`` turns
+    into radii around a prediction (cached per process, ``_propagations``); ``remember`` puts one
+    computed elsewhere (another process, another machine) into that cache.
+    """
+
+    model_free = True
+    _propagations = None  # the subclass's `koopman_uq.tubes._common.PropagationCache`
+
+    @abc.abstractmethod
+    def propagate(self, x0: np.ndarray, u: np.ndarray, x0_set=None) -> tuple[list, str | None]:
+        """The reach sets from ``x0`` (or the Box ``x0_set``) under ``u (T, m)``, and why they stop."""
+
+    @abc.abstractmethod
+    def _propagation_key(self, x0: np.ndarray, u: np.ndarray, x0_set=None) -> tuple:
+        """The cache key of a propagation (the fitted state, x0 or the box, u)."""
+
+    def remember(self, x0: np.ndarray, u: np.ndarray, result: tuple[list, str | None], x0_set=None) -> None:
+        """Use ``result`` (`propagate`'s output for the same arguments) instead of propagating here."""
+        self._propagations.put(self._propagation_key(x0, u, x0_set), result)
 
 
 # name -> "module:Class", imported lazily. Add a line here for every new method.

@@ -57,6 +57,9 @@ average, but worse in the worst case).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import hashlib
 import logging
 import math
 
@@ -74,6 +77,39 @@ logger = logging.getLogger(__name__)
 
 _EXCHANGEABLE = ("the new trajectory and the calibration trajectories are exchangeable (same "
                  "distribution of initial states and input sequences, drawn independently of the fit)")
+
+
+# the predictions on calibration data shared within a `shared_predictions` block: key -> x_hat
+_SHARED: contextvars.ContextVar[dict | None] = contextvars.ContextVar("conformal_predictions", default=None)
+_PREDICT_CHUNK = 250  # calibration trajectories per prediction (bounds the lifted states held at once)
+
+
+@contextlib.contextmanager
+def shared_predictions():
+    """Within the block, conformal tubes fitted with the same model on the same calibration object
+    (and initial states) compute the model's predictions once (`certify` fits two such tubes: at the
+    paper's size one prediction is 1000 x 700 steps through the decoder, seconds each)."""
+    token = _SHARED.set({})
+    try:
+        yield
+    finally:
+        _SHARED.reset(token)
+
+
+def _predictions(model, x0: np.ndarray, u: np.ndarray, calibration) -> np.ndarray:
+    """``model.predict(x0, u).x`` for a batch ``(B, T+1, n)``, in parts of `_PREDICT_CHUNK`, shared
+    inside `shared_predictions` (an entry holds the model and the data it was made for: while it
+    lives, no other object can take their ids)."""
+    memo = _SHARED.get()
+    key = (id(model), id(calibration), hashlib.sha1(np.ascontiguousarray(x0).tobytes()).hexdigest())
+    hit = None if memo is None else memo.get(key)
+    if hit is not None and hit[0] is model and hit[1] is calibration:
+        return hit[2]
+    x_hat = np.concatenate([np.asarray(model.predict(x0[a:a + _PREDICT_CHUNK], u[a:a + _PREDICT_CHUNK]).x,
+                                       dtype=float) for a in range(0, x0.shape[0], _PREDICT_CHUNK)])
+    if memo is not None:
+        memo[key] = (model, calibration, x_hat)
+    return x_hat
 
 
 # what the scores measure (see the module docstring)
@@ -129,8 +165,7 @@ class _ConformalBase(AbstractTubeMethod):
         self.noise_ = None if noise is None else noise.to_dict()
         self.data_noise_ = {k: np.asarray(v, dtype=float).tolist()
                             for k, v in (getattr(calibration, "noise", None) or {}).items()}
-        roll = model.predict(x0, calibration.u)
-        x_hat = np.asarray(roll.x, dtype=float)
+        x_hat = _predictions(model, x0, calibration.u, calibration)
         e = np.linalg.norm(target - x_hat, axis=-1)
         if not (np.all(np.isfinite(e)) and np.all(np.isfinite(x_hat))):
             raise DataError("the model's predictions on the calibration data are not finite")

@@ -49,19 +49,17 @@ import itertools
 import logging
 import math
 import time
-from collections import OrderedDict
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
-from koopman_uq.tubes._common import AssumptionCheck, cached_fit
-from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_fit
+from koopman_uq.tubes.base import SOUND, AbstractModelFreeTube, TubeRadius
 
 logger = logging.getLogger(__name__)
 
-_CACHE: OrderedDict = OrderedDict()
-_CACHE_STEPS = 200_000  # bound on the cached steps in all (a step holds ~30 vertices: ~100 MB at most)
+_CACHE = PropagationCache(200_000)  # steps in all (a step holds ~30 vertices: ~100 MB at most)
 _MARGIN_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
 
 
@@ -90,14 +88,6 @@ def piecewise_prediction(model, x_true: np.ndarray, u: np.ndarray, every: int) -
     for a, b in reanchor_segments(T, every):
         out[a:b + 1] = model.predict(x_true[a], u[a:b]).x
     return out
-
-
-def _cache_store(key, result) -> None:
-    """Put a propagation result in the LRU cache and evict the oldest beyond ``_CACHE_STEPS`` steps."""
-    _CACHE[key] = result
-    total = sum(len(v[0]) for v in _CACHE.values())
-    while total > _CACHE_STEPS and len(_CACHE) > 1:
-        total -= len(_CACHE.popitem(last=False)[1][0])
 
 
 def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2) -> np.ndarray:
@@ -149,7 +139,7 @@ def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
     return P
 
 
-class ReachTube(AbstractTubeMethod):
+class ReachTube(AbstractModelFreeTube):
     """Reachability tube of the true state (sound under the per-cell residual assumption).
 
     Parameters
@@ -194,6 +184,7 @@ class ReachTube(AbstractTubeMethod):
 
     name = "reach"
     guarantee = SOUND
+    _propagations = _CACHE
 
     def __init__(self, cell_size: float = 0.1, margin: float | str = "auto", safety: float = 1.5,
                  min_margin: float = 0.05, default_margin: float = 1.0, margin_mode: str = "cell",
@@ -597,11 +588,9 @@ class ReachTube(AbstractTubeMethod):
         """
         x0 = np.asarray(x0, dtype=float)
         u = np.asarray(u, dtype=float)
-        key = self._cache_key(x0, u) + (() if x0_set is None else
-                                        (x0_set.center.tobytes(), x0_set.half_widths.tobytes()))
+        key = self._propagation_key(x0, u, x0_set)
         hit = _CACHE.get(key)
         if hit is not None:
-            _CACHE.move_to_end(key)
             return hit
         out, message = [], None
         for k, sets in enumerate(self.reach_sets(x0, u, x0_set)):
@@ -619,11 +608,16 @@ class ReachTube(AbstractTubeMethod):
                            f"stop_radius {self.stop_radius:g})")
                 break
         result = (out, message)
-        _cache_store(key, result)
+        _CACHE.put(key, result)
         return result
 
-    def _cache_key(self, x0: np.ndarray, u: np.ndarray) -> tuple:
-        return (self._fingerprint(), x0.tobytes(), u.tobytes(), u.shape)
+    def propagate(self, x0, u, x0_set=None):
+        return self.outer_vertices(x0, u, x0_set)
+
+    def _propagation_key(self, x0, u, x0_set=None) -> tuple:
+        x0, u = np.asarray(x0, dtype=float), np.asarray(u, dtype=float)
+        return (self._fingerprint(), x0.tobytes(), u.tobytes(), u.shape) + (
+            () if x0_set is None else (x0_set.center.tobytes(), x0_set.half_widths.tobytes()))
 
     def _fingerprint(self) -> str:
         if getattr(self, "_fp", None) is None:

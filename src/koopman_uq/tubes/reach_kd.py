@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections import OrderedDict
 
 import numpy as np
 
@@ -83,15 +82,14 @@ from koopman_uq.bounds.lifting import check_box
 from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
-from koopman_uq.tubes._common import AssumptionCheck, cached_fit
-from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
+from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_fit
+from koopman_uq.tubes.base import SOUND, AbstractModelFreeTube, TubeRadius
 from koopman_uq.tubes.partition import KDPartition, kd_partition
 from koopman_uq.tubes.reach import features
 
 logger = logging.getLogger(__name__)
 
-_CACHE: OrderedDict = OrderedDict()  # per-process LRU of propagated zonotopes (the sets ignore the model)
-_CACHE_STEPS = 200_000
+_CACHE = PropagationCache(200_000)  # per-process LRU of propagated reach sets (they ignore the model)
 _POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller validated boxes
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
@@ -106,14 +104,7 @@ def _assumption(margin: float) -> str:
             f"(1 + 2 m_c) a_ci}} of its training residuals (m_c >= {margin:.4g}: the leaf's margin)")
 
 
-def _cache_store(key, result) -> None:
-    _CACHE[key] = result
-    total = sum(len(v[0]) for v in _CACHE.values())
-    while total > _CACHE_STEPS and len(_CACHE) > 1:
-        total -= len(_CACHE.popitem(last=False)[1][0])
-
-
-class KDReachTube(AbstractTubeMethod):
+class KDReachTube(AbstractModelFreeTube):
     """Reachability tube of the true state on a data-adapted partition (sound under the per-leaf
     residual assumption; see the module docstring).
 
@@ -148,6 +139,7 @@ class KDReachTube(AbstractTubeMethod):
 
     name = "reach-kd"
     guarantee = SOUND
+    _propagations = _CACHE
 
     def __init__(self, min_train: int = 50, min_held: int = 20, margin: float | str = "auto",
                  safety: float = 2.0, min_margin: float = 0.05, default_margin: float = 1.0,
@@ -330,17 +322,11 @@ class KDReachTube(AbstractTubeMethod):
         ``u (T, m)``; cached per process."""
         self._check()
         n = self.n_states_
-        x0 = np.asarray(x0, dtype=float).reshape(n)
         u = np.asarray(u, dtype=float)
-        if x0_set is None:
-            lo, hi = x0.copy(), x0.copy()
-        else:
-            box = check_box(x0_set, n)
-            lo, hi = box.lower, box.upper
-        key = (self._fingerprint(), lo.tobytes(), hi.tobytes(), u.tobytes(), u.shape)
+        lo, hi = self._initial_box(x0, x0_set)
+        key = self._propagation_key(x0, u, x0_set)
         hit = _CACHE.get(key)
         if hit is not None:
-            _CACHE.move_to_end(key)
             return hit
         out, message = [], None
         boxes = self._distribute(lo[None], hi[None])
@@ -381,8 +367,23 @@ class KDReachTube(AbstractTubeMethod):
             message = (f"the reach set leaves the data's bounding box at step {len(out)} "
                        f"(t = {len(out) * self.dt_:.3g} s): no bound from there on")
         result = (out, message)
-        _cache_store(key, result)
+        _CACHE.put(key, result)
         return result
+
+    def propagate(self, x0, u, x0_set=None):
+        return self.reach_boxes(x0, u, x0_set)
+
+    def _initial_box(self, x0, x0_set) -> tuple[np.ndarray, np.ndarray]:
+        if x0_set is None:
+            x0 = np.asarray(x0, dtype=float).reshape(self.n_states_)
+            return x0.copy(), x0.copy()
+        box = check_box(x0_set, self.n_states_)
+        return box.lower, box.upper
+
+    def _propagation_key(self, x0, u, x0_set=None) -> tuple:
+        lo, hi = self._initial_box(x0, x0_set)
+        u = np.asarray(u, dtype=float)
+        return (self._fingerprint(), lo.tobytes(), hi.tobytes(), u.tobytes(), u.shape)
 
     def _inside_root(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         part = self.partition_
