@@ -13,6 +13,13 @@ replaced only after the new one completes. A stage that fails (a fit that raises
 fails, an unstable model, a missing module) is recorded in ``results.json`` and ``manifest.json``
 and the run goes on with the other models.
 
+What does not depend on the model is computed once for all models: the model-free tubes (the reach
+tubes, `tubes.base.AbstractModelFreeTube`) are fitted by one task (``model_free_tubes``, which also
+propagates them along the test trajectory) and restored by every certificate, and their reach sets
+along the held-out trajectories are tasks of their own (``reach_sets/trajA-B``, parts of `REACH_PART`
+trajectories) whose results every model's evaluation uses; both run beside the fits. In the
+manifest's ``stage_totals_s`` their times count as certify and evaluation time.
+
 ``results.json`` holds only numbers that depend on the configuration and the seeds (no timings):
 the same configuration gives the same file. Timings go to ``manifest.json``. In the JSON files a
 non-finite number (an infinite radius, a diverged error) is written as ``null``.
