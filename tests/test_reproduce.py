@@ -322,3 +322,31 @@ def test_reproduce_calibrates_with_the_function_certify_uses(quick_run):
     model_dir = results["models"]["edmd-r2logr"]["seeds"]["0"]["model_dir"]
     cert = json.loads((out / model_dir / "certificate.json").read_text())
     assert cert["splits"]["calibration_data"] == expected
+
+
+def test_failing_shared_tube_stage_is_recorded_and_every_model_computes_its_own(tmp_path, monkeypatch):
+    """The model-free tubes' shared fit and reach sets are an optimisation: when that stage fails, the
+    certificates and evaluations compute the same numbers themselves, and the failure is recorded."""
+    from koopman_uq.experiments import stages as st
+
+    c = _tiny_config(methods=["reach-kd", "hull"])
+    c["evaluation"].update(enabled=True, n_trajectories=7)
+    c["control"]["enabled"] = c["noise"]["enabled"] = False
+    ref = run_reproduction(c, tmp_path / "ref", workers=1)
+    assert ref.ok
+    stages = _results(ref.path)["stages"]
+    assert [k for k in stages if k.startswith(("model_free", "reach_sets"))] == [
+        "model_free_tubes", "reach_sets/traj0-4", "reach_sets/traj5-6"]
+    totals = json.loads((ref.path / "manifest.json").read_text())["stage_totals_s"]
+    assert "model_free_tubes" not in totals and "reach_sets" not in totals  # in certify / evaluation
+
+    def crash(*args, **kwargs):
+        raise MemoryError("out of memory")
+
+    monkeypatch.setattr(st, "model_free_stage", crash)
+    lost = run_reproduction(c, tmp_path / "lost", workers=1)
+    assert {f["stage"] for f in lost.failures} == {"model_free_tubes"}
+    b = _results(lost.path)
+    assert b["stages"]["reach_sets/traj0-4"]["status"] == "skipped"
+    a = _results(ref.path)
+    assert a["models"] == b["models"] and a["evaluation"] == b["evaluation"]
