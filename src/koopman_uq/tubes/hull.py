@@ -149,6 +149,9 @@ class HullTube(AbstractTubeMethod):
     r_max : float or None
         The reconstruction error on the training states when the caller has it (`certify` does);
         None: computed here.
+    lipschitz : float or None
+        The decoder's certified Lipschitz constant when the caller has it (`certify` does); None:
+        H4's LipSDP here.
     lipschitz_solver : str
         Passed to `lipschitz_certificate` for the Lipschitz alternative of a nonlinear decoder.
     block : int
@@ -160,7 +163,7 @@ class HullTube(AbstractTubeMethod):
 
     def __init__(self, max_steps: int = 1000, n_directions: int = 16, fast: bool = True,
                  lipschitz_solver: str = "auto", block: int = 64, prune: bool = True,
-                 r_max: float | None = None):
+                 r_max: float | None = None, lipschitz: float | None = None):
         self.max_steps = max_steps
         self.n_directions = n_directions
         self.fast = fast
@@ -168,6 +171,7 @@ class HullTube(AbstractTubeMethod):
         self.block = block
         self.prune = prune
         self.r_max = r_max
+        self.lipschitz = lipschitz
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -197,7 +201,7 @@ class HullTube(AbstractTubeMethod):
             W0 = dec.weights[0]
             self.hi_, self.lo_ = hull_support_table(Phi, W0, W, int(self.max_steps), block=self.block,
                                                     fast=self.fast, want_min=True, prune=bool(self.prune))
-            self.lipschitz_ = _lipschitz(dec, self.lipschitz_solver)
+            self.lipschitz_ = _lipschitz(dec, self.lipschitz_solver, self.lipschitz)
             sv = np.linalg.svd(W0, compute_uv=False)
             full_rank = W0.shape[0] >= W0.shape[1] and sv[-1] > 1e-12 * sv[0]
             # ||e||_2 <= ||W0^+||_2 ||W0 e||_2 needs W0 of full column rank; else no Lipschitz path.
@@ -352,11 +356,14 @@ def _h4_bound(dec: DecoderNetwork, z_hat: np.ndarray, lo: np.ndarray, hi: np.nda
     return np.asarray(res.norm, dtype=float)
 
 
-def _lipschitz(dec: DecoderNetwork, solver: str) -> float:
-    """Certified Lipschitz constant of the decoder (H4's LipSDP), else the product of spectral norms
-    times the activation's slope bound (always sound)."""
+def _lipschitz(dec: DecoderNetwork, solver: str, certified: float | None = None) -> float:
+    """Certified Lipschitz constant of the decoder (H4's LipSDP, or ``certified``: its value computed
+    by the caller), else the product of spectral norms times the activation's slope bound (always
+    sound); the lesser of the two."""
     trivial = float(np.prod([np.linalg.norm(W, 2) for W in dec.weights]) *
                     max(abs(dec.slope[1]), abs(dec.slope[0])) ** dec.n_hidden_layers)
+    if certified is not None:
+        return float(min(float(certified), trivial))
     try:
         from koopman_uq.bounds.lipschitz import lipschitz_certificate
     except ImportError:
