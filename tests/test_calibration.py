@@ -133,7 +133,7 @@ def test_simulated_calibration_carries_the_datas_process_noise():
     sys_ = make_system("vanderpol")
     data = random_dataset(sys_, seed=0, n_trajectories=30, n_steps=10, process_noise=0.002)
     cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 50, n_trajectories=20)
-    clean = simulated_calibration(sys_, 50, n_trajectories=20)
+    clean = simulated_calibration(sys_, 50, n_trajectories=20, signal="random")
     assert cal.record["process_noise"] == [0.002, 0.002] and "process_noise" not in clean.record
     np.testing.assert_array_equal(cal.data.x[:, 0], clean.data.x[:, 0])
     np.testing.assert_array_equal(cal.data.u, clean.data.u)
@@ -155,4 +155,35 @@ def test_a_users_module_function_is_simulated_for_calibration(tmp_path, monkeypa
     from koopman_uq.systems import system_from_record
 
     np.testing.assert_array_equal(
-        cal.data.x, simulated_calibration(system_from_record(data.system), 60, n_trajectories=10).data.x)
+        cal.data.x, simulated_calibration(system_from_record(data.system), 60, n_trajectories=10,
+                                          signal="random").data.x)
+
+
+@pytest.mark.parametrize("signal", ["random", "square", "square-period"])
+def test_calibration_is_drawn_like_the_data(tmp_path, signal):
+    # exchangeable with fresh data of the same kind: the data's x0 box and input signal, another seed
+    assert run("simulate", "--trajectories", 30, "--steps", 20, "--seed", 3, "--signal", signal,
+               "--x0-box", "-0.5:0.5", "--out", tmp_path / "d.npz")[0] == 0
+    data = TrajectorySet.load(tmp_path / "d.npz")
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 60, n_trajectories=40)
+    assert cal.record["signal"] == signal and cal.record["function"].endswith("signal_dataset")
+    assert np.all(np.abs(cal.data.x[:, 0]) <= 0.5) and not np.allclose(cal.data.x[:30, 0], data.x[:, 0])
+    if signal == "random":
+        assert np.unique(cal.data.u).size > 1000 and np.all(np.abs(cal.data.u) <= 1)
+    else:  # the data's square wave, continued over the calibration horizon
+        np.testing.assert_array_equal(cal.data.u[:, :20], np.broadcast_to(data.u[0], (40, 20, 1)))
+        assert set(np.unique(cal.data.u)) == {-1.0, 1.0}
+    # the draw is named in the conformal tube's label
+    from koopman_uq.tubes.conformal import calibration_draw
+
+    assert f"inputs {signal}, seed 2024" in calibration_draw(cal.data)
+
+
+def test_calibration_without_a_data_signal_is_the_mix_and_a_repeated_seed_is_refused():
+    sys_ = make_system("vanderpol")
+    data = simulated_calibration(sys_, 10, seed=5, n_trajectories=20).data  # "heldout (square waves ...)"
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 30, n_trajectories=20)
+    assert "signal" not in cal.record and cal.record["function"].endswith("heldout_trajectories")
+    assert set(np.unique(cal.data.u[:10])) == {-1.0, 1.0}
+    with pytest.raises(ConfigError, match="--calibration-seed"):
+        calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 30, seed=5)

@@ -5,12 +5,28 @@ the model was not fitted on. `certify` and `reproduce` get them from one place:
 
 - `simulated_calibration`: fresh trajectories of the system the data came from (a built-in or a
   user's ``package.module:function``, rebuilt from the data's provenance record), in its data domain,
-  half under square waves and half under i.i.d. inputs (`koopman_uq.evaluation.heldout_trajectories`),
-  as long as the horizon the tubes must cover;
+  as long as the horizon the tubes must cover, under the data's own input signal where the record
+  names one `simulate` draws (``signal``: i.i.d. "random" inputs or a square wave;
+  `koopman_uq.systems.datasets.signal_dataset`), else half under square waves and half under i.i.d.
+  inputs (`koopman_uq.evaluation.heldout_trajectories`, the reproduction's test distribution);
 - `heldout_calibration`: the trajectories of the data file outside the training split (its
   validation and test parts), when no simulator exists (measured data);
 - `calibration_for` chooses: simulated where the model's data name a system that can be rebuilt,
   held out otherwise, and records which (with the reason) in a JSON-able record.
+
+Why the data's signal: a calibrated tube covers at its level only trajectories exchangeable with its
+calibration trajectories. Drawn like the data (x0 uniform in the same box, inputs by the same signal,
+another seed), the calibration trajectories are exchangeable with fresh data of the same kind, which
+is what `koopman-uq evaluate` and a user of the fitted model meet. Measured (Van der Pol, EDMD on
+1000 x 200 i.i.d.-input data with Gaussian noise sigma = 0.02, 8 calibration draws of 1000 x 700,
+coverage on 3000 fresh i.i.d.-input trajectories of 200 steps): the path tube at 95% covered 0.949 on
+average when calibrated on the half-square-wave mix (the i.i.d. family's path scores are the larger:
+0.932 vs 0.948 under one mix quantile) and 0.957 when calibrated like the data. A path tube calibrated
+to T steps covers every shorter path (its scale is causal, so a prefix's score is at most the whole
+path's). The number of trajectories sets the spread of the coverage between calibration draws (the
+coverage given the calibration set is Beta-distributed with standard deviation about
+``sqrt(L (1 - L) / n_scored)``): 2000 trajectories (1000 scored) halved it from 0.009 to 0.004,
+hence `CERTIFY_CALIBRATION_TRAJECTORIES`.
 """
 
 from __future__ import annotations
@@ -23,6 +39,7 @@ import numpy as np
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError
+from koopman_uq.systems.datasets import DATA_SIGNALS
 
 logger = logging.getLogger(__name__)
 
@@ -30,12 +47,19 @@ logger = logging.getLogger(__name__)
 # the reach tube's margins were not clean on fresh data (tubes/reach.py).
 CALIBRATION_TRAJECTORIES = 1000
 CALIBRATION_SEED = 2024
+# certify's default: the path tube scores half of them, and the coverage given one calibration draw
+# spreads as sqrt(L (1 - L) / n_scored) around its level (0.007 at 95% with 1000 scored)
+CERTIFY_CALIBRATION_TRAJECTORIES = 2000
 # Shortest simulated calibration (steps): the paper's 7 s test at 0.01 s, so the README's flow gets the
 # reproduction's calibration trajectories.
 MIN_CALIBRATION_STEPS = 700
 SOURCES = ("auto", "simulated", "heldout")
 _SIGNALS = ("half square waves between the input box's corners (per input: period uniform in "
             "0.2-1.2 s, random phase), half i.i.d. uniform in the input box")
+_DATA_SIGNAL_TEXT = {
+    "random": "the data's signal: i.i.d. uniform in the input box at every step",
+    "square": "the data's signal: Korda's square wave between the input box's corners, switching every 0.3 s",
+    "square-period": "the data's signal: a 0.3 s-period square wave between the input box's corners"}
 
 
 @dataclass(frozen=True)
@@ -60,19 +84,29 @@ def default_steps(data_steps: int) -> int:
 
 def simulated_calibration(system, n_steps: int, seed: int = CALIBRATION_SEED,
                           n_trajectories: int = CALIBRATION_TRAJECTORIES, dt: float = 0.01,
-                          process_noise=None) -> CalibrationData:
-    """``n_trajectories`` fresh trajectories of ``system`` in its domain, ``n_steps`` steps of ``dt``
-    (`heldout_trajectories`, seeded by ``seed``), with the data's process noise when it had some (it
-    is part of the dynamics the tubes must cover; measurement noise is declared to certify apart)."""
+                          process_noise=None, signal: str | None = None) -> CalibrationData:
+    """``n_trajectories`` fresh trajectories of ``system`` in its domain, ``n_steps`` steps of ``dt``,
+    seeded by ``seed``, with the data's process noise when it had some (it is part of the dynamics the
+    tubes must cover; measurement noise is declared to certify apart). Inputs: ``signal`` (one of
+    `DATA_SIGNALS`, as `simulate` draws the data: `signal_dataset`), or None for half square waves,
+    half i.i.d. inputs (`heldout_trajectories`)."""
     from koopman_uq.evaluation import heldout_trajectories
+    from koopman_uq.systems.datasets import signal_dataset
 
-    data = heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,
-                                dt=dt, process_noise=process_noise)
+    if signal is None:
+        data = heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,
+                                    dt=dt, process_noise=process_noise)
+        inputs, function = _SIGNALS, "koopman_uq.evaluation.heldout_trajectories"
+    else:
+        data = signal_dataset(system, signal, seed, n_trajectories, n_steps, dt, process_noise=process_noise)
+        inputs, function = _DATA_SIGNAL_TEXT[signal], "koopman_uq.systems.datasets.signal_dataset"
     record = {"source": "simulated", "system": system.name, "params": dict(system.params),
               "x0_box": [b.tolist() for b in system.x0_box],
               "input_box": [b.tolist() for b in system.input_box], "seed": int(seed),
-              "inputs": _SIGNALS, "function": "koopman_uq.evaluation.heldout_trajectories",
+              "inputs": inputs, "function": function,
               "n_trajectories": data.n_trajectories, "n_steps": data.n_steps}
+    if signal is not None:
+        record["signal"] = signal
     if process_noise is not None:
         record["process_noise"] = data.noise["process_noise"].tolist()
     return CalibrationData(data, record)
@@ -104,12 +138,15 @@ def file_calibration(data: TrajectorySet, name: str) -> CalibrationData:
 
 def calibration_for(system_record: Mapping | None, data: TrajectorySet, fractions, split_seed: int,
                     n_steps: int, source: str = "auto", seed: int = CALIBRATION_SEED,
-                    n_trajectories: int = CALIBRATION_TRAJECTORIES,
+                    n_trajectories: int = CERTIFY_CALIBRATION_TRAJECTORIES,
                     data_name: str = "the data file") -> CalibrationData:
     """Simulated calibration where ``system_record`` (the model's data provenance) rebuilds a
     simulator, held out from ``data`` otherwise (``source="auto"``); ``"simulated"`` fails with the
     reason when it cannot, ``"heldout"`` never simulates. Simulated trajectories are ``n_steps`` long,
-    drawn at the data's dt and with the data's process noise (``data.noise["process_noise"]``)."""
+    drawn at the data's dt, with the data's process noise (``data.noise["process_noise"]``) and under
+    the data's recorded input signal (``system_record["simulation"]["signal"]``) where it is one of
+    `DATA_SIGNALS` (else half square waves, half i.i.d.). ConfigError when ``seed`` is the data's own
+    recorded seed (the calibration would repeat the data's initial states)."""
     from koopman_uq.systems.registry import system_from_record
 
     if source not in SOURCES:
@@ -126,8 +163,15 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
             if (system.n_states, system.n_inputs) != (data.n_states, data.n_inputs):
                 raise ConfigError(f"the recorded system has n={system.n_states}, m={system.n_inputs} but "
                                   f"the data n={data.n_states}, m={data.n_inputs}; pass --calibration FILE")
+            simulation = dict(system_record.get("simulation") or {})
+            if simulation.get("seed") is not None and int(simulation["seed"]) == int(seed):
+                raise ConfigError(f"the calibration seed {seed} is the data's own seed: the calibration "
+                                  "trajectories would start where the training ones do; pass another "
+                                  "--calibration-seed")
+            signal = simulation.get("signal")
             return simulated_calibration(system, n_steps, seed=seed, n_trajectories=n_trajectories,
-                                         dt=data.dt, process_noise=data.noise.get("process_noise"))
+                                         dt=data.dt, process_noise=data.noise.get("process_noise"),
+                                         signal=signal if signal in DATA_SIGNALS else None)
     cal = heldout_calibration(data, fractions, split_seed, name=data_name)
     cal.record["why_not_simulated"] = why_not
     logger.info("calibrating on %d held-out trajectories of %s (%s)", cal.data.n_trajectories, data_name,

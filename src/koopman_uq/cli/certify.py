@@ -40,10 +40,11 @@ def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
 @click.option("--calibration-source", type=click.Choice(["auto", "simulated", "heldout"]), default="auto",
               show_default=True,
               help="Without --calibration: 'simulated' = fresh trajectories of the system the data came "
-                   "from (as `reproduce` does), 'heldout' = the data's validation and test trajectories; "
+                   "from, drawn like the data (same x0 box and input signal, another seed), 'heldout' = "
+                   "the data's validation and test trajectories; "
                    "'auto' simulates where the data name a system that can be rebuilt.")
-@click.option("--calibration-trajectories", type=click.IntRange(min=2), default=1000, show_default=True,
-              help="Number of simulated calibration trajectories.")
+@click.option("--calibration-trajectories", type=click.IntRange(min=2), default=2000, show_default=True,
+              help="Number of simulated calibration trajectories (the path tube scores half of them).")
 @click.option("--calibration-seed", type=int, default=2024, show_default=True,
               help="Seed of the simulated calibration trajectories.")
 @click.option("--max-steps", type=click.IntRange(min=1), default=None,

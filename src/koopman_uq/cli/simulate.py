@@ -5,8 +5,8 @@ from __future__ import annotations
 import click
 
 from koopman_uq.cli._common import parse_box, parse_levels, parse_params, parse_vector
+from koopman_uq.systems.datasets import DATA_SIGNALS
 
-SIGNALS = ("random", "square", "square-period")
 _BUILTINS = "vanderpol, lorenz, cartpole, quadrotor"
 
 
@@ -33,7 +33,7 @@ _BUILTINS = "vanderpol, lorenz, cartpole, quadrotor"
               help="Sampling period (s), also the RK4 step.")
 @click.option("--x0", "x0_text", default=None,
               help="One initial state, comma-separated (e.g. -0.1,-0.5): a test/truth trajectory.")
-@click.option("--signal", type=click.Choice(SIGNALS), default=None,
+@click.option("--signal", type=click.Choice(DATA_SIGNALS), default=None,
               help="Input: i.i.d. uniform in the input box (random; default without --x0), Korda's square "
                    "wave switching every 0.3 s (square; default with --x0) or a 0.3 s-period square "
                    "wave (square-period), on every input alike.")
@@ -56,7 +56,7 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
 
     from koopman_uq.exceptions import ConfigError
     from koopman_uq.systems import SYSTEMS, make_system, simulate, system_record
-    from koopman_uq.systems.datasets import random_dataset
+    from koopman_uq.systems.datasets import signal_dataset
     from koopman_uq.systems.noise import add_measurement_noise, noise_rng
     from koopman_uq.systems.signals import box_square_wave
 
@@ -79,30 +79,23 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
     n, m = sys_.n_states, sys_.n_inputs
     if signal is None:
         signal = "square" if x0_text is not None else "random"
-    if x0_text is not None:
+    if x0_text is None:
+        trajectories = 1000 if trajectories is None else trajectories
+        data = signal_dataset(sys_, signal, seed, trajectories, steps, dt, process_noise=process_noise)
+    else:  # one test/truth trajectory from the given x0
         if trajectories not in (None, 1):
             raise ConfigError(f"--x0 simulates one trajectory, but --trajectories is {trajectories}; "
                               "drop one of them")
         x0 = parse_vector(x0_text, "--x0", n)[None]
-        trajectories = 1
-    else:
-        trajectories = 1000 if trajectories is None else trajectories
-    rng_w = None if process_noise is None else noise_rng(seed, "process")
-    if signal == "random" and x0_text is None:
-        data = random_dataset(sys_, seed, trajectories, steps, dt, process_noise=process_noise)
-    else:
         if signal == "random":
             rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
             u = rng.uniform(sys_.input_box[0], sys_.input_box[1], size=(1, steps, m))
         else:
-            u = box_square_wave(steps, dt, sys_.input_box, kind="korda" if signal == "square" else "period")
-            if x0_text is None:
-                seq_x = np.random.SeedSequence(seed).spawn(2)[0]
-                x0 = np.random.default_rng(seq_x).uniform(*sys_.x0_box, size=(trajectories, n))
-            u = np.broadcast_to(u, (x0.shape[0],) + u.shape)
+            kind = "korda" if signal == "square" else "period"
+            u = box_square_wave(steps, dt, sys_.input_box, kind=kind)[None]
+        rng_w = None if process_noise is None else noise_rng(seed, "process")
         data = simulate(sys_, x0, u, dt, process_noise=process_noise, rng=rng_w)
-        extra = {} if x0_text is None else {"x0": x0[0].tolist()}
-        data = data._replace(system=system_record(sys_, dt, signal=signal, seed=seed, **extra))
+        data = data._replace(system=system_record(sys_, dt, signal=signal, seed=seed, x0=x0[0].tolist()))
     if noise_std is not None or noise_bound is not None:
         data = add_measurement_noise(data, noise_rng(seed, "measurement"), noise_std, noise_bound)
     data.save(out_path)

@@ -8,13 +8,15 @@ from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError
 from koopman_uq.systems.base import ControlSystem, simulate
 from koopman_uq.systems.noise import noise_rng
-from koopman_uq.systems.signals import square_wave, uniform_random
+from koopman_uq.systems.signals import box_square_wave, square_wave, uniform_random
 from koopman_uq.systems.vanderpol import VanDerPol
 
 PAPER_DT = 0.01
 PAPER_TEST_X0 = (-0.1, -0.5)
 # accepted names of the test signal -> square_wave kind ("square"/"square-period" are the CLI's names)
 TEST_SIGNALS = {"korda": "korda", "square": "korda", "period": "period", "square-period": "period"}
+# input signals of `koopman-uq simulate`'s data sets (x0 uniform in the box): the record's "signal"
+DATA_SIGNALS = ("random", "square", "square-period")
 
 
 def random_dataset(system: ControlSystem, seed: int = 0, n_trajectories: int = 1000, n_steps: int = 200,
@@ -39,6 +41,29 @@ def random_dataset(system: ControlSystem, seed: int = 0, n_trajectories: int = 1
     rng_w = None if process_noise is None else noise_rng(seed, "process")
     data = simulate(system, x0, u, dt, process_noise=process_noise, rng=rng_w)
     return data._replace(system=_record(system, dt, signal="random", seed=int(seed)))
+
+
+def signal_dataset(system: ControlSystem, signal: str = "random", seed: int = 0, n_trajectories: int = 1000,
+                   n_steps: int = 200, dt: float = PAPER_DT, process_noise=None) -> TrajectorySet:
+    """A data set as `koopman-uq simulate` draws it: initial states uniform in ``system.x0_box``,
+    inputs by ``signal`` (`DATA_SIGNALS`): "random" (`random_dataset`), or Korda's square wave
+    switching every 0.3 s ("square") / a 0.3 s-period square wave ("square-period") between the
+    corners of the input box, the same for every trajectory. Seeded as `random_dataset` (the initial
+    states of a given seed do not depend on the signal). Returns x ``(n_traj, n_steps+1, n)``, u
+    ``(n_traj, n_steps, m)`` with the provenance record (``signal``, ``seed``)."""
+    if signal not in DATA_SIGNALS:
+        raise ConfigError(f"signal must be one of {DATA_SIGNALS}, got {signal!r}")
+    if signal == "random":
+        return random_dataset(system, seed, n_trajectories, n_steps, dt, process_noise=process_noise)
+    if int(n_trajectories) < 1 or int(n_steps) < 1:
+        raise ConfigError(f"need n_trajectories >= 1 and n_steps >= 1, got {n_trajectories}, {n_steps}")
+    seq_x = np.random.SeedSequence(int(seed)).spawn(2)[0]
+    x0 = np.random.default_rng(seq_x).uniform(*system.x0_box, size=(int(n_trajectories), system.n_states))
+    u = box_square_wave(int(n_steps), dt, system.input_box, kind="korda" if signal == "square" else "period")
+    rng_w = None if process_noise is None else noise_rng(seed, "process")
+    data = simulate(system, x0, np.broadcast_to(u, (x0.shape[0],) + u.shape), dt, process_noise=process_noise,
+                    rng=rng_w)
+    return data._replace(system=_record(system, dt, signal=signal, seed=int(seed)))
 
 
 def _record(system: ControlSystem, dt: float, **simulation) -> dict | None:

@@ -76,6 +76,19 @@ _EXCHANGEABLE = ("the new trajectory and the calibration trajectories are exchan
                  "distribution of initial states and input sequences, drawn independently of the fit)")
 
 
+def calibration_draw(data) -> str:
+    """How the calibration trajectories ``data`` were drawn, from their provenance record: the
+    distribution a new trajectory must share for the calibrated level to hold."""
+    size = f"{data.n_trajectories} trajectories of {data.n_steps} steps"
+    rec = getattr(data, "system", None) or {}
+    if not rec.get("name"):
+        return size + " (no provenance record: measured or user-supplied data)"
+    sim = rec.get("simulation") or {}
+    box = " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(*rec.get("x0_box", ([], [])), strict=True))
+    return (f"{size} of {rec['name']}, x0 uniform in {box or 'its box'}, inputs "
+            f"{sim.get('signal', 'unrecorded')}, seed {sim.get('seed', 'unrecorded')}")
+
+
 # what the scores measure (see the module docstring)
 _MODES = ("recorded", "true-measured", "true-declared", "measured-inflated")
 _FIX = ("use a sound method (hull, paper-box, reach) for a box of initial states, or certify with "
@@ -126,6 +139,7 @@ class _ConformalBase(AbstractTubeMethod):
         else:
             mode = "recorded"
         self.calibration_mode_ = mode
+        self.calibration_draw_ = calibration_draw(calibration)
         self.noise_ = None if noise is None else noise.to_dict()
         self.data_noise_ = {k: np.asarray(v, dtype=float).tolist()
                             for k, v in (getattr(calibration, "noise", None) or {}).items()}
@@ -214,9 +228,14 @@ class _ConformalBase(AbstractTubeMethod):
         return ("; the initial set is the declared noise box around the measured x0: the true x0 is "
                 "covered in probability over that noise, not for every point of the box")
 
+    def _exchangeable(self) -> str:
+        draw = getattr(self, "calibration_draw_", "")
+        return _EXCHANGEABLE + (f"; calibrated on {draw}" if draw else "")
+
     def _noise_state(self) -> dict:
         return {"noise": self.noise_, "calibration_mode": self.calibration_mode_,
-                "data_noise": self.data_noise_, "truth_source": self.truth_source_}
+                "data_noise": self.data_noise_, "truth_source": self.truth_source_,
+                "calibration_draw": self.calibration_draw_}
 
     def _restore_noise(self, meta: dict) -> None:
         # certificates written before the noise-aware scores: the recorded states, no noise
@@ -226,6 +245,7 @@ class _ConformalBase(AbstractTubeMethod):
             raise ConfigError(f"unknown conformal calibration mode {self.calibration_mode_!r}")
         self.data_noise_ = meta.get("data_noise", {})
         self.truth_source_ = meta.get("truth_source", "the clean states x_true")
+        self.calibration_draw_ = meta.get("calibration_draw", "")  # not recorded before
 
 
 def _simulated_clean(data) -> bool:
@@ -290,7 +310,7 @@ class ConformalStepTube(_ConformalBase):
 
     def _assumption(self, level: float, inflation: float) -> str:
         return (self._covered_text(level, inflation) + ", at each step separately (marginal); "
-                + _EXCHANGEABLE)
+                + self._exchangeable())
 
     @property
     def assumption(self) -> str:
@@ -527,7 +547,7 @@ class ConformalPathTube(_ConformalBase):
                  "a scale that depends only on the model's prediction, the inputs, the training data and "
                  "a scale part of the calibration set disjoint from the scored part")
         return (self._covered_text(level, inflation) + f", at {steps} at once ({scale}); "
-                + _EXCHANGEABLE)
+                + self._exchangeable())
 
     @property
     def assumption(self) -> str:
