@@ -84,15 +84,18 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
                "--out", d / "d.npz")[0] == 0
     assert run("fit", "--data", d / "d.npz", "--model", "edmd", "--centers", 10, "--out", d / "m")[0] == 0
     rc, out, err = run("certify", "--model", d / "m", "--data", d / "d.npz", "--method", "hull", "--method",
-                       "conformal-path", "--method", "conformal-step", "--calibration-trajectories", 60,
+                       "conformal-path", "--method", "conformal-step", "--calibration-trajectories", 100,
                        "--calibration-seed", 5, "--max-steps", 80, "--no-progress")
     assert rc == 0, err
-    assert "simulated (lorenz, seed 5): 60 x 80 steps" in out
+    assert "simulated (lorenz, seed 5): 100 x 80 steps" in out
     cert = _cert(d / "m")
     cal = cert["splits"]["calibration_data"]
-    assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 60, 80)
+    assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 100, 80)
     held = cert["methods"]["conformal-path"]["info"]["held_out"]
-    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["n_scored_trajectories"] == 30
+    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["n_scored_trajectories"] == 50
+    # the default calibration-conditional rank (confidence 0.9), named in the label
+    path = cert["methods"]["conformal-path"]
+    assert path["state"]["confidence"] == 0.9 and "with confidence 0.9" in path["info"]["assumption"]
     assert "held_out" not in cert["methods"]["hull"]["info"]
     # a prediction over the whole calibrated horizon has radius_calibrated at every step 0..80
     assert run("simulate", "--system", "lorenz", "--x0", "0.2,0.3,-0.1", "--steps", 80,
@@ -110,8 +113,8 @@ def test_certify_cli_holds_out_measured_data_and_predict_says_where_calibration_
     assert run("fit", "--data", d / "measured.npz", "--model", "edmd", "--centers", 10,
                "--out", d / "m")[0] == 0
     rc, out, err = run("certify", "--model", d / "m", "--data", d / "measured.npz",
-                       "--method", "conformal-path", "--no-progress")
-    assert rc == 0, err
+                       "--method", "conformal-path", "--confidence", 0, "--no-progress")
+    assert rc == 0, err  # 30 scored: the marginal rank (confidence 0.9 at 95% needs >= 45)
     assert f"held out from {d / 'measured.npz'}: 60 x 40 steps" in out and "not simulated" in out
     cal = _cert(d / "m")["splits"]["calibration_data"]
     assert len(cal["trajectory_indices"]) == 60

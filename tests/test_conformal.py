@@ -185,3 +185,63 @@ def test_path_options_are_checked():
                 {"max_reference": 2, "n_neighbors": 5}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ConformalPathTube(**bad).fit(model, None, cal)
+
+
+# --- calibration-conditional rank and shorter paths -------------------------------------------------
+
+
+def test_confidence_rank_is_the_binomial_tail_and_holds_over_calibration_draws():
+    from scipy.stats import binom
+
+    assert conformal_rank(1000, 0.95, 0.9) == 960 and conformal_rank(1000, 0.95, 0.0) == 951
+    assert conformal_rank(1000, 0.95, None) == 951 and conformal_rank(44, 0.95, 0.9) == 45
+    for n, level, c in ((45, 0.95, 0.9), (200, 0.9, 0.8), (1000, 0.95, 0.9), (500, 0.99, 0.95)):
+        k = conformal_rank(n, level, c)
+        assert binom.sf(k - 1, n, level) <= 1 - c < binom.sf(k - 2, n, level)  # the smallest such k
+    # coverage given the calibration set is the k-th smallest of n uniform scores' value
+    rng = np.random.default_rng(0)
+    n, level, c = 200, 0.9, 0.9
+    k, k0 = conformal_rank(n, level, c), conformal_rank(n, level)
+    cov = np.sort(rng.uniform(size=(20000, n)), axis=1)
+    below = np.mean(cov[:, k - 1] < level)  # draws whose calibration set under-covers
+    assert below <= 1 - c + 0.01 and np.mean(cov[:, k0 - 1] < level) > 0.3
+    assert np.mean(cov[:, k - 1]) >= level and np.mean(cov[:, k0 - 1]) >= level  # marginal: both
+    for bad in (1.0, -0.1, "x"):
+        with pytest.raises(ConfigError, match="confidence must be in"):
+            conformal_rank(100, 0.9, bad)
+
+
+@pytest.mark.parametrize("cls", [ConformalStepTube, ConformalPathTube])
+def test_confidence_option_label_and_round_trip(cls):
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    cal = _walks(np.random.default_rng(2), 200, 10, 1.0)
+    u = np.zeros((10, 1))
+    marginal = cls().fit(model, None, cal).radius(model, np.zeros(2), u, None)
+    tube = cls(confidence=0.9).fit(model, None, cal)
+    r = tube.radius(model, np.zeros(2), u, None)
+    assert np.all(r.radius >= marginal.radius) and np.any(r.radius > marginal.radius)
+    assert "with confidence 0.9 over the calibration draw" in r.assumption
+    assert "holds marginally (over" in marginal.assumption
+    meta, arrays = tube.state()
+    np.testing.assert_array_equal(cls.from_state(meta, arrays).radius(model, np.zeros(2), u, None).radius,
+                                  r.radius)
+    meta.pop("confidence")  # a certificate written before the option: the marginal rank
+    np.testing.assert_array_equal(cls.from_state(meta, arrays).radius(model, np.zeros(2), u, None).radius,
+                                  marginal.radius)
+    with pytest.raises(ConfigError, match="confidence"):
+        cls(confidence=1.5).fit(model, None, cal)
+
+
+def test_a_path_tube_covers_every_shorter_path():
+    # the scale is causal (it reads steps before k only), so the radius along a prefix of the inputs
+    # is the prefix of the radius: a path covered to T is covered to any T' < T
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(4)
+    tube = ConformalPathTube(level=0.9, confidence=0.9).fit(model, _train_near_zero_input(rng),
+                                                           _hetero(rng, 120, 30))
+    test = _hetero(rng, 5, 30)
+    for i in range(5):
+        full = tube.radius(model, test.x[i, 0], test.u[i], None).radius
+        for t in (1, 7, 18, 29):
+            np.testing.assert_allclose(tube.radius(model, test.x[i, 0], test.u[i, :t], None).radius,
+                                       full[:t + 1], rtol=1e-12, atol=0)

@@ -35,6 +35,7 @@ from koopman_uq.tubes.base import (
     TubeRadius,
     tube_method_class,
 )
+from koopman_uq.tubes.conformal import DEFAULT_CONFIDENCE
 
 logger = logging.getLogger(__name__)
 
@@ -251,7 +252,8 @@ def _instantiate(cls: type, context: dict) -> AbstractTubeMethod:
 def certify(model, train, validation=None, calibration=None, methods=None, lipschitz_solver: str = "auto",
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
             s_max: int = 1000, default_method: str | None = None,
-            calibration_record: dict | None = None, noise=None) -> Certificate:
+            calibration_record: dict | None = None, noise=None,
+            confidence: float | None = DEFAULT_CONFIDENCE) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -270,6 +272,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         into ``splits["calibration_data"]``.
     noise : a declared `koopman_uq.noise.MeasurementNoise` (or None): passed to the methods that take
         it (the calibrated tubes then cover the true state from a noisy x0) and recorded.
+    confidence : calibration-conditional confidence of the calibrated tubes' quantiles
+        (`koopman_uq.tubes.conformal.conformal_rank`; 0 or None: the marginal guarantee only).
     """
     model.check_fitted()
     if noise is not None:
@@ -322,7 +326,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     cal = calibration if calibration is not None else validation
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
-               "lipschitz_solver": lipschitz_solver, "noise": noise}
+               "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
     fitted, errors, info = {}, {}, {}
     for name in names:
         t0 = time.perf_counter()

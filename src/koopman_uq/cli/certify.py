@@ -57,10 +57,13 @@ def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
                    "tubes then cover the true state from a noisy x0.")
 @click.option("--noise-bound", "noise_bound", default=None,
               help="Declare uniform measurement noise in [-B, B] (one value or one per state).")
+@click.option("--confidence", type=click.FloatRange(0, 1, max_open=True), default=0.9, show_default=True,
+              help="Calibrated tubes: probability over the calibration draw that the coverage given it is "
+                   "at least the level (0 = the marginal guarantee only).")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 def command(model_dir, data_path, methods, solver, calibration_path, calibration_source,
             calibration_trajectories, calibration_seed, max_steps, split_seed, noise_std, noise_bound,
-            progress) -> None:
+            confidence, progress) -> None:
     """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
     from koopman_uq.certify import calibration as calib
     from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
@@ -92,7 +95,8 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
     with progress_bar(progress, "certify", "step") as callback:
         cert = certify(model, train, validation=validation, calibration=cal.data,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
-                       progress=callback, calibration_record=cal.record, noise=noise)
+                       progress=callback, calibration_record=cal.record, noise=noise,
+                       confidence=confidence)
     cert.save(model_dir)
     click.echo(summary(cert, model_dir / CERTIFICATE_JSON))
 

@@ -12,6 +12,15 @@ trajectories that were not used to fit the model, and use the conformal quantile
   ``max_k e_k / s_k``. Guarantee: ``P(e_k <= q s_k for ALL k <= T_cal) >= level`` (simultaneous over
   the horizon). ``scale="constant"`` keeps the earlier per-step scale.
 
+The rank (`conformal_rank`, option ``confidence``; `certify` uses `DEFAULT_CONFIDENCE` = 0.9): the level
+holds marginally (over the calibration draw and the new trajectory together) and, with probability at
+least ``confidence`` over the calibration draw, for the calibration set at hand (calibration-
+conditional, Vovk 2012): the coverage given the calibration set is ``Beta(k, n+1-k)`` for rank k, so k
+is the smallest with ``P(Binomial(n, level) >= k) <= 1 - confidence``. With 1000 scores at 95% that
+is rank 960 (0.959 in expectation) instead of 951; ``confidence=None`` (the estimators' default) or
+0 keeps the marginal rank ``ceil((n+1) level)``. It needs more scores: at least 45 for 95% at
+confidence 0.9 (19 marginal).
+
 Assumption of both: the new trajectory (initial state and input sequence, hence its errors) and the
 calibration trajectories are exchangeable, e.g. drawn i.i.d. from the same distribution. This is a
 probabilistic statement about a population of trajectories, not a bound for a given one; these
@@ -89,15 +98,52 @@ def calibration_draw(data) -> str:
             f"{sim.get('signal', 'unrecorded')}, seed {sim.get('seed', 'unrecorded')}")
 
 
+# Default calibration-conditional confidence of the quantiles (`conformal_rank`): with one calibration
+# draw of n scored trajectories the coverage given it spreads as sqrt(L (1 - L) / n) around L, so a
+# marginal quantile lands under the level for about half the draws (measured: one certify of the
+# README's flow covered 0.938 of fresh trajectories at 95%); at 0.9 it is under the level for at most
+# one draw in ten.
+DEFAULT_CONFIDENCE = 0.9
+
 # what the scores measure (see the module docstring)
 _MODES = ("recorded", "true-measured", "true-declared", "measured-inflated")
 _FIX = ("use a sound method (hull, paper-box, reach) for a box of initial states, or certify with "
         "--noise-bound B equal to the box's half-widths and predict from the measured x0 with --x0-bound B")
 
 
-def conformal_rank(n: int, level: float) -> int:
-    """1-based rank ``ceil((n+1) level)`` of the split-conformal quantile among n scores."""
-    return int(math.ceil((n + 1) * check_level(level) - 1e-12))
+def conformal_rank(n: int, level: float, confidence: float | None = None) -> int:
+    """1-based rank of the split-conformal quantile among n scores (n+1 or more: none is enough).
+
+    ``ceil((n+1) level)``: marginal coverage ``P(cover) >= level`` over the calibration draw and the
+    new trajectory together. With ``confidence`` c also calibration-conditional (Vovk 2012): the
+    coverage given the calibration set, ``Beta(k, n+1-k)``-distributed for rank k, is ``>= level``
+    with probability ``>= c`` over the calibration draw, i.e. the smallest k with
+    ``P(Binomial(n, level) >= k) <= 1 - c``; the rank is the larger of the two.
+    """
+    rank = int(math.ceil((n + 1) * check_level(level) - 1e-12))
+    if confidence is None:
+        return rank
+    from scipy.stats import binom
+
+    c = check_confidence(confidence)
+    k = int(binom.ppf(c, int(n), float(level))) + 1
+    while k > 1 and binom.sf(k - 2, int(n), float(level)) <= 1.0 - c:  # ppf's float slack
+        k -= 1
+    while binom.sf(k - 1, int(n), float(level)) > 1.0 - c:
+        k += 1
+    return max(rank, k)
+
+
+def check_confidence(confidence) -> float:
+    """``confidence`` as a float in [0, 1) (0: the marginal guarantee only); ConfigError otherwise."""
+    try:
+        c = float(confidence)
+    except (TypeError, ValueError):
+        c = float("nan")
+    if not 0.0 <= c < 1.0:
+        raise ConfigError(f"confidence must be in [0, 1) (the probability over the calibration draw that "
+                          f"the coverage is at least the level; e.g. 0.9), got {confidence!r}")
+    return c
 
 
 class _ConformalBase(AbstractTubeMethod):
@@ -228,9 +274,19 @@ class _ConformalBase(AbstractTubeMethod):
         return ("; the initial set is the declared noise box around the measured x0: the true x0 is "
                 "covered in probability over that noise, not for every point of the box")
 
+    def _confidence(self) -> float | None:
+        c = getattr(self, "confidence", None)
+        return None if c is None else check_confidence(c)
+
     def _exchangeable(self) -> str:
         draw = getattr(self, "calibration_draw_", "")
-        return _EXCHANGEABLE + (f"; calibrated on {draw}" if draw else "")
+        c = self._confidence()
+        return (_EXCHANGEABLE + (f"; calibrated on {draw}" if draw else "")
+                + ("; the level holds marginally (over the calibration draw and the new trajectory)"
+                   if not c else
+                   f"; the level holds marginally and, with confidence {c:g} over the calibration draw, "
+                   "for this calibration set (calibration-conditional quantile rank: "
+                   "P(Binomial(n, level) >= rank) <= 1 - confidence)"))
 
     def _noise_state(self) -> dict:
         return {"noise": self.noise_, "calibration_mode": self.calibration_mode_,
@@ -266,18 +322,24 @@ class ConformalStepTube(_ConformalBase):
         The declared measurement noise (see the module docstring).
     random_state : int
         Seed of the noise drawn onto the calibration x0 (clean states known, noise declared).
+    confidence : float in [0, 1) or None
+        Calibration-conditional confidence of every step's quantile (`conformal_rank`); None or 0:
+        the marginal guarantee only (`certify` passes `DEFAULT_CONFIDENCE`).
     """
 
     name = "conformal-step"
 
-    def __init__(self, level: float = 0.95, noise=None, random_state: int = 0):
+    def __init__(self, level: float = 0.95, noise=None, random_state: int = 0,
+                 confidence: float | None = None):
         self.level = level
         self.noise = noise
         self.random_state = random_state
+        self.confidence = confidence
 
     def fit(self, model, train, calibration=None):
         """Score the model's errors on ``calibration`` (``train`` is not used: it is not held out)."""
         check_level(self.level)
+        self._confidence()
         _, e = self._rollouts(model, calibration)
         self.sorted_errors_ = np.sort(e, axis=0)  # (n_cal, T_cal+1)
         self.n_calibration_ = int(e.shape[0])
@@ -293,12 +355,13 @@ class ConformalStepTube(_ConformalBase):
         score_level = self._score_level(level)
         T = int(np.asarray(u).shape[-2])
         r = np.full(T + 1, np.inf)
-        rank = conformal_rank(self.n_calibration_, score_level)
+        rank = conformal_rank(self.n_calibration_, score_level, self._confidence())
         inflation = self._inflation(level, 1)
         warnings = []
         if rank > self.n_calibration_:
             warnings.append(f"{self.n_calibration_} calibration trajectories are too few for level "
-                            f"{score_level:g}: need at least {math.ceil(score_level / (1 - score_level))}")
+                            f"{score_level:g} at confidence {self._confidence() or 0:g}: calibrate on more "
+                            "trajectories or lower the confidence (certify --confidence 0: marginal)")
         else:
             k = min(T, self.sorted_errors_.shape[1] - 1)
             r[:k + 1] = self.sorted_errors_[rank - 1, :k + 1] + inflation
@@ -320,12 +383,14 @@ class ConformalStepTube(_ConformalBase):
     def state(self):
         self._check()
         return ({"name": self.name, "level": float(self.level), "n_calibration": self.n_calibration_,
-                 "random_state": self.random_state, **self._noise_state()},
+                 "random_state": self.random_state, "confidence": self._confidence(), **self._noise_state()},
                 {"sorted_errors": self.sorted_errors_})
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(level=meta["level"], noise=meta.get("noise"), random_state=meta.get("random_state", 0))
+        # certificates written before the calibration-conditional rank: marginal (confidence None)
+        obj = cls(level=meta["level"], noise=meta.get("noise"), random_state=meta.get("random_state", 0),
+                  confidence=meta.get("confidence"))
         obj.sorted_errors_ = np.asarray(arrays["sorted_errors"], dtype=float)
         obj.n_calibration_ = int(meta["n_calibration"])
         obj._restore_noise(meta)
@@ -378,6 +443,9 @@ class ConformalPathTube(_ConformalBase):
         Seed of the split, of the reference subsample and of the noise drawn onto the calibration x0.
     noise : MeasurementNoise, its dict, or None
         The declared measurement noise (see the module docstring).
+    confidence : float in [0, 1) or None
+        Calibration-conditional confidence of the quantile of the scores (`conformal_rank`); None or
+        0: the marginal guarantee only (`certify` passes `DEFAULT_CONFIDENCE`).
     """
 
     name = "conformal-path"
@@ -385,7 +453,8 @@ class ConformalPathTube(_ConformalBase):
 
     def __init__(self, level: float = 0.95, scale: str = "distance", scale_fraction: float = 0.5,
                  scale_quantile: float = 0.9, smooth: int = 25, floor: float = 0.2, memory: float = 0.95,
-                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0, noise=None):
+                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0, noise=None,
+                 confidence: float | None = None):
         self.level = level
         self.scale = scale
         self.scale_fraction = scale_fraction
@@ -397,11 +466,13 @@ class ConformalPathTube(_ConformalBase):
         self.max_reference = max_reference
         self.random_state = random_state
         self.noise = noise
+        self.confidence = confidence
 
     # --- options --------------------------------------------------------------------------------
 
     def _check_options(self) -> None:
         check_level(self.level)
+        self._confidence()
         if self.scale not in self.SCALES:
             raise ConfigError(f"scale must be one of {self.SCALES}, got {self.scale!r}")
         if not 0.0 < self.scale_fraction < 1.0:
@@ -521,7 +592,7 @@ class ConformalPathTube(_ConformalBase):
     def quantile(self, level: float | None = None) -> float:
         """The conformal multiplier q at ``level`` (inf if the score set is too small)."""
         self._check()
-        rank = conformal_rank(self.n_calibration_, self.level if level is None else level)
+        rank = conformal_rank(self.n_calibration_, self.level if level is None else level, self._confidence())
         return float(self.sorted_scores_[rank - 1]) if rank <= self.n_calibration_ else float("inf")
 
     def scale_along(self, model, x0, u, rollout=None) -> np.ndarray:
@@ -573,7 +644,8 @@ class ConformalPathTube(_ConformalBase):
         warnings = []
         if not np.isfinite(q):
             warnings.append(f"{self.n_calibration_} scoring trajectories are too few for level "
-                            f"{score_level:g}")
+                            f"{score_level:g} at confidence {self._confidence() or 0:g}: calibrate on more "
+                            "trajectories or lower the confidence (certify --confidence 0: marginal)")
         if T > k:
             warnings.append(f"calibrated only up to step {k}; infinite beyond")
         return TubeRadius(radius=r, method=self.name, guarantee=CALIBRATED,
@@ -588,7 +660,7 @@ class ConformalPathTube(_ConformalBase):
                 "n_neighbors": int(self.n_neighbors), "max_reference": int(self.max_reference),
                 "random_state": self.random_state, "n_calibration": self.n_calibration_,
                 "n_scale": self.n_scale_, "floor_value": float(self.floor_value_), "beta": float(self.beta_),
-                "eps": float(self.eps_), **self._noise_state()}
+                "eps": float(self.eps_), "confidence": self._confidence(), **self._noise_state()}
         arrays = {"scale": self.scale_, "sorted_scores": self.sorted_scores_}
         if self.scale == "distance":
             meta["reference_source"] = self.reference_source_
@@ -603,7 +675,7 @@ class ConformalPathTube(_ConformalBase):
                   scale_quantile=meta["scale_quantile"], smooth=meta["smooth"], floor=meta["floor"],
                   memory=meta.get("memory", 0.95), n_neighbors=meta.get("n_neighbors", 5),
                   max_reference=meta.get("max_reference", 5000), random_state=meta["random_state"],
-                  noise=meta.get("noise"))
+                  noise=meta.get("noise"), confidence=meta.get("confidence"))  # before: marginal
         obj._check_options()
         obj._restore_noise(meta)
         obj.scale_ = np.asarray(arrays["scale"], dtype=float)
