@@ -42,26 +42,28 @@ data's clean states ``x_true`` where they have them). What is scored, hence what
   (chi-square tail, union bound over steps for the path-wise tube);
 - neither: the recorded states (the true state only where the data are noise-free).
 
-Measured (Van der Pol, EDMD fitted on 1000 x 200 noisy trajectories, ``certify --noise-std SIGMA``
-calibrated on 1000 simulated trajectories; ``koopman-uq evaluate`` on fresh noisy trajectories against
-their clean states): path-wise tube at 95%, true-state path coverage 0.903 / 0.950 / 0.953 / 0.930 /
-0.913 on five draws of 300 (sigma = 0.02; 0.944 on 1500) and 0.917 / 0.950 / 0.940 / 0.953 / 0.913
-(sigma = 0.05), median tightness ratio 3.9-4.2 and 2.8-3.0. Over 6 calibration draws of 300 held-out
-trajectories (sigma = 0.05, 1200 test trajectories each) the coverage was 0.944 on average with a
-standard deviation of 0.027 between draws: valid on average, and a single calibration of 150 scored
-trajectories can land a few points under the level. Calibrated on exact states instead, the same tube
-under-covers a noisy x0 (tests/test_conformal_noise.py).
+Measured (Van der Pol, the README's flow: EDMD fitted on 1000 x 200 noisy i.i.d.-input trajectories,
+``certify --noise-std SIGMA``, ``koopman-uq evaluate`` on 10 draws of 300 fresh noisy trajectories
+(seeds 101-110) against their clean states; data seeds 0 and 1; path-wise tube at 95%): calibrated on
+1000 trajectories of the square-wave/i.i.d. mix with the marginal rank, the true-state path coverage
+was >= 0.93 on 29 of 40 draws (mean 0.937; 0.934-0.943 per model); calibrated on 2000 trajectories
+drawn like the data with confidence 0.9, on 38 of 40 (mean 0.955; 0.952-0.957 per model; the two
+misses 0.927 and 0.920 on the two hardest test draws, where the earlier tube gave 0.903 and 0.897);
+median tightness ratio 4.0-4.5 (sigma = 0.02) and 2.7-3.0 (0.05), about 4% above the earlier tube's.
+On 3000 fresh trajectories the four certificates covered 0.954-0.958. Calibrated on exact states
+instead, the same tube under-covers a noisy x0 (tests/test_conformal_noise.py).
 
 Measured (paper run, 8 seed-0 models, 200 calibration trajectories; ``benchmarks/conformal.py``): the
 distance scale lowers the median tightness ratio of the path-wise tube at 95% from 4.2-5.9 (constant
 scale) to 3.1-4.7 at the same coverage. With the reproduction's 1000 calibration trajectories (seed
 2024): median ratio 3.1-4.6 (constant scale: 3.6-5.2), path coverage 0.932-0.961 on 1000 fresh
 trajectories (seed 778; mean 0.950 over the 8 models; standard error 0.007 per model, plus about 0.01
-from the calibration draw). Tried on development draws and not adopted: the prediction's speed as scale
-(looser), the model's re-lift consistency defect or kNN training residuals as the feature (looser than
-the distance), combinations of them (no gain), a per-step smoothing window proportional to k (tighter
-early, looser overall), choosing ``memory`` by cross-validation inside the scale part (tighter on
-average, but worse in the worst case).
+from the calibration draw); these were measured with the marginal rank (476 of 500 scores; `certify`'s
+default confidence 0.9 takes rank 482, not re-measured on that run). Tried on development draws and
+not adopted: the prediction's speed as scale (looser), the model's re-lift consistency defect or kNN
+training residuals as the feature (looser than the distance), combinations of them (no gain), a
+per-step smoothing window proportional to k (tighter early, looser overall), choosing ``memory`` by
+cross-validation inside the scale part (tighter on average, but worse in the worst case).
 """
 
 from __future__ import annotations
