@@ -3,9 +3,9 @@
 For every sigma in ``--sigmas`` (default 0, 0.01, 0.02, 0.05), on ``--n-train`` noisy trajectories of
 ``--n-steps`` (split 70/20/10 by trajectory, as `koopman-uq fit`; the validation part calibrates):
 
-- fitting: EDMD by least squares and by total least squares (``regression``): fit time, spectral
-  radius, test RMSE on ``--n-fresh`` fresh trajectories predicted from their clean x0 against their
-  clean states, and its ratio to least squares';
+- fitting: EDMD by least squares, total least squares and forward-backward least squares
+  (``regression``): fit time, spectral radius, test RMSE on ``--n-fresh`` fresh trajectories
+  predicted from their clean x0 against their clean states, and its ratio to least squares';
 - tubes: the least-squares model certified with the declared noise (``certify(..., noise=...)``), every
   method of ``--methods`` evaluated on the fresh trajectories predicted from their *noisy* first state,
   coverage against the clean states (`evaluate_tubes`): path coverage, minimum per-step coverage,
@@ -87,6 +87,7 @@ def main() -> None:
     from koopman_uq.certify.certificate import certify
     from koopman_uq.evaluation import evaluate_tubes
     from koopman_uq.experiments.noise import fit_errors, noisy_vanderpol
+    from koopman_uq.linalg import REGRESSIONS
     from koopman_uq.models.edmd import EDMD
     from koopman_uq.noise import measurement_noise
     from koopman_uq.tubes.conformal import ConformalPathTube
@@ -106,7 +107,7 @@ def main() -> None:
         fresh = noisy_vanderpol(args.n_fresh, args.n_steps, sigma, args.seed + 1)
         train, validation, _ = data.split((0.7, 0.2, 0.1), seed=0)
         models = {}
-        for regression in ("lstsq", "tls"):
+        for regression in REGRESSIONS:  # every fitting option
             t0 = time.perf_counter()
             models[regression] = EDMD(n_centers=args.n_centers, regression=regression, n_threads=1).fit(train)
             fit_rows.append({"sigma": sigma, "regression": regression, "fit_s": time.perf_counter() - t0,

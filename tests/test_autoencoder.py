@@ -85,7 +85,7 @@ def test_early_stopping_keeps_best_validation_weights(small):
     assert center.shape == (2,)
 
 
-@pytest.mark.parametrize("regression", ["lstsq", "tls"])
+@pytest.mark.parametrize("regression", ["lstsq", "tls", "fb"])
 def test_least_squares_recovers_a_known_linear_latent_model(regression):
     # An invertible 2-2-2 encoder: generate latent trajectories of a known (Phi, Gamma), map them back to
     # states with the inverse encoder; the least-squares stage (plain or total) must return (Phi, Gamma)

@@ -229,3 +229,25 @@ def test_tls_rejects_a_ridge():
         EDMD(n_centers=4, regression="tls", ridge=1e-3).fit(_linear_data(A_LIN, B_LIN))
     with pytest.raises(ConfigError, match="regression"):
         EDMD(n_centers=4, regression="pca").fit(_linear_data(A_LIN, B_LIN))
+
+
+def test_forward_backward_fit_is_exact_on_a_linear_state_block_and_less_damped_under_noise():
+    from koopman_uq.systems import VanDerPol
+    from koopman_uq.systems.datasets import random_dataset
+
+    data = _linear_data(A_LIN, B_LIN)
+    model = EDMD(n_centers=12, regression="fb").fit(data)
+    assert model.fit_info_["regression"] == "fb"
+    np.testing.assert_allclose(model.A_[:2, :2], A_LIN, atol=1e-7)
+    np.testing.assert_allclose(model.B_[:2], B_LIN, atol=1e-7)
+    # Van der Pol measured with sigma = 0.05: least squares' A is too damped, forward-backward less so,
+    # and predicts the clean states better (measured 0.54x the RMSE at 1000 x 200, 100 centers)
+    clean = random_dataset(VanDerPol(), 0, 300, 200)
+    noisy = TrajectorySet(clean.x + 0.05 * np.random.default_rng(1).standard_normal(clean.x.shape),
+                          clean.u, clean.dt)
+    test = random_dataset(VanDerPol(), 7, 50, 200)
+    rmse = {}
+    for regression in ("lstsq", "fb"):
+        m = EDMD(n_centers=40, regression=regression, n_threads=1).fit(noisy)
+        rmse[regression] = float(np.sqrt(np.mean((m.predict(test.x[:, 0], test.u).x - test.x) ** 2)))
+    assert rmse["fb"] < 0.8 * rmse["lstsq"], rmse

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError
-from koopman_uq.linalg import lstsq, regress, tls
+from koopman_uq.linalg import forward_backward, lstsq, regress, tls
 
 
 @pytest.fixture(autouse=True)
@@ -219,4 +219,43 @@ def test_tls_bad_input():
     with pytest.raises(ConfigError, match="ridge"):
         regress(F, F[:, 0], regression="tls", ridge=1.0)
     with pytest.raises(ConfigError, match="regression must be"):
-        regress(F, F[:, 0], regression="fb")
+        regress(F, F[:, 0], regression="pca")
+
+
+def test_forward_backward_is_exact_without_noise_and_removes_most_of_the_damping_bias():
+    A, B = _six_state_system()
+    F, Y = _snapshots(A, B, 300, 0.0, seed=3)
+    AB = regress(F, Y, regression="fb", exact_columns=[6]).coef
+    np.testing.assert_allclose(AB[:6].T, A, atol=1e-8)
+    np.testing.assert_allclose(AB[6:].T, B, atol=1e-8)
+    # the exact columns may sit anywhere among the features
+    perm = [6, 0, 1, 2, 3, 4, 5]
+    np.testing.assert_allclose(forward_backward(F[:, perm], Y, exact_columns=[0]).coef, AB[perm], atol=1e-8)
+    true = np.sort(np.abs(np.linalg.eigvals(A)))
+    for noise in (0.1, 0.2):
+        bias = {"lstsq": [], "fb": []}
+        for seed in range(10):
+            F, Y = _snapshots(A, B, 300, noise, seed=100 + seed)
+            for regression in bias:
+                Ah = regress(F, Y, regression=regression, exact_columns=[6]).coef[:6].T
+                bias[regression].append(np.mean(np.sort(np.abs(np.linalg.eigvals(Ah))) - true))
+        ls, fb = np.mean(bias["lstsq"]), np.mean(bias["fb"])
+        assert ls < -0.02 and abs(fb) < abs(ls) / 3, (noise, ls, fb)
+
+
+def test_forward_backward_bad_input():
+    F = np.ones((50, 3)) + np.arange(150).reshape(50, 3) ** 0.5
+    with pytest.raises(DimensionError, match="square one-step map"):
+        forward_backward(F, F[:, :1], exact_columns=[2])
+    with pytest.raises(DimensionError, match="exact_columns"):
+        forward_backward(F, F[:, :2], exact_columns=[3])
+    with pytest.raises(ConfigError, match="ridge"):
+        regress(F, F[:, :2], regression="fb", ridge=1.0, exact_columns=[2])
+    # x+ = -0.9 x + u: A_f A_b^-1 ~ 0.81, whose principal root 0.9 would not be the map: refused
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-1, 1, 400)
+    x = np.zeros(401)
+    for k in range(400):
+        x[k + 1] = -0.9 * x[k] + u[k]
+    with pytest.raises(DataError, match="negative real part"):
+        forward_backward(np.c_[x[:-1], u], x[1:, None], exact_columns=[1])

@@ -154,7 +154,7 @@ def test_unreachable_scheduler_is_a_one_line_error(tmp_path, capsys):
 def test_quick_run_has_the_noise_section(quick_run):
     out, _ = quick_run
     noise = _results(out)["noise"]
-    assert noise["sigma"] == 0.02 and set(noise["fits"]) == {"lstsq", "tls"}
+    assert noise["sigma"] == 0.02 and set(noise["fits"]) == {"lstsq", "tls", "fb"}
     assert noise["fits"]["lstsq"]["rmse_from_clean_x0"] > 0
     declared = noise["tubes"]["calibrated with the declared noise"]
     assert 0 <= declared["path_coverage"] <= 1 and "TRUE state" in declared["assumption"]

@@ -31,7 +31,7 @@ CHOLQR2_MAX_COND = 1e7
 LSTSQ_METHODS = ("auto", "householder", "cholqr2")
 # How a lifted linear model is regressed: plain least squares, or total least squares (errors in the
 # regressors too: the states, hence their lifts, are measured with noise), see `tls`.
-REGRESSIONS = ("lstsq", "tls")
+REGRESSIONS = ("lstsq", "tls", "fb")
 
 
 @dataclass(frozen=True)
@@ -311,20 +311,83 @@ def tls(features: np.ndarray, targets: np.ndarray, *, exact_columns=(), rank: in
     return LstsqResult(coef[:, 0] if squeeze else coef, cond, feature_rank, 0.0, factor.method)
 
 
+def forward_backward(features: np.ndarray, targets: np.ndarray, *, exact_columns=(),
+                     method: str = "auto") -> LstsqResult:
+    """Forward-backward least squares of a one-step map ``targets ~= noisy @ A^T + exact @ B^T``.
+
+    ``features = [noisy, exact]`` columns in any order, with ``exact_columns`` (the inputs) free of
+    error and the noisy columns the same quantities as the targets one step earlier (lifted states:
+    as many noisy columns as targets). Least squares forward (``A_f``) and backward (the noisy columns
+    from ``[targets, exact]``: ``A_b``, about ``A^-1``) are biased toward damping in opposite ways;
+    ``A = (A_f A_b^-1)^(1/2)`` (principal square root) cancels the bias to first order in the noise
+    (Dawson, Hemati, Williams & Rowley 2016, fbDMD); ``B`` is then least squares given ``A``.
+    DataError where the square root is not real or finite, or where ``A_f`` has eigenvalues with
+    negative real part (the principal root would flip them: the method is for maps whose spectrum is
+    in the right half-plane, such as sampled continuous dynamics).
+
+    Returns an `LstsqResult` (``coef (p, q)`` in the features' column order; ``condition`` and
+    ``rank`` of the forward problem).
+    """
+    F = np.asarray(features, dtype=float)
+    Y = np.asarray(targets, dtype=float)
+    if F.ndim != 2 or Y.ndim != 2 or Y.shape[0] != F.shape[0]:
+        raise DimensionError(f"features must be (M, p) and targets (M, q) with the same M, got "
+                             f"{F.shape} and {Y.shape}")
+    p, q = F.shape[1], Y.shape[1]
+    ex = np.unique(np.asarray(list(exact_columns), dtype=int))
+    if ex.size and (ex[0] < 0 or ex[-1] >= p):
+        raise DimensionError(f"exact_columns must be feature indices in 0..{p - 1}, got {ex.tolist()}")
+    noisy = np.setdiff1d(np.arange(p), ex)
+    if noisy.size != q:
+        raise DimensionError(f"forward-backward least squares fits a square one-step map: {noisy.size} "
+                             f"noisy feature columns but {q} targets; use regression='lstsq' or 'tls'")
+    X, E = F[:, noisy], F[:, ex]
+    fwd = lstsq(np.concatenate([X, E], axis=1), Y, method=method)
+    bwd = lstsq(np.concatenate([Y, E], axis=1), X, method=method)
+    A_f, A_b = fwd.coef[:q].T, bwd.coef[:q].T
+    try:
+        root = scipy.linalg.sqrtm(A_f @ np.linalg.inv(A_b))
+    except np.linalg.LinAlgError as exc:
+        raise DataError(f"forward-backward least squares: the backward map is singular ({exc}); use "
+                        "regression='lstsq'") from None
+    A = np.real(root)
+    if not np.all(np.isfinite(root)) or np.max(np.abs(np.imag(root))) > 1e-6 * max(np.max(np.abs(A)), 1.0):
+        raise DataError("forward-backward least squares: (A_f A_b^-1) has no real square root here "
+                        "(eigenvalues on the negative real axis); use regression='lstsq'")
+    # the principal root has its spectrum in the right half-plane: it is A (up to the bias) only
+    # where A's eigenvalues are there too, as for sampled continuous dynamics (near 1); a forward fit
+    # with a left-half-plane eigenvalue (not negligible) would come back flipped
+    ev = np.linalg.eigvals(A_f)
+    rho = float(np.max(np.abs(ev))) if ev.size else 0.0
+    flipped = ev[(ev.real < 0) & (np.abs(ev) > 1e-6 * rho)]
+    if flipped.size:
+        raise DataError(f"forward-backward least squares: the forward fit has {flipped.size} eigenvalue(s) "
+                        f"with negative real part (e.g. {flipped[0]:.3g}), which the square root would "
+                        "flip; use regression='lstsq'")
+    coef = np.empty((p, q))
+    coef[noisy] = A.T
+    if ex.size:
+        coef[ex] = lstsq(E, Y - X @ A.T, method=method).coef.reshape(ex.size, q)
+    return LstsqResult(coef, fwd.condition, fwd.rank, 0.0, fwd.method)
+
+
 def regress(features: np.ndarray, targets: np.ndarray, *, regression: str = "lstsq", ridge: float = 0.0,
             exact_columns=(), method: str = "auto") -> LstsqResult:
     """``features @ coef ~= targets`` by ``regression`` ("lstsq": `lstsq` with ``ridge``; "tls":
-    `tls`, with ``exact_columns`` free of error). The one entry point of the models' lifted fits."""
+    `tls`, with ``exact_columns`` free of error; "fb": `forward_backward`, the noisy columns the
+    targets one step earlier). The one entry point of the models' lifted fits."""
     check_regression(regression, ridge)
     if regression == "tls":
         return tls(features, targets, exact_columns=exact_columns, method=method)
+    if regression == "fb":
+        return forward_backward(features, targets, exact_columns=exact_columns, method=method)
     return lstsq(features, targets, ridge=ridge, method=method)
 
 
 def check_regression(regression: str, ridge: float = 0.0) -> str:
     if regression not in REGRESSIONS:
         raise ConfigError(f"regression must be one of {REGRESSIONS}, got {regression!r}")
-    if regression == "tls" and ridge:
-        raise ConfigError(f"ridge={ridge} applies to regression='lstsq' only; total least squares "
-                          "(regression='tls') is unregularised: set ridge=0")
+    if regression != "lstsq" and ridge:
+        raise ConfigError(f"ridge={ridge} applies to regression='lstsq' only; regression={regression!r} "
+                          "is unregularised: set ridge=0")
     return regression

@@ -31,9 +31,10 @@ _AE_ONLY = ("hidden", "lifted", "training", "device", "max_iter")
               help="EDMD: number of RBF centers (default 100).")
 @click.option("--ridge", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="Tikhonov weight of the least-squares fit.")
-@click.option("--regression", type=click.Choice(["lstsq", "tls"]), default="lstsq", show_default=True,
-              help="Lifted fit ([A B] / [Phi Gamma]): least squares, or total least squares with exact "
-                   "inputs (less damping bias when the recorded states are noisy; needs --ridge 0).")
+@click.option("--regression", type=click.Choice(["lstsq", "tls", "fb"]), default="lstsq", show_default=True,
+              help="Lifted fit ([A B] / [Phi Gamma]): least squares, total least squares with exact "
+                   "inputs, or forward-backward least squares (tls, fb: less damping bias when the "
+                   "recorded states are noisy; need --ridge 0).")
 @click.option("--hidden", type=click.IntRange(min=1), default=None,
               help="Autoencoder: hidden width n1 (default 60).")
 @click.option("--lifted", type=click.IntRange(min=1), default=None,

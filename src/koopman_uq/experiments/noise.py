@@ -54,6 +54,7 @@ def noise_study(section: dict | None = None) -> dict:
     docstring. Returns a JSON-able record (floats may be non-finite: the run's JSON writer turns them
     into null); no timings, so the same section gives the same record."""
     from koopman_uq.evaluation import evaluate_tubes
+    from koopman_uq.linalg import REGRESSIONS
     from koopman_uq.models.edmd import EDMD
     from koopman_uq.noise import measurement_noise
     from koopman_uq.tubes.conformal import ConformalPathTube
@@ -64,7 +65,7 @@ def noise_study(section: dict | None = None) -> dict:
     fresh = noisy_vanderpol(s["n_evaluation"], s["n_steps"], sigma, int(s["seed"]) + 1)
     train, calibration = data.split((0.6, 0.4), seed=int(s["seed"]))
     fits, models = {}, {}
-    for regression in ("lstsq", "tls"):
+    for regression in REGRESSIONS:  # every fitting option
         try:
             models[regression] = EDMD(n_centers=int(s["n_centers"]), regression=regression,
                                       n_threads=1).fit(train)

@@ -204,9 +204,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         Both are evaluated and recorded in ``fit_info_["koopman_vs_lstsq"]``.
     ridge : float
         Tikhonov weight of the least-squares fit of ``[Phi Gamma]`` (0 = plain least squares).
-    regression : {"lstsq", "tls"}
-        The final fit of ``[Phi Gamma]`` on the encoded pairs: least squares, or total least squares
-        with the inputs exact (`koopman_uq.linalg.tls`, for noisy measured states; ridge must be 0).
+    regression : {"lstsq", "tls", "fb"}
+        The final fit of ``[Phi Gamma]`` on the encoded pairs: least squares, total least squares
+        with the inputs exact (`koopman_uq.linalg.tls`), or forward-backward least squares
+        (`koopman_uq.linalg.forward_backward`); the last two for noisy measured states, ridge 0.
     subsample : int or None
         Optional, explicit: train the network on this many training trajectories (seeded choice); the
         least-squares fit still uses every training pair. None (default) uses all of them.

@@ -56,9 +56,10 @@ class EDMD(AbstractKoopmanModel):
     lstsq_method : {"auto", "householder", "cholqr2"}
         QR factorisation of the least-squares problem (see `koopman_uq.linalg`); every choice is
         numerically sound, "auto" is the fastest one that is.
-    regression : {"lstsq", "tls"}
-        How ``[A B]`` is fitted: plain least squares (the paper's), or total least squares with the
-        inputs exact (`koopman_uq.linalg.tls`): for measured, noisy states, whose errors bias least
+    regression : {"lstsq", "tls", "fb"}
+        How ``[A B]`` is fitted: plain least squares (the paper's), total least squares with the
+        inputs exact (`koopman_uq.linalg.tls`), or forward-backward least squares
+        (`koopman_uq.linalg.forward_backward`): for measured, noisy states, whose errors bias least
         squares toward a too-damped A. ``C`` is least squares either way (the state is lifted first,
         so it is ``[I 0]``).
     n_threads : int or None
@@ -153,11 +154,11 @@ class EDMD(AbstractKoopmanModel):
         factor = qr_factor(features, ridge=float(self.ridge), method=self.lstsq_method)
         t_factor = time.perf_counter() - t0
         t0 = time.perf_counter()
-        if self.regression == "tls":  # noisy states: errors in the lifted regressors too
+        if self.regression != "lstsq":  # noisy states: errors in the lifted regressors too
             targets = np.empty((data.n_pairs, N))
             targets[:-1] = features[1:, :N]
             targets[T - 1::T] = z_last
-            AB = regress(features, targets, regression="tls", exact_columns=range(N, N + m),
+            AB = regress(features, targets, regression=self.regression, exact_columns=range(N, N + m),
                          method=self.lstsq_method).coef
         else:
             AB = factor.solve_projected(_project_shifted(factor.basis, features[:, :N], z_last, T)).coef
