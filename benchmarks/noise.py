@@ -86,6 +86,7 @@ def main() -> None:
 
     from koopman_uq.certify.certificate import certify
     from koopman_uq.evaluation import evaluate_tubes
+    from koopman_uq.exceptions import KoopmanUQError
     from koopman_uq.experiments.noise import fit_errors, noisy_vanderpol
     from koopman_uq.linalg import REGRESSIONS
     from koopman_uq.models.edmd import EDMD
@@ -109,7 +110,12 @@ def main() -> None:
         models = {}
         for regression in REGRESSIONS:  # every fitting option
             t0 = time.perf_counter()
-            models[regression] = EDMD(n_centers=args.n_centers, regression=regression, n_threads=1).fit(train)
+            try:
+                models[regression] = EDMD(n_centers=args.n_centers, regression=regression,
+                                          n_threads=1).fit(train)
+            except KoopmanUQError as exc:  # a fit that refuses is a row, not the end of the benchmark
+                fit_rows.append({"sigma": sigma, "regression": regression, "error": str(exc)})
+                continue
             fit_rows.append({"sigma": sigma, "regression": regression, "fit_s": time.perf_counter() - t0,
                              **fit_errors(models[regression], fresh)})
         model = models["lstsq"]
@@ -130,10 +136,13 @@ def main() -> None:
                               "error": r.error})
         print(f"sigma {sigma:g}: done ({time.perf_counter() - t_all:.0f} s)", flush=True)
 
-    print("\n## Fitting (EDMD, test RMSE from clean x0 on fresh trajectories; ratio = TLS / LS)\n")
+    print("\n## Fitting (EDMD, test RMSE from clean x0 on fresh trajectories; ratio = option / LS)\n")
     print("| sigma | regression | fit s | spectral radius | test RMSE | ratio to LS |")
     print("|---|---|---|---|---|---|")
     for r in fit_rows:
+        if "error" in r:
+            print(f"| {r['sigma']:g} | {r['regression']} | - | - | refused: {r['error'][:90]} | - |")
+            continue
         ls = next(f for f in fit_rows if f["sigma"] == r["sigma"] and f["regression"] == "lstsq")
         ratio = (r["rmse_from_clean_x0"] / ls["rmse_from_clean_x0"]
                  if r["rmse_from_clean_x0"] is not None and ls["rmse_from_clean_x0"] else math.inf)
