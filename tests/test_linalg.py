@@ -259,19 +259,11 @@ def test_forward_backward_bad_input():
         x[k + 1] = -0.9 * x[k] + u[k]
     with pytest.raises(DataError, match="negative real part"):
         forward_backward(np.c_[x[:-1], u], x[1:, None], exact_columns=[1])
-
-
-def test_forward_backward_lets_a_small_flipped_mode_through():
-    # diag(0.95, -0.05): the -0.05 mode (below FB_FLIP_TOLERANCE x rho) comes back as +0.05, a change of
-    # 0.1 on a mode that shrinks 20x per step; the dominant mode is exact
-    from koopman_uq.linalg import FB_FLIP_TOLERANCE
-
-    rng = np.random.default_rng(2)
-    A = np.diag([0.95, -0.05])
-    x, u = np.zeros((401, 2)), rng.uniform(-1, 1, (400, 1))
-    x[0] = rng.standard_normal(2)
+    # so is a small one (a fast mode of -0.05 next to 0.95): its root would be +0.05
+    A2 = np.diag([0.95, -0.05])
+    x2, u2 = np.zeros((401, 2)), rng.uniform(-1, 1, (400, 1))
+    x2[0] = rng.standard_normal(2)
     for k in range(400):
-        x[k + 1] = A @ x[k] + np.array([1.0, 0.5]) * u[k]
-    Ah = forward_backward(np.c_[x[:-1], u], x[1:], exact_columns=[2]).coef[:2].T
-    assert 0.05 < FB_FLIP_TOLERANCE * 0.95
-    np.testing.assert_allclose(np.sort(np.linalg.eigvals(Ah).real), [0.05, 0.95], atol=1e-8)
+        x2[k + 1] = A2 @ x2[k] + np.array([1.0, 0.5]) * u2[k]
+    with pytest.raises(DataError, match="negative real part"):
+        forward_backward(np.c_[x2[:-1], u2], x2[1:], exact_columns=[2])

@@ -32,7 +32,7 @@ LSTSQ_METHODS = ("auto", "householder", "cholqr2")
 # How a lifted linear model is regressed: plain least squares, or total least squares (errors in the
 # regressors too: the states, hence their lifts, are measured with noise), see `tls`.
 REGRESSIONS = ("lstsq", "tls", "fb")
-FB_FLIP_TOLERANCE = 0.1  # forward_backward: left-half-plane eigenvalues below this x rho(A_f) are let through
+FB_FLIP_TOLERANCE = 1e-6  # forward_backward: left-half-plane eigenvalues below this x rho(A_f) are rounding
 
 
 @dataclass(frozen=True)
@@ -323,9 +323,9 @@ def forward_backward(features: np.ndarray, targets: np.ndarray, *, exact_columns
     ``A = (A_f A_b^-1)^(1/2)`` (principal square root) cancels the bias to first order in the noise
     (Dawson, Hemati, Williams & Rowley 2016, fbDMD); ``B`` is then least squares given ``A``.
     DataError where the square root is not real or finite, or where ``A_f`` has eigenvalues with
-    negative real part of modulus above ``FB_FLIP_TOLERANCE`` rho(A_f) (the principal root would flip
-    them: the method is for maps whose spectrum is in the right half-plane, such as sampled
-    continuous dynamics).
+    negative real part (above ``FB_FLIP_TOLERANCE`` rho(A_f): rounding); the principal root would
+    flip them: the method is for maps whose spectrum is in the right half-plane, such as sampled
+    continuous dynamics.
 
     Returns an `LstsqResult` (``coef (p, q)`` in the features' column order; ``condition`` and
     ``rank`` of the forward problem).
@@ -357,10 +357,9 @@ def forward_backward(features: np.ndarray, targets: np.ndarray, *, exact_columns
         raise DataError("forward-backward least squares: (A_f A_b^-1) has no real square root here "
                         "(eigenvalues on the negative real axis); use regression='lstsq'")
     # the principal root has its spectrum in the right half-plane: it is A (up to the bias) only
-    # where A's eigenvalues are there too, as for sampled continuous dynamics (near 1). A flipped
-    # eigenvalue lambda changes the map by 2 |lambda| on its mode: refused from 0.1 rho(A_f) on; below,
-    # a mode that shrinks by 10x or more per step (measured: -0.037 on Van der Pol's 100-RBF EDMD at
-    # sigma = 0.05, a fitting artefact) is left to the root
+    # where A's eigenvalues are there too, as for sampled continuous dynamics (near 1). Any
+    # left-half-plane eigenvalue above rounding is refused: letting a small one through (-0.037 at
+    # 0.1 rho, Van der Pol's 100-RBF EDMD at sigma = 0.05) gave a model of spectral radius 2.2
     ev = np.linalg.eigvals(A_f)
     rho = float(np.max(np.abs(ev))) if ev.size else 0.0
     flipped = ev[(ev.real < 0) & (np.abs(ev) > FB_FLIP_TOLERANCE * rho)]
