@@ -150,11 +150,18 @@ def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,
                              f"got {Y.shape}")
     if not np.all(np.isfinite(Y)):
         raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
-    return qr_factor(F, ridge=ridge, method=method).solve(Y)
+    if method == "householder" or Y.ndim != 2:
+        return qr_factor(F, ridge=ridge, method=method).solve(Y)
+    factor = qr_factor(F, ridge=ridge, method="cholqr2", fallback=False)
+    # one right-hand side block: Householder QR applied to the targets, Q never formed (LAPACK
+    # dgeqrf + dormqr on a Fortran copy: measured 1.5-2x faster than forming Q for 140 000 x 101)
+    return factor.solve(Y) if factor is not None else _householder_solve(F, Y, float(ridge))
 
 
-def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto") -> QRFactor:
-    """Factor the column-scaled ``features (M, p)`` once (see `QRFactor`; options as in `lstsq`)."""
+def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto",
+              fallback: bool = True) -> QRFactor | None:
+    """Factor the column-scaled ``features (M, p)`` once (see `QRFactor`; options as in `lstsq`).
+    ``fallback=False``: None where Cholesky-QR2 is not trusted, instead of Householder QR."""
     if method not in LSTSQ_METHODS:
         raise ConfigError(f"unknown lstsq method {method!r}; choose one of {LSTSQ_METHODS}")
     F = np.asarray(features, dtype=float)
@@ -167,6 +174,9 @@ def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto")
     if not np.isfinite(ridge) or ridge < 0:
         raise DataError(f"ridge must be a finite number >= 0, got {ridge}")
     factor = _cholqr2(F, float(ridge)) if method != "householder" else None
+    if factor is None and not fallback:
+        _check_finite(F)
+        return None
     return factor if factor is not None else _householder(F, float(ridge))
 
 
@@ -175,19 +185,44 @@ def _check_finite(F: np.ndarray) -> None:
         raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
 
 
-def _householder(F: np.ndarray, ridge: float) -> QRFactor:
+def _scaled(F: np.ndarray, ridge: float, order: str = "C") -> tuple[np.ndarray, np.ndarray]:
+    """``(Fs, scale)``: the unit-norm columns of ``F`` (plus the ridge rows), a new array."""
     _check_finite(F)
-    M, p = F.shape
     scale = np.linalg.norm(F, axis=0)
     scale[scale == 0] = 1.0
-    Fs = F / scale
+    Fs = np.empty((F.shape[0] + (F.shape[1] if ridge > 0 else 0), F.shape[1]), order=order)
+    np.divide(F, scale, out=Fs[:F.shape[0]])
     if ridge > 0:
-        Fs = np.vstack([Fs, np.sqrt(ridge) * np.diag(1.0 / scale)])
-    Q, R = scipy.linalg.qr(Fs, mode="economic", overwrite_a=True, check_finite=False)
+        Fs[F.shape[0]:] = np.sqrt(ridge) * np.diag(1.0 / scale)
+    return Fs, scale
+
+
+def _rank_cond(R: np.ndarray, n_rows: int) -> tuple[int, float]:
     sv = np.linalg.svd(R, compute_uv=False)
-    rank = int(np.sum(sv > sv[0] * max(Fs.shape) * np.finfo(float).eps))
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    rank = int(np.sum(sv > sv[0] * max(n_rows, R.shape[0]) * np.finfo(float).eps))
+    return rank, (float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"))
+
+
+def _householder(F: np.ndarray, ridge: float) -> QRFactor:
+    M, p = F.shape
+    Fs, scale = _scaled(F, ridge)
+    Q, R = scipy.linalg.qr(Fs, mode="economic", overwrite_a=True, check_finite=False)
+    rank, cond = _rank_cond(R, Fs.shape[0])
     return QRFactor(Q[:M], np.eye(p), R, scale, ridge, rank, cond, "householder")
+
+
+def _householder_solve(F: np.ndarray, Y: np.ndarray, ridge: float) -> LstsqResult:
+    """`lstsq` by Householder QR for one block of targets ``Y (M, q)``: ``Q'Y`` by applying the
+    reflectors to ``Y`` (`scipy.linalg.qr_multiply`), the same solution as `QRFactor.solve`."""
+    M, p = F.shape
+    Fs, scale = _scaled(F, ridge, order="F")
+    Yt = np.zeros((Y.shape[1], Fs.shape[0]))  # the ridge rows' targets are zero
+    Yt[:, :M] = Y.T
+    YQ, R = scipy.linalg.qr_multiply(Fs, Yt, mode="right", overwrite_a=True, overwrite_c=True)
+    rank, cond = _rank_cond(R, Fs.shape[0])
+    # Q itself is not needed past this point: a zero-stride stand-in carries its shape (M, p)
+    factor = QRFactor(np.broadcast_to(0.0, (M, p)), np.eye(p), R, scale, ridge, rank, cond, "householder")
+    return factor.solve_projected(YQ.T)
 
 
 def _cholqr2(F: np.ndarray, ridge: float) -> QRFactor | None:

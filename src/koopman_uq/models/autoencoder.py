@@ -176,6 +176,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         L-BFGS line search works on loss decreases far above float32 rounding at the iteration counts
         used here (the loss is a mean of O(1e5) terms, summed blockwise by torch). The trained weights
         are then frozen in float64, which defines the model (least squares, lift, decode, certificates).
+        The koopman mode's Adam phase runs the network in ``dtype`` and (Phi, Gamma), their in-loop
+        least squares and the latent rollouts always in float64: n1 = N = 60, seed 0, 20 epochs from
+        the same pretrained network, 200-step validation MSE 6.9e-3 against 6.3e-3 all in float64
+        (within the 10-20 % jitter between epochs), CPU time 79 s against 109 s (1.4x; load 4-6).
     pretrain_iter : int
         Koopman training: L-BFGS iterations of reconstruction-only pretraining (early-stopped like the
         paper's model) before the joint training of up to ``max_iter`` epochs. The default, 100, is the
@@ -210,6 +214,13 @@ class AutoencoderKoopman(AbstractKoopmanModel):
     subsample : int or None
         Optional, explicit: train the network on this many training trajectories (seeded choice); the
         least-squares fit still uses every training pair. None (default) uses all of them.
+    state_stride : int
+        The reconstruction training (the paper's model, and the koopman mode's pretraining) takes its
+        full-batch loss over every ``state_stride``-th state of every training trajectory (all
+        trajectories, a regular subset of their states); validation and every least squares use all
+        states. 1 (default) = every state. The reproduction uses 4 (35 000 of the paper's 140 700
+        training states): 3.7x faster at n1 = 100, 200-step validation MSE over 3 seeds 8.4e-3 vs
+        8.5e-3 with every state (n1 = 100), 8.5e-3 vs 8.0e-3 (60), 1.48e-2 vs 1.55e-2 (20).
     chunk_size : int or None
         The full-batch loss and gradient are accumulated over groups of whole trajectories of about
         this many states (exact, not mini-batching: intermediate arrays stay in cache, ~1.5-2x faster on
@@ -274,6 +285,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         koopman_matrices: str = "lstsq",
         ridge: float = 0.0,
         subsample: int | None = None,
+        state_stride: int = 1,
         chunk_size: int | None = 16384,
         n_threads: int | None = None,
         joint_optimizer: str = "adam",
@@ -308,6 +320,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         self.koopman_matrices = koopman_matrices
         self.ridge = ridge
         self.subsample = subsample
+        self.state_stride = state_stride
         self.chunk_size = chunk_size
         self.n_threads = n_threads
         self.joint_optimizer = joint_optimizer
@@ -335,6 +348,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
             "init_ridge": self.init_ridge,
             "loss_weights": list(self.loss_weights),
             "koopman_matrices": self.koopman_matrices, "ridge": self.ridge, "subsample": self.subsample,
+            "state_stride": self.state_stride,
             "chunk_size": self.chunk_size, "n_threads": self.n_threads,
             "joint_optimizer": self.joint_optimizer, "learning_rate": self.learning_rate,
             "lr_decay": self.lr_decay, "batch_size": self.batch_size, "window_stride": self.window_stride,
@@ -368,7 +382,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         pretraining): a reconstruction model whose dict equals a koopman model's can be its
         ``pretrained`` network."""
         keys = ("hidden", "lifted", "random_state", "device", "rho", "patience", "check_every", "min_delta",
-                "history_size", "dtype", "subsample", "chunk_size", "n_threads")
+                "history_size", "dtype", "subsample", "state_stride", "chunk_size", "n_threads")
         out = {k: getattr(self, k) for k in keys}
         out["lifted"] = self.n_lifted
         out["iterations"] = int(self.pretrain_iter) if self.training == "koopman" else self.max_iterations
@@ -479,6 +493,7 @@ class AutoencoderKoopman(AbstractKoopmanModel):
                               f"got {self.loss_weights!r}")
         if self.subsample is not None:
             positive_int("subsample", self.subsample, "or None to train on every trajectory")
+        positive_int("state_stride", self.state_stride, "1 trains the reconstruction on every state")
         if self.chunk_size is not None:
             positive_int("chunk_size", self.chunk_size, "or None to evaluate the loss in one piece")
         if self.n_threads is not None:
@@ -949,6 +964,8 @@ class _Trainer:
         model = self.model
         t0 = time.perf_counter()
         data = (self._tensors(train), self._tensors(validation) if validation is not None else None)
+        stride = int(model.state_stride)  # the reconstruction loss only needs states, not pairs
+        rec_data = ((data[0][0][:, ::stride].contiguous(), data[0][1]), data[1])
         self.horizons = model.horizons_for(train.n_steps)
         params = self._init_params()
         phases = []
@@ -956,13 +973,18 @@ class _Trainer:
             if pretrained is not None:
                 params, rec = pretrained
             else:
-                params, rec = self._lbfgs(params, data, "reconstruction", int(model.pretrain_iter), 0,
+                params, rec = self._lbfgs(params, rec_data, "reconstruction", int(model.pretrain_iter), 0,
                                           int(model.pretrain_iter) + model.max_iterations)
             phases.append(rec)
             # the same least squares as the final refit (every training pair, even with subsample): on a
             # subsample the truncated fit let in barely excited directions with |eigenvalue| ~ 5
             ls_data = train if ls_data is None else ls_data
-            params.update(self._init_koopman(params, ls_data))
+            if model.joint_optimizer == "adam" and model.joint_linear == "lstsq":
+                # (Phi, Gamma) are the batch's least squares at every step: no initial fit needed
+                params.update({"koopman.Phi": np.zeros((self.N, self.N)),
+                               "koopman.Gamma": np.zeros((self.N, self.m))})
+            else:
+                params.update(self._init_koopman(params, ls_data))
             if model.joint_optimizer == "adam":
                 params, joint = self._adam_joint(params, train, validation, ls_data, rec["iterations"],
                                                  int(model.pretrain_iter) + model.max_iterations)
@@ -972,7 +994,7 @@ class _Trainer:
                                             rec["iterations"], n_total)
             phases.append(joint)
         else:
-            params, rec = self._lbfgs(params, data, "reconstruction", model.max_iterations, 0,
+            params, rec = self._lbfgs(params, rec_data, "reconstruction", model.max_iterations, 0,
                                       model.max_iterations)
             phases.append(rec)
         last = phases[-1]
@@ -1176,15 +1198,17 @@ class _Trainer:
         z = self._encode(p, xw) if z is None else z
         Phi = p["koopman.Phi"] if Phi is None else Phi
         Gamma = p["koopman.Gamma"] if Gamma is None else Gamma
-        gu = uw @ Gamma.T
-        zk, preds = z[:, 0], []
+        # the linear part in Phi's precision (float64), the network in its own (see `_adam_joint`)
+        zl = z.to(Phi.dtype)
+        gu = uw.to(Phi.dtype) @ Gamma.T
+        zk, preds = zl[:, 0], []
         for gu_j in gu.unbind(dim=1):  # unbind once: indexing in the loop makes backward O(H^2)
             zk = zk @ Phi.T + gu_j
             preds.append(zk)
-        zp = torch.stack(preds, dim=1)  # (W, H, N)
+        zp = torch.stack(preds, dim=1).to(z.dtype)  # (W, H, N)
         return {
             "reconstruction": ((self._decode(p, z) - xw) ** 2).mean(),
-            "linearity": ((z[:, 1:] - z[:, :-1] @ Phi.T - gu) ** 2).mean(),
+            "linearity": ((zl[:, 1:] - zl[:, :-1] @ Phi.T - gu) ** 2).mean(),
             "prediction": ((self._decode(p, zp) - xw[:, 1:]) ** 2).mean(),
         }
 
@@ -1247,12 +1271,15 @@ class _Trainer:
         if validation is not None:
             val_h = int(model.validation_horizon) if model.validation_horizon is not None \
                 else validation.n_steps
-        # float64 whatever ``dtype``: the least-squares Phi of the tanh features is so ill-conditioned
-        # (eigenvector condition ~1e6+) that rounding it to float32 moved its spectral radius from 1.0000
-        # to 1.46 and made every 50-step rollout diverge (measured, n1 = N = 60, paper's data)
+        # (Phi, Gamma), their least squares and the latent rollouts in float64 whatever ``dtype``: the
+        # least-squares Phi of the tanh features is so ill-conditioned (eigenvector condition ~1e6+) that
+        # rounding it to float32 moved its spectral radius from 1.0000 to 1.46 and made every 50-step
+        # rollout diverge (measured, n1 = N = 60, paper's data). The network (encoder and decoder, the
+        # bulk of the arithmetic) runs in ``dtype``: float32 by default (MEASURED below in `fit`)
         tdtype = torch.float64
-        p = {k: torch.tensor(v, dtype=tdtype, device=self.device, requires_grad=True)
-             for k, v in init.items()}
+        ndtype = self.tdtype
+        p = {k: torch.tensor(v, dtype=tdtype if k in _KOOPMAN_KEYS else ndtype, device=self.device,
+                             requires_grad=True) for k, v in init.items()}
         weights = [p[k] for k in _WEIGHT_KEYS]
         wts = dict(zip(("reconstruction", "linearity", "prediction"), model.loss_weights, strict=True))
         rho = float(model.rho)
@@ -1275,7 +1302,8 @@ class _Trainer:
             """(Phi, Gamma) by Tikhonov-regularised least squares on the encoded pairs ``z`` of windows,
             differentiable in the encoder (Otto & Rowley 2019): QR of the augmented data matrix
             ``[F; sqrt(lam) I]`` with ``lam = joint_ridge * mean squared feature`` (no normal equations)."""
-            F = torch.cat([z[:, :-1], wu], dim=-1).reshape(-1, N + m)
+            z = z.to(tdtype)
+            F = torch.cat([z[:, :-1], wu.to(tdtype)], dim=-1).reshape(-1, N + m)
             Y = z[:, 1:].reshape(-1, N)
             lam = ridge_rel * (F ** 2).sum() / (N + m)
             eye = torch.eye(N + m, dtype=F.dtype, device=F.device)
@@ -1306,8 +1334,7 @@ class _Trainer:
             if n_stage == 0:
                 continue
             stride = int(model.window_stride) if model.window_stride is not None else max(1, H // 2)
-            xw, uw = self._windows(train, H, stride)
-            xw, uw = xw.to(tdtype), uw.to(tdtype)
+            xw, uw = self._windows(train, H, stride)  # in the network's dtype
             n_win, bad, stage_stop, stage_start = xw.shape[0], 0, "max_iter", epoch
             for _ in range(n_stage):
                 order = torch.as_tensor(rng.permutation(n_win), device=self.device)
@@ -1371,7 +1398,7 @@ class _Trainer:
         # training window of the last stage (free mode: the trained matrices)
         with torch.no_grad():
             for k, v in best.items():
-                p[k].copy_(torch.as_tensor(v, dtype=tdtype))
+                p[k].copy_(torch.as_tensor(v, dtype=p[k].dtype))
             if ls_mode:
                 z = self._encode(p, xw)
                 Phi, Gamma = ls_from(z, uw)
