@@ -356,11 +356,22 @@ def config_deviations(cfg: dict) -> list[tuple[str, str]]:
             opts = a[t].get("options") or {}
             if opts:
                 kw = ", ".join(f"{k} = {v}" for k, v in opts.items())
-                sub = (". `subsample` trains the network on that many training trajectories (seeded); the "
-                       "least squares for Phi, Gamma still use every training pair." if "subsample" in opts
-                       else ".")
+                sub = "".join(text for key, text in _OPTION_NOTES.items() if key in opts) or "."
                 out.append((f"Autoencoder options ({t})", f"Non-default training keywords: {kw}{sub}"))
     return out
+
+
+# what the non-default training keywords of paper.toml mean for the table (report's method notes)
+_OPTION_NOTES = {
+    "subsample": ". `subsample` trains the network on that many training trajectories (seeded); the least "
+                 "squares for Phi, Gamma still use every training pair.",
+    "state_stride": ". `state_stride` takes the reconstruction loss over every that-many-th state of every "
+                    "training trajectory (validation and the least squares use all states).",
+    "max_iter": " (`max_iter`: the number of L-BFGS iterations, or of Adam epochs in the koopman mode's "
+                "joint phase; the reproduction's koopman budget is shorter than the class default of 20 "
+                "epochs to keep the run within 5 minutes on 2 cores: benchmarks/autoencoder_table.py "
+                "gives the full-budget figures).",
+}
 
 
 def _engineer_notes(results: dict) -> list[str]:
