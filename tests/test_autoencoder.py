@@ -387,3 +387,33 @@ def test_pretrained_reconstruction_model_is_the_koopman_pretraining_exactly(smal
         AutoencoderKoopman(**opts).fit(train, val, pretrained=other)
     with pytest.raises(ConfigError, match="training='koopman'"):
         AutoencoderKoopman(hidden=10, max_iter=30).fit(train, val, pretrained=recon)
+
+
+def test_state_stride_takes_the_reconstruction_loss_over_every_kth_state(small):
+    train, _ = small
+    model = AutoencoderKoopman(hidden=4, max_iter=5, state_stride=3, dtype="float64", n_threads=1).fit(train)
+    scale = (model.x_max_ - model.x_min_) / 2
+
+    def mse(x):
+        xs = x.reshape(-1, 2)
+        return float(np.mean(((model.decode(model.lift(xs)) - xs) / scale) ** 2))
+
+    last = model.fit_info_["history"][-1]["train"]  # no validation: the returned weights are the last
+    assert last == pytest.approx(mse(train.x[:, ::3]), rel=1e-9)
+    assert last != pytest.approx(mse(train.x), rel=1e-6)
+    assert model.fit_info_["lstsq"]["n_pairs"] == train.n_pairs  # the least squares on every pair
+    with pytest.raises(ConfigError, match="state_stride"):
+        AutoencoderKoopman(state_stride=0).fit(train)
+
+
+def test_float32_network_keeps_the_joint_linear_part_in_float64_and_never_ends_worse(small):
+    # the Adam phase runs encoder/decoder in float32 and (Phi, Gamma), their least squares and the
+    # rollouts in float64; the kept epoch still validates at least as well as the pretrained network
+    train, val = small
+    model = AutoencoderKoopman(hidden=8, training="koopman", horizon=20, max_iter=4, pretrain_iter=30,
+                               batch_size=8, n_threads=1).fit(train, val)
+    joint = model.fit_info_["joint"]
+    assert model.fit_info_["dtype"] == "float32"
+    assert joint["best_validation_loss"] <= joint["initial_validation_loss"]
+    assert model.Phi_trained_.dtype == np.float64 and model.A_.dtype == np.float64
+    assert np.all(np.isfinite(model.predict(val.x[:, 0], val.u).x))

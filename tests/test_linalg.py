@@ -220,3 +220,24 @@ def test_tls_bad_input():
         regress(F, F[:, 0], regression="tls", ridge=1.0)
     with pytest.raises(ConfigError, match="regression must be"):
         regress(F, F[:, 0], regression="fb")
+
+
+@pytest.mark.parametrize("ridge", [0.0, 1e-3])
+@pytest.mark.parametrize("one_target", [False, True])
+def test_single_solve_equals_the_reusable_householder_factor(ridge, one_target):
+    # lstsq applies the reflectors to the targets without forming Q; the reusable factor forms Q: the
+    # same solution, rank and condition, also where the data are numerically rank deficient
+    from koopman_uq.linalg import qr_factor
+
+    rng = np.random.default_rng(11)
+    F = rng.normal(size=(3000, 9)) * [1, 5, 0.2, 1, 30, 1, 1, 1, 1]
+    F[:, 7] = F[:, 6] + 1e-14 * rng.normal(size=3000)  # cond ~1e15: Cholesky-QR2 is not trusted
+    Y = rng.normal(size=3000) if one_target else rng.normal(size=(3000, 4))
+    fast = lstsq(F, Y, ridge=ridge, method="householder")
+    ref = qr_factor(F, ridge=ridge, method="householder").solve(Y)
+    assert fast.method == ref.method == "householder"
+    assert (fast.rank, fast.coef.shape) == (ref.rank, ref.coef.shape)
+    assert fast.condition == pytest.approx(ref.condition, rel=1e-6)
+    np.testing.assert_allclose(F @ fast.coef, F @ ref.coef, rtol=1e-9, atol=1e-9)
+    auto = lstsq(F, Y, ridge=ridge)
+    assert auto.method == ("cholqr2" if ridge else "householder")

@@ -150,18 +150,20 @@ def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,
                              f"got {Y.shape}")
     if not np.all(np.isfinite(Y)):
         raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
-    if method == "householder" or Y.ndim != 2:
-        return qr_factor(F, ridge=ridge, method=method).solve(Y)
-    factor = qr_factor(F, ridge=ridge, method="cholqr2", fallback=False)
-    # one right-hand side block: Householder QR applied to the targets, Q never formed (LAPACK
-    # dgeqrf + dormqr on a Fortran copy: measured 1.5-2x faster than forming Q for 140 000 x 101)
-    return factor.solve(Y) if factor is not None else _householder_solve(F, Y, float(ridge))
+    factor = qr_factor(F, ridge=ridge, method=method, fallback=False)
+    if factor is not None:
+        return factor.solve(Y)
+    # one block of targets: the Householder reflectors applied to it, Q never formed (LAPACK dgeqrf +
+    # dormqr on a Fortran copy: 1.3-1.9x faster than forming Q for 140 000 x 61..101, measured)
+    res = _householder_solve(F, Y[:, None] if Y.ndim == 1 else Y, float(ridge))
+    return LstsqResult(res.coef[:, 0], res.condition, res.rank, res.ridge, res.method) if Y.ndim == 1 else res
 
 
 def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto",
               fallback: bool = True) -> QRFactor | None:
     """Factor the column-scaled ``features (M, p)`` once (see `QRFactor`; options as in `lstsq`).
-    ``fallback=False``: None where Cholesky-QR2 is not trusted, instead of Householder QR."""
+    ``fallback=False``: None where Householder QR would be used (Cholesky-QR2 not asked for or not
+    trusted), after the checks of the input."""
     if method not in LSTSQ_METHODS:
         raise ConfigError(f"unknown lstsq method {method!r}; choose one of {LSTSQ_METHODS}")
     F = np.asarray(features, dtype=float)
@@ -175,7 +177,6 @@ def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto",
         raise DataError(f"ridge must be a finite number >= 0, got {ridge}")
     factor = _cholqr2(F, float(ridge)) if method != "householder" else None
     if factor is None and not fallback:
-        _check_finite(F)
         return None
     return factor if factor is not None else _householder(F, float(ridge))
 
