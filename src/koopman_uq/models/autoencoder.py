@@ -18,32 +18,33 @@ analogue in PyTorch.
 ``training="koopman"`` first trains the reconstruction network (``pretrain_iter`` L-BFGS iterations; by
 default exactly the paper's model of the same seed), then trains encoder and decoder for linear
 predictability over long horizons in the style of Lusch, Kutz & Brunton (2018) and Otto & Rowley (2019):
-Adam (seeded, deterministic on CPU, float64) on mini-batches of prediction windows cut from the training
-trajectories, in a curriculum of growing horizons (default ``(T/2, T)`` for trajectories of T steps:
-(100, 200) on the paper's data, windows starting every T/4 steps), for up to ``max_iter`` epochs with a
-geometrically decaying learning rate, on reconstruction + one-step latent linearity + multi-step
-prediction in state space through the decoder. Inside the loss (Phi, Gamma) are the regularised least
-squares on the batch's encoded pairs, differentiable in the encoder (``joint_linear="lstsq"``; free
-trained matrices, ``"free"``, diverged: see `AutoencoderKoopman`). After every epoch the model that `fit`
-would return (Phi, Gamma by the final least squares on every training pair) is validated by the error of
-its rollouts over the full validation trajectories (``validation_horizon``, default their length: 200
-steps on the paper's data, from each encoded x0) and by its spectral radius. The kept epoch (epoch 0 =
-the pretrained network included) is the one with the lowest validation error among those whose refitted
-Phi has spectral radius <= 1 + ``STABILITY_TOL`` (1e-3), if any: a model that validates slightly better
-over 200 steps but grows over the 700-step test and the certificates' horizons is the wrong choice, and
-the tolerance leaves admissible the radii 1 to 1 + 3e-4 that the least squares of these tanh features
-gives routinely (every fit of the table below, both modes). Passing over a better unstable epoch, or
-returning an unstable model because no epoch was stable, is logged as a warning; the radii are in
+Adam (seeded, deterministic on CPU; the network in ``dtype``, the linear part in float64) on mini-batches of
+prediction windows cut from the training trajectories, in a curriculum of growing horizons (default ``(T/2,
+T)`` for trajectories of T steps: (100, 200) on the paper's data, windows starting every T/4 steps), for up
+to ``max_iter`` epochs with a geometrically decaying learning rate, on reconstruction + one-step latent
+linearity + multi-step prediction in state space through the decoder. Inside the loss (Phi, Gamma) are the
+regularised least squares on the batch's encoded pairs, differentiable in the encoder
+(``joint_linear="lstsq"``; free trained matrices, ``"free"``, diverged: see `AutoencoderKoopman`). After
+every epoch the model that `fit` would return (Phi, Gamma by the final least squares on every training pair)
+is validated by the error of its rollouts over the full validation trajectories (``validation_horizon``,
+default their length: 200 steps on the paper's data, from each encoded x0) and by its spectral radius. The
+kept epoch (epoch 0 = the pretrained network included) is the one with the lowest validation error among
+those whose refitted Phi has spectral radius <= 1 + ``STABILITY_TOL`` (1e-3), if any: a model that validates
+slightly better over 200 steps but grows over the 700-step test and the certificates' horizons is the wrong
+choice, and the tolerance leaves admissible the radii 1 to 1 + 3e-4 that the least squares of these tanh
+features gives routinely (every fit of the table below, both modes). Passing over a better unstable epoch,
+or returning an unstable model because no epoch was stable, is logged as a warning; the radii are in
 ``fit_info_`` (``spectral_radius``, ``stable``, ``joint.spectral_radius_best``, per epoch in ``history``).
-``joint_patience`` epochs without improvement end a stage. Afterwards Phi and Gamma are re-fitted by
-least squares on the final encoder (``koopman_matrices="lstsq"``, default), so that ``A_``/``B_`` are the
+``joint_patience`` epochs without improvement end a stage. Afterwards Phi and Gamma are re-fitted by least
+squares on the final encoder (``koopman_matrices="lstsq"``, default), so that ``A_``/``B_`` are the
 least-squares model of the lifted data exactly as for the paper's model (the residual analysis of the
-certificates assumes that); the matrices of the joint loss (on all windows of the last stage) are kept
-as ``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
+certificates assumes that); the matrices of the joint loss (on all windows of the last stage) are kept as
+``Phi_trained_``/``Gamma_trained_`` and the difference is recorded in ``fit_info_["koopman_vs_lstsq"]``.
 ``joint_optimizer="lbfgs"`` keeps the earlier full-batch L-BFGS joint phase with free (Phi, Gamma).
 
-Measured (`benchmarks/autoencoder_table.py`: paper's data, split (0.7, 0.2, 0.1) seed 0, the full
-700-trajectory training split, seeds 0, 1, 2, defaults; one thread per fit, two fits at a time on 2 cores
+Measured (the network then in float64 during the Adam phase; `benchmarks/autoencoder_table.py`:
+paper's data, split (0.7, 0.2, 0.1) seed 0, the full 700-trajectory training split, seeds 0, 1, 2,
+defaults; one thread per fit, two fits at a time on 2 cores
 that also ran other work, load 3-4: fit times about 3x those at load 1-2 with 2 threads, below). Paper's
 7 s test, mean ± std over seeds; val = MSE of the 200-step rollouts of the 200 validation trajectories
 from their x0 (in units of the training min-max half-range), the long-horizon figure that does not hinge
