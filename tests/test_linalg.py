@@ -267,3 +267,25 @@ def test_forward_backward_bad_input():
         x2[k + 1] = A2 @ x2[k] + np.array([1.0, 0.5]) * u2[k]
     with pytest.raises(DataError, match="negative real part"):
         forward_backward(np.c_[x2[:-1], u2], x2[1:], exact_columns=[2])
+        regress(F, F[:, 0], regression="fb")
+
+
+@pytest.mark.parametrize("ridge", [0.0, 1e-3])
+@pytest.mark.parametrize("one_target", [False, True])
+def test_single_solve_equals_the_reusable_householder_factor(ridge, one_target):
+    # lstsq applies the reflectors to the targets without forming Q; the reusable factor forms Q: the
+    # same solution, rank and condition, also where the data are numerically rank deficient
+    from koopman_uq.linalg import qr_factor
+
+    rng = np.random.default_rng(11)
+    F = rng.normal(size=(3000, 9)) * [1, 5, 0.2, 1, 30, 1, 1, 1, 1]
+    F[:, 7] = F[:, 6] + 1e-14 * rng.normal(size=3000)  # cond ~1e15: Cholesky-QR2 is not trusted
+    Y = rng.normal(size=3000) if one_target else rng.normal(size=(3000, 4))
+    fast = lstsq(F, Y, ridge=ridge, method="householder")
+    ref = qr_factor(F, ridge=ridge, method="householder").solve(Y)
+    assert fast.method == ref.method == "householder"
+    assert (fast.rank, fast.coef.shape) == (ref.rank, ref.coef.shape)
+    assert fast.condition == pytest.approx(ref.condition, rel=1e-6)
+    np.testing.assert_allclose(F @ fast.coef, F @ ref.coef, rtol=1e-9, atol=1e-9)
+    auto = lstsq(F, Y, ridge=ridge)
+    assert auto.method == ("cholqr2" if ridge else "householder")
