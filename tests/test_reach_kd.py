@@ -8,7 +8,8 @@ from koopman_uq.systems import FunctionSystem
 from koopman_uq.systems.base import simulate
 from koopman_uq.systems.datasets import random_dataset
 from koopman_uq.systems.signals import square_wave
-from koopman_uq.tubes.reach_kd import KDReachTube, _affine
+from koopman_uq.tubes.reach import features
+from koopman_uq.tubes.reach_kd import KDReachTube, _frame_bound, _quadratic_range
 
 
 def _f(t, x, u, params):
@@ -21,11 +22,12 @@ SYSTEM = FunctionSystem(_f, ("a", "b", "c"), ("u",), x0_box=(np.full(3, -1.0), n
                         input_box=(np.array([-1.0]), np.array([1.0])))
 
 
-@pytest.fixture(scope="module")
-def fitted():
+@pytest.fixture(scope="module", params=[True, False], ids=["quadratic", "affine"])
+def fitted(request):
     train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
-    tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2).fit(None, train, cal)
+    tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2,
+                       x_quadratic=request.param).fit(None, train, cal)
     return tube, train, cal
 
 
@@ -53,11 +55,13 @@ def test_sampled_leaf_dynamics_never_leave_the_reach_set(fitted):
             break
         leaf = tube.partition_.locate(x)
         assert np.all(leaf >= 0)  # inside the reach set, which lies in the root
-        M, v = _affine(tube.theta_[leaf], u[k], 3, 1, tube.x_degree, tube.u_degree)
+        # the leaf model by its definition: theta_c^T phi(x, u)
+        F = features(x, np.repeat(u[k][None], x.shape[0], axis=0), tube.x_degree, tube.u_degree,
+                     tube.x_quadratic)
         y = rng.uniform(-1, 1, size=x.shape)
         y = np.where(rng.random(x.shape) < 0.3, np.sign(y), y)  # many residuals on the set's faces
         w = tube.offset_[leaf] + np.einsum("pij,pj->pi", tube.frame_[leaf], y * tube.widened_[leaf])
-        x = np.einsum("pij,pj->pi", M, x) + v + w
+        x = np.einsum("pf,pfn->pn", F, tube.theta_[leaf]) + w
 
 
 def test_true_trajectories_from_an_initial_box_stay_inside(fitted):
@@ -154,10 +158,12 @@ def test_cost_grows_gently_with_the_dimension():
 
 def test_a_fit_on_the_same_data_is_reused_for_another_model(fitted):
     tube, train, cal = fitted
-    again = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2).fit("another model", train, cal)
+    again = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2,
+                        x_quadratic=tube.x_quadratic).fit("another model", train, cal)
     assert np.array_equal(again.theta_, tube.theta_) and again.theta_ is not tube.theta_
     assert again.fit_time_s_ < tube.fit_time_s_
-    other = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=3).fit(None, train, cal)
+    other = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=3,
+                        x_quadratic=tube.x_quadratic).fit(None, train, cal)
     assert other._fingerprint() != tube._fingerprint()  # another option: another fit
 
 
@@ -167,3 +173,50 @@ def test_the_grid_tube_refuses_a_grid_too_large_for_its_cost():
     train = random_dataset(SYSTEM, seed=0, n_trajectories=60, n_steps=30, dt=0.02)
     with pytest.raises(ConfigError, match="max_cells=50.*reach-kd"):
         ReachTube(cell_size=0.1, max_cells=50).fit(None, train)
+
+
+def _corners_and_uniform(rng, shape, n_samples):
+    """``n_samples`` points of ``[-1, 1]^shape``: every third a corner (the extremes of the bounds)."""
+    xi = rng.uniform(-1, 1, size=(n_samples, *shape))
+    return np.where((np.arange(n_samples) % 3 == 0)[(...,) + (None,) * len(shape)], np.sign(xi), xi)
+
+
+def test_quadratic_range_holds_every_sampled_value():
+    """10 000 sampled xi (a third of them corners): xi^T S xi inside the bounds, for several S."""
+    rng = np.random.default_rng(3)
+    for p in (1, 3, 6):
+        A = rng.normal(size=(p, p))
+        for S in (A + A.T, np.diag(rng.normal(size=p)), A @ A.T, -(A @ A.T)):
+            lo, hi = _quadratic_range(S)
+            xi = _corners_and_uniform(rng, (p,), 10_000)
+            val = np.einsum("si,ij,sj->s", xi, S, xi)
+            assert np.all(val >= lo - 1e-12) and np.all(val <= hi + 1e-12)
+            if np.allclose(S, np.diag(np.diag(S))):  # exact for a diagonal form: attained
+                d = np.diag(S)
+                assert np.isclose(d @ (d > 0), hi) and np.isclose(d @ (d < 0), lo)
+
+
+@pytest.mark.parametrize("quadratic", [True, False])
+def test_frame_bound_holds_every_sampled_point_of_the_zonotope_and_the_box(quadratic):
+    """Q^T g(x) for 10 000 x in a zonotope (and in a box) lies in the box `_frame_bound` returns."""
+    rng = np.random.default_rng(4)
+    n, p = 3, 5
+    M, v = rng.normal(size=(1, n, n)), rng.normal(size=(1, n))
+    H = rng.normal(size=(1, n, n, n)) if quadratic else None
+    if quadratic:
+        H = H + np.swapaxes(H, 2, 3)
+    QT = np.linalg.qr(rng.normal(size=(n, n)))[0].T[None]
+    z, E = rng.normal(size=(1, n)), 0.3 * rng.normal(size=(1, n, p))
+    h = np.abs(E).sum(axis=2)
+
+    def g(x):
+        out = x @ M[0].T + v[0]
+        if quadratic:
+            out = out + np.einsum("si,oij,sj->so", x, H[0], x)
+        return out @ QT[0].T
+
+    for E_arg, x in ((E, z + _corners_and_uniform(rng, (p,), 10_000) @ E[0].T),
+                     (None, z + h * _corners_and_uniform(rng, (n,), 10_000))):
+        mid, half = _frame_bound(QT, M, v, H, z, E_arg, h)
+        y = g(x)
+        assert np.all(np.abs(y - mid) <= half + 1e-12), np.max(np.abs(y - mid) - half)

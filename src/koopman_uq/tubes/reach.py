@@ -100,9 +100,12 @@ def _cache_store(key, result) -> None:
         total -= len(_CACHE.popitem(last=False)[1][0])
 
 
-def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2) -> np.ndarray:
+def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2,
+             x_quadratic: bool = False) -> np.ndarray:
     """``phi(x, u) = [x, x (x) u, .., x (x) u^dx, u, .., u^du, 1]`` (powers elementwise per input),
-    affine in x for a fixed u. ``x (P, n)``, ``u (P, m)``; returns ``(P, n (1 + m dx) + m du + 1)``."""
+    affine in x for a fixed u; with ``x_quadratic`` followed by the products ``x_i x_j`` (i <= j, in
+    the order of ``numpy.triu_indices(n)``). ``x (P, n)``, ``u (P, m)``; returns
+    ``(P, n (1 + m dx) + m du + 1 [+ n (n + 1) / 2])``."""
     P = x.shape[0]
     cols = [x]
     for j in range(1, int(x_degree) + 1):
@@ -110,6 +113,9 @@ def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2)
     for j in range(1, int(u_degree) + 1):
         cols.append(u**j)
     cols.append(np.ones((P, 1)))
+    if x_quadratic:
+        i, j = np.triu_indices(x.shape[1])
+        cols.append(x[:, i] * x[:, j])
     return np.concatenate(cols, axis=1)
 
 

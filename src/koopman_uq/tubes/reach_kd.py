@@ -140,6 +140,9 @@ class KDReachTube(AbstractTubeMethod):
         side; "auto": 0 or 0.5, whichever gives the smaller validated boxes on the held-out data.
     x_degree, u_degree : int
         Features of the leaf model (`koopman_uq.tubes.reach.features`).
+    x_quadratic : bool
+        Leaf models quadratic in x (the products ``x_i x_j`` added to the features); their curvature
+        is bounded soundly in the propagation (`_quadratic_range`).
     max_leaves_met : int
         Propagation stops when the reach set's bounding box meets more leaves than this.
     max_pairs : int
@@ -154,7 +157,7 @@ class KDReachTube(AbstractTubeMethod):
                  rebox_every: int = 50,
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
-                 max_leaves_met: int = 2000, max_pairs: int = 5000):
+                 x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -168,6 +171,7 @@ class KDReachTube(AbstractTubeMethod):
         self.reliable = reliable
         self.x_degree = x_degree
         self.u_degree = u_degree
+        self.x_quadratic = x_quadratic
         self.max_leaves_met = max_leaves_met
         self.max_pairs = max_pairs
 
@@ -193,7 +197,7 @@ class KDReachTube(AbstractTubeMethod):
         if held is not None and held.x.shape[1] != n:
             raise DimensionError(f"calibration has {held.x.shape[1]} states, train {n}")
         self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
-        F = features(p.x, p.u, self.x_degree, self.u_degree)
+        F = features(p.x, p.u, self.x_degree, self.u_degree, self.x_quadratic)
         n_feat = F.shape[1]
         min_train = max(int(self.min_train), 2 * n_feat, n + 2)
         use_held = held is not None and self.margin == "auto"
@@ -307,7 +311,7 @@ class KDReachTube(AbstractTubeMethod):
         leaf = self.partition_.locate(x)
         ok = leaf >= 0
         y = np.full(x.shape, np.nan)
-        F = features(x[ok], u[ok], self.x_degree, self.u_degree)
+        F = features(x[ok], u[ok], self.x_degree, self.u_degree, self.x_quadratic)
         li = leaf[ok]
         r = x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[li]) - self.offset_[li]
         y[ok] = np.einsum("pn,pnj->pj", r, self.frame_[li]) / half[li]
@@ -316,6 +320,9 @@ class KDReachTube(AbstractTubeMethod):
     def _prepare(self) -> None:
         """Per-leaf affine maps are built per input at propagation; here the widened half-widths."""
         self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
+        n, m = self.n_states_, self.n_inputs_
+        self._n_linear = n * (1 + m * int(self.x_degree)) + m * int(self.u_degree) + 1
+        self.quad_ = _quadratic_forms(self.theta_[:, self._n_linear:], n) if self.x_quadratic else None
         self._fp = None
 
     def _check(self):
@@ -397,29 +404,40 @@ class KDReachTube(AbstractTubeMethod):
         ki, li = pairs
         K = c.shape[0]
         starts = np.searchsorted(ki, np.arange(K))  # every piece lies in the root: it meets a leaf
-        M_all, v_all = _affine(self.theta_, u_k, n, self.n_inputs_, self.x_degree, self.u_degree)
+        M_all, v_all = _affine(self.theta_[:, :self._n_linear], u_k, n, self.n_inputs_, self.x_degree,
+                               self.u_degree)
         ref = part.locate(c)
         ref = np.where(ref >= 0, ref, li[starts])  # a centre outside the root by rounding
         Q = self.frame_[ref]  # (K, n, n)
         QpT = np.swapaxes(Q, 1, 2)[ki]
-        mv = lambda A, x: np.matmul(A, x[..., None])[..., 0]  # noqa: E731 - batched matrix-vector
-        # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t and over the zonotope, per pair
-        D = np.matmul(QpT, M_all[li] - M_all[ref][ki])
-        d = mv(QpT, v_all[li] - v_all[ref][ki])
+        H = self.quad_  # (L, n, n, n) or None
+        # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t (expanded at the box's middle)
+        # and over the zonotope (expanded at its centre), per pair; the tighter of the two is kept
+        dM, dv = M_all[li] - M_all[ref][ki], v_all[li] - v_all[ref][ki]
+        dH = None if H is None else H[li] - H[ref][ki]
         b_lo, b_hi = np.maximum(lo[ki], part.lo[li]), np.minimum(hi[ki], part.hi[li])
-        box_mid = mv(D, (b_lo + b_hi) / 2) + d
-        box_half = mv(np.abs(D), (b_hi - b_lo) / 2)
-        zono_mid = mv(D, c[ki]) + d
-        zono_half = np.abs(np.matmul(D, G[ki])).sum(axis=2)
-        w_mid = mv(QpT, self.offset_[li])
-        w_half = mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
+        r = np.abs(G).sum(axis=2)
+        box_mid, box_half = _frame_bound(QpT, dM, dv, dH, (b_lo + b_hi) / 2, None, (b_hi - b_lo) / 2)
+        zono_mid, zono_half = _frame_bound(QpT, dM, dv, dH, c[ki], G[ki], r[ki])
+        w_mid = _mv(QpT, self.offset_[li])
+        w_half = _mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
         p_lo = np.minimum.reduceat(np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half,
                                    starts, axis=0)
         p_hi = np.maximum.reduceat(np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half,
                                    starts, axis=0)
-        M_ref = M_all[ref]
-        c_new = mv(M_ref, c) + v_all[ref] + mv(Q, (p_lo + p_hi) / 2)
-        G_new = np.concatenate([np.matmul(M_ref, G), Q * ((p_hi - p_lo) / 2)[:, None, :]], axis=2)
+        QT = np.swapaxes(Q, 1, 2)
+        # f_ref on the piece: f_ref(c) + J_ref(c) G xi exactly, plus (quadratic models) the remainder
+        # (G xi)^T H (G xi), bounded in the frame Q and added to the box
+        c_new, J = _value_jacobian(M_all[ref], v_all[ref], None if H is None else H[ref], c)
+        if H is not None:
+            Hq = _rotate(QT, H[ref])
+            S = np.matmul(np.matmul(np.swapaxes(G, 1, 2)[:, None], Hq), G[:, None])  # (K, n, p, p)
+            q_lo, q_hi = _quadratic_range(S)
+            qb_lo, qb_hi = _quadratic_range(Hq * r[:, None, :, None] * r[:, None, None, :])
+            p_lo = p_lo + np.maximum(q_lo, qb_lo)
+            p_hi = p_hi + np.minimum(q_hi, qb_hi)
+        c_new = c_new + _mv(Q, (p_lo + p_hi) / 2)
+        G_new = np.concatenate([np.matmul(J, G), Q * ((p_hi - p_lo) / 2)[:, None, :]], axis=2)
         return c_new, reduce_generators(G_new, int(self.order) * n)
 
     def _distribute(self, lo: np.ndarray, hi: np.ndarray):
@@ -505,7 +523,8 @@ class KDReachTube(AbstractTubeMethod):
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(**{k: meta[k] for k in _OPTIONS if k in meta})  # options added later: defaults
+        # options added later: their defaults, except the model's form (older tubes are affine in x)
+        obj = cls(**{"x_quadratic": False, **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
@@ -519,7 +538,7 @@ class KDReachTube(AbstractTubeMethod):
 
 
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
-            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met",
+            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs")
 
 
@@ -537,6 +556,63 @@ def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_d
         v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
         o += m
     return M, v
+
+
+def _quadratic_forms(theta_q: np.ndarray, n: int) -> np.ndarray:
+    """Symmetric forms ``H (L, n_out, n, n)`` with ``x^T H_o x = sum_{i<=j} theta_q[(i, j), o] x_i x_j``
+    from the coefficients ``theta_q (L, n (n + 1) / 2, n_out)`` of the products in
+    `koopman_uq.tubes.reach.features` (``numpy.triu_indices`` order)."""
+    i, j = np.triu_indices(n)
+    H = np.zeros((theta_q.shape[0], theta_q.shape[2], n, n))
+    coef = np.transpose(theta_q, (0, 2, 1))  # (L, n_out, pairs)
+    half = np.where(i == j, 1.0, 0.5)
+    H[:, :, i, j] += coef * half
+    H[:, :, j, i] += coef * np.where(i == j, 0.0, 0.5)
+    return H
+
+
+def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Batched matrix-vector product ``A (..., a, b) @ x (..., b)``."""
+    return np.matmul(A, x[..., None])[..., 0]
+
+
+def _rotate(QT: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """The quadratic forms of ``Q^T g`` from those of ``g``: ``H'_a = sum_o Q_oa H_o``; ``QT (P, n, n)``,
+    ``H (P, n, n, n)`` (output, row, column)."""
+    return np.einsum("pao,poij->paij", QT, H)
+
+
+def _value_jacobian(M, v, H, z):
+    """Value ``(P, n)`` and Jacobian ``(P, n, n)`` at ``z (P, n)`` of ``g(x) = M x + v (+ x^T H_o x)``."""
+    if H is None:
+        return _mv(M, z) + v, M
+    Hz = np.matmul(H, z[:, None, :, None])[..., 0]  # (P, n_out, n): H_o z
+    return _mv(M, z) + v + np.einsum("poi,pi->po", Hz, z), M + 2.0 * Hz
+
+
+def _quadratic_range(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``(..., )`` on ``xi^T S xi`` over ``xi in [-1, 1]^p`` for symmetric ``S (..., p, p)``:
+    the diagonal terms lie in ``[min(S_ii, 0), max(S_ii, 0)]`` (``xi_i^2 in [0, 1]``), every other in
+    ``[-|S_ij|, |S_ij|]``. Sound (interval arithmetic), exact for a diagonal S."""
+    diag = np.diagonal(S, axis1=-2, axis2=-1)
+    off = np.abs(S).sum(axis=(-2, -1)) - np.abs(diag).sum(axis=-1)
+    return np.minimum(diag, 0.0).sum(axis=-1) - off, np.maximum(diag, 0.0).sum(axis=-1) + off
+
+
+def _frame_bound(QT, M, v, H, z, E, h):
+    """Middle and half-width ``(P, n)`` of a box holding ``Q^T g(x)``, ``g(x) = M x + v (+ x^T H_o x)``,
+    over ``x = z + E xi`` (``E (P, n, p)``, ``xi in [-1, 1]^p``; None: the box ``|x - z| <= h``), which
+    lies in the box ``|x - z| <= h (P, n)``: the value and Jacobian at ``z`` exactly, the quadratic
+    remainder ``(x - z)^T H (x - z)`` by `_quadratic_range` over that box."""
+    value, J = _value_jacobian(M, v, H, z)
+    QJ = np.matmul(QT, J)
+    mid = _mv(QT, value)
+    half = _mv(np.abs(QJ), h) if E is None else np.abs(np.matmul(QJ, E)).sum(axis=2)
+    if H is not None:
+        q_lo, q_hi = _quadratic_range(_rotate(QT, H) * h[:, None, :, None] * h[:, None, None, :])
+        mid = mid + (q_lo + q_hi) / 2
+        half = half + (q_hi - q_lo) / 2
+    return mid, half
 
 
 def _principal_axes(r: np.ndarray) -> np.ndarray:
