@@ -141,3 +141,24 @@ def test_cli_certify_writes_certificate_for_edmd(tmp_path):
     assert main(["certify", "--model", str(tmp_path / "nosplit"), "--data", str(tmp_path / "data.npz"),
                  "--no-progress"]) == 2
     assert not (tmp_path / "nosplit" / CERTIFICATE_JSON).exists()
+
+
+def test_prediction_radii_stop_the_sound_radius_after_a_failed_check_along_the_truth(setup, tmp_path):
+    """predict --truth: where the true trajectory breaks the sound tube's assumption, the radius is
+    not reported (inf) from the next step on; a clean truth keeps every radius."""
+    model, train, val = setup
+    cert = certify(model, train, validation=val, calibration=val, methods=["reach-kd"], max_steps=40)
+    cert.save(tmp_path)
+    x_true, u = val.x[0].copy(), val.u[0]
+    roll = model.predict(x_true[0], u)
+    clean = prediction_radii(tmp_path, model, x_true[0], u, roll, x_true=x_true)
+    assert clean["check"].clean and clean["check"].first_failure is None
+    plain = prediction_radii(tmp_path, model, x_true[0], u, roll)
+    np.testing.assert_array_equal(clean["radius"], plain["radius"])
+    k = 12
+    assert np.isfinite(clean["radius"][k + 5])  # a radius to withdraw
+    x_true[k + 1:] += 0.05  # a jump: the residual of step k is far outside every leaf's box
+    bad = prediction_radii(tmp_path, model, x_true[0], u, roll, x_true=x_true)
+    assert bad["check"].first_violation == k and bad["check"].first_failure == k
+    np.testing.assert_array_equal(bad["radius"][: k + 1], clean["radius"][: k + 1])
+    assert np.all(np.isinf(bad["radius"][k + 1:]))

@@ -119,7 +119,7 @@ def test_predict_uses_prediction_radii_when_a_certificate_exists(files, tmp_path
     (mdir / "certificate.json").write_text("{}")
     calls = {}
 
-    def fake_radii(model_dir, model, x0, u, rollout, method=None, level=0.95, x0_set=None):
+    def fake_radii(model_dir, model, x0, u, rollout, method=None, level=0.95, x0_set=None, x_true=None):
         calls.update(method=method, level=level, T=u.shape[0])
         T1 = u.shape[0] + 1
         err = np.linalg.norm(paper_test(n_steps=120).x[0, :T1] - rollout.x, axis=-1)
@@ -302,3 +302,30 @@ def test_fit_autoencoder_through_the_cli(files, tmp_path):
     assert model.fit_info_["split"]["seed"] == 0
     fails("fit", "--data", files / "data.npz", "--model", "autoencoder", "--kernel", "rlogr",
           "--out", tmp_path / "ae2", match="--kernel")
+
+
+def test_predict_truth_says_where_the_sound_assumption_fails(files, tmp_path, monkeypatch):
+    """A failed check along --truth is reported on stderr, with the step the radius stops at."""
+    import shutil
+
+    from koopman_uq.tubes._common import AssumptionCheck
+
+    mdir = tmp_path / "m"
+    shutil.copytree(files / "model", mdir)
+    (mdir / "certificate.json").write_text("{}")
+
+    def fake_radii(model_dir, model, x0, u, rollout, method=None, level=0.95, x0_set=None, x_true=None):
+        assert x_true is not None and x_true.shape[0] == u.shape[0] + 1
+        r = np.full(u.shape[0] + 1, 5.0)
+        r[4:] = np.inf
+        return {"radius": r, "check": AssumptionCheck("reach-kd", 10, 1, 3, 0, True, "exact")}
+
+    fake = types.ModuleType("koopman_uq.certify.certificate")
+    fake.prediction_radii = fake_radii
+    monkeypatch.setitem(sys.modules, "koopman_uq.certify.certificate", fake)
+    rc, out, err = run("predict", "--model", mdir, "--truth", files / "traj.npz", "--steps", 10,
+                       "--out", tmp_path / "p.csv")
+    assert rc == 0, err
+    assert "assumption fails along --truth at step 3" in err and "not certified from step 4 on" in err
+    header, rows = _read_csv(tmp_path / "p.csv")
+    assert [r[3] == "" for r in rows] == [False] * 4 + [True] * 7

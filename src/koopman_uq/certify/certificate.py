@@ -428,7 +428,7 @@ def _reference(cert: Certificate, model, data, split: str) -> dict | None:
 # --- for `koopman-uq predict` -------------------------------------------------------------------------
 
 def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None,
-                     level: float = 0.95, x0_set=None) -> dict[str, np.ndarray]:
+                     level: float = 0.95, x0_set=None, x_true=None) -> dict:
     """Radii for one prediction from the certificate in ``model_dir``.
 
     Returns {} without a certificate; else ``"radius"`` (T+1,): the sound radius of ``method`` (if
@@ -439,6 +439,10 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
     ``x0_set`` (a `koopman_uq.sets.Box` of true initial states) is passed on: the sound radius then
     bounds every truth from the box. A calibrated method that does not take an initial set is
     left out (no ``"radius_calibrated"``) unless it was asked for by name, when its error is raised.
+
+    ``x_true (T+1, n)``, the true trajectory (``predict --truth``): the sound method's assumption is
+    checked along it (``"check"``: its `AssumptionCheck`); from the step after the first residual
+    that fails the check or cannot be checked the sound radius is ``inf``: it is not certified there.
     """
     cert = load_certificate(model_dir)
     if cert is None:
@@ -455,8 +459,14 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
         logger.warning("method %s is an estimate, not a sound bound", method)
     out = {"radius": np.full(T + 1, np.inf)}
     if sound is not None:
-        out["radius"] = np.asarray(cert.methods[sound].radius(model, x0, u, rollout, x0_set=x0_set).radius,
-                                   dtype=float)
+        out["radius"] = np.array(cert.methods[sound].radius(model, x0, u, rollout, x0_set=x0_set).radius,
+                                 dtype=float)
+        if x_true is not None and hasattr(cert.methods[sound], "check_assumption"):
+            check = cert.methods[sound].check_assumption(model, np.asarray(x_true, dtype=float)[: T + 1],
+                                                         np.asarray(u, dtype=float))
+            out["check"] = check
+            if check.first_failure is not None:
+                out["radius"][check.first_failure + 1:] = np.inf
     calibrated = method if guarantee == CALIBRATED else next(
         (n for n in CALIBRATED_PREFERENCE if n in cert.calibrated_methods()),
         (cert.calibrated_methods() or [None])[0])

@@ -111,13 +111,22 @@ def command(model_dir, x0_text, inputs_path, signal, steps, truth_path, x0_bound
             raise ConfigError(f"{model_dir} has a certificate but the certification module cannot be "
                               f"imported ({exc})") from exc
         radii = prediction_radii(model_dir, model, x0, u, rollout, method=method, level=level,
-                                 x0_set=x0_set)
+                                 x0_set=x0_set, x_true=x_true)
     elif method is not None:
         raise ConfigError(f"--method {method} needs a certificate: run `koopman-uq certify --model "
                           f"{model_dir} --data DATA` first")
+    check = radii.pop("check", None)
     text, summary = prediction_csv(rollout.t, rollout.x, model.state_names_, radii, x_true)
     write_text(out_path, text)
     click.echo(f"wrote {out_path}: {T + 1} rows ({T * dt:g} s){summary}")
+    if check is not None and check.first_failure is not None:
+        k = check.first_failure
+        why = ("its residual is outside the assumed set" if k == check.first_violation
+               else "the state is outside the partition, so it cannot be checked")
+        click.echo(f"koopman-uq: warning: the {check.method} assumption fails along --truth at step {k} "
+                   f"(t = {k * dt:g} s: {why}); the sound radius is not certified from step {k + 1} on "
+                   f"and is left empty there ({check.n_violations} of {check.n_checked} checked steps "
+                   f"failed, {check.n_unchecked} unchecked)", err=True)
     cal = radii.get("radius_calibrated")
     if cal is not None and np.isfinite(cal[0]) and not np.all(np.isfinite(cal)):
         k = int(np.argmax(~np.isfinite(cal)))

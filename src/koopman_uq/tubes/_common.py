@@ -27,8 +27,8 @@ class AssumptionCheck:
 
     ``n_checked`` steps were tested, ``n_violations`` failed (``first_violation`` is the first failing
     step or None); ``n_unchecked`` steps could not be tested (e.g. a state outside every modelled
-    cell). ``exact`` says whether the test is the assumption itself (True) or only a necessary
-    condition of it (False: passing does not prove the assumption).
+    cell; the first is ``first_unchecked``). ``exact`` says whether the test is the assumption itself
+    (True) or only a necessary condition of it (False: passing does not prove the assumption).
     """
 
     method: str
@@ -38,15 +38,24 @@ class AssumptionCheck:
     n_unchecked: int
     exact: bool
     description: str
+    first_unchecked: int | None = None
 
     @property
     def clean(self) -> bool:
         return self.n_violations == 0
 
+    @property
+    def first_failure(self) -> int | None:
+        """The first step (index of ``x_k`` in ``x_{k+1} - f(x_k, u_k)``) that failed or could not be
+        checked, or None: a sound radius holds up to step ``first_failure`` at most."""
+        steps = [k for k in (self.first_violation, self.first_unchecked) if k is not None]
+        return min(steps) if steps else None
+
     def to_dict(self) -> dict:
         return {"method": self.method, "n_checked": self.n_checked, "n_violations": self.n_violations,
                 "first_violation": self.first_violation, "n_unchecked": self.n_unchecked,
-                "exact": self.exact, "description": self.description}
+                "exact": self.exact, "description": self.description,
+                "first_unchecked": self.first_unchecked}
 
 
 class StateCache:

@@ -705,7 +705,8 @@ class ReachTube(AbstractTubeMethod):
         bad = ok & (excess > 1e-12)
         first = int(np.flatnonzero(bad)[0]) if bad.any() else None
         return AssumptionCheck(self.name, int(ok.sum()), int(bad.sum()), first, int((~ok).sum()), True,
-                               "residual of the visited cell's model inside its widened hull (exact)")
+                               "residual of the visited cell's model inside its widened hull (exact)",
+                               first_unchecked=int(np.flatnonzero(~ok)[0]) if (~ok).any() else None)
 
     # --- serialisation ------------------------------------------------------------------------------
 

@@ -504,7 +504,8 @@ class KDReachTube(AbstractTubeMethod):
         bad[ok] = np.abs(y[ok]).max(axis=1) > 1.0 + 1e-12
         first = int(np.flatnonzero(bad)[0]) if bad.any() else None
         return AssumptionCheck(self.name, int(ok.sum()), int(bad.sum()), first, int((~ok).sum()), True,
-                               "residual of the visited leaf's model inside its widened box (exact)")
+                               "residual of the visited leaf's model inside its widened box (exact)",
+                               first_unchecked=int(np.flatnonzero(~ok)[0]) if (~ok).any() else None)
 
     # --- serialisation ------------------------------------------------------------------------------
 
