@@ -3,11 +3,13 @@
 Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
 least ``min_train`` training and ``min_held`` held-out pairs, so the number of leaves follows the
 data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
-model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1]`` (affine in x for a
-known input), is fit by least squares on the training pairs in the leaf grown by ``pool`` x its
-width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an oriented box (the
-residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c) a_ci}``, ``a_c`` the
-half-widths of the residuals in that frame (at least 1% of the largest) and ``m_c`` the leaf's margin.
+model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]``
+(for a known input ``f_c(x) = M_c x + v_c + (x^T H_co x)_o``, quadratic in x; ``x_quadratic=False``
+drops the products: affine), is fit by least squares on the training pairs in the leaf grown by
+``pool`` x its width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
+oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
+a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest) and
+``m_c`` the leaf's margin.
 
 Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
 in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
@@ -17,14 +19,19 @@ A piece ``X`` steps with the model of the leaf r of its centre: for every leaf t
     x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X) (+) P,
 
 where ``P`` is the box, in the frame ``Q_r``, that holds ``(f_t - f_r)(X n leaf_t) (+) W_t`` for every
-such t (the affine difference is bounded both on the zonotope and on its bounding box cut by the
-leaf, and the tighter kept). Every ``rebox_every`` steps the pieces' bounding boxes are cut into
-leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference terms grow with
-the square of its size), and the generators beyond ``order * n`` are boxed (Girard's reduction): both
-only enlarge the set. The radius is the farthest corner of the pieces' bounding boxes from the
-prediction; once a box leaves the data's bounding box (where no leaf has data) it is infinite.
-Floating-point rounding of the set arithmetic is not bounded (relative 1e-15, far below the boxes).
-Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid, gentle in n.
+such t (the difference is bounded both on the zonotope and on its bounding box cut by the leaf, and
+the tighter kept). A quadratic map is bounded exactly to first order and soundly beyond:
+``g(z + y) = g(z) + J_g(z) y + (y^T H_o y)_o``, the linear part carried exactly (the new generators
+of a piece are ``J_r(c) G``), the remainder over ``y = G xi``, ``xi in [-1, 1]^p``, by interval
+arithmetic on ``xi^T (G^T H_o G) xi`` (diagonal terms in ``[min(S_ii, 0), max(S_ii, 0)]``, the others
+in ``[-|S_ij|, |S_ij|]``) and added to ``P``. Every ``rebox_every`` steps the pieces' bounding boxes
+are cut into leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference
+terms grow with the square of its size), and the generators beyond ``order * n`` are boxed
+(Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
+bounding boxes from the prediction; once a box leaves the data's bounding box (where no leaf has
+data) it is infinite. Floating-point rounding of the set arithmetic is not bounded (relative 1e-15,
+far below the boxes). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no
+grid, gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
 per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
@@ -99,10 +106,11 @@ _POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller 
 _REL_FLOOR = 1e-2
 
 
-def _assumption(margin: float) -> str:
+def _assumption(margin: float, quadratic: bool = True) -> str:
+    form = "model (quadratic in x)" if quadratic else "affine model"
     return ("the initial state is x0 (or lies in the given initial box), and whenever the true state "
             "x_k lies in a leaf c of the k-d partition the true one-step residual x_{k+1} - f_c(x_k, u_k) "
-            "of that leaf's affine model lies in the leaf's oriented box {o_c + Q_c y : |y_i| <= "
+            f"of that leaf's {form} lies in the leaf's oriented box {{o_c + Q_c y : |y_i| <= "
             f"(1 + 2 m_c) a_ci}} of its training residuals (m_c >= {margin:.4g}: the leaf's margin)")
 
 
@@ -318,7 +326,8 @@ class KDReachTube(AbstractTubeMethod):
         return leaf, y
 
     def _prepare(self) -> None:
-        """Per-leaf affine maps are built per input at propagation; here the widened half-widths."""
+        """Per-leaf maps are built per input at propagation; here the widened half-widths and the
+        quadratic forms."""
         self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
         n, m = self.n_states_, self.n_inputs_
         self._n_linear = n * (1 + m * int(self.x_degree)) + m * int(self.u_degree) + 1
@@ -484,11 +493,11 @@ class KDReachTube(AbstractTubeMethod):
         if self.margin_source_.startswith("default"):
             warnings.append("margin not validated on held-out data")
         return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
-                          assumption=_assumption(self.margin_), warnings=tuple(warnings))
+                          assumption=_assumption(self.margin_, self.x_quadratic), warnings=tuple(warnings))
 
     @property
     def assumption(self) -> str:
-        return _assumption(getattr(self, "margin_", float(self.min_margin)))
+        return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic)
 
     # --- assumption check --------------------------------------------------------------------------
 
@@ -516,7 +525,7 @@ class KDReachTube(AbstractTubeMethod):
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
                 "margin_value": self.margin_, "margin_source": self.margin_source_,
                 "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
-                "assumption": _assumption(self.margin_)}
+                "assumption": _assumption(self.margin_, self.x_quadratic)}
         arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
                   "leaf_margin": self.leaf_margin_}
         arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
