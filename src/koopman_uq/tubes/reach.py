@@ -59,6 +59,10 @@ from koopman_uq.tubes._common import AssumptionCheck, cached_fit
 from koopman_uq.tubes.base import SOUND, AbstractTubeMethod, TubeRadius
 
 logger = logging.getLogger(__name__)
+# In 3+ states the vertex lists of the pieces grow with every Minkowski sum: the propagation stops
+# (radius infinite from there) once it has hulled this many candidate vertices in all (measured: a
+# 3-state reactor's 700-step reference trajectory kept certify busy for over 12 minutes without it)
+_MAX_HULL_POINTS = 5_000_000
 
 _CACHE: OrderedDict = OrderedDict()
 _CACHE_STEPS = 200_000  # bound on the cached steps in all (a step holds ~30 vertices: ~100 MB at most)
@@ -506,7 +510,8 @@ class ReachTube(AbstractTubeMethod):
         to the cells it touches) under ``u (T, m)``.
 
         Yields, per step k = 0..T, a list of vertex arrays (one convex piece per cell), or None from
-        the step where the set leaves the modelled cells (or grows past ``max_pieces`` cells).
+        the step where the set leaves the modelled cells (or grows past ``max_pieces`` cells, or in
+        3+ states has hulled `_MAX_HULL_POINTS` candidate vertices in all).
         """
         self._check()
         n = self.n_states_
@@ -529,6 +534,7 @@ class ReachTube(AbstractTubeMethod):
                 return
             pieces = self._merge(new, two)
         wlist = {}
+        work = 0
         yield [np.asarray(V, dtype=float) for V in pieces.values()]
         for k in range(u.shape[0]):
             new: dict[int, list[np.ndarray]] = {}
@@ -545,6 +551,10 @@ class ReachTube(AbstractTubeMethod):
                     ymin = np.array([min(p[0] for p in Y), min(p[1] for p in Y)])
                     ymax = np.array([max(p[0] for p in Y), max(p[1] for p in Y)])
                 else:
+                    work += V.shape[0] * Wv.shape[0]
+                    if work > _MAX_HULL_POINTS:
+                        yield None
+                        return
                     Y = _prune(((V @ M.T + v)[:, None, :] + Wv[None]).reshape(-1, n))
                     ymin, ymax = Y.min(axis=0), Y.max(axis=0)
                 if not self._distribute(Y, ymin, ymax, two, new):

@@ -319,10 +319,15 @@ class KDReachTube(AbstractTubeMethod):
         leaf = self.partition_.locate(x)
         ok = leaf >= 0
         y = np.full(x.shape, np.nan)
-        F = features(x[ok], u[ok], self.x_degree, self.u_degree, self.x_quadratic)
-        li = leaf[ok]
-        r = x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[li]) - self.offset_[li]
-        y[ok] = np.einsum("pn,pnj->pj", r, self.frame_[li]) / half[li]
+        rows = np.flatnonzero(ok)
+        rows = rows[np.argsort(leaf[rows], kind="stable")]
+        F = features(x[rows], u[rows], self.x_degree, self.u_degree, self.x_quadratic)
+        cuts = np.searchsorted(leaf[rows], np.arange(self.partition_.n_leaves + 1))
+        # per leaf, not by gathering theta_ per pair: (pairs, features, n) would not fit in memory
+        for c in np.flatnonzero(np.diff(cuts)):
+            a, b = cuts[c], cuts[c + 1]
+            r = x_next[rows[a:b]] - F[a:b] @ self.theta_[c] - self.offset_[c]
+            y[rows[a:b]] = (r @ self.frame_[c]) / half[c]
         return leaf, y
 
     def _prepare(self) -> None:
