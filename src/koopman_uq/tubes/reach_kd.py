@@ -71,6 +71,26 @@ base at the 99th percentile instead of the 90th          cart-pole 0.12-0.85 s: 
                                                           violations sit in leaves at the base)
 re-boxed early above 5000 (piece, leaf) pairs             Lorenz prediction 18 s -> 3.5 s, 0.99 ->
                                                           1.2 s finite (kept)
+where the width comes from (Lorenz, affine, CLI flow)     per step the hull of the widened residual
+                                                          boxes of the leaves met (0.005-0.025) beats
+                                                          the differences f_t - f_r (1e-4-5e-3): a
+                                                          larger set meets worse (sparse) leaves
+same, residual boxes unwidened / x2 / x4 (as fitted)      1.85-2.0 / 0.62-2.0 / 0.38-0.96 s (5 x0)
+leaf models quadratic in x (kept; x_quadratic)            training residual half-width, median over
+                                                          leaves: Lorenz 1.7e-5 -> 1.7e-9, two-link
+                                                          arm 4.0e-3 -> 2.1e-3. CLI flow, r <= D/4,
+                                                          5 x0 each: Lorenz 0.38-0.96 -> 2.0 s,
+                                                          cart-pole 0.45-2.0 -> 0.99-2.0 s, Roessler
+                                                          2.0 -> 2.0 s (r at 1 s 0.01-0.11 ->
+                                                          0.001-0.02), two-link arm 0.07-0.39 ->
+                                                          0.06-0.48 s (short of 1 s: its square-wave
+                                                          states lie in leaves whose 70 training
+                                                          pairs cover a corner; margins up to 93)
+models on train + half the calibration, margins on rest   arm 0.22-0.79 s but 103 of 39 952 check
+                                                          steps violated, fit 360 s: dropped
+per-leaf choice of pool (0, 0.5) x form (affine, quad.)   arm 0.04-0.20 s, base margin 15, 78 of
+by the leaf's own validated box                           37 677 violated (selection on the same
+                                                          held-out pairs): dropped
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube (and where it falls short: a Lorenz test at 0.97 s, a
