@@ -93,9 +93,10 @@ by the leaf's own validated box                           37 677 violated (selec
                                                           held-out pairs): dropped
 ========================================================  =========================================
 
-The 2- to 6-state figures of the final tube (and where it falls short: a Lorenz test at 0.97 s, a
-cart-pole test at 0.55 s, 10 of 39 945 cart-pole check steps violated) are printed by
-``benchmarks/dimension.py``.
+The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (this
+session, load 4-11 on 2 shared cores: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 960
+check steps violated; Lorenz 3.0 s, 4 of 39 996; cart-pole 1.29 s, 5 of 39 945; quadrotor 3.0 s,
+0 of 39 964). Where it falls short: the two-link arm above, and cart-pole tests ending at 0.99 s.
 """
 
 from __future__ import annotations
