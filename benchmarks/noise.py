@@ -3,9 +3,9 @@
 For every sigma in ``--sigmas`` (default 0, 0.01, 0.02, 0.05), on ``--n-train`` noisy trajectories of
 ``--n-steps`` (split 70/20/10 by trajectory, as `koopman-uq fit`; the validation part calibrates):
 
-- fitting: EDMD by least squares and by total least squares (``regression``): fit time, spectral
-  radius, test RMSE on ``--n-fresh`` fresh trajectories predicted from their clean x0 against their
-  clean states, and its ratio to least squares';
+- fitting: EDMD by least squares, total least squares and forward-backward least squares
+  (``regression``): fit time, spectral radius, test RMSE on ``--n-fresh`` fresh trajectories
+  predicted from their clean x0 against their clean states, and its ratio to least squares';
 - tubes: the least-squares model certified with the declared noise (``certify(..., noise=...)``), every
   method of ``--methods`` evaluated on the fresh trajectories predicted from their *noisy* first state,
   coverage against the clean states (`evaluate_tubes`): path coverage, minimum per-step coverage,
@@ -86,7 +86,9 @@ def main() -> None:
 
     from koopman_uq.certify.certificate import certify
     from koopman_uq.evaluation import evaluate_tubes
+    from koopman_uq.exceptions import KoopmanUQError
     from koopman_uq.experiments.noise import fit_errors, noisy_vanderpol
+    from koopman_uq.linalg import REGRESSIONS
     from koopman_uq.models.edmd import EDMD
     from koopman_uq.noise import measurement_noise
     from koopman_uq.tubes.conformal import ConformalPathTube
@@ -106,9 +108,14 @@ def main() -> None:
         fresh = noisy_vanderpol(args.n_fresh, args.n_steps, sigma, args.seed + 1)
         train, validation, _ = data.split((0.7, 0.2, 0.1), seed=0)
         models = {}
-        for regression in ("lstsq", "tls"):
+        for regression in REGRESSIONS:  # every fitting option
             t0 = time.perf_counter()
-            models[regression] = EDMD(n_centers=args.n_centers, regression=regression, n_threads=1).fit(train)
+            try:
+                models[regression] = EDMD(n_centers=args.n_centers, regression=regression,
+                                          n_threads=1).fit(train)
+            except KoopmanUQError as exc:  # a fit that refuses is a row, not the end of the benchmark
+                fit_rows.append({"sigma": sigma, "regression": regression, "error": str(exc)})
+                continue
             fit_rows.append({"sigma": sigma, "regression": regression, "fit_s": time.perf_counter() - t0,
                              **fit_errors(models[regression], fresh)})
         model = models["lstsq"]
@@ -129,10 +136,13 @@ def main() -> None:
                               "error": r.error})
         print(f"sigma {sigma:g}: done ({time.perf_counter() - t_all:.0f} s)", flush=True)
 
-    print("\n## Fitting (EDMD, test RMSE from clean x0 on fresh trajectories; ratio = TLS / LS)\n")
+    print("\n## Fitting (EDMD, test RMSE from clean x0 on fresh trajectories; ratio = option / LS)\n")
     print("| sigma | regression | fit s | spectral radius | test RMSE | ratio to LS |")
     print("|---|---|---|---|---|---|")
     for r in fit_rows:
+        if "error" in r:
+            print(f"| {r['sigma']:g} | {r['regression']} | - | - | refused: {r['error'][:90]} | - |")
+            continue
         ls = next(f for f in fit_rows if f["sigma"] == r["sigma"] and f["regression"] == "lstsq")
         ratio = (r["rmse_from_clean_x0"] / ls["rmse_from_clean_x0"]
                  if r["rmse_from_clean_x0"] is not None and ls["rmse_from_clean_x0"] else math.inf)

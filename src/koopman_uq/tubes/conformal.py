@@ -12,6 +12,15 @@ trajectories that were not used to fit the model, and use the conformal quantile
   ``max_k e_k / s_k``. Guarantee: ``P(e_k <= q s_k for ALL k <= T_cal) >= level`` (simultaneous over
   the horizon). ``scale="constant"`` keeps the earlier per-step scale.
 
+The rank (`conformal_rank`, option ``confidence``; `certify` uses `DEFAULT_CONFIDENCE` = 0.9): the level
+holds marginally (over the calibration draw and the new trajectory together) and, with probability at
+least ``confidence`` over the calibration draw, for the calibration set at hand (calibration-
+conditional, Vovk 2012): the coverage given the calibration set is ``Beta(k, n+1-k)`` for rank k, so k
+is the smallest with ``P(Binomial(n, level) >= k) <= 1 - confidence``. With 1000 scores at 95% that
+is rank 960 (0.959 in expectation) instead of 951; ``confidence=None`` (the estimators' default) or
+0 keeps the marginal rank ``ceil((n+1) level)``. It needs more scores: at least 45 for 95% at
+confidence 0.9 (19 marginal).
+
 Assumption of both: the new trajectory (initial state and input sequence, hence its errors) and the
 calibration trajectories are exchangeable, e.g. drawn i.i.d. from the same distribution. This is a
 probabilistic statement about a population of trajectories, not a bound for a given one; these
@@ -33,26 +42,28 @@ data's clean states ``x_true`` where they have them). What is scored, hence what
   (chi-square tail, union bound over steps for the path-wise tube);
 - neither: the recorded states (the true state only where the data are noise-free).
 
-Measured (Van der Pol, EDMD fitted on 1000 x 200 noisy trajectories, ``certify --noise-std SIGMA``
-calibrated on 1000 simulated trajectories; ``koopman-uq evaluate`` on fresh noisy trajectories against
-their clean states): path-wise tube at 95%, true-state path coverage 0.903 / 0.950 / 0.953 / 0.930 /
-0.913 on five draws of 300 (sigma = 0.02; 0.944 on 1500) and 0.917 / 0.950 / 0.940 / 0.953 / 0.913
-(sigma = 0.05), median tightness ratio 3.9-4.2 and 2.8-3.0. Over 6 calibration draws of 300 held-out
-trajectories (sigma = 0.05, 1200 test trajectories each) the coverage was 0.944 on average with a
-standard deviation of 0.027 between draws: valid on average, and a single calibration of 150 scored
-trajectories can land a few points under the level. Calibrated on exact states instead, the same tube
-under-covers a noisy x0 (tests/test_conformal_noise.py).
+Measured (Van der Pol, the README's flow: EDMD fitted on 1000 x 200 noisy i.i.d.-input trajectories,
+``certify --noise-std SIGMA``, ``koopman-uq evaluate`` on 10 draws of 300 fresh noisy trajectories
+(seeds 101-110) against their clean states; data seeds 0 and 1; path-wise tube at 95%): calibrated on
+1000 trajectories of the square-wave/i.i.d. mix with the marginal rank, the true-state path coverage
+was >= 0.93 on 29 of 40 draws (mean 0.937; 0.934-0.943 per model); calibrated on 2000 trajectories
+drawn like the data with confidence 0.9, on 38 of 40 (mean 0.955; 0.952-0.957 per model; the two
+misses 0.927 and 0.920 on the two hardest test draws, where the earlier tube gave 0.903 and 0.897);
+median tightness ratio 4.0-4.5 (sigma = 0.02) and 2.7-3.0 (0.05), about 4% above the earlier tube's.
+On 3000 fresh trajectories the four certificates covered 0.954-0.958. Calibrated on exact states
+instead, the same tube under-covers a noisy x0 (tests/test_conformal_noise.py).
 
 Measured (paper run, 8 seed-0 models, 200 calibration trajectories; ``benchmarks/conformal.py``): the
 distance scale lowers the median tightness ratio of the path-wise tube at 95% from 4.2-5.9 (constant
 scale) to 3.1-4.7 at the same coverage. With the reproduction's 1000 calibration trajectories (seed
 2024): median ratio 3.1-4.6 (constant scale: 3.6-5.2), path coverage 0.932-0.961 on 1000 fresh
 trajectories (seed 778; mean 0.950 over the 8 models; standard error 0.007 per model, plus about 0.01
-from the calibration draw). Tried on development draws and not adopted: the prediction's speed as scale
-(looser), the model's re-lift consistency defect or kNN training residuals as the feature (looser than
-the distance), combinations of them (no gain), a per-step smoothing window proportional to k (tighter
-early, looser overall), choosing ``memory`` by cross-validation inside the scale part (tighter on
-average, but worse in the worst case).
+from the calibration draw); these were measured with the marginal rank (476 of 500 scores; `certify`'s
+default confidence 0.9 takes rank 482, not re-measured on that run). Tried on development draws and
+not adopted: the prediction's speed as scale (looser), the model's re-lift consistency defect or kNN
+training residuals as the feature (looser than the distance), combinations of them (no gain), a
+per-step smoothing window proportional to k (tighter early, looser overall), choosing ``memory`` by
+cross-validation inside the scale part (tighter on average, but worse in the worst case).
 """
 
 from __future__ import annotations
@@ -76,15 +87,65 @@ _EXCHANGEABLE = ("the new trajectory and the calibration trajectories are exchan
                  "distribution of initial states and input sequences, drawn independently of the fit)")
 
 
+def calibration_draw(data) -> str:
+    """How the calibration trajectories ``data`` were drawn, from their provenance record: the
+    distribution a new trajectory must share for the calibrated level to hold."""
+    size = f"{data.n_trajectories} trajectories of {data.n_steps} steps"
+    rec = getattr(data, "system", None) or {}
+    if not rec.get("name"):
+        return size + " (no provenance record: measured or user-supplied data)"
+    sim = rec.get("simulation") or {}
+    box = " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(*rec.get("x0_box", ([], [])), strict=True))
+    return (f"{size} of {rec['name']}, x0 uniform in {box or 'its box'}, inputs "
+            f"{sim.get('signal', 'unrecorded')}, seed {sim.get('seed', 'unrecorded')}")
+
+
+# Default calibration-conditional confidence of the quantiles (`conformal_rank`): with one calibration
+# draw of n scored trajectories the coverage given it spreads as sqrt(L (1 - L) / n) around L, so a
+# marginal quantile lands under the level for about half the draws (measured: one certify of the
+# README's flow covered 0.938 of fresh trajectories at 95%); at 0.9 it is under the level for at most
+# one draw in ten.
+DEFAULT_CONFIDENCE = 0.9
+
 # what the scores measure (see the module docstring)
 _MODES = ("recorded", "true-measured", "true-declared", "measured-inflated")
 _FIX = ("use a sound method (hull, paper-box, reach) for a box of initial states, or certify with "
         "--noise-bound B equal to the box's half-widths and predict from the measured x0 with --x0-bound B")
 
 
-def conformal_rank(n: int, level: float) -> int:
-    """1-based rank ``ceil((n+1) level)`` of the split-conformal quantile among n scores."""
-    return int(math.ceil((n + 1) * check_level(level) - 1e-12))
+def conformal_rank(n: int, level: float, confidence: float | None = None) -> int:
+    """1-based rank of the split-conformal quantile among n scores (n+1 or more: none is enough).
+
+    ``ceil((n+1) level)``: marginal coverage ``P(cover) >= level`` over the calibration draw and the
+    new trajectory together. With ``confidence`` c also calibration-conditional (Vovk 2012): the
+    coverage given the calibration set, ``Beta(k, n+1-k)``-distributed for rank k, is ``>= level``
+    with probability ``>= c`` over the calibration draw, i.e. the smallest k with
+    ``P(Binomial(n, level) >= k) <= 1 - c``; the rank is the larger of the two.
+    """
+    rank = int(math.ceil((n + 1) * check_level(level) - 1e-12))
+    if confidence is None:
+        return rank
+    from scipy.stats import binom
+
+    c = check_confidence(confidence)
+    k = int(binom.ppf(c, int(n), float(level))) + 1
+    while k > 1 and binom.sf(k - 2, int(n), float(level)) <= 1.0 - c:  # ppf's float slack
+        k -= 1
+    while binom.sf(k - 1, int(n), float(level)) > 1.0 - c:
+        k += 1
+    return max(rank, k)
+
+
+def check_confidence(confidence) -> float:
+    """``confidence`` as a float in [0, 1) (0: the marginal guarantee only); ConfigError otherwise."""
+    try:
+        c = float(confidence)
+    except (TypeError, ValueError):
+        c = float("nan")
+    if not 0.0 <= c < 1.0:
+        raise ConfigError(f"confidence must be in [0, 1) (the probability over the calibration draw that "
+                          f"the coverage is at least the level; e.g. 0.9), got {confidence!r}")
+    return c
 
 
 class _ConformalBase(AbstractTubeMethod):
@@ -126,6 +187,7 @@ class _ConformalBase(AbstractTubeMethod):
         else:
             mode = "recorded"
         self.calibration_mode_ = mode
+        self.calibration_draw_ = calibration_draw(calibration)
         self.noise_ = None if noise is None else noise.to_dict()
         self.data_noise_ = {k: np.asarray(v, dtype=float).tolist()
                             for k, v in (getattr(calibration, "noise", None) or {}).items()}
@@ -214,9 +276,24 @@ class _ConformalBase(AbstractTubeMethod):
         return ("; the initial set is the declared noise box around the measured x0: the true x0 is "
                 "covered in probability over that noise, not for every point of the box")
 
+    def _confidence(self) -> float | None:
+        c = getattr(self, "confidence", None)
+        return None if c is None else check_confidence(c)
+
+    def _exchangeable(self) -> str:
+        draw = getattr(self, "calibration_draw_", "")
+        c = self._confidence()
+        return (_EXCHANGEABLE + (f"; calibrated on {draw}" if draw else "")
+                + ("; the level holds marginally (over the calibration draw and the new trajectory)"
+                   if not c else
+                   f"; the level holds marginally and, with confidence {c:g} over the calibration draw, "
+                   "for this calibration set (calibration-conditional quantile rank: "
+                   "P(Binomial(n, level) >= rank) <= 1 - confidence)"))
+
     def _noise_state(self) -> dict:
         return {"noise": self.noise_, "calibration_mode": self.calibration_mode_,
-                "data_noise": self.data_noise_, "truth_source": self.truth_source_}
+                "data_noise": self.data_noise_, "truth_source": self.truth_source_,
+                "calibration_draw": self.calibration_draw_}
 
     def _restore_noise(self, meta: dict) -> None:
         # certificates written before the noise-aware scores: the recorded states, no noise
@@ -226,6 +303,7 @@ class _ConformalBase(AbstractTubeMethod):
             raise ConfigError(f"unknown conformal calibration mode {self.calibration_mode_!r}")
         self.data_noise_ = meta.get("data_noise", {})
         self.truth_source_ = meta.get("truth_source", "the clean states x_true")
+        self.calibration_draw_ = meta.get("calibration_draw", "")  # not recorded before
 
 
 def _simulated_clean(data) -> bool:
@@ -246,18 +324,24 @@ class ConformalStepTube(_ConformalBase):
         The declared measurement noise (see the module docstring).
     random_state : int
         Seed of the noise drawn onto the calibration x0 (clean states known, noise declared).
+    confidence : float in [0, 1) or None
+        Calibration-conditional confidence of every step's quantile (`conformal_rank`); None or 0:
+        the marginal guarantee only (`certify` passes `DEFAULT_CONFIDENCE`).
     """
 
     name = "conformal-step"
 
-    def __init__(self, level: float = 0.95, noise=None, random_state: int = 0):
+    def __init__(self, level: float = 0.95, noise=None, random_state: int = 0,
+                 confidence: float | None = None):
         self.level = level
         self.noise = noise
         self.random_state = random_state
+        self.confidence = confidence
 
     def fit(self, model, train, calibration=None):
         """Score the model's errors on ``calibration`` (``train`` is not used: it is not held out)."""
         check_level(self.level)
+        self._confidence()
         _, e = self._rollouts(model, calibration)
         self.sorted_errors_ = np.sort(e, axis=0)  # (n_cal, T_cal+1)
         self.n_calibration_ = int(e.shape[0])
@@ -273,12 +357,13 @@ class ConformalStepTube(_ConformalBase):
         score_level = self._score_level(level)
         T = int(np.asarray(u).shape[-2])
         r = np.full(T + 1, np.inf)
-        rank = conformal_rank(self.n_calibration_, score_level)
+        rank = conformal_rank(self.n_calibration_, score_level, self._confidence())
         inflation = self._inflation(level, 1)
         warnings = []
         if rank > self.n_calibration_:
             warnings.append(f"{self.n_calibration_} calibration trajectories are too few for level "
-                            f"{score_level:g}: need at least {math.ceil(score_level / (1 - score_level))}")
+                            f"{score_level:g} at confidence {self._confidence() or 0:g}: calibrate on more "
+                            "trajectories or lower the confidence (certify --confidence 0: marginal)")
         else:
             k = min(T, self.sorted_errors_.shape[1] - 1)
             r[:k + 1] = self.sorted_errors_[rank - 1, :k + 1] + inflation
@@ -290,7 +375,7 @@ class ConformalStepTube(_ConformalBase):
 
     def _assumption(self, level: float, inflation: float) -> str:
         return (self._covered_text(level, inflation) + ", at each step separately (marginal); "
-                + _EXCHANGEABLE)
+                + self._exchangeable())
 
     @property
     def assumption(self) -> str:
@@ -300,12 +385,14 @@ class ConformalStepTube(_ConformalBase):
     def state(self):
         self._check()
         return ({"name": self.name, "level": float(self.level), "n_calibration": self.n_calibration_,
-                 "random_state": self.random_state, **self._noise_state()},
+                 "random_state": self.random_state, "confidence": self._confidence(), **self._noise_state()},
                 {"sorted_errors": self.sorted_errors_})
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(level=meta["level"], noise=meta.get("noise"), random_state=meta.get("random_state", 0))
+        # certificates written before the calibration-conditional rank: marginal (confidence None)
+        obj = cls(level=meta["level"], noise=meta.get("noise"), random_state=meta.get("random_state", 0),
+                  confidence=meta.get("confidence"))
         obj.sorted_errors_ = np.asarray(arrays["sorted_errors"], dtype=float)
         obj.n_calibration_ = int(meta["n_calibration"])
         obj._restore_noise(meta)
@@ -358,6 +445,9 @@ class ConformalPathTube(_ConformalBase):
         Seed of the split, of the reference subsample and of the noise drawn onto the calibration x0.
     noise : MeasurementNoise, its dict, or None
         The declared measurement noise (see the module docstring).
+    confidence : float in [0, 1) or None
+        Calibration-conditional confidence of the quantile of the scores (`conformal_rank`); None or
+        0: the marginal guarantee only (`certify` passes `DEFAULT_CONFIDENCE`).
     """
 
     name = "conformal-path"
@@ -365,7 +455,8 @@ class ConformalPathTube(_ConformalBase):
 
     def __init__(self, level: float = 0.95, scale: str = "distance", scale_fraction: float = 0.5,
                  scale_quantile: float = 0.9, smooth: int = 25, floor: float = 0.2, memory: float = 0.95,
-                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0, noise=None):
+                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0, noise=None,
+                 confidence: float | None = None):
         self.level = level
         self.scale = scale
         self.scale_fraction = scale_fraction
@@ -377,11 +468,13 @@ class ConformalPathTube(_ConformalBase):
         self.max_reference = max_reference
         self.random_state = random_state
         self.noise = noise
+        self.confidence = confidence
 
     # --- options --------------------------------------------------------------------------------
 
     def _check_options(self) -> None:
         check_level(self.level)
+        self._confidence()
         if self.scale not in self.SCALES:
             raise ConfigError(f"scale must be one of {self.SCALES}, got {self.scale!r}")
         if not 0.0 < self.scale_fraction < 1.0:
@@ -501,7 +594,7 @@ class ConformalPathTube(_ConformalBase):
     def quantile(self, level: float | None = None) -> float:
         """The conformal multiplier q at ``level`` (inf if the score set is too small)."""
         self._check()
-        rank = conformal_rank(self.n_calibration_, self.level if level is None else level)
+        rank = conformal_rank(self.n_calibration_, self.level if level is None else level, self._confidence())
         return float(self.sorted_scores_[rank - 1]) if rank <= self.n_calibration_ else float("inf")
 
     def scale_along(self, model, x0, u, rollout=None) -> np.ndarray:
@@ -527,7 +620,7 @@ class ConformalPathTube(_ConformalBase):
                  "a scale that depends only on the model's prediction, the inputs, the training data and "
                  "a scale part of the calibration set disjoint from the scored part")
         return (self._covered_text(level, inflation) + f", at {steps} at once ({scale}); "
-                + _EXCHANGEABLE)
+                + self._exchangeable())
 
     @property
     def assumption(self) -> str:
@@ -553,7 +646,8 @@ class ConformalPathTube(_ConformalBase):
         warnings = []
         if not np.isfinite(q):
             warnings.append(f"{self.n_calibration_} scoring trajectories are too few for level "
-                            f"{score_level:g}")
+                            f"{score_level:g} at confidence {self._confidence() or 0:g}: calibrate on more "
+                            "trajectories or lower the confidence (certify --confidence 0: marginal)")
         if T > k:
             warnings.append(f"calibrated only up to step {k}; infinite beyond")
         return TubeRadius(radius=r, method=self.name, guarantee=CALIBRATED,
@@ -568,7 +662,7 @@ class ConformalPathTube(_ConformalBase):
                 "n_neighbors": int(self.n_neighbors), "max_reference": int(self.max_reference),
                 "random_state": self.random_state, "n_calibration": self.n_calibration_,
                 "n_scale": self.n_scale_, "floor_value": float(self.floor_value_), "beta": float(self.beta_),
-                "eps": float(self.eps_), **self._noise_state()}
+                "eps": float(self.eps_), "confidence": self._confidence(), **self._noise_state()}
         arrays = {"scale": self.scale_, "sorted_scores": self.sorted_scores_}
         if self.scale == "distance":
             meta["reference_source"] = self.reference_source_
@@ -583,7 +677,7 @@ class ConformalPathTube(_ConformalBase):
                   scale_quantile=meta["scale_quantile"], smooth=meta["smooth"], floor=meta["floor"],
                   memory=meta.get("memory", 0.95), n_neighbors=meta.get("n_neighbors", 5),
                   max_reference=meta.get("max_reference", 5000), random_state=meta["random_state"],
-                  noise=meta.get("noise"))
+                  noise=meta.get("noise"), confidence=meta.get("confidence"))  # before: marginal
         obj._check_options()
         obj._restore_noise(meta)
         obj.scale_ = np.asarray(arrays["scale"], dtype=float)
