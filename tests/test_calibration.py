@@ -190,3 +190,26 @@ def test_calibration_without_a_data_signal_is_the_mix_and_a_repeated_seed_is_ref
     assert set(np.unique(cal.data.u[:10])) == {-1.0, 1.0}
     with pytest.raises(ConfigError, match="--calibration-seed"):
         calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 30, seed=5)
+
+
+def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path):
+    # the calibrated tubes calibrate on the draw like the data; the sound tubes' margins are validated
+    # on half of it plus as many trajectories under the square-wave / i.i.d. mix (any input a user applies)
+    from koopman_uq.certify.certificate import certify
+    from koopman_uq.models.edmd import EDMD
+
+    out = tmp_path / "d.npz"
+    assert run("simulate", "--trajectories", 60, "--steps", 40, "--seed", 3, "--out", out)[0] == 0
+    data = TrajectorySet.load(out)
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 60, n_trajectories=41)
+    assert cal.margins.n_trajectories == 40 and cal.record["margins"]["of_calibration"] == 20
+    np.testing.assert_array_equal(cal.margins.x[:20], cal.data.x[:20])
+    assert set(np.unique(cal.margins.u[20:30])) == {-1.0, 1.0}  # the mix's square waves
+    assert np.unique(cal.data.u).size > 1000  # the calibration itself stays i.i.d. like the data
+    train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
+    cert = certify(EDMD(n_centers=10).fit(train), train, validation=val, calibration=cal.data,
+                   methods=["reach-kd", "conformal-step"], max_steps=60, margin_calibration=cal.margins,
+                   confidence=None)
+    held = {name: info.get("held_out") for name, info in cert.method_info.items()}
+    assert held["conformal-step"]["n_trajectories"] == 41 and held["conformal-step"]["role"] == "calibrated"
+    assert held["reach-kd"]["role"] == "margins validated" and held["reach-kd"]["n_trajectories"] == 40

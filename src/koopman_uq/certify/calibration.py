@@ -74,6 +74,7 @@ class CalibrationData:
 
     data: TrajectorySet
     record: dict
+    margins: TrajectorySet | None = None  # validates the sound tubes' margins (None: ``data``)
 
 
 def default_steps(data_steps: int) -> int:
@@ -136,6 +137,24 @@ def file_calibration(data: TrajectorySet, name: str) -> CalibrationData:
                                   "n_steps": data.n_steps})
 
 
+def _with_mixed_margins(cal: CalibrationData, system, n_steps: int, seed: int, dt: float,
+                        process_noise) -> CalibrationData:
+    """``cal`` (drawn like the data: what the calibrated tubes need to be exchangeable with fresh data
+    of that kind) with the sound tubes' margins validated on half of it plus as many trajectories under
+    the square-wave / i.i.d. mix (seed + 1): a margin is a bound to hold on any input the user applies,
+    and validated on i.i.d. inputs alone it failed under square waves (Lorenz: 4 of 200 steps of one
+    square-wave test outside the leaf boxes, radius withdrawn from 0.97 s instead of 2.0 s)."""
+    half = max(1, cal.data.n_trajectories // 2)
+    mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=half, dt=dt,
+                                process_noise=process_noise)
+    own = cal.data.subset(np.arange(half))
+    margins = own._replace(x=np.concatenate([own.x, mix.data.x]), u=np.concatenate([own.u, mix.data.u]),
+                           x_true=None)
+    record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
+                                       "of_calibration": half, "mix": dict(mix.record)})
+    return CalibrationData(cal.data, record, margins)
+
+
 def calibration_for(system_record: Mapping | None, data: TrajectorySet, fractions, split_seed: int,
                     n_steps: int, source: str = "auto", seed: int = CALIBRATION_SEED,
                     n_trajectories: int = CERTIFY_CALIBRATION_TRAJECTORIES,
@@ -169,9 +188,11 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
                                   "trajectories would start where the training ones do; pass another "
                                   "--calibration-seed")
             signal = simulation.get("signal")
-            return simulated_calibration(system, n_steps, seed=seed, n_trajectories=n_trajectories,
-                                         dt=data.dt, process_noise=data.noise.get("process_noise"),
-                                         signal=signal if signal in DATA_SIGNALS else None)
+            signal = signal if signal in DATA_SIGNALS else None
+            noise = data.noise.get("process_noise")
+            cal = simulated_calibration(system, n_steps, seed=seed, n_trajectories=n_trajectories,
+                                        dt=data.dt, process_noise=noise, signal=signal)
+            return cal if signal is None else _with_mixed_margins(cal, system, n_steps, seed, data.dt, noise)
     cal = heldout_calibration(data, fractions, split_seed, name=data_name)
     cal.record["why_not_simulated"] = why_not
     logger.info("calibrating on %d held-out trajectories of %s (%s)", cal.data.n_trajectories, data_name,

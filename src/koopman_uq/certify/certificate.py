@@ -253,7 +253,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
             s_max: int = 1000, default_method: str | None = None,
             calibration_record: dict | None = None, noise=None,
-            confidence: float | None = DEFAULT_CONFIDENCE) -> Certificate:
+            confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -274,6 +274,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         it (the calibrated tubes then cover the true state from a noisy x0) and recorded.
     confidence : calibration-conditional confidence of the calibrated tubes' quantiles
         (`koopman_uq.tubes.conformal.conformal_rank`; 0 or None: the marginal guarantee only).
+    margin_calibration : held-out TrajectorySet on which the sound tubes validate their margins
+        (default: ``calibration``; `koopman_uq.certify.calibration.CalibrationData.margins`).
     """
     model.check_fitted()
     if noise is not None:
@@ -324,6 +326,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     tick("invariant set")
 
     cal = calibration if calibration is not None else validation
+    margins = margin_calibration if margin_calibration is not None else cal
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
                "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
@@ -332,7 +335,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         t0 = time.perf_counter()
         try:
             cls = tube_method_class(name)
-            method = _instantiate(cls, context).fit(model, train, calibration=cal)
+            held_out = margins if getattr(cls, "guarantee", SOUND) == SOUND else cal
+            method = _instantiate(cls, context).fit(model, train, calibration=held_out)
         except Exception as exc:  # noqa: BLE001 - a failing method is recorded, never fatal
             errors[name] = f"{type(exc).__name__}: {exc}"
             logger.warning("tube method %s failed: %s", name, errors[name])
@@ -342,7 +346,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             assumption = getattr(method, "assumption", "")
             info[name] = {"guarantee": guarantee, "assumption": assumption if isinstance(assumption, str)
                           else "", "fit_time_s": time.perf_counter() - t0}
-            held = _heldout_use(method, guarantee, cal)
+            held = _heldout_use(method, guarantee, held_out)
             if held is not None:
                 info[name]["held_out"] = held
         timings[f"method_{name}_s"] = time.perf_counter() - t0

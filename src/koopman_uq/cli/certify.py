@@ -96,7 +96,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
         cert = certify(model, train, validation=validation, calibration=cal.data,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
                        progress=callback, calibration_record=cal.record, noise=noise,
-                       confidence=confidence)
+                       confidence=confidence, margin_calibration=cal.margins)
     cert.save(model_dir)
     click.echo(summary(cert, model_dir / CERTIFICATE_JSON))
 
