@@ -84,15 +84,18 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
                "--out", d / "d.npz")[0] == 0
     assert run("fit", "--data", d / "d.npz", "--model", "edmd", "--centers", 10, "--out", d / "m")[0] == 0
     rc, out, err = run("certify", "--model", d / "m", "--data", d / "d.npz", "--method", "hull", "--method",
-                       "conformal-path", "--method", "conformal-step", "--calibration-trajectories", 60,
+                       "conformal-path", "--method", "conformal-step", "--calibration-trajectories", 100,
                        "--calibration-seed", 5, "--max-steps", 80, "--no-progress")
     assert rc == 0, err
-    assert "simulated (lorenz, seed 5): 60 x 80 steps" in out
+    assert "simulated (lorenz, seed 5): 100 x 80 steps" in out
     cert = _cert(d / "m")
     cal = cert["splits"]["calibration_data"]
-    assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 60, 80)
+    assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 100, 80)
     held = cert["methods"]["conformal-path"]["info"]["held_out"]
-    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["n_scored_trajectories"] == 30
+    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["n_scored_trajectories"] == 50
+    # the default calibration-conditional rank (confidence 0.9), named in the label
+    path = cert["methods"]["conformal-path"]
+    assert path["state"]["confidence"] == 0.9 and "with confidence 0.9" in path["info"]["assumption"]
     assert "held_out" not in cert["methods"]["hull"]["info"]
     # a prediction over the whole calibrated horizon has radius_calibrated at every step 0..80
     assert run("simulate", "--system", "lorenz", "--x0", "0.2,0.3,-0.1", "--steps", 80,
@@ -110,8 +113,8 @@ def test_certify_cli_holds_out_measured_data_and_predict_says_where_calibration_
     assert run("fit", "--data", d / "measured.npz", "--model", "edmd", "--centers", 10,
                "--out", d / "m")[0] == 0
     rc, out, err = run("certify", "--model", d / "m", "--data", d / "measured.npz",
-                       "--method", "conformal-path", "--no-progress")
-    assert rc == 0, err
+                       "--method", "conformal-path", "--confidence", 0, "--no-progress")
+    assert rc == 0, err  # 30 scored: the marginal rank (confidence 0.9 at 95% needs >= 45)
     assert f"held out from {d / 'measured.npz'}: 60 x 40 steps" in out and "not simulated" in out
     cal = _cert(d / "m")["splits"]["calibration_data"]
     assert len(cal["trajectory_indices"]) == 60
@@ -133,7 +136,7 @@ def test_simulated_calibration_carries_the_datas_process_noise():
     sys_ = make_system("vanderpol")
     data = random_dataset(sys_, seed=0, n_trajectories=30, n_steps=10, process_noise=0.002)
     cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 50, n_trajectories=20)
-    clean = simulated_calibration(sys_, 50, n_trajectories=20)
+    clean = simulated_calibration(sys_, 50, n_trajectories=20, signal="random")
     assert cal.record["process_noise"] == [0.002, 0.002] and "process_noise" not in clean.record
     np.testing.assert_array_equal(cal.data.x[:, 0], clean.data.x[:, 0])
     np.testing.assert_array_equal(cal.data.u, clean.data.u)
@@ -155,4 +158,58 @@ def test_a_users_module_function_is_simulated_for_calibration(tmp_path, monkeypa
     from koopman_uq.systems import system_from_record
 
     np.testing.assert_array_equal(
-        cal.data.x, simulated_calibration(system_from_record(data.system), 60, n_trajectories=10).data.x)
+        cal.data.x, simulated_calibration(system_from_record(data.system), 60, n_trajectories=10,
+                                          signal="random").data.x)
+
+
+@pytest.mark.parametrize("signal", ["random", "square", "square-period"])
+def test_calibration_is_drawn_like_the_data(tmp_path, signal):
+    # exchangeable with fresh data of the same kind: the data's x0 box and input signal, another seed
+    assert run("simulate", "--trajectories", 30, "--steps", 20, "--seed", 3, "--signal", signal,
+               "--x0-box", "-0.5:0.5", "--out", tmp_path / "d.npz")[0] == 0
+    data = TrajectorySet.load(tmp_path / "d.npz")
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 60, n_trajectories=40)
+    assert cal.record["signal"] == signal and cal.record["function"].endswith("signal_dataset")
+    assert np.all(np.abs(cal.data.x[:, 0]) <= 0.5) and not np.allclose(cal.data.x[:30, 0], data.x[:, 0])
+    if signal == "random":
+        assert np.unique(cal.data.u).size > 1000 and np.all(np.abs(cal.data.u) <= 1)
+    else:  # the data's square wave, continued over the calibration horizon
+        np.testing.assert_array_equal(cal.data.u[:, :20], np.broadcast_to(data.u[0], (40, 20, 1)))
+        assert set(np.unique(cal.data.u)) == {-1.0, 1.0}
+    # the draw is named in the conformal tube's label
+    from koopman_uq.tubes.conformal import calibration_draw
+
+    assert f"inputs {signal}, seed 2024" in calibration_draw(cal.data)
+
+
+def test_calibration_without_a_data_signal_is_the_mix_and_a_repeated_seed_is_refused():
+    sys_ = make_system("vanderpol")
+    data = simulated_calibration(sys_, 10, seed=5, n_trajectories=20).data  # "heldout (square waves ...)"
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 30, n_trajectories=20)
+    assert "signal" not in cal.record and cal.record["function"].endswith("heldout_trajectories")
+    assert set(np.unique(cal.data.u[:10])) == {-1.0, 1.0}
+    with pytest.raises(ConfigError, match="--calibration-seed"):
+        calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 30, seed=5)
+
+
+def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path):
+    # the calibrated tubes calibrate on the draw like the data; the sound tubes' margins are validated
+    # on half of it plus as many trajectories under the square-wave / i.i.d. mix (any input a user applies)
+    from koopman_uq.certify.certificate import certify
+    from koopman_uq.models.edmd import EDMD
+
+    out = tmp_path / "d.npz"
+    assert run("simulate", "--trajectories", 60, "--steps", 40, "--seed", 3, "--out", out)[0] == 0
+    data = TrajectorySet.load(out)
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 60, n_trajectories=41)
+    assert cal.margins.n_trajectories == 40 and cal.record["margins"]["of_calibration"] == 20
+    np.testing.assert_array_equal(cal.margins.x[:20], cal.data.x[:20])
+    assert set(np.unique(cal.margins.u[20:30])) == {-1.0, 1.0}  # the mix's square waves
+    assert np.unique(cal.data.u).size > 1000  # the calibration itself stays i.i.d. like the data
+    train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
+    cert = certify(EDMD(n_centers=10).fit(train), train, validation=val, calibration=cal.data,
+                   methods=["reach-kd", "conformal-step"], max_steps=60, margin_calibration=cal.margins,
+                   confidence=None)
+    held = {name: info.get("held_out") for name, info in cert.method_info.items()}
+    assert held["conformal-step"]["n_trajectories"] == 41 and held["conformal-step"]["role"] == "calibrated"
+    assert held["reach-kd"]["role"] == "margins validated" and held["reach-kd"]["n_trajectories"] == 40

@@ -31,7 +31,8 @@ CHOLQR2_MAX_COND = 1e7
 LSTSQ_METHODS = ("auto", "householder", "cholqr2")
 # How a lifted linear model is regressed: plain least squares, or total least squares (errors in the
 # regressors too: the states, hence their lifts, are measured with noise), see `tls`.
-REGRESSIONS = ("lstsq", "tls")
+REGRESSIONS = ("lstsq", "tls", "fb")
+FB_FLIP_TOLERANCE = 1e-6  # forward_backward: left-half-plane eigenvalues below this x rho(A_f) are rounding
 
 
 @dataclass(frozen=True)
@@ -150,11 +151,20 @@ def lstsq(features: np.ndarray, targets: np.ndarray, *, ridge: float = 0.0,
                              f"got {Y.shape}")
     if not np.all(np.isfinite(Y)):
         raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
-    return qr_factor(F, ridge=ridge, method=method).solve(Y)
+    factor = qr_factor(F, ridge=ridge, method=method, fallback=False)
+    if factor is not None:
+        return factor.solve(Y)
+    # one block of targets: the Householder reflectors applied to it, Q never formed (LAPACK dgeqrf +
+    # dormqr on a Fortran copy: 1.3-1.9x faster than forming Q for 140 000 x 61..101, measured)
+    res = _householder_solve(F, Y[:, None] if Y.ndim == 1 else Y, float(ridge))
+    return LstsqResult(res.coef[:, 0], res.condition, res.rank, res.ridge, res.method) if Y.ndim == 1 else res
 
 
-def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto") -> QRFactor:
-    """Factor the column-scaled ``features (M, p)`` once (see `QRFactor`; options as in `lstsq`)."""
+def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto",
+              fallback: bool = True) -> QRFactor | None:
+    """Factor the column-scaled ``features (M, p)`` once (see `QRFactor`; options as in `lstsq`).
+    ``fallback=False``: None where Householder QR would be used (Cholesky-QR2 not asked for or not
+    trusted), after the checks of the input."""
     if method not in LSTSQ_METHODS:
         raise ConfigError(f"unknown lstsq method {method!r}; choose one of {LSTSQ_METHODS}")
     F = np.asarray(features, dtype=float)
@@ -167,6 +177,8 @@ def qr_factor(features: np.ndarray, *, ridge: float = 0.0, method: str = "auto")
     if not np.isfinite(ridge) or ridge < 0:
         raise DataError(f"ridge must be a finite number >= 0, got {ridge}")
     factor = _cholqr2(F, float(ridge)) if method != "householder" else None
+    if factor is None and not fallback:
+        return None
     return factor if factor is not None else _householder(F, float(ridge))
 
 
@@ -175,19 +187,44 @@ def _check_finite(F: np.ndarray) -> None:
         raise DataError("least-squares data contain NaN or Inf; remove or repair those samples")
 
 
-def _householder(F: np.ndarray, ridge: float) -> QRFactor:
+def _scaled(F: np.ndarray, ridge: float, order: str = "C") -> tuple[np.ndarray, np.ndarray]:
+    """``(Fs, scale)``: the unit-norm columns of ``F`` (plus the ridge rows), a new array."""
     _check_finite(F)
-    M, p = F.shape
     scale = np.linalg.norm(F, axis=0)
     scale[scale == 0] = 1.0
-    Fs = F / scale
+    Fs = np.empty((F.shape[0] + (F.shape[1] if ridge > 0 else 0), F.shape[1]), order=order)
+    np.divide(F, scale, out=Fs[:F.shape[0]])
     if ridge > 0:
-        Fs = np.vstack([Fs, np.sqrt(ridge) * np.diag(1.0 / scale)])
-    Q, R = scipy.linalg.qr(Fs, mode="economic", overwrite_a=True, check_finite=False)
+        Fs[F.shape[0]:] = np.sqrt(ridge) * np.diag(1.0 / scale)
+    return Fs, scale
+
+
+def _rank_cond(R: np.ndarray, n_rows: int) -> tuple[int, float]:
     sv = np.linalg.svd(R, compute_uv=False)
-    rank = int(np.sum(sv > sv[0] * max(Fs.shape) * np.finfo(float).eps))
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    rank = int(np.sum(sv > sv[0] * max(n_rows, R.shape[0]) * np.finfo(float).eps))
+    return rank, (float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"))
+
+
+def _householder(F: np.ndarray, ridge: float) -> QRFactor:
+    M, p = F.shape
+    Fs, scale = _scaled(F, ridge)
+    Q, R = scipy.linalg.qr(Fs, mode="economic", overwrite_a=True, check_finite=False)
+    rank, cond = _rank_cond(R, Fs.shape[0])
     return QRFactor(Q[:M], np.eye(p), R, scale, ridge, rank, cond, "householder")
+
+
+def _householder_solve(F: np.ndarray, Y: np.ndarray, ridge: float) -> LstsqResult:
+    """`lstsq` by Householder QR for one block of targets ``Y (M, q)``: ``Q'Y`` by applying the
+    reflectors to ``Y`` (`scipy.linalg.qr_multiply`), the same solution as `QRFactor.solve`."""
+    M, p = F.shape
+    Fs, scale = _scaled(F, ridge, order="F")
+    Yt = np.zeros((Y.shape[1], Fs.shape[0]))  # the ridge rows' targets are zero
+    Yt[:, :M] = Y.T
+    YQ, R = scipy.linalg.qr_multiply(Fs, Yt, mode="right", overwrite_a=True, overwrite_c=True)
+    rank, cond = _rank_cond(R, Fs.shape[0])
+    # Q itself is not needed past this point: a zero-stride stand-in carries its shape (M, p)
+    factor = QRFactor(np.broadcast_to(0.0, (M, p)), np.eye(p), R, scale, ridge, rank, cond, "householder")
+    return factor.solve_projected(YQ.T)
 
 
 def _cholqr2(F: np.ndarray, ridge: float) -> QRFactor | None:
@@ -311,20 +348,85 @@ def tls(features: np.ndarray, targets: np.ndarray, *, exact_columns=(), rank: in
     return LstsqResult(coef[:, 0] if squeeze else coef, cond, feature_rank, 0.0, factor.method)
 
 
+def forward_backward(features: np.ndarray, targets: np.ndarray, *, exact_columns=(),
+                     method: str = "auto") -> LstsqResult:
+    """Forward-backward least squares of a one-step map ``targets ~= noisy @ A^T + exact @ B^T``.
+
+    ``features = [noisy, exact]`` columns in any order, with ``exact_columns`` (the inputs) free of
+    error and the noisy columns the same quantities as the targets one step earlier (lifted states:
+    as many noisy columns as targets). Least squares forward (``A_f``) and backward (the noisy columns
+    from ``[targets, exact]``: ``A_b``, about ``A^-1``) are biased toward damping in opposite ways;
+    ``A = (A_f A_b^-1)^(1/2)`` (principal square root) cancels the bias to first order in the noise
+    (Dawson, Hemati, Williams & Rowley 2016, fbDMD); ``B`` is then least squares given ``A``.
+    DataError where the square root is not real or finite, or where ``A_f`` has eigenvalues with
+    negative real part (above ``FB_FLIP_TOLERANCE`` rho(A_f): rounding); the principal root would
+    flip them: the method is for maps whose spectrum is in the right half-plane, such as sampled
+    continuous dynamics.
+
+    Returns an `LstsqResult` (``coef (p, q)`` in the features' column order; ``condition`` and
+    ``rank`` of the forward problem).
+    """
+    F = np.asarray(features, dtype=float)
+    Y = np.asarray(targets, dtype=float)
+    if F.ndim != 2 or Y.ndim != 2 or Y.shape[0] != F.shape[0]:
+        raise DimensionError(f"features must be (M, p) and targets (M, q) with the same M, got "
+                             f"{F.shape} and {Y.shape}")
+    p, q = F.shape[1], Y.shape[1]
+    ex = np.unique(np.asarray(list(exact_columns), dtype=int))
+    if ex.size and (ex[0] < 0 or ex[-1] >= p):
+        raise DimensionError(f"exact_columns must be feature indices in 0..{p - 1}, got {ex.tolist()}")
+    noisy = np.setdiff1d(np.arange(p), ex)
+    if noisy.size != q:
+        raise DimensionError(f"forward-backward least squares fits a square one-step map: {noisy.size} "
+                             f"noisy feature columns but {q} targets; use regression='lstsq' or 'tls'")
+    X, E = F[:, noisy], F[:, ex]
+    fwd = lstsq(np.concatenate([X, E], axis=1), Y, method=method)
+    bwd = lstsq(np.concatenate([Y, E], axis=1), X, method=method)
+    A_f, A_b = fwd.coef[:q].T, bwd.coef[:q].T
+    try:
+        root = scipy.linalg.sqrtm(A_f @ np.linalg.inv(A_b))
+    except np.linalg.LinAlgError as exc:
+        raise DataError(f"forward-backward least squares: the backward map is singular ({exc}); use "
+                        "regression='lstsq'") from None
+    A = np.real(root)
+    if not np.all(np.isfinite(root)) or np.max(np.abs(np.imag(root))) > 1e-6 * max(np.max(np.abs(A)), 1.0):
+        raise DataError("forward-backward least squares: (A_f A_b^-1) has no real square root here "
+                        "(eigenvalues on the negative real axis); use regression='lstsq'")
+    # the principal root has its spectrum in the right half-plane: it is A (up to the bias) only
+    # where A's eigenvalues are there too, as for sampled continuous dynamics (near 1). Any
+    # left-half-plane eigenvalue above rounding is refused: letting a small one through (-0.037 at
+    # 0.1 rho, Van der Pol's 100-RBF EDMD at sigma = 0.05) gave a model of spectral radius 2.2
+    ev = np.linalg.eigvals(A_f)
+    rho = float(np.max(np.abs(ev))) if ev.size else 0.0
+    flipped = ev[(ev.real < 0) & (np.abs(ev) > FB_FLIP_TOLERANCE * rho)]
+    if flipped.size:
+        raise DataError(f"forward-backward least squares: the forward fit has {flipped.size} eigenvalue(s) "
+                        f"with negative real part (e.g. {flipped[0]:.3g}), which the square root would "
+                        "flip; use regression='lstsq'")
+    coef = np.empty((p, q))
+    coef[noisy] = A.T
+    if ex.size:
+        coef[ex] = lstsq(E, Y - X @ A.T, method=method).coef.reshape(ex.size, q)
+    return LstsqResult(coef, fwd.condition, fwd.rank, 0.0, fwd.method)
+
+
 def regress(features: np.ndarray, targets: np.ndarray, *, regression: str = "lstsq", ridge: float = 0.0,
             exact_columns=(), method: str = "auto") -> LstsqResult:
     """``features @ coef ~= targets`` by ``regression`` ("lstsq": `lstsq` with ``ridge``; "tls":
-    `tls`, with ``exact_columns`` free of error). The one entry point of the models' lifted fits."""
+    `tls`, with ``exact_columns`` free of error; "fb": `forward_backward`, the noisy columns the
+    targets one step earlier). The one entry point of the models' lifted fits."""
     check_regression(regression, ridge)
     if regression == "tls":
         return tls(features, targets, exact_columns=exact_columns, method=method)
+    if regression == "fb":
+        return forward_backward(features, targets, exact_columns=exact_columns, method=method)
     return lstsq(features, targets, ridge=ridge, method=method)
 
 
 def check_regression(regression: str, ridge: float = 0.0) -> str:
     if regression not in REGRESSIONS:
         raise ConfigError(f"regression must be one of {REGRESSIONS}, got {regression!r}")
-    if regression == "tls" and ridge:
-        raise ConfigError(f"ridge={ridge} applies to regression='lstsq' only; total least squares "
-                          "(regression='tls') is unregularised: set ridge=0")
+    if regression != "lstsq" and ridge:
+        raise ConfigError(f"ridge={ridge} applies to regression='lstsq' only; regression={regression!r} "
+                          "is unregularised: set ridge=0")
     return regression

@@ -35,7 +35,7 @@ from koopman_uq.tubes.base import (
     TubeRadius,
     tube_method_class,
 )
-from koopman_uq.tubes.conformal import shared_predictions
+from koopman_uq.tubes.conformal import DEFAULT_CONFIDENCE, shared_predictions
 
 logger = logging.getLogger(__name__)
 
@@ -252,7 +252,8 @@ def _instantiate(cls: type, context: dict) -> AbstractTubeMethod:
 def certify(model, train, validation=None, calibration=None, methods=None, lipschitz_solver: str = "auto",
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
             s_max: int = 1000, default_method: str | None = None,
-            calibration_record: dict | None = None, noise=None) -> Certificate:
+            calibration_record: dict | None = None, noise=None,
+            confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -271,6 +272,10 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         into ``splits["calibration_data"]``.
     noise : a declared `koopman_uq.noise.MeasurementNoise` (or None): passed to the methods that take
         it (the calibrated tubes then cover the true state from a noisy x0) and recorded.
+    confidence : calibration-conditional confidence of the calibrated tubes' quantiles
+        (`koopman_uq.tubes.conformal.conformal_rank`; 0 or None: the marginal guarantee only).
+    margin_calibration : held-out TrajectorySet on which the sound tubes validate their margins
+        (default: ``calibration``; `koopman_uq.certify.calibration.CalibrationData.margins`).
     """
     model.check_fitted()
     if noise is not None:
@@ -321,16 +326,18 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     tick("invariant set")
 
     cal = calibration if calibration is not None else validation
+    margins = margin_calibration if margin_calibration is not None else cal
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
-               "lipschitz_solver": lipschitz_solver, "noise": noise}
+               "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
     fitted, errors, info = {}, {}, {}
     with shared_predictions():  # the conformal tubes predict the calibration data once
         for name in names:
             t0 = time.perf_counter()
             try:
                 cls = tube_method_class(name)
-                method = _instantiate(cls, context).fit(model, train, calibration=cal)
+                held_out = margins if getattr(cls, "guarantee", SOUND) == SOUND else cal
+                method = _instantiate(cls, context).fit(model, train, calibration=held_out)
             except Exception as exc:  # noqa: BLE001 - a failing method is recorded, never fatal
                 errors[name] = f"{type(exc).__name__}: {exc}"
                 logger.warning("tube method %s failed: %s", name, errors[name])
@@ -340,7 +347,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                 assumption = getattr(method, "assumption", "")
                 info[name] = {"guarantee": guarantee, "assumption": assumption if isinstance(assumption, str)
                               else "", "fit_time_s": time.perf_counter() - t0}
-                held = _heldout_use(method, guarantee, cal)
+                held = _heldout_use(method, guarantee, held_out)
                 if held is not None:
                     info[name]["held_out"] = held
             timings[f"method_{name}_s"] = time.perf_counter() - t0
@@ -430,7 +437,7 @@ def _reference(cert: Certificate, model, data, split: str) -> dict | None:
 # --- for `koopman-uq predict` -------------------------------------------------------------------------
 
 def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None,
-                     level: float = 0.95, x0_set=None) -> dict[str, np.ndarray]:
+                     level: float = 0.95, x0_set=None, x_true=None) -> dict:
     """Radii for one prediction from the certificate in ``model_dir``.
 
     Returns {} without a certificate; else ``"radius"`` (T+1,): the sound radius of ``method`` (if
@@ -441,6 +448,10 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
     ``x0_set`` (a `koopman_uq.sets.Box` of true initial states) is passed on: the sound radius then
     bounds every truth from the box. A calibrated method that does not take an initial set is
     left out (no ``"radius_calibrated"``) unless it was asked for by name, when its error is raised.
+
+    ``x_true (T+1, n)``, the true trajectory (``predict --truth``): the sound method's assumption is
+    checked along it (``"check"``: its `AssumptionCheck`); from the step after the first residual
+    that fails the check or cannot be checked the sound radius is ``inf``: it is not certified there.
     """
     cert = load_certificate(model_dir)
     if cert is None:
@@ -457,8 +468,14 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
         logger.warning("method %s is an estimate, not a sound bound", method)
     out = {"radius": np.full(T + 1, np.inf)}
     if sound is not None:
-        out["radius"] = np.asarray(cert.methods[sound].radius(model, x0, u, rollout, x0_set=x0_set).radius,
-                                   dtype=float)
+        out["radius"] = np.array(cert.methods[sound].radius(model, x0, u, rollout, x0_set=x0_set).radius,
+                                 dtype=float)
+        if x_true is not None and hasattr(cert.methods[sound], "check_assumption"):
+            check = cert.methods[sound].check_assumption(model, np.asarray(x_true, dtype=float)[: T + 1],
+                                                         np.asarray(u, dtype=float))
+            out["check"] = check
+            if check.first_failure is not None:
+                out["radius"][check.first_failure + 1:] = np.inf
     calibrated = method if guarantee == CALIBRATED else next(
         (n for n in CALIBRATED_PREFERENCE if n in cert.calibrated_methods()),
         (cert.calibrated_methods() or [None])[0])

@@ -3,11 +3,13 @@
 Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
 least ``min_train`` training and ``min_held`` held-out pairs, so the number of leaves follows the
 data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
-model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1]`` (affine in x for a
-known input), is fit by least squares on the training pairs in the leaf grown by ``pool`` x its
-width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an oriented box (the
-residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c) a_ci}``, ``a_c`` the
-half-widths of the residuals in that frame (at least 1% of the largest) and ``m_c`` the leaf's margin.
+model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]``
+(for a known input ``f_c(x) = M_c x + v_c + (x^T H_co x)_o``, quadratic in x; ``x_quadratic=False``
+drops the products: affine), is fit by least squares on the training pairs in the leaf grown by
+``pool`` x its width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
+oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
+a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest) and
+``m_c`` the leaf's margin.
 
 Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
 in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
@@ -17,14 +19,19 @@ A piece ``X`` steps with the model of the leaf r of its centre: for every leaf t
     x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X) (+) P,
 
 where ``P`` is the box, in the frame ``Q_r``, that holds ``(f_t - f_r)(X n leaf_t) (+) W_t`` for every
-such t (the affine difference is bounded both on the zonotope and on its bounding box cut by the
-leaf, and the tighter kept). Every ``rebox_every`` steps the pieces' bounding boxes are cut into
-leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference terms grow with
-the square of its size), and the generators beyond ``order * n`` are boxed (Girard's reduction): both
-only enlarge the set. The radius is the farthest corner of the pieces' bounding boxes from the
-prediction; once a box leaves the data's bounding box (where no leaf has data) it is infinite.
-Floating-point rounding of the set arithmetic is not bounded (relative 1e-15, far below the boxes).
-Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid, gentle in n.
+such t (the difference is bounded both on the zonotope and on its bounding box cut by the leaf, and
+the tighter kept). A quadratic map is bounded exactly to first order and soundly beyond:
+``g(z + y) = g(z) + J_g(z) y + (y^T H_o y)_o``, the linear part carried exactly (the new generators
+of a piece are ``J_r(c) G``), the remainder over ``y = G xi``, ``xi in [-1, 1]^p``, by interval
+arithmetic on ``xi^T (G^T H_o G) xi`` (diagonal terms in ``[min(S_ii, 0), max(S_ii, 0)]``, the others
+in ``[-|S_ij|, |S_ij|]``) and added to ``P``. Every ``rebox_every`` steps the pieces' bounding boxes
+are cut into leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference
+terms grow with the square of its size), and the generators beyond ``order * n`` are boxed
+(Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
+bounding boxes from the prediction; once a box leaves the data's bounding box (where no leaf has
+data) it is infinite. Floating-point rounding of the set arithmetic is not bounded (relative 1e-15,
+far below the boxes). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no
+grid, gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
 per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
@@ -64,11 +71,32 @@ base at the 99th percentile instead of the 90th          cart-pole 0.12-0.85 s: 
                                                           violations sit in leaves at the base)
 re-boxed early above 5000 (piece, leaf) pairs             Lorenz prediction 18 s -> 3.5 s, 0.99 ->
                                                           1.2 s finite (kept)
+where the width comes from (Lorenz, affine, CLI flow)     per step the hull of the widened residual
+                                                          boxes of the leaves met (0.005-0.025) beats
+                                                          the differences f_t - f_r (1e-4-5e-3): a
+                                                          larger set meets worse (sparse) leaves
+same, residual boxes unwidened / x2 / x4 (as fitted)      1.85-2.0 / 0.62-2.0 / 0.38-0.96 s (5 x0)
+leaf models quadratic in x (kept; x_quadratic)            training residual half-width, median over
+                                                          leaves: Lorenz 1.7e-5 -> 1.7e-9, two-link
+                                                          arm 4.0e-3 -> 2.1e-3. CLI flow, r <= D/4,
+                                                          5 x0 each: Lorenz 0.38-0.96 -> 2.0 s,
+                                                          cart-pole 0.45-2.0 -> 0.99-2.0 s, Roessler
+                                                          2.0 -> 2.0 s (r at 1 s 0.01-0.11 ->
+                                                          0.001-0.02), two-link arm 0.07-0.39 ->
+                                                          0.06-0.48 s (short of 1 s: its square-wave
+                                                          states lie in leaves whose 70 training
+                                                          pairs cover a corner; margins up to 93)
+models on train + half the calibration, margins on rest   arm 0.22-0.79 s but 103 of 39 952 check
+                                                          steps violated, fit 360 s: dropped
+per-leaf choice of pool (0, 0.5) x form (affine, quad.)   arm 0.04-0.20 s, base margin 15, 78 of
+by the leaf's own validated box                           37 677 violated (selection on the same
+                                                          held-out pairs): dropped
 ========================================================  =========================================
 
-The 2- to 6-state figures of the final tube (and where it falls short: a Lorenz test at 0.97 s, a
-cart-pole test at 0.55 s, 10 of 39 945 cart-pole check steps violated) are printed by
-``benchmarks/dimension.py``.
+The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (this
+session, load 4-11 on 2 shared cores: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 960
+check steps violated; Lorenz 3.0 s, 4 of 39 996; cart-pole 1.29 s, 5 of 39 945; quadrotor 3.0 s,
+0 of 39 964). Where it falls short: the two-link arm above, and cart-pole tests ending at 0.99 s.
 """
 
 from __future__ import annotations
@@ -97,10 +125,11 @@ _POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller 
 _REL_FLOOR = 1e-2
 
 
-def _assumption(margin: float) -> str:
+def _assumption(margin: float, quadratic: bool = True) -> str:
+    form = "model (quadratic in x)" if quadratic else "affine model"
     return ("the initial state is x0 (or lies in the given initial box), and whenever the true state "
             "x_k lies in a leaf c of the k-d partition the true one-step residual x_{k+1} - f_c(x_k, u_k) "
-            "of that leaf's affine model lies in the leaf's oriented box {o_c + Q_c y : |y_i| <= "
+            f"of that leaf's {form} lies in the leaf's oriented box {{o_c + Q_c y : |y_i| <= "
             f"(1 + 2 m_c) a_ci}} of its training residuals (m_c >= {margin:.4g}: the leaf's margin)")
 
 
@@ -131,6 +160,9 @@ class KDReachTube(AbstractModelFreeTube):
         side; "auto": 0 or 0.5, whichever gives the smaller validated boxes on the held-out data.
     x_degree, u_degree : int
         Features of the leaf model (`koopman_uq.tubes.reach.features`).
+    x_quadratic : bool
+        Leaf models quadratic in x (the products ``x_i x_j`` added to the features); their curvature
+        is bounded soundly in the propagation (`_quadratic_range`).
     max_leaves_met : int
         Propagation stops when the reach set's bounding box meets more leaves than this.
     max_pairs : int
@@ -146,7 +178,7 @@ class KDReachTube(AbstractModelFreeTube):
                  rebox_every: int = 50,
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
-                 max_leaves_met: int = 2000, max_pairs: int = 5000):
+                 x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -160,6 +192,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.reliable = reliable
         self.x_degree = x_degree
         self.u_degree = u_degree
+        self.x_quadratic = x_quadratic
         self.max_leaves_met = max_leaves_met
         self.max_pairs = max_pairs
 
@@ -185,7 +218,7 @@ class KDReachTube(AbstractModelFreeTube):
         if held is not None and held.x.shape[1] != n:
             raise DimensionError(f"calibration has {held.x.shape[1]} states, train {n}")
         self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
-        F = features(p.x, p.u, self.x_degree, self.u_degree)
+        F = features(p.x, p.u, self.x_degree, self.u_degree, self.x_quadratic)
         n_feat = F.shape[1]
         min_train = max(int(self.min_train), 2 * n_feat, n + 2)
         use_held = held is not None and self.margin == "auto"
@@ -299,15 +332,24 @@ class KDReachTube(AbstractModelFreeTube):
         leaf = self.partition_.locate(x)
         ok = leaf >= 0
         y = np.full(x.shape, np.nan)
-        F = features(x[ok], u[ok], self.x_degree, self.u_degree)
-        li = leaf[ok]
-        r = x_next[ok] - np.einsum("pf,pfn->pn", F, self.theta_[li]) - self.offset_[li]
-        y[ok] = np.einsum("pn,pnj->pj", r, self.frame_[li]) / half[li]
+        rows = np.flatnonzero(ok)
+        rows = rows[np.argsort(leaf[rows], kind="stable")]
+        F = features(x[rows], u[rows], self.x_degree, self.u_degree, self.x_quadratic)
+        cuts = np.searchsorted(leaf[rows], np.arange(self.partition_.n_leaves + 1))
+        # per leaf, not by gathering theta_ per pair: (pairs, features, n) would not fit in memory
+        for c in np.flatnonzero(np.diff(cuts)):
+            a, b = cuts[c], cuts[c + 1]
+            r = x_next[rows[a:b]] - F[a:b] @ self.theta_[c] - self.offset_[c]
+            y[rows[a:b]] = (r @ self.frame_[c]) / half[c]
         return leaf, y
 
     def _prepare(self) -> None:
-        """Per-leaf affine maps are built per input at propagation; here the widened half-widths."""
+        """Per-leaf maps are built per input at propagation; here the widened half-widths and the
+        quadratic forms."""
         self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
+        n, m = self.n_states_, self.n_inputs_
+        self._n_linear = n * (1 + m * int(self.x_degree)) + m * int(self.u_degree) + 1
+        self.quad_ = _quadratic_forms(self.theta_[:, self._n_linear:], n) if self.x_quadratic else None
         self._fp = None
 
     def _check(self):
@@ -398,29 +440,40 @@ class KDReachTube(AbstractModelFreeTube):
         ki, li = pairs
         K = c.shape[0]
         starts = np.searchsorted(ki, np.arange(K))  # every piece lies in the root: it meets a leaf
-        M_all, v_all = _affine(self.theta_, u_k, n, self.n_inputs_, self.x_degree, self.u_degree)
+        M_all, v_all = _affine(self.theta_[:, :self._n_linear], u_k, n, self.n_inputs_, self.x_degree,
+                               self.u_degree)
         ref = part.locate(c)
         ref = np.where(ref >= 0, ref, li[starts])  # a centre outside the root by rounding
         Q = self.frame_[ref]  # (K, n, n)
         QpT = np.swapaxes(Q, 1, 2)[ki]
-        mv = lambda A, x: np.matmul(A, x[..., None])[..., 0]  # noqa: E731 - batched matrix-vector
-        # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t and over the zonotope, per pair
-        D = np.matmul(QpT, M_all[li] - M_all[ref][ki])
-        d = mv(QpT, v_all[li] - v_all[ref][ki])
+        H = self.quad_  # (L, n, n, n) or None
+        # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t (expanded at the box's middle)
+        # and over the zonotope (expanded at its centre), per pair; the tighter of the two is kept
+        dM, dv = M_all[li] - M_all[ref][ki], v_all[li] - v_all[ref][ki]
+        dH = None if H is None else H[li] - H[ref][ki]
         b_lo, b_hi = np.maximum(lo[ki], part.lo[li]), np.minimum(hi[ki], part.hi[li])
-        box_mid = mv(D, (b_lo + b_hi) / 2) + d
-        box_half = mv(np.abs(D), (b_hi - b_lo) / 2)
-        zono_mid = mv(D, c[ki]) + d
-        zono_half = np.abs(np.matmul(D, G[ki])).sum(axis=2)
-        w_mid = mv(QpT, self.offset_[li])
-        w_half = mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
+        r = np.abs(G).sum(axis=2)
+        box_mid, box_half = _frame_bound(QpT, dM, dv, dH, (b_lo + b_hi) / 2, None, (b_hi - b_lo) / 2)
+        zono_mid, zono_half = _frame_bound(QpT, dM, dv, dH, c[ki], G[ki], r[ki])
+        w_mid = _mv(QpT, self.offset_[li])
+        w_half = _mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
         p_lo = np.minimum.reduceat(np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half,
                                    starts, axis=0)
         p_hi = np.maximum.reduceat(np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half,
                                    starts, axis=0)
-        M_ref = M_all[ref]
-        c_new = mv(M_ref, c) + v_all[ref] + mv(Q, (p_lo + p_hi) / 2)
-        G_new = np.concatenate([np.matmul(M_ref, G), Q * ((p_hi - p_lo) / 2)[:, None, :]], axis=2)
+        QT = np.swapaxes(Q, 1, 2)
+        # f_ref on the piece: f_ref(c) + J_ref(c) G xi exactly, plus (quadratic models) the remainder
+        # (G xi)^T H (G xi), bounded in the frame Q and added to the box
+        c_new, J = _value_jacobian(M_all[ref], v_all[ref], None if H is None else H[ref], c)
+        if H is not None:
+            Hq = _rotate(QT, H[ref])
+            S = np.matmul(np.matmul(np.swapaxes(G, 1, 2)[:, None], Hq), G[:, None])  # (K, n, p, p)
+            q_lo, q_hi = _quadratic_range(S)
+            qb_lo, qb_hi = _quadratic_range(Hq * r[:, None, :, None] * r[:, None, None, :])
+            p_lo = p_lo + np.maximum(q_lo, qb_lo)
+            p_hi = p_hi + np.minimum(q_hi, qb_hi)
+        c_new = c_new + _mv(Q, (p_lo + p_hi) / 2)
+        G_new = np.concatenate([np.matmul(J, G), Q * ((p_hi - p_lo) / 2)[:, None, :]], axis=2)
         return c_new, reduce_generators(G_new, int(self.order) * n)
 
     def _distribute(self, lo: np.ndarray, hi: np.ndarray):
@@ -467,11 +520,11 @@ class KDReachTube(AbstractModelFreeTube):
         if self.margin_source_.startswith("default"):
             warnings.append("margin not validated on held-out data")
         return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
-                          assumption=_assumption(self.margin_), warnings=tuple(warnings))
+                          assumption=_assumption(self.margin_, self.x_quadratic), warnings=tuple(warnings))
 
     @property
     def assumption(self) -> str:
-        return _assumption(getattr(self, "margin_", float(self.min_margin)))
+        return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic)
 
     # --- assumption check --------------------------------------------------------------------------
 
@@ -487,7 +540,8 @@ class KDReachTube(AbstractModelFreeTube):
         bad[ok] = np.abs(y[ok]).max(axis=1) > 1.0 + 1e-12
         first = int(np.flatnonzero(bad)[0]) if bad.any() else None
         return AssumptionCheck(self.name, int(ok.sum()), int(bad.sum()), first, int((~ok).sum()), True,
-                               "residual of the visited leaf's model inside its widened box (exact)")
+                               "residual of the visited leaf's model inside its widened box (exact)",
+                               first_unchecked=int(np.flatnonzero(~ok)[0]) if (~ok).any() else None)
 
     # --- serialisation ------------------------------------------------------------------------------
 
@@ -498,7 +552,7 @@ class KDReachTube(AbstractModelFreeTube):
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
                 "margin_value": self.margin_, "margin_source": self.margin_source_,
                 "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
-                "assumption": _assumption(self.margin_)}
+                "assumption": _assumption(self.margin_, self.x_quadratic)}
         arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
                   "leaf_margin": self.leaf_margin_}
         arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
@@ -506,7 +560,8 @@ class KDReachTube(AbstractModelFreeTube):
 
     @classmethod
     def from_state(cls, meta, arrays):
-        obj = cls(**{k: meta[k] for k in _OPTIONS if k in meta})  # options added later: defaults
+        # options added later: their defaults, except the model's form (older tubes are affine in x)
+        obj = cls(**{"x_quadratic": False, **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
@@ -520,7 +575,7 @@ class KDReachTube(AbstractModelFreeTube):
 
 
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
-            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "max_leaves_met",
+            "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs")
 
 
@@ -538,6 +593,63 @@ def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_d
         v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
         o += m
     return M, v
+
+
+def _quadratic_forms(theta_q: np.ndarray, n: int) -> np.ndarray:
+    """Symmetric forms ``H (L, n_out, n, n)`` with ``x^T H_o x = sum_{i<=j} theta_q[(i, j), o] x_i x_j``
+    from the coefficients ``theta_q (L, n (n + 1) / 2, n_out)`` of the products in
+    `koopman_uq.tubes.reach.features` (``numpy.triu_indices`` order)."""
+    i, j = np.triu_indices(n)
+    H = np.zeros((theta_q.shape[0], theta_q.shape[2], n, n))
+    coef = np.transpose(theta_q, (0, 2, 1))  # (L, n_out, pairs)
+    half = np.where(i == j, 1.0, 0.5)
+    H[:, :, i, j] += coef * half
+    H[:, :, j, i] += coef * np.where(i == j, 0.0, 0.5)
+    return H
+
+
+def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Batched matrix-vector product ``A (..., a, b) @ x (..., b)``."""
+    return np.matmul(A, x[..., None])[..., 0]
+
+
+def _rotate(QT: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """The quadratic forms of ``Q^T g`` from those of ``g``: ``H'_a = sum_o Q_oa H_o``; ``QT (P, n, n)``,
+    ``H (P, n, n, n)`` (output, row, column)."""
+    return np.einsum("pao,poij->paij", QT, H)
+
+
+def _value_jacobian(M, v, H, z):
+    """Value ``(P, n)`` and Jacobian ``(P, n, n)`` at ``z (P, n)`` of ``g(x) = M x + v (+ x^T H_o x)``."""
+    if H is None:
+        return _mv(M, z) + v, M
+    Hz = np.matmul(H, z[:, None, :, None])[..., 0]  # (P, n_out, n): H_o z
+    return _mv(M, z) + v + np.einsum("poi,pi->po", Hz, z), M + 2.0 * Hz
+
+
+def _quadratic_range(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``(..., )`` on ``xi^T S xi`` over ``xi in [-1, 1]^p`` for symmetric ``S (..., p, p)``:
+    the diagonal terms lie in ``[min(S_ii, 0), max(S_ii, 0)]`` (``xi_i^2 in [0, 1]``), every other in
+    ``[-|S_ij|, |S_ij|]``. Sound (interval arithmetic), exact for a diagonal S."""
+    diag = np.diagonal(S, axis1=-2, axis2=-1)
+    off = np.abs(S).sum(axis=(-2, -1)) - np.abs(diag).sum(axis=-1)
+    return np.minimum(diag, 0.0).sum(axis=-1) - off, np.maximum(diag, 0.0).sum(axis=-1) + off
+
+
+def _frame_bound(QT, M, v, H, z, E, h):
+    """Middle and half-width ``(P, n)`` of a box holding ``Q^T g(x)``, ``g(x) = M x + v (+ x^T H_o x)``,
+    over ``x = z + E xi`` (``E (P, n, p)``, ``xi in [-1, 1]^p``; None: the box ``|x - z| <= h``), which
+    lies in the box ``|x - z| <= h (P, n)``: the value and Jacobian at ``z`` exactly, the quadratic
+    remainder ``(x - z)^T H (x - z)`` by `_quadratic_range` over that box."""
+    value, J = _value_jacobian(M, v, H, z)
+    QJ = np.matmul(QT, J)
+    mid = _mv(QT, value)
+    half = _mv(np.abs(QJ), h) if E is None else np.abs(np.matmul(QJ, E)).sum(axis=2)
+    if H is not None:
+        q_lo, q_hi = _quadratic_range(_rotate(QT, H) * h[:, None, :, None] * h[:, None, None, :])
+        mid = mid + (q_lo + q_hi) / 2
+        half = half + (q_hi - q_lo) / 2
+    return mid, half
 
 
 def _principal_axes(r: np.ndarray) -> np.ndarray:
