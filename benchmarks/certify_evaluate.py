@@ -53,10 +53,12 @@ if os.environ.get("KUQ_BENCH_MODELS"):
 '''
 
 RUN = """
-import sys
+import json, resource, sys
 from koopman_uq.experiments import load_config, run_reproduction
 config = load_config(None)
 run_reproduction(config, sys.argv[1], workers=int(sys.argv[2]))
+peak = max(resource.getrusage(w).ru_maxrss for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+open(sys.argv[3], "w").write(json.dumps(peak / 1024))
 """
 
 
@@ -66,7 +68,8 @@ def run(label: str, src: str | None, models: Path, out: Path, workers: int, site
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     load = os.getloadavg()
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", RUN, str(out), str(workers)], env=env, check=True,
+    peak_file = out.parent / f"{out.name}.peak"
+    subprocess.run([sys.executable, "-c", RUN, str(out), str(workers), str(peak_file)], env=env, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -78,7 +81,8 @@ def run(label: str, src: str | None, models: Path, out: Path, workers: int, site
     cert, evl = ("certify", "model_free_tubes"), ("evaluation", "reach_sets")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {"label": label, "wall": wall, "cpu": cpu,
-            "peak_mib": after.ru_maxrss / 1024, "load": [round(v, 2) for v in (*load, *os.getloadavg())],
+            "peak_mib": json.loads(peak_file.read_text()),  # the largest process of this variant
+            "load": [round(v, 2) for v in (*load, *os.getloadavg())],
             "certify": total(m["timings_s"], cert), "certify_cpu": total(m["cpu_timings_s"], cert),
             "evaluation": total(m["timings_s"], evl), "evaluation_cpu": total(m["cpu_timings_s"], evl),
             "figures": m["timings_s"].get("figures", 0.0), "failures": len(m.get("failures", [])),
