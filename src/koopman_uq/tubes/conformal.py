@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 import hashlib
 import logging
 import math
@@ -157,12 +158,19 @@ def conformal_rank(n: int, level: float, confidence: float | None = None) -> int
     with probability ``>= c`` over the calibration draw, i.e. the smallest k with
     ``P(Binomial(n, level) >= k) <= 1 - c``; the rank is the larger of the two.
     """
-    rank = int(math.ceil((n + 1) * check_level(level) - 1e-12))
+    # a pure function of its arguments, asked at every step of every closed-loop episode: cached
+    return _conformal_rank(int(n), check_level(level), None if confidence is None else
+                           check_confidence(confidence))
+
+
+@functools.lru_cache(maxsize=256)
+def _conformal_rank(n: int, level: float, confidence: float | None) -> int:
+    rank = int(math.ceil((n + 1) * level - 1e-12))
     if confidence is None:
         return rank
     from scipy.stats import binom
 
-    c = check_confidence(confidence)
+    c = confidence
     k = int(binom.ppf(c, int(n), float(level))) + 1
     while k > 1 and binom.sf(k - 2, int(n), float(level)) <= 1.0 - c:  # ppf's float slack
         k -= 1
