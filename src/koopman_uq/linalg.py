@@ -189,8 +189,12 @@ def _check_finite(F: np.ndarray) -> None:
 
 def _scaled(F: np.ndarray, ridge: float, order: str = "C") -> tuple[np.ndarray, np.ndarray]:
     """``(Fs, scale)``: the unit-norm columns of ``F`` (plus the ridge rows), a new array."""
-    _check_finite(F)
-    scale = np.linalg.norm(F, axis=0)
+    squares = np.einsum("ij,ij->j", F, F)  # one pass; finite squared norms mean finite entries
+    if np.all(np.isfinite(squares)):
+        scale = np.sqrt(squares)
+    else:
+        _check_finite(F)
+        scale = np.linalg.norm(F, axis=0)
     scale[scale == 0] = 1.0
     Fs = np.empty((F.shape[0] + (F.shape[1] if ridge > 0 else 0), F.shape[1]), order=order)
     np.divide(F, scale, out=Fs[:F.shape[0]])
