@@ -406,14 +406,27 @@ def test_state_stride_takes_the_reconstruction_loss_over_every_kth_state(small):
         AutoencoderKoopman(state_stride=0).fit(train)
 
 
-def test_float32_network_keeps_the_joint_linear_part_in_float64_and_never_ends_worse(small):
-    # the Adam phase runs encoder/decoder in float32 and (Phi, Gamma), their least squares and the
-    # rollouts in float64; the kept epoch still validates at least as well as the pretrained network
+def test_float32_network_keeps_the_joint_linear_part_in_float64(small):
+    # the Adam phase's losses: encoder/decoder in float32, the latent rollout and the linearity term in
+    # Phi's float64; the prediction equals an all-float64 evaluation of the same weights to float32
+    # rounding (a float32 rollout through this Phi would lose it: its powers amplify the rounding)
+    from koopman_uq.models.autoencoder import _Trainer
+
     train, val = small
-    model = AutoencoderKoopman(hidden=8, training="koopman", horizon=20, max_iter=4, pretrain_iter=30,
+    model = AutoencoderKoopman(hidden=8, training="koopman", horizon=20, max_iter=2, pretrain_iter=30,
                                batch_size=8, n_threads=1).fit(train, val)
+    trainer = _Trainer(model, torch.device("cpu"), model.x_min_, model.x_max_, 2, 1)
+    xw, uw = trainer._windows(train, 20, 10)
+    weights = {k: np.asarray(v, dtype=float) for k, v in model.weights_.items()}
+    Phi = torch.tensor(model.Phi_trained_, dtype=torch.float64)
+    Gamma = torch.tensor(model.Gamma_trained_, dtype=torch.float64)
+    p32 = {k: torch.tensor(v, dtype=torch.float32) for k, v in weights.items()}
+    p64 = {k: torch.tensor(v, dtype=torch.float64) for k, v in weights.items()}
+    mixed = trainer._window_losses(p32, xw, uw, Phi=Phi, Gamma=Gamma)
+    exact = trainer._window_losses(p64, xw.double(), uw.double(), Phi=Phi, Gamma=Gamma)
+    assert mixed["linearity"].dtype == torch.float64 and mixed["reconstruction"].dtype == torch.float32
+    for k in exact:
+        assert float(mixed[k]) == pytest.approx(float(exact[k]), rel=1e-3, abs=1e-9)
     joint = model.fit_info_["joint"]
     assert model.fit_info_["dtype"] == "float32"
     assert joint["best_validation_loss"] <= joint["initial_validation_loss"]
-    assert model.Phi_trained_.dtype == np.float64 and model.A_.dtype == np.float64
-    assert np.all(np.isfinite(model.predict(val.x[:, 0], val.u).x))

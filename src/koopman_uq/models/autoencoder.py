@@ -220,9 +220,10 @@ class AutoencoderKoopman(AbstractKoopmanModel):
         The reconstruction training (the paper's model, and the koopman mode's pretraining) takes its
         full-batch loss over every ``state_stride``-th state of every training trajectory (all
         trajectories, a regular subset of their states); validation and every least squares use all
-        states. 1 (default) = every state. The reproduction uses 4 (35 000 of the paper's 140 700
-        training states): 3.7x faster at n1 = 100, 200-step validation MSE over 3 seeds 8.4e-3 vs
-        8.5e-3 with every state (n1 = 100), 8.5e-3 vs 8.0e-3 (60), 1.48e-2 vs 1.55e-2 (20).
+        states. 1 (default) = every state. Stride 4 (35 000 of the paper's 140 700 training states):
+        3.7x faster at n1 = 100, 200-step validation MSE over 3 seeds 8.4e-3 vs 8.5e-3 with every
+        state (n1 = 100), 8.5e-3 vs 8.0e-3 (60), 1.48e-2 vs 1.55e-2 (20); the reproduction uses 8
+        (another 1.6x, 3 % higher: paper.toml).
     chunk_size : int or None
         The full-batch loss and gradient are accumulated over groups of whole trajectories of about
         this many states (exact, not mini-batching: intermediate arrays stay in cache, ~1.5-2x faster on
