@@ -78,6 +78,10 @@ def _cert(model_dir):
     return json.loads((model_dir / "certificate.json").read_text())
 
 
+def path_state_families(cert):
+    return cert["methods"]["conformal-path"]["state"]["family_sizes"]
+
+
 def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
     d = tmp_path
     assert run("simulate", "--system", "lorenz", "--trajectories", 60, "--steps", 50,
@@ -92,7 +96,12 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
     cal = cert["splits"]["calibration_data"]
     assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 100, 80)
     held = cert["methods"]["conformal-path"]["info"]["held_out"]
-    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["n_scored_trajectories"] == 50
+    # three calibration families: 100 drawn like the data, 100 of the square-wave / i.i.d. mix (seed 6)
+    # and 100 under simulate's square-wave test signal (seed 7)
+    assert held["role"] == "calibrated" and held["n_steps"] == 80 and held["families"] == [100, 100, 100]
+    assert held["n_scored_trajectories"] == 150 and path_state_families(cert) == [50, 50, 50]
+    assert cal["families"][1]["n_trajectories"] == 100 and cal["margins"]["mix"]["seed"] == 6
+    assert cal["families"][2]["seed"] == 7 and "square wave" in cal["families"][2]["inputs"]
     # the default calibration-conditional rank (confidence 0.9), named in the label
     path = cert["methods"]["conformal-path"]
     assert path["state"]["confidence"] == 0.9 and "with confidence 0.9" in path["info"]["assumption"]

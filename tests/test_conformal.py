@@ -245,3 +245,45 @@ def test_a_path_tube_covers_every_shorter_path():
         for t in (1, 7, 18, 29):
             np.testing.assert_allclose(tube.radius(model, test.x[i, 0], test.u[i, :t], None).radius,
                                        full[:t + 1], rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("cls", [ConformalStepTube, ConformalPathTube])
+def test_calibration_families_cover_each_family_at_the_level(cls):
+    """Calibrated on two families (small and large drifts), the tube covers fresh trajectories of
+    either at the level; calibrated on the first alone it under-covers the second."""
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(5)
+    T, level = 20, 0.9
+    both, first = [], []
+    for _ in range(20):
+        a, b = _walks(rng, 200, T, drift=0.2), _walks(rng, 200, T, drift=3.0)
+        tube = cls(level=level).fit(model, None, (a, b))
+        alone = cls(level=level).fit(model, None, a)
+        test = _walks(rng, 400, T, drift=3.0)
+        err = np.linalg.norm(test.x - test.x[:, :1], axis=-1)
+        for t, out in ((tube, both), (alone, first)):
+            r = t.radius(model, test.x[0, 0], test.u[0], None).radius
+            inside = err <= r
+            out.append(inside.mean(axis=0)[1:] if cls is ConformalStepTube else inside.all(axis=1).mean())
+    # every step (step tube) or the path: the mean over 20 x 400 draws is within ~0.01 of its expectation
+    assert np.min(np.mean(both, axis=0)) >= level - 0.025
+    assert np.max(np.mean(first, axis=0)) < level - 0.05
+    # the larger family's radius dominates; the record says how many of each, and survives a round trip
+    meta, arrays = tube.state()
+    assert meta["family_sizes"] == ([200, 200] if cls is ConformalStepTube else [100, 100])
+    u = np.zeros((T, 1))
+    back = cls.from_state(meta, arrays)
+    np.testing.assert_array_equal(back.radius(model, np.zeros(2), u, None).radius,
+                                  tube.radius(model, np.zeros(2), u, None).radius)
+    assert "one of the calibration families" in tube.radius(model, np.zeros(2), u, None).assumption
+
+
+def test_calibration_families_must_agree_in_dimension():
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    rng = np.random.default_rng(6)
+    a = _walks(rng, 50, 10, 1.0)
+    b = TrajectorySet(np.zeros((50, 11, 3)), np.zeros((50, 10, 1)), 0.01)
+    with pytest.raises(Exception, match="different state or input dimensions"):
+        ConformalStepTube().fit(model, None, (a, b))
+    with pytest.raises(DataError, match="non-empty tuple"):
+        ConformalPathTube().fit(model, None, ())

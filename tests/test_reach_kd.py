@@ -220,3 +220,35 @@ def test_frame_bound_holds_every_sampled_point_of_the_zonotope_and_the_box(quadr
         mid, half = _frame_bound(QT, M, v, H, z, E_arg, h)
         y = g(x)
         assert np.all(np.abs(y - mid) <= half + 1e-12), np.max(np.abs(y - mid) - half)
+
+
+def test_ridge_leaf_model_is_the_normalised_fit_in_raw_features():
+    """The leaf model fit on normalised features maps back to raw features exactly (same predictions
+    everywhere), is the least-squares fit when the ridge vanishes, and a ridge keeps the extrapolation
+    of a leaf whose pairs lie on a sliver bounded."""
+    rng = np.random.default_rng(3)
+    lo, hi = np.array([-1.0, 2.0, 0.5]), np.array([1.0, 2.5, 0.7])
+    x = lo + (hi - lo) * rng.uniform(size=(200, 3))
+    x[:, 1] = 2.2 + 1e-4 * rng.normal(size=200)  # the pairs span a sliver of the second coordinate
+    u = rng.uniform(-1, 1, (200, 1))
+    x_next = x + 0.01 * np.stack([np.sin(x[:, 0]) + u[:, 0], x[:, 2] ** 2, -x[:, 0] * u[:, 0]], axis=1)
+    x_next += 1e-6 * rng.normal(size=x_next.shape)
+    for quadratic in (True, False):
+        F = features(x, u, 1, 2, quadratic)
+        tube = KDReachTube(x_quadratic=quadratic)
+        tube.ridge_ = 0.0
+        theta = tube._ridge_fit(x, u, x_next, F, lo, hi)
+        np.testing.assert_allclose(F @ theta, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)
+        tube.ridge_ = 1e-6
+        theta = tube._ridge_fit(x, u, x_next, F, lo, hi)
+        mid, half = (lo + hi) / 2, (hi - lo) / 2
+        xs = lo + (hi - lo) * rng.uniform(size=(500, 3))
+        us = rng.uniform(-1, 1, (500, 1))
+        Fn = features((xs - mid) / half, us, 1, 2, quadratic)
+        Fr = features(xs, us, 1, 2, quadratic)
+        # the raw model equals x + (normalised model) at any point of the region
+        theta_n = np.linalg.lstsq(Fn, Fr @ theta - xs, rcond=None)[0]
+        np.testing.assert_allclose(Fn @ theta_n + xs, Fr @ theta, atol=1e-9)
+        # off the sliver (the whole leaf) the ridge model's step stays of the size of the data's steps
+        step = np.abs(Fr @ theta - xs).max()
+        assert step < 10 * np.abs(x_next - x).max()

@@ -38,7 +38,8 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
                          period_range: tuple[float, float] = (0.2, 1.2), process_noise=None) -> TrajectorySet:
     """Fresh trajectories of ``system`` (default ``VanDerPol()``) in its data domain: x0 uniform in
     ``x0_box``; the first half under square waves switching between the corners of ``input_box``
-    (per input: period uniform in ``period_range`` seconds, phase uniform in one period), the rest
+    (per input: period uniform in ``period_range`` seconds, phase uniform in one period; with several
+    inputs every second one of them has one period and phase for all inputs), the rest
     under i.i.d. inputs uniform in ``input_box``. The boxes default to the system's (``system.x0_box``,
     ``system.input_box``; ``[-1, 1]^2`` and ``[-1, 1]`` for Van der Pol). ``process_noise`` (half-widths
     W, scalar or ``(n,)``) adds uniform disturbances after every step, as `simulate` does. Seeded by
@@ -68,9 +69,13 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
     rng_sq = np.random.default_rng(s_sq)
     u = np.empty((nt, T, m))
     for i in range(n_sq):
-        for j in range(m):  # each input its own period and phase
-            period = rng_sq.uniform(lo_p, hi_p)
-            shift = int(rng_sq.integers(0, max(1, int(round(period / dt)))))
+        # each input its own period and phase; with several inputs every other trajectory switches all
+        # of them together, between opposite corners of the box (as `simulate --signal square` does)
+        together = m > 1 and i % 2 == 1
+        for j in range(m):
+            if j == 0 or not together:
+                period = rng_sq.uniform(lo_p, hi_p)
+                shift = int(rng_sq.integers(0, max(1, int(round(period / dt)))))
             box_j = (u_low[j:j + 1], u_high[j:j + 1])
             u[i, :, j] = box_square_wave(T + shift, dt, box_j, kind="period", period=period)[shift:, 0]
     if nt > n_sq:

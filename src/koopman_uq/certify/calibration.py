@@ -75,6 +75,13 @@ class CalibrationData:
     data: TrajectorySet
     record: dict
     margins: TrajectorySet | None = None  # validates the sound tubes' margins (None: ``data``)
+    families: tuple[TrajectorySet, ...] | None = None  # calibrate the calibrated tubes (None: ``data``)
+
+    @property
+    def calibrated_on(self):
+        """What the calibrated tubes are fitted on: ``data``, or the families (a tuple) where there
+        are several (`koopman_uq.tubes.conformal.calibration_families`)."""
+        return self.data if self.families is None else self.families
 
 
 def default_steps(data_steps: int) -> int:
@@ -137,22 +144,43 @@ def file_calibration(data: TrajectorySet, name: str) -> CalibrationData:
                                   "n_steps": data.n_steps})
 
 
-def _with_mixed_margins(cal: CalibrationData, system, n_steps: int, seed: int, dt: float,
-                        process_noise) -> CalibrationData:
+def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, dt: float,
+                         process_noise, signal: str) -> CalibrationData:
     """``cal`` (drawn like the data: what the calibrated tubes need to be exchangeable with fresh data
     of that kind) with the sound tubes' margins validated on half of it plus as many trajectories under
     the square-wave / i.i.d. mix (seed + 1): a margin is a bound to hold on any input the user applies,
     and validated on i.i.d. inputs alone it failed under square waves (Lorenz: 4 of 200 steps of one
-    square-wave test outside the leaf boxes, radius withdrawn from 0.97 s instead of 2.0 s)."""
+    square-wave test outside the leaf boxes, radius withdrawn from 0.97 s instead of 2.0 s).
+
+    The calibrated tubes are calibrated on input families, taking the largest of their radii
+    (`koopman_uq.tubes.conformal.calibration_families`): ``cal``, the mix, and (unless the data's
+    signal is that already) as many trajectories under `simulate`'s own test signal, Korda's square
+    wave on every input alike (``signal="square"``, seed + 2), from x0 uniform in the box. Calibrated
+    on i.i.d. inputs alone they covered square-wave tests of systems whose data were i.i.d. at 0.91 (a
+    3-state reactor: 91% of the steps of one 2 s test) and 0.88 (a two-link arm) of the steps; on the
+    mix too, 1.0 and 0.925-0.935."""
     half = max(1, cal.data.n_trajectories // 2)
-    mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=half, dt=dt,
-                                process_noise=process_noise)
-    own = cal.data.subset(np.arange(half))
-    margins = own._replace(x=np.concatenate([own.x, mix.data.x]), u=np.concatenate([own.u, mix.data.u]),
+    # as many as the data-like draw: the second calibration family must reach the same levels
+    mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
+                                dt=dt, process_noise=process_noise)
+    # every other one of the mix: half square waves, half i.i.d. (the mix's first half are the waves)
+    own, theirs = cal.data.subset(np.arange(half)), mix.data.subset(np.arange(0, 2 * half, 2))
+    margins = own._replace(x=np.concatenate([own.x, theirs.x]), u=np.concatenate([own.u, theirs.u]),
                            x_true=None)
+    families = [cal.data, mix.data]
+    described = [{"family": 1, "draw": "the data's signal (above)",
+                  "n_trajectories": cal.data.n_trajectories},
+                 {"family": 2, "draw": "the mix (margins.mix)", "n_trajectories": mix.data.n_trajectories}]
+    if signal != "square":
+        square = simulated_calibration(system, n_steps, seed=seed + 2, n_trajectories=cal.data.n_trajectories,
+                                       dt=dt, process_noise=process_noise, signal="square")
+        families.append(square.data)
+        described.append({"family": 3, "draw": "simulate's test signal", **{
+            k: square.record[k] for k in ("inputs", "seed", "n_trajectories", "n_steps")}})
     record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
-                                       "of_calibration": half, "mix": dict(mix.record)})
-    return CalibrationData(cal.data, record, margins)
+                                       "of_calibration": half, "of_mix": half, "mix": dict(mix.record)},
+                  families=described)
+    return CalibrationData(cal.data, record, margins, tuple(families))
 
 
 def calibration_for(system_record: Mapping | None, data: TrajectorySet, fractions, split_seed: int,
@@ -192,7 +220,8 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
             noise = data.noise.get("process_noise")
             cal = simulated_calibration(system, n_steps, seed=seed, n_trajectories=n_trajectories,
                                         dt=data.dt, process_noise=noise, signal=signal)
-            return cal if signal is None else _with_mixed_margins(cal, system, n_steps, seed, data.dt, noise)
+            return cal if signal is None else _with_input_families(cal, system, n_steps, seed, data.dt, noise,
+                                                                   signal)
     cal = heldout_calibration(data, fractions, split_seed, name=data_name)
     cal.record["why_not_simulated"] = why_not
     logger.info("calibrating on %d held-out trajectories of %s (%s)", cal.data.n_trajectories, data_name,

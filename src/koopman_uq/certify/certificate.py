@@ -261,7 +261,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     model : a fitted AbstractKoopmanModel.
     train : TrajectorySet the model was fitted on (W and r_max are taken on it).
     validation : held-out TrajectorySet: checks W and r_max, and gives the reference trajectory.
-    calibration : held-out TrajectorySet for calibrated methods (default: ``validation``).
+    calibration : held-out TrajectorySet for calibrated methods (default: ``validation``), or a tuple of
+        them: calibration families (`koopman_uq.tubes.conformal.calibration_families`).
     methods : names in TUBE_METHODS (default: all registered; failures are recorded, not fatal).
     lipschitz_solver : "auto" | "clarabel" | "scs" (| "barrier"), passed to `lipschitz_certificate`.
     max_steps : horizon (steps) the tube methods precompute.
@@ -275,7 +276,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     confidence : calibration-conditional confidence of the calibrated tubes' quantiles
         (`koopman_uq.tubes.conformal.conformal_rank`; 0 or None: the marginal guarantee only).
     margin_calibration : held-out TrajectorySet on which the sound tubes validate their margins
-        (default: ``calibration``; `koopman_uq.certify.calibration.CalibrationData.margins`).
+        (default: ``calibration``, its first family if it has several;
+        `koopman_uq.certify.calibration.CalibrationData.margins`).
     """
     model.check_fitted()
     if noise is not None:
@@ -326,7 +328,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     tick("invariant set")
 
     cal = calibration if calibration is not None else validation
-    margins = margin_calibration if margin_calibration is not None else cal
+    margins = margin_calibration if margin_calibration is not None else (
+        cal[0] if isinstance(cal, (tuple, list)) else cal)
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
                "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
@@ -370,7 +373,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         method_info=info, default_method=default, max_steps=int(max_steps),
         splits={"train": train.n_trajectories,
                 "validation": None if validation is None else validation.n_trajectories,
-                "calibration": None if cal is None else cal.n_trajectories,
+                "calibration": None if cal is None else sum(f.n_trajectories for f in _families(cal)),
                 "calibration_source": ("calibration" if calibration is not None
                                        else "validation" if validation is not None else None),
                 "calibration_data": calibration_record},
@@ -388,8 +391,12 @@ def _heldout_use(method, guarantee: str, cal) -> dict | None:
     tube's margins (a method with an ``auto`` ``margin_source_``); None for a method that used none."""
     if cal is None:
         return None
-    size = {"n_trajectories": int(cal.n_trajectories), "n_steps": int(cal.n_steps),
-            "n_pairs": int(cal.n_pairs)}
+    families = _families(cal)
+    size = {"n_trajectories": sum(int(f.n_trajectories) for f in families),
+            "n_steps": min(int(f.n_steps) for f in families),
+            "n_pairs": sum(int(f.n_pairs) for f in families)}
+    if len(families) > 1:
+        size["families"] = [int(f.n_trajectories) for f in families]
     if guarantee == CALIBRATED:
         scored = getattr(method, "n_calibration_", None)
         return {"role": "calibrated", **size,
@@ -398,6 +405,10 @@ def _heldout_use(method, guarantee: str, cal) -> dict | None:
     if isinstance(source, str) and source.startswith("auto"):
         return {"role": "margins validated", **size, "margin_source": source}
     return None
+
+
+def _families(cal) -> list:
+    return list(cal) if isinstance(cal, (tuple, list)) else [cal]
 
 
 def _replace(cert: Certificate, **changes) -> Certificate:

@@ -93,7 +93,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
                                     data_name=str(data_path))
 
     with progress_bar(progress, "certify", "step") as callback:
-        cert = certify(model, train, validation=validation, calibration=cal.data,
+        cert = certify(model, train, validation=validation, calibration=cal.calibrated_on,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
                        progress=callback, calibration_record=cal.record, noise=noise,
                        confidence=confidence, margin_calibration=cal.margins)

@@ -90,6 +90,10 @@ logger = logging.getLogger(__name__)
 _EXCHANGEABLE = ("the new trajectory and the calibration trajectories are exchangeable (same "
                  "distribution of initial states and input sequences, drawn independently of the fit)")
 
+_EXCHANGEABLE_FAMILIES = ("the new trajectory is exchangeable with the trajectories of one of the "
+                          "calibration families (same distribution of initial states and input sequences, "
+                          "drawn independently of the fit); the radius is the largest of the families' radii "
+                          "at the level, so the level holds for each family")
 
 # the predictions on calibration data shared within a `shared_predictions` block: key -> x_hat
 _SHARED: contextvars.ContextVar[dict | None] = contextvars.ContextVar("conformal_predictions", default=None)
@@ -135,6 +139,23 @@ def calibration_draw(data) -> str:
     return (f"{size} of {rec['name']}, x0 uniform in {box or 'its box'}, inputs "
             f"{sim.get('signal', 'unrecorded')}, seed {sim.get('seed', 'unrecorded')}")
 
+
+
+def calibration_families(calibration) -> list:
+    """The calibration families of ``calibration``: a TrajectorySet is one family; a tuple or list of
+    them (e.g. trajectories drawn like the data, and a square-wave / i.i.d. mix) are several. A tube
+    calibrated on several takes at every level the largest of the families' radii, each at that level
+    (group-wise split conformal): it covers at the level a new trajectory exchangeable with any one
+    family."""
+    if calibration is None:
+        raise DataError("conformal tubes need held-out calibration trajectories: pass "
+                        "calibration=TrajectorySet (not the training data)")
+    families = list(calibration) if isinstance(calibration, (list, tuple)) else [calibration]
+    if not families or any(getattr(f, "x", None) is None for f in families):
+        raise DataError("calibration must be a TrajectorySet or a non-empty tuple of them")
+    if len({(f.n_states, f.n_inputs) for f in families}) > 1:
+        raise DimensionError("the calibration families have different state or input dimensions")
+    return families
 
 # Default calibration-conditional confidence of the quantiles (`conformal_rank`): with one calibration
 # draw of n scored trajectories the coverage given it spreads as sqrt(L (1 - L) / n) around L, so a
@@ -208,13 +229,29 @@ class _ConformalBase(AbstractTubeMethod):
                               f"{type(noise).__name__}")
         return None if noise is None else noise.check_states(n)
 
-    def _rollouts(self, model, calibration) -> tuple[np.ndarray, np.ndarray]:
+    def _rollouts(self, model, calibration) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The model's predictions from every calibration trajectory's (measured or noise-perturbed)
-        first state, ``(B, T+1, n)``, and their errors ``||target_k - x_hat_k||_2``, ``(B, T+1)``,
-        against the clean states where known (see the module docstring); sets the scoring mode."""
-        if calibration is None:
-            raise DataError("conformal tubes need held-out calibration trajectories: pass "
-                            "calibration=TrajectorySet (not the training data)")
+        first state and their errors ``||target_k - x_hat_k||_2``, against the clean states where known
+        (see the module docstring), per calibration family (`calibration_families`): lists of
+        ``(B_f, T+1, n)`` and ``(B_f, T+1)``, all cut to the shortest family's horizon; sets the
+        scoring mode."""
+        families = calibration_families(calibration)
+        modes, draws, parts = set(), [], []
+        for fam in families:
+            x_hat, e, mode = self._family_rollouts(model, fam)
+            modes.add(mode)
+            draws.append(calibration_draw(fam))
+            parts.append((x_hat, e))
+        if len(modes) > 1:
+            raise DataError(f"the calibration families are scored differently ({sorted(modes)}): give "
+                            "every family clean states, or none")
+        T = min(e.shape[1] for _, e in parts)
+        self.calibration_draw_ = draws[0] if len(draws) == 1 else "; ".join(
+            f"family {i + 1}: {d}" for i, d in enumerate(draws))
+        self.family_sizes_ = np.array([e.shape[0] for _, e in parts], dtype=np.int64)
+        return [x[:, :T] for x, _ in parts], [e[:, :T] for _, e in parts]
+
+    def _family_rollouts(self, model, calibration) -> tuple[np.ndarray, np.ndarray, str]:
         noise = self._declared_noise(calibration.n_states)
         truth, self.truth_source_ = getattr(calibration, "x_true", None), "the clean states x_true"
         if truth is None and _simulated_clean(calibration):
@@ -230,7 +267,6 @@ class _ConformalBase(AbstractTubeMethod):
         else:
             mode = "recorded"
         self.calibration_mode_ = mode
-        self.calibration_draw_ = calibration_draw(calibration)
         self.noise_ = None if noise is None else noise.to_dict()
         self.data_noise_ = {k: np.asarray(v, dtype=float).tolist()
                             for k, v in (getattr(calibration, "noise", None) or {}).items()}
@@ -238,7 +274,13 @@ class _ConformalBase(AbstractTubeMethod):
         e = np.linalg.norm(target - x_hat, axis=-1)
         if not (np.all(np.isfinite(e)) and np.all(np.isfinite(x_hat))):
             raise DataError("the model's predictions on the calibration data are not finite")
-        return x_hat, e
+        return x_hat, e, mode
+
+    def _family_slices(self) -> list[slice]:
+        """Rows of the stored (concatenated) per-family arrays, one slice per family."""
+        sizes = np.asarray(getattr(self, "family_sizes_", [self.n_calibration_]), dtype=np.int64)
+        ends = np.cumsum(sizes)
+        return [slice(int(b - a), int(b)) for a, b in zip(sizes, ends, strict=True)]
 
     # --- what is covered -------------------------------------------------------------------------
 
@@ -325,7 +367,9 @@ class _ConformalBase(AbstractTubeMethod):
     def _exchangeable(self) -> str:
         draw = getattr(self, "calibration_draw_", "")
         c = self._confidence()
-        return (_EXCHANGEABLE + (f"; calibrated on {draw}" if draw else "")
+        several = len(getattr(self, "family_sizes_", ())) > 1
+        head = _EXCHANGEABLE_FAMILIES if several else _EXCHANGEABLE
+        return (head + (f"; calibrated on {draw}" if draw else "")
                 + ("; the level holds marginally (over the calibration draw and the new trajectory)"
                    if not c else
                    f"; the level holds marginally and, with confidence {c:g} over the calibration draw, "
@@ -335,7 +379,8 @@ class _ConformalBase(AbstractTubeMethod):
     def _noise_state(self) -> dict:
         return {"noise": self.noise_, "calibration_mode": self.calibration_mode_,
                 "data_noise": self.data_noise_, "truth_source": self.truth_source_,
-                "calibration_draw": self.calibration_draw_}
+                "calibration_draw": self.calibration_draw_,
+                "family_sizes": [int(v) for v in self.family_sizes_]}
 
     def _restore_noise(self, meta: dict) -> None:
         # certificates written before the noise-aware scores: the recorded states, no noise
@@ -346,6 +391,8 @@ class _ConformalBase(AbstractTubeMethod):
         self.data_noise_ = meta.get("data_noise", {})
         self.truth_source_ = meta.get("truth_source", "the clean states x_true")
         self.calibration_draw_ = meta.get("calibration_draw", "")  # not recorded before
+        # one calibration family before families existed
+        self.family_sizes_ = np.asarray(meta.get("family_sizes", [meta["n_calibration"]]), dtype=np.int64)
 
 
 def _simulated_clean(data) -> bool:
@@ -384,9 +431,10 @@ class ConformalStepTube(_ConformalBase):
         """Score the model's errors on ``calibration`` (``train`` is not used: it is not held out)."""
         check_level(self.level)
         self._confidence()
-        _, e = self._rollouts(model, calibration)
-        self.sorted_errors_ = np.sort(e, axis=0)  # (n_cal, T_cal+1)
-        self.n_calibration_ = int(e.shape[0])
+        _, errors = self._rollouts(model, calibration)
+        # per family sorted per step, the families stacked: (n_cal, T_cal+1)
+        self.sorted_errors_ = np.concatenate([np.sort(e, axis=0) for e in errors])
+        self.n_calibration_ = int(self.sorted_errors_.shape[0])
         return self
 
     def radius(self, model, x0, u, rollout, x0_set=None, level: float | None = None) -> TubeRadius:
@@ -399,16 +447,21 @@ class ConformalStepTube(_ConformalBase):
         score_level = self._score_level(level)
         T = int(np.asarray(u).shape[-2])
         r = np.full(T + 1, np.inf)
-        rank = conformal_rank(self.n_calibration_, score_level, self._confidence())
         inflation = self._inflation(level, 1)
         warnings = []
-        if rank > self.n_calibration_:
-            warnings.append(f"{self.n_calibration_} calibration trajectories are too few for level "
-                            f"{score_level:g} at confidence {self._confidence() or 0:g}: calibrate on more "
-                            "trajectories or lower the confidence (certify --confidence 0: marginal)")
+        k = min(T, self.sorted_errors_.shape[1] - 1)
+        rows = []
+        for part in self._family_slices():  # the largest of the families' quantiles
+            n_f = part.stop - part.start
+            rank = conformal_rank(n_f, score_level, self._confidence())
+            if rank > n_f:
+                warnings.append(f"{n_f} calibration trajectories are too few for level {score_level:g} at "
+                                f"confidence {self._confidence() or 0:g}: calibrate on more trajectories "
+                                "or lower the confidence (certify --confidence 0: marginal)")
+                break
+            rows.append(self.sorted_errors_[part.start + rank - 1, :k + 1])
         else:
-            k = min(T, self.sorted_errors_.shape[1] - 1)
-            r[:k + 1] = self.sorted_errors_[rank - 1, :k + 1] + inflation
+            r[:k + 1] = np.max(rows, axis=0) + inflation
             if T > k:
                 warnings.append(f"calibrated only up to step {k}; infinite beyond")
         return TubeRadius(radius=r, method=self.name, guarantee=CALIBRATED,
@@ -591,53 +644,72 @@ class ConformalPathTube(_ConformalBase):
         distance scale; it is never scored.
         """
         self._check_options()
-        x_hat, e = self._rollouts(model, calibration)
-        n = e.shape[0]
-        n_scale = int(round(self.scale_fraction * n))
-        if n_scale < 1 or n - n_scale < 1:
-            raise DataError(f"{n} calibration trajectories cannot be split into scale and score parts; "
-                            "provide more (e.g. 200)")
+        x_hats, errors = self._rollouts(model, calibration)
+        families = calibration_families(calibration)
         rng = np.random.default_rng(self.random_state)
-        order = rng.permutation(n)
-        a, b = order[:n_scale], order[n_scale:]
+        splits = []
+        for e in errors:  # every family split alike into its scale and score parts
+            n = e.shape[0]
+            n_scale = int(round(self.scale_fraction * n))
+            if n_scale < 1 or n - n_scale < 1:
+                raise DataError(f"{n} calibration trajectories cannot be split into scale and score parts; "
+                                "provide more (e.g. 200)")
+            order = rng.permutation(n)
+            splits.append((order[:n_scale], order[n_scale:]))
+        T = errors[0].shape[1] - 1
+        us = [f.u[:, :T] for f in families]
+        e_a = np.concatenate([e[a] for e, (a, _) in zip(errors, splits, strict=True)])
         if self.scale == "distance":
-            if train is not None and train.n_states == x_hat.shape[-1] \
-                    and train.n_inputs == calibration.n_inputs:
+            if train is not None and train.n_states == x_hats[0].shape[-1] \
+                    and train.n_inputs == families[0].n_inputs:
                 pr = train.pairs()
                 ref, self.reference_source_ = np.concatenate([pr.x, pr.u], axis=1), "training pairs"
             else:
-                xs, us = calibration.x[a, :-1], calibration.u[a]
-                ref = np.concatenate([xs, us], axis=-1).reshape(-1, xs.shape[-1] + us.shape[-1])
+                ref = np.concatenate([np.concatenate([f.x[a, :T], u[a]], axis=-1)
+                                      .reshape(-1, f.n_states + f.n_inputs)
+                                      for f, u, (a, _) in zip(families, us, splits, strict=True)])
                 self.reference_source_ = "scale-part pairs"
             self._set_reference(ref, rng)
-            d = self._distances(x_hat, calibration.u)
-            med = float(np.median(d[a]))
+            ds = [self._distances(x, u) for x, u in zip(x_hats, us, strict=True)]
+            med = float(np.median(np.concatenate([d[a] for d, (a, _) in zip(ds, splits, strict=True)])))
             # eps: 1e-3 of the typical accumulated distance, so that log stays finite at k = 0
             self.eps_ = max(1e-3 * med / (1.0 - float(self.memory)), 1e-12)
-            phi = self._log_feature(d)
-            self.feature_mean_ = phi[a].mean(axis=0)
-            self.beta_ = _log_slope(e[a, 1:], phi[a, 1:] - self.feature_mean_[1:])
-            p = self._relative_scale(phi)
+            phis = [self._log_feature(d) for d in ds]
+            phi_a = np.concatenate([phi[a] for phi, (a, _) in zip(phis, splits, strict=True)])
+            self.feature_mean_ = phi_a.mean(axis=0)
+            self.beta_ = _log_slope(e_a[:, 1:], phi_a[:, 1:] - self.feature_mean_[1:])
+            ps = [self._relative_scale(phi) for phi in phis]
         else:
             self.beta_, self.eps_ = 0.0, 1.0
-            self.feature_mean_ = np.zeros(e.shape[1])
-            p = np.ones_like(e)
-        c = np.quantile(e[a] / p[a], self.scale_quantile, axis=0)
+            self.feature_mean_ = np.zeros(T + 1)
+            ps = [np.ones_like(e) for e in errors]
+        p_a = np.concatenate([p[a] for p, (a, _) in zip(ps, splits, strict=True)])
+        c = np.quantile(e_a / p_a, self.scale_quantile, axis=0)
         if int(self.smooth) > 0:
             c = maximum_filter1d(c, 2 * int(self.smooth) + 1, mode="nearest")
         self.scale_ = c  # (T_cal+1,)
-        self.floor_value_ = max(float(self.floor) * float(np.max(np.median(c * p[a], axis=0))), 1e-12)
-        s = np.maximum(c * p[b], self.floor_value_)
-        self.sorted_scores_ = np.sort(np.max(e[b] / s, axis=1))
-        self.n_calibration_ = int(n - n_scale)
-        self.n_scale_ = int(n_scale)
+        self.floor_value_ = max(float(self.floor) * float(np.max(np.median(c * p_a, axis=0))), 1e-12)
+        scores = [np.sort(np.max(e[b] / np.maximum(c * p[b], self.floor_value_), axis=1))
+                  for e, p, (_, b) in zip(errors, ps, splits, strict=True)]
+        self.sorted_scores_ = np.concatenate(scores)  # per family sorted, the families stacked
+        self.family_sizes_ = np.array([v.size for v in scores], dtype=np.int64)
+        self.n_calibration_ = int(self.sorted_scores_.size)
+        self.n_scale_ = int(e_a.shape[0])
         return self
 
     def quantile(self, level: float | None = None) -> float:
-        """The conformal multiplier q at ``level`` (inf if the score set is too small)."""
+        """The conformal multiplier q at ``level``: the largest of the calibration families' (inf if a
+        family's score set is too small)."""
         self._check()
-        rank = conformal_rank(self.n_calibration_, self.level if level is None else level, self._confidence())
-        return float(self.sorted_scores_[rank - 1]) if rank <= self.n_calibration_ else float("inf")
+        level = self.level if level is None else level
+        q = 0.0
+        for part in self._family_slices():  # the largest of the families' quantiles
+            n_f = part.stop - part.start
+            rank = conformal_rank(n_f, level, self._confidence())
+            if rank > n_f:
+                return float("inf")
+            q = max(q, float(self.sorted_scores_[part.start + rank - 1]))
+        return q
 
     def scale_along(self, model, x0, u, rollout=None) -> np.ndarray:
         """The scale ``s_k`` (k = 0..min(T, T_cal)) of one prediction, from ``x0 (n,)``, ``u (T, m)``
@@ -687,7 +759,8 @@ class ConformalPathTube(_ConformalBase):
         r[:k + 1] = q * s + inflation
         warnings = []
         if not np.isfinite(q):
-            warnings.append(f"{self.n_calibration_} scoring trajectories are too few for level "
+            warnings.append(f"{int(np.min(self.family_sizes_))} scoring trajectories (per calibration "
+                            "family) are too few for level "
                             f"{score_level:g} at confidence {self._confidence() or 0:g}: calibrate on more "
                             "trajectories or lower the confidence (certify --confidence 0: marginal)")
         if T > k:

@@ -5,8 +5,9 @@ least ``min_train`` training and ``min_held`` held-out pairs, so the number of l
 data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
 model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]``
 (for a known input ``f_c(x) = M_c x + v_c + (x^T H_co x)_o``, quadratic in x; ``x_quadratic=False``
-drops the products: affine), is fit by least squares on the training pairs in the leaf grown by
-``pool`` x its width on every side. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
+drops the products: affine), is fit on the training pairs in the leaf grown by ``pool`` x its width
+on every side (the step ``x+ - x``, by ridge regression on features normalised to that region:
+`KDReachTube._ridge_fit`). Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
 a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest) and
 ``m_c`` the leaf's margin.
@@ -91,6 +92,21 @@ models on train + half the calibration, margins on rest   arm 0.22-0.79 s but 10
 per-leaf choice of pool (0, 0.5) x form (affine, quad.)   arm 0.04-0.20 s, base margin 15, 78 of
 by the leaf's own validated box                           37 677 violated (selection on the same
                                                           held-out pairs): dropped
+ridge leaf models (ridge 0 / 1e-7 / 1e-6 / 1e-5), CLI     unicycle (3 states, user system; leaves'
+flow, r <= D/4 on 5 square-wave tests; check steps        pairs on slivers: a held-out pair 34 x the
+violated on 200 mix + 100 square-wave trajectories        training pairs' extent away, least-squares
+                                                          margins up to 86 000): 0.12-0.44 / 0.43-
+                                                          0.86 / 0.45-0.97 / 0.43-0.72 s, 193 / 98 /
+                                                          28 / 18 violated; cart-pole, Lorenz, Van
+                                                          der Pol unchanged (2.0 s but one cart-pole
+                                                          test 1.09 s; 23 / 3 / 5-9 violated): 1e-6
+                                                          kept. Two-link arm (4 states, gravity):
+                                                          0.01-0.02 s at every ridge; with margins
+                                                          0 everywhere (an oracle) 0.12-0.43 s: its
+                                                          leaf models, not the margins, limit it
+margins of leaves with >= `reliable` held-out pairs       unicycle 0.5-2.0 s (2 of 5 tests >= 1 s
+without the base (floor 0.05 / safety x the median of     more) but check violations x2-3 (44 of
+the judged leaves' needs)                                 39 328; cart-pole 24, Lorenz 16): dropped
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (this
@@ -119,6 +135,7 @@ logger = logging.getLogger(__name__)
 
 _CACHE = PropagationCache(200_000)  # per-process LRU of propagated reach sets (they ignore the model)
 _POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller validated boxes
+_RIDGES = (0.0, 1e-6)  # likewise ridge="auto" (least squares is the tighter fit where the pairs fill a leaf)
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
 # round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
@@ -140,7 +157,8 @@ class KDReachTube(AbstractModelFreeTube):
     Parameters
     ----------
     min_train, min_held : int
-        Training and held-out pairs every leaf keeps (held-out: only when ``fit`` gets any).
+        Training and held-out pairs every leaf keeps (held-out: only when ``fit`` gets any); a leaf
+        keeps at least ``train_per_feature`` training pairs per feature of its model, too.
     margin : float or "auto"
         Widening of each leaf's residual box (half-widths times ``1 + 2 margin``). "auto": chosen on
         the ``calibration`` data of ``fit`` (see the module docstring); without it
@@ -167,6 +185,12 @@ class KDReachTube(AbstractModelFreeTube):
         Propagation stops when the reach set's bounding box meets more leaves than this.
     max_pairs : int
         The pieces are re-boxed early when they meet more (piece, leaf) pairs than this in all.
+    train_per_feature : float
+        See ``min_train``.
+    ridge : float or "auto"
+        Ridge penalty of the leaf models, relative to the mean squared norm of their normalised
+        features (`_ridge_fit`; 0: least squares); "auto": 0 or 1e-6, whichever (with the pool) gives
+        the smaller validated boxes on the held-out data.
     """
 
     name = "reach-kd"
@@ -178,7 +202,8 @@ class KDReachTube(AbstractModelFreeTube):
                  rebox_every: int = 50,
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
-                 x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000):
+                 x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
+                 ridge: float | str = "auto", train_per_feature: float = 7.0):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -195,6 +220,8 @@ class KDReachTube(AbstractModelFreeTube):
         self.x_quadratic = x_quadratic
         self.max_leaves_met = max_leaves_met
         self.max_pairs = max_pairs
+        self.ridge = ridge
+        self.train_per_feature = train_per_feature
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -220,26 +247,31 @@ class KDReachTube(AbstractModelFreeTube):
         self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
         F = features(p.x, p.u, self.x_degree, self.u_degree, self.x_quadratic)
         n_feat = F.shape[1]
-        min_train = max(int(self.min_train), 2 * n_feat, n + 2)
+        min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held))
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
+        ridges = _RIDGES if self.ridge == "auto" else (float(self.ridge),)
+        if not all(r >= 0 for r in ridges):
+            raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
         best = None
         for q in pools:
-            self.pool_ = q
-            self.theta_, self.offset_, self.frame_, self.half_ = self._leaf_models(p, F, q)
-            self._set_margins(held)
-            # the average size of the validated residual boxes the held-out pairs meet: what every
-            # step adds to the reach set
-            score = self._box_size(held) if held is not None else 0.0
-            if best is None or score < best[0]:
-                best = (score, dict(self.__dict__))
+            for rg in ridges:
+                self.pool_, self.ridge_ = q, rg
+                self.theta_, self.offset_, self.frame_, self.half_ = self._leaf_models(p, F, q)
+                self._set_margins(held)
+                # the average size of the validated residual boxes the held-out pairs meet: what every
+                # step adds to the reach set
+                score = self._box_size(held) if held is not None else 0.0
+                if best is None or score < best[0]:
+                    best = (score, dict(self.__dict__))
         self.__dict__.update(best[1])
-        if len(pools) > 1:
-            self.margin_source_ += (f"; pool {self.pool_:g} (of {list(pools)}: the smaller validated "
-                                    "residual boxes on the held-out pairs)")
+        if len(pools) * len(ridges) > 1:
+            self.margin_source_ += (f"; pool {self.pool_:g} (of {list(pools)}), ridge {self.ridge_:g} (of "
+                                    f"{list(ridges)}): the smaller validated residual boxes on the "
+                                    "held-out pairs")
         self._prepare()
 
     def _leaf_models(self, p, F, pool: float):
@@ -260,7 +292,7 @@ class KDReachTube(AbstractModelFreeTube):
             g_lo, g_hi = part.lo[c] - grow, part.hi[c] + grow
             cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
             idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
-            theta[c] = np.linalg.lstsq(F[idx], p.x_next[idx], rcond=None)[0]
+            theta[c] = self._ridge_fit(p.x[idx], p.u[idx], p.x_next[idx], F[idx], g_lo, g_hi)
             r = p.x_next[idx] - F[idx] @ theta[c]
             frame[c] = _principal_axes(r)
             y = r @ frame[c]
@@ -268,6 +300,30 @@ class KDReachTube(AbstractModelFreeTube):
             offset[c] = frame[c] @ ((lo + hi) / 2)
             half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
         return theta, offset, frame, half
+
+    def _ridge_fit(self, x, u, x_next, F, lo, hi) -> np.ndarray:
+        """Leaf model ``theta (n_feat, n)`` of ``x_next ~ F theta`` from pairs ``x, u, x_next`` in the fit
+        region ``[lo, hi]`` (``F``: their raw features): the step ``x_next - x`` fit by ridge regression
+        on the features of the state normalised to the region (every feature at most 1 there; penalty
+        ``ridge`` x the features' mean squared norm), mapped back to the raw features, which span the
+        same functions. Why: a leaf's pairs can lie on a sliver of it (a few trajectories through a
+        large box); least squares then extrapolates wildly in the directions they do not excite, and the
+        ridge keeps those coefficients near zero (see the module docstring's table)."""
+        n = x.shape[1]
+        mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
+        Fn = features((x - mid) / half, u, self.x_degree, self.u_degree, self.x_quadratic)
+        lam = float(self.ridge_) * float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
+        theta_n = np.linalg.solve(Fn.T @ Fn + lam * np.eye(Fn.shape[1]), Fn.T @ (x_next - x))
+        # the normalised features of generic points are a linear map of the raw ones: Fn = F T
+        rng = np.random.default_rng(0)
+        xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
+        us = rng.uniform(-1, 1, (xs.shape[0], u.shape[1])) * (np.abs(u).max(axis=0) + 1)
+        T = np.linalg.lstsq(features(xs, us, self.x_degree, self.u_degree, self.x_quadratic),
+                            features((xs - mid) / half, us, self.x_degree, self.u_degree, self.x_quadratic),
+                            rcond=None)[0]
+        theta = T @ theta_n
+        theta[:n] += np.eye(n)  # the raw features begin with x
+        return theta
 
     def _set_margins(self, held) -> None:
         L = self.partition_.n_leaves
@@ -550,6 +606,7 @@ class KDReachTube(AbstractModelFreeTube):
         meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
+                "ridge_value": float(self.ridge_),
                 "margin_value": self.margin_, "margin_source": self.margin_source_,
                 "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
                 "assumption": _assumption(self.margin_, self.x_quadratic)}
@@ -561,9 +618,10 @@ class KDReachTube(AbstractModelFreeTube):
     @classmethod
     def from_state(cls, meta, arrays):
         # options added later: their defaults, except the model's form (older tubes are affine in x)
-        obj = cls(**{"x_quadratic": False, **{k: meta[k] for k in _OPTIONS if k in meta}})
+        obj = cls(**{"x_quadratic": False, "ridge": 0.0, **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
+        obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
         obj.margin_, obj.margin_source_ = float(meta["margin_value"]), meta["margin_source"]
         obj.needed_margin_, obj.fit_time_s_ = meta["needed_margin"], float(meta["fit_time_s"])
         for k in ("theta", "offset", "frame", "half", "leaf_margin"):
@@ -576,7 +634,7 @@ class KDReachTube(AbstractModelFreeTube):
 
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
-            "max_pairs")
+            "max_pairs", "ridge", "train_per_feature")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
