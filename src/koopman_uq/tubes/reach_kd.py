@@ -1,7 +1,8 @@
 """Data-driven reachability tube of the TRUE state on a k-d tree partition (any state dimension).
 
 Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
-least ``min_train`` training and ``min_held`` held-out pairs, so the number of leaves follows the
+least ``min_train`` training pairs and ``train_per_feature`` per feature of its model, and ``min_held``
+held-out pairs, so the number of leaves follows the
 data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
 model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]``
 (for a known input ``f_c(x) = M_c x + v_c + (x^T H_co x)_o``, quadratic in x; ``x_quadratic=False``
@@ -104,15 +105,24 @@ violated on 200 mix + 100 square-wave trajectories        training pairs' extent
                                                           0.01-0.02 s at every ridge; with margins
                                                           0 everywhere (an oracle) 0.12-0.43 s: its
                                                           leaf models, not the margins, limit it
+at least 2 / 5 / 7 / 10 training pairs per feature in a   unicycle 0.44-0.6 / 0.56-1.98 / 1.63-2.0 /
+leaf (with ridge auto; sweep on the same flow; 7 and 10  same s, 7 / 0 / 0 violated; cart-pole 1.07-
+give the same leaves: median splits halve the counts)     2.0 / 1.03-2.0 / 1.02-2.0 s, 18 / 0 / 0;
+                                                          Lorenz 2.0 s, 3 / 1 / 1; Van der Pol 2.0 s,
+                                                          2 / 2 / 2 (paper test through the CLI at 7:
+                                                          7.0 s, inside at 701 of 701 steps); arm
+                                                          0.01-0.02 s: 7 kept
 margins of leaves with >= `reliable` held-out pairs       unicycle 0.5-2.0 s (2 of 5 tests >= 1 s
 without the base (floor 0.05 / safety x the median of     more) but check violations x2-3 (44 of
 the judged leaves' needs)                                 39 328; cart-pole 24, Lorenz 16): dropped
 ========================================================  =========================================
 
-The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (this
-session, load 4-11 on 2 shared cores: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 960
-check steps violated; Lorenz 3.0 s, 4 of 39 996; cart-pole 1.29 s, 5 of 39 945; quadrotor 3.0 s,
-0 of 39 964). Where it falls short: the two-link arm above, and cart-pole tests ending at 0.99 s.
+The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
+idle 2 cores: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 960 check steps violated;
+Lorenz 3.0 s, 6 of 39 996; cart-pole 1.04 s (finite 1.29 s), 0 of 39 945; quadrotor 3.0 s, 0 of
+39 964; before the ridge and the 7 pairs per feature: the same but cart-pole 1.29 s, 5 violated, and
+Lorenz 4). Where it falls short: two-link arms (with gravity 0.01-0.02 s, horizontal 0.03-0.33 s on
+the CLI flow; with every margin 0, 0.12-0.43 / 0.32-0.72 s: the leaf models limit them).
 """
 
 from __future__ import annotations
