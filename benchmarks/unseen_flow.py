@@ -1,0 +1,187 @@
+"""The issue-10 Must-hold flow on systems the library does not ship, through the command line.
+
+Per system: `simulate` 1000 x 200 steps of 0.01 s under i.i.d. inputs in its boxes (seed 0), `fit --model
+edmd`, `certify` without `--calibration` (simulated calibration: the data-like draw, the square-wave / i.i.d.
+mix and `--signal square`), then `predict --truth` on 5 tests of 200 steps under `--signal square` from x0
+uniform in the x0 box (seed 7). Prints per test the time the sound radius stays at or below a quarter of
+the training box's diagonal (withdrawn after the first failed check along the truth, as `predict` does),
+whether it is finite at step 0 and holds the truth where finite, and the share of steps inside
+`radius_calibrated`; then the reach-kd assumption check on 200 fresh mix and 100 fresh `--signal square`
+trajectories (seeds 777 / 778): steps failed and trajectories with a failure. The systems are written as a
+user would (`f(t, x, u, params)` in a module on PYTHONPATH).
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SYSTEMS_MODULE = '''
+"""Systems koopman-uq does not ship (benchmarks/unseen_flow.py)."""
+import numpy as np
+
+
+def unicycle(t, x, u, params):
+    return np.stack([u[..., 0] * np.cos(x[..., 2]), u[..., 0] * np.sin(x[..., 2]), u[..., 1]], axis=-1)
+
+
+def cstr(t, x, u, params):
+    """Concentration, reactor and jacket temperature (scaled), coolant input."""
+    c, T, Tj = x[..., 0], x[..., 1], x[..., 2]
+    r = 0.5 * (1 - c) * np.exp(T / (1 + 0.2 * T))
+    return np.stack([-c + r, -T + 2 * r - 1.5 * (T - Tj), -2 * (Tj - u[..., 0]) + (T - Tj)], axis=-1)
+
+
+def rossler(t, x, u, params):
+    return np.stack([-x[..., 1] - x[..., 2] + u[..., 0], x[..., 0] + 0.2 * x[..., 1],
+                     0.2 + x[..., 2] * (x[..., 0] - 5.7)], axis=-1)
+
+
+def drone(t, x, u, params):
+    """Height rate, pitch, pitch rate; thrust and torque."""
+    vz, th, w = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([u[..., 0] * np.cos(th) - 0.3 * vz, w, -2 * np.sin(th) - 0.5 * w + 2 * u[..., 1]],
+                    axis=-1)
+
+
+def duffing2(t, x, u, params):
+    """Two coupled Duffing oscillators, force on the first."""
+    p1, p2, v1, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.stack([v1, v2, -p1 - 2 * p1**3 - 0.3 * v1 + 0.5 * (p2 - p1) + u[..., 0],
+                     -p2 - p2**3 - 0.3 * v2 + 0.5 * (p1 - p2)], axis=-1)
+
+
+def ballbeam(t, x, u, params):
+    r, rd, th, thd = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.stack([rd, (5 / 7) * (r * thd**2 - 9.81 * np.sin(th)), thd,
+                     -0.5 * thd + 3 * u[..., 0] - 2 * th], axis=-1)
+
+
+def _arm(x, u, gain, g):
+    """Planar two-link arm, unit links and masses, viscous friction 0.5, gravity g along -y."""
+    q1, q2, w1, w2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    c2, s2 = np.cos(q2), np.sin(q2)
+    a, b, d, h = 1 / 3 + 1 + 1 / 3 + c2, 1 / 3 + c2 / 2, 1 / 3, s2 / 2
+    tau1 = (gain * u[..., 0] - 0.5 * w1 + h * (2 * w1 * w2 + w2**2)
+            - g * (1.5 * np.cos(q1) + 0.5 * np.cos(q1 + q2)))
+    tau2 = gain * u[..., 1] - 0.5 * w2 - h * w1**2 - g * 0.5 * np.cos(q1 + q2)
+    det = a * d - b * b
+    return np.stack([w1, w2, (d * tau1 - b * tau2) / det, (-b * tau1 + a * tau2) / det], axis=-1)
+
+
+def arm(t, x, u, params):
+    return _arm(x, u, 5.0, 9.81)
+
+
+def arm_flat(t, x, u, params):
+    return _arm(x, u, 1.0, 0.0)
+'''
+BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
+       "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
+       "duffing2": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "ballbeam": ("-1:1,-1:1,-0.5:0.5,-1:1", "-1:1"),
+       "arm": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1"), "arm_flat": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1")}
+MODULE = "kuq_unseen_systems"
+
+
+def cli(env, *args) -> float:
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "koopman_uq.cli", *map(str, args)], capture_output=True,
+                         text=True, env=env)
+    if out.returncode != 0:
+        raise SystemExit(f"koopman-uq {' '.join(map(str, args))} failed:\n{out.stderr[-2000:]}")
+    return time.perf_counter() - t0
+
+
+def _floats(row, key):
+    return float(row[key]) if row.get(key, "") not in ("", "inf") else np.inf
+
+
+def run(name: str, work: Path, env) -> None:
+    from koopman_uq.certify.certificate import load_certificate
+    from koopman_uq.data import TrajectorySet
+    from koopman_uq.evaluation import heldout_trajectories
+    from koopman_uq.systems.base import simulate
+    from koopman_uq.systems.registry import system_from_record
+    from koopman_uq.systems.signals import box_square_wave
+
+    d = work / name
+    d.mkdir(parents=True, exist_ok=True)
+    x0_box, input_box = BOX[name]
+    spec = ["--system", f"{MODULE}:{name}", "--x0-box", x0_box, "--input-box", input_box]
+    cli(env, "simulate", *spec, "--trajectories", 1000, "--steps", 200, "--seed", 0,
+        "--out", d / "data.npz")
+    cli(env, "fit", "--data", d / "data.npz", "--model", "edmd", "--out", d / "m")
+    t_cert = cli(env, "certify", "--model", d / "m", "--data", d / "data.npz", "--no-progress")
+    data = TrajectorySet.load(d / "data.npz")
+    X = data.x.reshape(-1, data.n_states)
+    quarter = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0))) / 4
+    lo = np.array([float(b.split(":")[0]) for b in x0_box.split(",")])
+    hi = np.array([float(b.split(":")[1]) for b in x0_box.split(",")])
+    rng = np.random.default_rng(7)
+    rows, t_pred = [], 0.0
+    for i in range(5):
+        x0 = ",".join(f"{v:.4f}" for v in rng.uniform(lo, hi))
+        cli(env, "simulate", *spec, "--x0", x0, "--signal", "square", "--steps", 200,
+            "--out", d / f"t{i}.npz")
+        t_pred = max(t_pred, cli(env, "predict", "--model", d / "m", "--truth", d / f"t{i}.npz",
+                                 "--out", d / f"p{i}.csv"))
+        with open(d / f"p{i}.csv") as fh:
+            table = list(csv.DictReader(fh))
+        names = [k[:-5] for k in table[0] if k.endswith("_true")]
+        err = np.array([np.linalg.norm([float(r[k]) - float(r[k + "_true"]) for k in names]) for r in table])
+        r_sound = np.array([_floats(r, "radius") for r in table])
+        r_cal = np.array([_floats(r, "radius_calibrated") for r in table])
+        ok = r_sound <= quarter
+        finite = np.isfinite(r_sound)
+        rows.append({"r<=D/4 s": round((np.argmin(ok) if not ok.all() else ok.size) * 0.01, 2),
+                     "finite at 0": bool(finite[0]),
+                     "inside where finite": bool(np.all(err[finite] <= r_sound[finite])),
+                     "calibrated at every step": bool(np.isfinite(r_cal).all()),
+                     "steps inside calibrated": round(float(np.mean(err <= r_cal)), 3)})
+    tube = load_certificate(d / "m").methods["reach-kd"]
+    system = system_from_record(data.system)
+    mix = heldout_trajectories(200, 200, 777, system, data.dt)
+    x0 = np.random.default_rng(778).uniform(*system.x0_box, size=(100, system.n_states))
+    wave = box_square_wave(200, data.dt, system.input_box, kind="korda")
+    u = np.broadcast_to(wave, (100, 200, system.n_inputs))
+    square = simulate(system, x0, np.array(u), data.dt)
+    checks = {}
+    for label, trajs in (("mix", mix), ("square", square)):
+        c = [tube.check_assumption(None, trajs.x[j], trajs.u[j]) for j in range(trajs.n_trajectories)]
+        checks[label] = (sum(a.n_violations for a in c), sum(a.n_checked for a in c),
+                         sum(a.n_violations > 0 for a in c))
+    print(f"\n{name} ({data.n_states} states): D/4 = {quarter:.3g}, certify {t_cert:.0f} s, "
+          f"predict <= {t_pred:.1f} s", flush=True)
+    for i, row in enumerate(rows):
+        print(f"  test {i}: {row}")
+    for label, (bad, n, traj) in checks.items():
+        print(f"  check on fresh {label} trajectories: {bad} of {n} steps failed, on {traj} trajectories")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--systems", default=",".join(BOX))
+    ap.add_argument("--work", default="/tmp/kuq_unseen_flow")
+    args = ap.parse_args()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    (work / f"{MODULE}.py").write_text(SYSTEMS_MODULE)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(work), os.environ.get("PYTHONPATH", "")]))
+    sys.path.insert(0, str(work))
+    print(f"load before: {os.getloadavg()}")
+    for name in args.systems.split(","):
+        run(name, work, env)
+    print(f"\nload after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
