@@ -140,7 +140,6 @@ def calibration_draw(data) -> str:
             f"{sim.get('signal', 'unrecorded')}, seed {sim.get('seed', 'unrecorded')}")
 
 
-
 def calibration_families(calibration) -> list:
     """The calibration families of ``calibration``: a TrajectorySet is one family; a tuple or list of
     them (e.g. trajectories drawn like the data, and a square-wave / i.i.d. mix) are several. A tube
@@ -156,6 +155,7 @@ def calibration_families(calibration) -> list:
     if len({(f.n_states, f.n_inputs) for f in families}) > 1:
         raise DimensionError("the calibration families have different state or input dimensions")
     return families
+
 
 # Default calibration-conditional confidence of the quantiles (`conformal_rank`): with one calibration
 # draw of n scored trajectories the coverage given it spreads as sqrt(L (1 - L) / n) around L, so a
