@@ -236,11 +236,8 @@ def test_ridge_leaf_model_is_the_normalised_fit_in_raw_features():
     for quadratic in (True, False):
         F = features(x, u, 1, 2, quadratic)
         tube = KDReachTube(x_quadratic=quadratic)
-        tube.ridge_ = 0.0
-        theta = tube._ridge_fit(x, u, x_next, F, lo, hi)
-        np.testing.assert_allclose(F @ theta, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)
-        tube.ridge_ = 1e-6
-        theta = tube._ridge_fit(x, u, x_next, F, lo, hi)
+        lsq, theta = tube._ridge_fit(x, u, x_next, F, lo, hi, (0.0, 1e-6))
+        np.testing.assert_allclose(F @ lsq, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)
         mid, half = (lo + hi) / 2, (hi - lo) / 2
         xs = lo + (hi - lo) * rng.uniform(size=(500, 3))
         us = rng.uniform(-1, 1, (500, 1))
@@ -252,3 +249,17 @@ def test_ridge_leaf_model_is_the_normalised_fit_in_raw_features():
         # off the sliver (the whole leaf) the ridge model's step stays of the size of the data's steps
         step = np.abs(Fr @ theta - xs).max()
         assert step < 10 * np.abs(x_next - x).max()
+
+
+def test_least_squares_leaf_model_takes_collinear_features():
+    """ridge 0 on a leaf whose input never varies (u, u^2 and 1 collinear): the minimum-norm least-squares
+    fit, not a singular solve."""
+    rng = np.random.default_rng(4)
+    lo, hi = np.full(3, -1.0), np.full(3, 1.0)
+    x = rng.uniform(-1, 1, (120, 3))
+    u = np.full((120, 1), 0.5)
+    x_next = x + 0.01 * np.stack([x[:, 1], -x[:, 0], x[:, 0] * x[:, 2]], axis=1) + 0.01 * u
+    F = features(x, u, 1, 2, True)
+    (theta,) = KDReachTube()._ridge_fit(x, u, x_next, F, lo, hi, (0.0,))
+    assert np.all(np.isfinite(theta))
+    np.testing.assert_allclose(F @ theta, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)

@@ -35,7 +35,7 @@ from koopman_uq.tubes.base import (
     TubeRadius,
     tube_method_class,
 )
-from koopman_uq.tubes.conformal import DEFAULT_CONFIDENCE, shared_predictions
+from koopman_uq.tubes.conformal import DEFAULT_CONFIDENCE, calibration_families, shared_predictions
 
 logger = logging.getLogger(__name__)
 
@@ -329,7 +329,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
 
     cal = calibration if calibration is not None else validation
     margins = margin_calibration if margin_calibration is not None else (
-        cal[0] if isinstance(cal, (tuple, list)) else cal)
+        None if cal is None else calibration_families(cal)[0])
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
                "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
@@ -373,7 +373,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         method_info=info, default_method=default, max_steps=int(max_steps),
         splits={"train": train.n_trajectories,
                 "validation": None if validation is None else validation.n_trajectories,
-                "calibration": None if cal is None else sum(f.n_trajectories for f in _families(cal)),
+                "calibration": (None if cal is None
+                                else sum(f.n_trajectories for f in calibration_families(cal))),
                 "calibration_source": ("calibration" if calibration is not None
                                        else "validation" if validation is not None else None),
                 "calibration_data": calibration_record},
@@ -391,7 +392,7 @@ def _heldout_use(method, guarantee: str, cal) -> dict | None:
     tube's margins (a method with an ``auto`` ``margin_source_``); None for a method that used none."""
     if cal is None:
         return None
-    families = _families(cal)
+    families = calibration_families(cal)
     size = {"n_trajectories": sum(int(f.n_trajectories) for f in families),
             "n_steps": min(int(f.n_steps) for f in families),
             "n_pairs": sum(int(f.n_pairs) for f in families)}
@@ -405,10 +406,6 @@ def _heldout_use(method, guarantee: str, cal) -> dict | None:
     if isinstance(source, str) and source.startswith("auto"):
         return {"role": "margins validated", **size, "margin_source": source}
     return None
-
-
-def _families(cal) -> list:
-    return list(cal) if isinstance(cal, (tuple, list)) else [cal]
 
 
 def _replace(cert: Certificate, **changes) -> Certificate:

@@ -278,7 +278,7 @@ class _ConformalBase(AbstractTubeMethod):
 
     def _family_slices(self) -> list[slice]:
         """Rows of the stored (concatenated) per-family arrays, one slice per family."""
-        sizes = np.asarray(getattr(self, "family_sizes_", [self.n_calibration_]), dtype=np.int64)
+        sizes = self.family_sizes_  # set by fit, and by from_state (one family for older certificates)
         ends = np.cumsum(sizes)
         return [slice(int(b - a), int(b)) for a, b in zip(sizes, ends, strict=True)]
 
@@ -367,7 +367,7 @@ class _ConformalBase(AbstractTubeMethod):
     def _exchangeable(self) -> str:
         draw = getattr(self, "calibration_draw_", "")
         c = self._confidence()
-        several = len(getattr(self, "family_sizes_", ())) > 1
+        several = len(self.family_sizes_) > 1
         head = _EXCHANGEABLE_FAMILIES if several else _EXCHANGEABLE
         return (head + (f"; calibrated on {draw}" if draw else "")
                 + ("; the level holds marginally (over the calibration draw and the new trajectory)"

@@ -268,9 +268,10 @@ class KDReachTube(AbstractModelFreeTube):
             raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
         best = None
         for q in pools:
-            for rg in ridges:
+            # the leaf pairs, normalised features and their map to the raw ones, once per pool
+            for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges), strict=True):
                 self.pool_, self.ridge_ = q, rg
-                self.theta_, self.offset_, self.frame_, self.half_ = self._leaf_models(p, F, q)
+                self.theta_, self.offset_, self.frame_, self.half_ = models
                 self._set_margins(held)
                 # the average size of the validated residual boxes the held-out pairs meet: what every
                 # step adds to the reach set
@@ -284,17 +285,17 @@ class KDReachTube(AbstractModelFreeTube):
                                     "held-out pairs")
         self._prepare()
 
-    def _leaf_models(self, p, F, pool: float):
-        """Per leaf: the model ``theta (L, n_feat, n)`` and its residual box (offsets ``(L, n)``, frames
-        ``(L, n, n)``, half-widths ``(L, n)``), both from the training pairs in the leaf grown by
-        ``pool`` x its width on every side (a model must hold in all of its leaf, not only where its
-        own pairs happen to lie)."""
+    def _leaf_models(self, p, F, pool: float, ridges=(0.0,)) -> list[tuple]:
+        """Per ridge in ``ridges``, per leaf: the model ``theta (L, n_feat, n)`` and its residual box
+        (offsets ``(L, n)``, frames ``(L, n, n)``, half-widths ``(L, n)``), both from the training pairs
+        in the leaf grown by ``pool`` x its width on every side (a model must hold in all of its leaf,
+        not only where its own pairs happen to lie)."""
         part = self.partition_
         n = p.x.shape[1]
         leaf = part.locate(p.x)
         L = part.n_leaves
-        theta = np.zeros((L, F.shape[1], n))
-        offset, frame, half = np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n))
+        out = [(np.zeros((L, F.shape[1], n)), np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n)))
+               for _ in ridges]
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(L + 1))
         for c in range(L):
@@ -302,28 +303,29 @@ class KDReachTube(AbstractModelFreeTube):
             g_lo, g_hi = part.lo[c] - grow, part.hi[c] + grow
             cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
             idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
-            theta[c] = self._ridge_fit(p.x[idx], p.u[idx], p.x_next[idx], F[idx], g_lo, g_hi)
-            r = p.x_next[idx] - F[idx] @ theta[c]
-            frame[c] = _principal_axes(r)
-            y = r @ frame[c]
-            lo, hi = y.min(axis=0), y.max(axis=0)
-            offset[c] = frame[c] @ ((lo + hi) / 2)
-            half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
-        return theta, offset, frame, half
+            fits = self._ridge_fit(p.x[idx], p.u[idx], p.x_next[idx], F[idx], g_lo, g_hi, ridges)
+            for (theta, offset, frame, half), th in zip(out, fits, strict=True):
+                theta[c] = th
+                r = p.x_next[idx] - F[idx] @ th
+                frame[c] = _principal_axes(r)
+                y = r @ frame[c]
+                lo, hi = y.min(axis=0), y.max(axis=0)
+                offset[c] = frame[c] @ ((lo + hi) / 2)
+                half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
+        return out
 
-    def _ridge_fit(self, x, u, x_next, F, lo, hi) -> np.ndarray:
-        """Leaf model ``theta (n_feat, n)`` of ``x_next ~ F theta`` from pairs ``x, u, x_next`` in the fit
-        region ``[lo, hi]`` (``F``: their raw features): the step ``x_next - x`` fit by ridge regression
-        on the features of the state normalised to the region (every feature at most 1 there; penalty
-        ``ridge`` x the features' mean squared norm), mapped back to the raw features, which span the
-        same functions. Why: a leaf's pairs can lie on a sliver of it (a few trajectories through a
-        large box); least squares then extrapolates wildly in the directions they do not excite, and the
-        ridge keeps those coefficients near zero (see the module docstring's table)."""
+    def _ridge_fit(self, x, u, x_next, F, lo, hi, ridges=(0.0,)) -> list[np.ndarray]:
+        """Leaf models ``theta (n_feat, n)`` of ``x_next ~ F theta``, one per ridge in ``ridges``, from
+        pairs ``x, u, x_next`` in the fit region ``[lo, hi]`` (``F``: their raw features): the step
+        ``x_next - x`` fit by ridge regression on the features of the state normalised to the region
+        (every feature at most 1 there; penalty ``ridge`` x the features' mean squared norm), mapped
+        back to the raw features, which span the same functions. Why: a leaf's pairs can lie on a
+        sliver of it (a few trajectories through a large box); least squares then extrapolates wildly
+        in the directions they do not excite, and the ridge keeps those coefficients near zero (see the
+        module docstring's table)."""
         n = x.shape[1]
         mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
         Fn = features((x - mid) / half, u, self.x_degree, self.u_degree, self.x_quadratic)
-        lam = float(self.ridge_) * float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
-        theta_n = np.linalg.solve(Fn.T @ Fn + lam * np.eye(Fn.shape[1]), Fn.T @ (x_next - x))
         # the normalised features of generic points are a linear map of the raw ones: Fn = F T
         rng = np.random.default_rng(0)
         xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
@@ -331,9 +333,18 @@ class KDReachTube(AbstractModelFreeTube):
         T = np.linalg.lstsq(features(xs, us, self.x_degree, self.u_degree, self.x_quadratic),
                             features((xs - mid) / half, us, self.x_degree, self.u_degree, self.x_quadratic),
                             rcond=None)[0]
-        theta = T @ theta_n
-        theta[:n] += np.eye(n)  # the raw features begin with x
-        return theta
+        energy = float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
+        thetas = []
+        for ridge in ridges:
+            lam = float(ridge) * energy
+            if lam > 0:
+                theta_n = np.linalg.solve(Fn.T @ Fn + lam * np.eye(Fn.shape[1]), Fn.T @ (x_next - x))
+            else:  # least squares (minimum norm where the features are collinear, e.g. a constant input)
+                theta_n = np.linalg.lstsq(Fn, x_next - x, rcond=None)[0]
+            theta = T @ theta_n
+            theta[:n] += np.eye(n)  # the raw features begin with x
+            thetas.append(theta)
+        return thetas
 
     def _set_margins(self, held) -> None:
         L = self.partition_.n_leaves
