@@ -66,3 +66,26 @@ def test_round_trip_and_bad_input():
         kd_partition(np.zeros((0, 2)))
     single = kd_partition(x[:10], None, min_train=50)
     assert single.n_leaves == 1 and np.all(single.locate(x[:10]) == 0)
+
+
+def test_refined_leaves_tile_their_model_leaves_and_hold_enough_held_out_states():
+    x, held = _cloud(5)
+    coarse = kd_partition(x, held, min_train=300, min_held=20)
+    part = kd_partition(x, held, min_train=300, min_held=20, refine_held=40)
+    assert part.n_leaves > coarse.n_leaves
+    model = part.model_of
+    assert np.array_equal(np.unique(model), np.arange(coarse.n_leaves))
+    # every refined leaf lies in its model leaf, and the model leaves are the coarse partition's
+    m_lo = np.array([part.lo[model == c].min(axis=0) for c in range(coarse.n_leaves)])
+    m_hi = np.array([part.hi[model == c].max(axis=0) for c in range(coarse.n_leaves)])
+    assert np.array_equal(m_lo, coarse.lo) and np.array_equal(m_hi, coarse.hi)
+    assert np.array_equal(model[part.locate(x)], coarse.locate(x))
+    # still a tiling, each refined leaf with its held-out states
+    vol = np.prod(part.hi - part.lo, axis=1)
+    assert vol.sum() == pytest.approx(np.prod(part.root_hi - part.root_lo), rel=1e-9)
+    h_leaf = part.locate(held)
+    assert np.bincount(h_leaf[h_leaf >= 0], minlength=part.n_leaves).min() >= 20
+    refined = np.bincount(model) > 1
+    assert np.bincount(h_leaf[h_leaf >= 0], minlength=part.n_leaves)[refined[model]].min() >= 40
+    back = KDPartition.from_arrays(part.arrays())
+    assert np.array_equal(back.model_of, model) and np.array_equal(back.locate(held), h_leaf)

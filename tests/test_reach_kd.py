@@ -8,7 +8,6 @@ from koopman_uq.systems import FunctionSystem
 from koopman_uq.systems.base import simulate
 from koopman_uq.systems.datasets import random_dataset
 from koopman_uq.systems.signals import square_wave
-from koopman_uq.tubes.reach import features
 from koopman_uq.tubes.reach_kd import KDReachTube, _frame_bound, _quadratic_range
 
 
@@ -22,12 +21,20 @@ SYSTEM = FunctionSystem(_f, ("a", "b", "c"), ("u",), x0_box=(np.full(3, -1.0), n
                         input_box=(np.array([-1.0]), np.array([1.0])))
 
 
-@pytest.fixture(scope="module", params=[True, False], ids=["quadratic", "affine"])
+FORMS = {"quadratic in x and u": (True, True), "quadratic in x": (True, False), "affine": (False, False)}
+
+
+# the leaf models' forms; the first with its model leaves refined on the held-out states
+@pytest.fixture(scope="module", params=list(FORMS.values()), ids=list(FORMS))
 def fitted(request):
     train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
-    tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2,
-                       x_quadratic=request.param).fit(None, train, cal)
+    x_quadratic, xu_quadratic = request.param
+    tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2, x_quadratic=x_quadratic,
+                       xu_quadratic=xu_quadratic, refine_held=50 if xu_quadratic else 0)
+    tube.fit(None, train, cal)
+    if xu_quadratic:
+        assert tube.partition_.n_leaves > int(tube.partition_.model_of.max()) + 1  # refined
     return tube, train, cal
 
 
@@ -56,8 +63,7 @@ def test_sampled_leaf_dynamics_never_leave_the_reach_set(fitted):
         leaf = tube.partition_.locate(x)
         assert np.all(leaf >= 0)  # inside the reach set, which lies in the root
         # the leaf model by its definition: theta_c^T phi(x, u)
-        F = features(x, np.repeat(u[k][None], x.shape[0], axis=0), tube.x_degree, tube.u_degree,
-                     tube.x_quadratic)
+        F = tube._phi(x, np.repeat(u[k][None], x.shape[0], axis=0))
         y = rng.uniform(-1, 1, size=x.shape)
         y = np.where(rng.random(x.shape) < 0.3, np.sign(y), y)  # many residuals on the set's faces
         w = tube.offset_[leaf] + np.einsum("pij,pj->pi", tube.frame_[leaf], y * tube.widened_[leaf])
@@ -158,12 +164,12 @@ def test_cost_grows_gently_with_the_dimension():
 
 def test_a_fit_on_the_same_data_is_reused_for_another_model(fitted):
     tube, train, cal = fitted
-    again = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2,
-                        x_quadratic=tube.x_quadratic).fit("another model", train, cal)
+    options = dict(min_train=40, min_held=15, rebox_every=15, x_quadratic=tube.x_quadratic,
+                   xu_quadratic=tube.xu_quadratic, refine_held=tube.refine_held)
+    again = KDReachTube(order=2, **options).fit("another model", train, cal)
     assert np.array_equal(again.theta_, tube.theta_) and again.theta_ is not tube.theta_
     assert again.fit_time_s_ < tube.fit_time_s_
-    other = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=3,
-                        x_quadratic=tube.x_quadratic).fit(None, train, cal)
+    other = KDReachTube(order=3, **options).fit(None, train, cal)
     assert other._fingerprint() != tube._fingerprint()  # another option: another fit
 
 
@@ -233,16 +239,16 @@ def test_ridge_leaf_model_is_the_normalised_fit_in_raw_features():
     u = rng.uniform(-1, 1, (200, 1))
     x_next = x + 0.01 * np.stack([np.sin(x[:, 0]) + u[:, 0], x[:, 2] ** 2, -x[:, 0] * u[:, 0]], axis=1)
     x_next += 1e-6 * rng.normal(size=x_next.shape)
-    for quadratic in (True, False):
-        F = features(x, u, 1, 2, quadratic)
-        tube = KDReachTube(x_quadratic=quadratic)
+    for x_quadratic, xu_quadratic in FORMS.values():
+        tube = KDReachTube(x_quadratic=x_quadratic, xu_quadratic=xu_quadratic)
+        F = tube._phi(x, u)
         lsq, theta = tube._ridge_fit(x, u, x_next, F, lo, hi, (0.0, 1e-6))
         np.testing.assert_allclose(F @ lsq, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)
         mid, half = (lo + hi) / 2, (hi - lo) / 2
         xs = lo + (hi - lo) * rng.uniform(size=(500, 3))
         us = rng.uniform(-1, 1, (500, 1))
-        Fn = features((xs - mid) / half, us, 1, 2, quadratic)
-        Fr = features(xs, us, 1, 2, quadratic)
+        Fn = tube._phi((xs - mid) / half, us)
+        Fr = tube._phi(xs, us)
         # the raw model equals x + (normalised model) at any point of the region
         theta_n = np.linalg.lstsq(Fn, Fr @ theta - xs, rcond=None)[0]
         np.testing.assert_allclose(Fn @ theta_n + xs, Fr @ theta, atol=1e-9)
@@ -259,7 +265,27 @@ def test_least_squares_leaf_model_takes_collinear_features():
     x = rng.uniform(-1, 1, (120, 3))
     u = np.full((120, 1), 0.5)
     x_next = x + 0.01 * np.stack([x[:, 1], -x[:, 0], x[:, 0] * x[:, 2]], axis=1) + 0.01 * u
-    F = features(x, u, 1, 2, True)
-    (theta,) = KDReachTube()._ridge_fit(x, u, x_next, F, lo, hi, (0.0,))
+    tube = KDReachTube()
+    F = tube._phi(x, u)
+    (theta,) = tube._ridge_fit(x, u, x_next, F, lo, hi, (0.0,))
     assert np.all(np.isfinite(theta))
     np.testing.assert_allclose(F @ theta, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)
+
+
+def test_model_share_moves_whole_calibration_trajectories_into_the_fit():
+    """model_share: that share of the calibration trajectories joins the fit (thinned to at most as many
+    pairs as the training ones), the margins are validated on the other trajectories alone."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=40, n_steps=30, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=30, dt=0.02)
+    tube = KDReachTube(model_share=0.5)
+    fit, held = tube._fit_and_margin_pairs(train, cal)
+    n_train, n_extra, n_traj = tube.model_pairs_
+    assert n_traj == 50 and n_train == 40 * 30 and 0 < n_extra <= n_train
+    assert len(fit) == n_train + n_extra and len(held) == 50 * 30
+    joined = {row.tobytes() for row in fit.x[n_train:]}
+    assert not joined & {row.tobytes() for row in held.x}  # no margin pair was fit on
+    assert joined <= {row.tobytes() for row in cal.pairs().x}
+    fit0, held0 = KDReachTube()._fit_and_margin_pairs(train, cal)
+    assert len(fit0) == n_train and len(held0) == 100 * 30
+    with pytest.raises(ConfigError, match="model_share"):
+        KDReachTube(model_share=1.0)._fit_and_margin_pairs(train, cal)

@@ -8,6 +8,11 @@ tile the root: half-open boxes ``[lo, hi)`` (closed on the root's upper faces), 
 root lies in exactly one leaf. Dense regions get small leaves and sparse ones large leaves, so the
 number of leaves is about ``min(n_train / min_train, n_held / min_held)`` whatever the dimension
 (a uniform grid needs ``(range / h)^n`` cells for the same resolution).
+
+With ``refine_held``, a leaf of that tree (a *model leaf*: one model is fit on its training states) is
+split further at the median of its held-out states, as long as both halves keep ``refine_held`` of
+them: the finer leaves share their model leaf's model, but each gets its own margin, so a region the
+held-out states visit far from the training states does not widen the whole model leaf.
 """
 
 from __future__ import annotations
@@ -33,6 +38,12 @@ class KDPartition:
     split_value: np.ndarray
     left: np.ndarray
     right: np.ndarray
+    model: np.ndarray | None = None  # (L,) model leaf of every leaf (None: every leaf is its own)
+
+    @property
+    def model_of(self) -> np.ndarray:
+        """``(L,)`` the model leaf of every leaf (`kd_partition`'s ``refine_held``)."""
+        return np.arange(self.n_leaves) if self.model is None else self.model
 
     @property
     def n_leaves(self) -> int:
@@ -98,21 +109,22 @@ class KDPartition:
     def arrays(self) -> dict[str, np.ndarray]:
         return {"lo": self.lo, "hi": self.hi, "split_dim": self.split_dim.astype(float),
                 "split_value": self.split_value, "left": self.left.astype(float),
-                "right": self.right.astype(float)}
+                "right": self.right.astype(float), "model": self.model_of.astype(float)}
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> KDPartition:
-        ints = {k: np.asarray(arrays[k]).astype(np.int64) for k in ("split_dim", "left", "right")}
+        ints = {k: np.asarray(arrays[k]).astype(np.int64) for k in ("split_dim", "left", "right", "model")
+                if k in arrays}  # partitions saved before refine_held have no "model"
         return cls(lo=np.asarray(arrays["lo"], dtype=float), hi=np.asarray(arrays["hi"], dtype=float),
                    split_value=np.asarray(arrays["split_value"], dtype=float), **ints)
 
 
 def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_train: int = 100,
-                 min_held: int = 30) -> KDPartition:
+                 min_held: int = 30, refine_held: int = 0) -> KDPartition:
     """Partition the bounding box of ``x_train (P, n)`` (see the module docstring).
 
     ``x_held (Q, n)`` are held-out states (None or empty: only ``min_train`` constrains the splits);
-    held-out states outside the root are ignored.
+    held-out states outside the root are ignored. ``refine_held > 0``: model leaves refined on them.
     """
     x_train = np.asarray(x_train, dtype=float)
     if x_train.ndim != 2 or x_train.shape[0] < 1:
@@ -126,11 +138,11 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
     need_held = int(min_held) if held.shape[0] else 0
     leaves_lo, leaves_hi = [], []
-    split_dim, split_value, left, right = [], [], [], []
+    split_dim, split_value, left, right, model = [], [], [], [], []
 
-    def build(ti: np.ndarray, hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
-        """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""
-        pts = x_train[ti]
+    def split(pts: np.ndarray, ok, lo: np.ndarray, hi: np.ndarray):
+        """The first cut at the median of ``pts`` along their widest coordinates for which
+        ``ok(below)`` holds: (dimension, value, below, left box's hi, right box's lo), or None."""
         width = (pts.max(axis=0) - pts.min(axis=0)) / extent
         for d in np.argsort(-width, kind="stable"):
             if width[d] <= 0:
@@ -138,26 +150,62 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
             s = float(np.median(pts[:, d]))
             if s <= pts[:, d].min():  # many equal values: split just above the smallest
                 s = float(np.min(pts[pts[:, d] > pts[:, d].min(), d]))
-            below = pts[:, d] < s
-            hb = held[hi_idx, d] < s
-            if (min(below.sum(), (~below).sum()) >= int(min_train)
-                    and min(hb.sum(), (~hb).sum()) >= need_held):
-                node = len(split_dim)
-                split_dim.append(int(d))
-                split_value.append(s)
-                left.append(0)
-                right.append(0)
+            if ok(d, s):
                 lhi, rlo = hi.copy(), lo.copy()
                 lhi[d], rlo[d] = s, s
-                left[node] = build(ti[below], hi_idx[hb], lo, lhi)
-                right[node] = build(ti[~below], hi_idx[~hb], rlo, hi)
-                return node
-        leaves_lo.append(lo)
-        leaves_hi.append(hi)
-        return -len(leaves_lo)
+                return int(d), s, lhi, rlo
+        return None
 
+    def node_of(d: int, s: float) -> int:
+        split_dim.append(d)
+        split_value.append(s)
+        left.append(0)
+        right.append(0)
+        return len(split_dim) - 1
+
+    def refine(hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray, m: int) -> int:
+        """Subtree of model leaf ``m`` over [lo, hi), split on its held-out states."""
+        pts = held[hi_idx]
+        cut = None
+        if int(refine_held) > 0 and pts.shape[0] >= 2 * int(refine_held):
+            def ok(d, s):
+                below = pts[:, d] < s
+                return min(below.sum(), (~below).sum()) >= int(refine_held)
+            cut = split(pts, ok, lo, hi)
+        if cut is None:
+            leaves_lo.append(lo)
+            leaves_hi.append(hi)
+            model.append(m)
+            return -len(leaves_lo)
+        d, s, lhi, rlo = cut
+        node = node_of(d, s)
+        below = pts[:, d] < s
+        left[node] = refine(hi_idx[below], lo, lhi, m)
+        right[node] = refine(hi_idx[~below], rlo, hi, m)
+        return node
+
+    def build(ti: np.ndarray, hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+        """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""
+        pts = x_train[ti]
+
+        def ok(d, s):
+            below, hb = pts[:, d] < s, held[hi_idx, d] < s
+            return (min(below.sum(), (~below).sum()) >= int(min_train)
+                    and min(hb.sum(), (~hb).sum()) >= need_held)
+        cut = split(pts, ok, lo, hi)
+        if cut is None:  # a model leaf
+            models.append(len(models))
+            return refine(hi_idx, lo, hi, models[-1])
+        d, s, lhi, rlo = cut
+        node = node_of(d, s)
+        below, hb = pts[:, d] < s, held[hi_idx, d] < s
+        left[node] = build(ti[below], hi_idx[hb], lo, lhi)
+        right[node] = build(ti[~below], hi_idx[~hb], rlo, hi)
+        return node
+
+    models: list[int] = []  # the model leaves so far
     build(np.arange(x_train.shape[0]), np.arange(held.shape[0]), root_lo.copy(), root_hi.copy())
-    return KDPartition(lo=np.array(leaves_lo), hi=np.array(leaves_hi),
+    return KDPartition(model=np.array(model, dtype=np.int64), lo=np.array(leaves_lo), hi=np.array(leaves_hi),
                        split_dim=np.array(split_dim, dtype=np.int64),
                        split_value=np.array(split_value, dtype=float),
                        left=np.array(left, dtype=np.int64), right=np.array(right, dtype=np.int64))

@@ -95,11 +95,12 @@ def piecewise_prediction(model, x_true: np.ndarray, u: np.ndarray, every: int) -
 
 
 def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2,
-             x_quadratic: bool = False) -> np.ndarray:
+             x_quadratic: bool = False, xu_quadratic: bool = False) -> np.ndarray:
     """``phi(x, u) = [x, x (x) u, .., x (x) u^dx, u, .., u^du, 1]`` (powers elementwise per input),
     affine in x for a fixed u; with ``x_quadratic`` followed by the products ``x_i x_j`` (i <= j, in
-    the order of ``numpy.triu_indices(n)``). ``x (P, n)``, ``u (P, m)``; returns
-    ``(P, n (1 + m dx) + m du + 1 [+ n (n + 1) / 2])``."""
+    the order of ``numpy.triu_indices(n)``), and with ``xu_quadratic`` too by their products with every
+    input, ``x_i x_j u_k`` (column ``pair * m + k``). ``x (P, n)``, ``u (P, m)``; returns
+    ``(P, n (1 + m dx) + m du + 1 [+ n (n + 1) / 2 [x (1 + m)]])``."""
     P = x.shape[0]
     cols = [x]
     for j in range(1, int(x_degree) + 1):
@@ -109,7 +110,10 @@ def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2,
     cols.append(np.ones((P, 1)))
     if x_quadratic:
         i, j = np.triu_indices(x.shape[1])
-        cols.append(x[:, i] * x[:, j])
+        xx = x[:, i] * x[:, j]
+        cols.append(xx)
+        if xu_quadratic:
+            cols.append((xx[:, :, None] * u[:, None, :]).reshape(P, -1))
     return np.concatenate(cols, axis=1)
 
 

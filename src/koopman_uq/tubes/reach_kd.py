@@ -2,13 +2,15 @@
 
 Partition: a k-d tree over the training states (`koopman_uq.tubes.partition`): every leaf holds at
 least ``min_train`` training pairs and ``train_per_feature`` per feature of its model, and ``min_held``
-held-out pairs, so the number of leaves follows the
-data (about ``pairs / min_train``), not ``(range / h)^n`` like a grid. In every leaf c a one-step
-model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``, ``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]``
-(for a known input ``f_c(x) = M_c x + v_c + (x^T H_co x)_o``, quadratic in x; ``x_quadratic=False``
-drops the products: affine), is fit on the training pairs in the leaf grown by ``pool`` x its width
-on every side (the step ``x+ - x``, by ridge regression on features normalised to that region:
-`KDReachTube._ridge_fit`). Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
+held-out pairs, so the number of leaves follows the data (about ``pairs / min_train``), not
+``(range / h)^n`` like a grid. In every leaf c a one-step model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``,
+``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]`` (for a known input ``f_c(x) = M_c x + v_c +
+(x^T H_co x)_o``, quadratic in x; ``xu_quadratic`` adds ``x_i x_j u_k``, so that ``H_c`` depends on u
+too; ``x_quadratic=False`` drops the products: affine), is fit on the training pairs in the leaf
+grown by ``pool`` x its width on every side (the step ``x+ - x``, by ridge regression on features
+normalised to that region: `KDReachTube._ridge_fit`). With ``refine_held`` the leaves of that tree
+(model leaves) are split further on the held-out states: below, "leaf" is such a finer leaf, and its
+model and residual box are its model leaf's. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
 a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest) and
 ``m_c`` the leaf's margin.
@@ -115,6 +117,26 @@ give the same leaves: median splits halve the counts)     2.0 / 1.03-2.0 / 1.02-
 margins of leaves with >= `reliable` held-out pairs       unicycle 0.5-2.0 s (2 of 5 tests >= 1 s
 without the base (floor 0.05 / safety x the median of     more) but check violations x2-3 (44 of
 the judged leaves' needs)                                 39 328; cart-pole 24, Lorenz 16): dropped
+horizontal two-link arm (CLI flow, 5 tests; check         before: 0.03-0.33 s, 0 / 0 violated.
+violations on 200 mix / 100 square-wave trajectories)     Leaf residuals with x_i x_j u_k (in-leaf
+                                                          max, 4 leaves): 7-20x smaller. Margins set
+                                                          to the tests' own needs (an oracle): 1.0-
+                                                          2.0 s, so the models suffice; the fitted
+                                                          margins are 15-180 where the tests need
+                                                          <= 4: the held-out pairs far (> 5% of
+                                                          the range) from any training state need
+                                                          up to 19, near ones <= 3.7
+xu_quadratic                                              0.03-0.29 s, 0 / 0
+margins widened alike on every axis (a_i + 2 m max a),    picked by the box score, 0.04-0.14 s:
+chosen against (1 + 2 m) a_i by the box score             dropped
+xu_quadratic, refine_held 300 / 1000                      0.05-0.39 s, 4 / 0 / 0.15-0.44 s, 0 / 0
+xu_quadratic, model_share 0.5 (without / with refine     0.14-0.25 s, 2 / 0 / 0.43-0.61 s, 1 / 0
+1000)                                                     (certify 188 s / 183 s)
+xu_quadratic + refine_held 1000 on the other systems      unicycle 2.0 s on all 5 (default: 1.63-
+of the flow                                               2.0), 0 / 0; CSTR 2.0 s, 11 / 0; coupled
+                                                          Duffing 2.0 s, 24 / 35 (default 0 / 14):
+                                                          more check violations, and not run on the
+                                                          reproduction: options, not the default
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
@@ -201,6 +223,18 @@ class KDReachTube(AbstractModelFreeTube):
         Ridge penalty of the leaf models, relative to the mean squared norm of their normalised
         features (`_ridge_fit`; 0: least squares); "auto": 0 or 1e-6, whichever (with the pool) gives
         the smaller validated boxes on the held-out data.
+    xu_quadratic : bool
+        With ``x_quadratic``: the quadratic forms depend on the input too (the products ``x_i x_j u_k``
+        added; ``H(u) = H_0 + sum_k u_k H_k`` at every step), e.g. an arm's inverse inertia times its
+        torque, which varies with the configuration.
+    refine_held : int
+        Model leaves are split further on the held-out states while both halves keep this many
+        (`koopman_uq.tubes.partition.kd_partition`): the finer leaves share their model leaf's model
+        and residual box, each with its own margin (0: none).
+    model_share : float
+        Share of the calibration trajectories whose pairs join the training pairs (at most as many)
+        for the partition, the leaf models and their residual boxes; the margins are validated on the
+        rest alone (0: models on the training pairs only).
     """
 
     name = "reach-kd"
@@ -213,7 +247,8 @@ class KDReachTube(AbstractModelFreeTube):
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
-                 ridge: float | str = "auto", train_per_feature: float = 7.0):
+                 ridge: float | str = "auto", train_per_feature: float = 7.0, xu_quadratic: bool = False,
+                 refine_held: int = 0, model_share: float = 0.0):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -232,6 +267,9 @@ class KDReachTube(AbstractModelFreeTube):
         self.max_pairs = max_pairs
         self.ridge = ridge
         self.train_per_feature = train_per_feature
+        self.xu_quadratic = xu_quadratic
+        self.refine_held = refine_held
+        self.model_share = model_share
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -249,17 +287,17 @@ class KDReachTube(AbstractModelFreeTube):
     def _fit(self, train, calibration) -> None:
         if int(self.rebox_every) < 1:
             raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
-        p = train.pairs()
-        held = calibration.pairs() if calibration is not None else None
         n, m = train.n_states, train.n_inputs
-        if held is not None and held.x.shape[1] != n:
-            raise DimensionError(f"calibration has {held.x.shape[1]} states, train {n}")
+        if calibration is not None and calibration.n_states != n:
+            raise DimensionError(f"calibration has {calibration.n_states} states, train {n}")
+        p, held = self._fit_and_margin_pairs(train, calibration)
         self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
-        F = features(p.x, p.u, self.x_degree, self.u_degree, self.x_quadratic)
+        F = self._phi(p.x, p.u)
         n_feat = F.shape[1]
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
-        self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held))
+        self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
+                                       int(self.refine_held) if use_held else 0)
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
@@ -285,6 +323,32 @@ class KDReachTube(AbstractModelFreeTube):
                                     "held-out pairs")
         self._prepare()
 
+    def _fit_and_margin_pairs(self, train, calibration):
+        """The pairs the partition and the leaf models are fit on, and those that validate the margins
+        (None without calibration data). With ``model_share > 0`` and margins to validate, that share
+        of the calibration trajectories (evenly spread over them) joins the training pairs, thinned to
+        at most as many as those; the margins are validated on the other trajectories alone."""
+        p = train.pairs()
+        if calibration is None:
+            return p, None
+        share = float(self.model_share)
+        if not 0 <= share < 1:
+            raise ConfigError(f"model_share must be in [0, 1), got {self.model_share}")
+        nt = calibration.n_trajectories
+        j = np.arange(nt)
+        into = np.floor((j + 1) * share) > np.floor(j * share)
+        if self.margin != "auto" or not into.any() or into.all():
+            return p, calibration.pairs()
+        extra = calibration.subset(into).pairs()
+        nt_train = int(p.trajectory.max()) + 1
+        stride = max(1, int(np.ceil(len(extra) / len(p))))
+        keep = slice(None, None, stride)
+        joined = type(p)(**{k: np.concatenate([getattr(p, k), getattr(extra, k)[keep]])
+                            for k in ("x", "u", "x_next", "step")},
+                         trajectory=np.concatenate([p.trajectory, extra.trajectory[keep] + nt_train]))
+        self.model_pairs_ = (len(p), len(extra.x[keep]), int(into.sum()))
+        return joined, calibration.subset(~into).pairs()
+
     def _leaf_models(self, p, F, pool: float, ridges=(0.0,)) -> list[tuple]:
         """Per ridge in ``ridges``, per leaf: the model ``theta (L, n_feat, n)`` and its residual box
         (offsets ``(L, n)``, frames ``(L, n, n)``, half-widths ``(L, n)``), both from the training pairs
@@ -293,14 +357,19 @@ class KDReachTube(AbstractModelFreeTube):
         part = self.partition_
         n = p.x.shape[1]
         leaf = part.locate(p.x)
-        L = part.n_leaves
-        out = [(np.zeros((L, F.shape[1], n)), np.zeros((L, n)), np.zeros((L, n, n)), np.zeros((L, n)))
+        model_of = part.model_of
+        L, Lm = part.n_leaves, int(model_of.max()) + 1
+        # a model leaf's box: the union of its (refined) leaves
+        m_lo, m_hi = np.full((Lm, n), np.inf), np.full((Lm, n), -np.inf)
+        np.minimum.at(m_lo, model_of, part.lo)
+        np.maximum.at(m_hi, model_of, part.hi)
+        out = [(np.zeros((Lm, F.shape[1], n)), np.zeros((Lm, n)), np.zeros((Lm, n, n)), np.zeros((Lm, n)))
                for _ in ridges]
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(L + 1))
-        for c in range(L):
-            grow = pool * (part.hi[c] - part.lo[c])
-            g_lo, g_hi = part.lo[c] - grow, part.hi[c] + grow
+        for c in range(Lm):
+            grow = pool * (m_hi[c] - m_lo[c])
+            g_lo, g_hi = m_lo[c] - grow, m_hi[c] + grow
             cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
             idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
             fits = self._ridge_fit(p.x[idx], p.u[idx], p.x_next[idx], F[idx], g_lo, g_hi, ridges)
@@ -312,7 +381,7 @@ class KDReachTube(AbstractModelFreeTube):
                 lo, hi = y.min(axis=0), y.max(axis=0)
                 offset[c] = frame[c] @ ((lo + hi) / 2)
                 half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
-        return out
+        return [tuple(a[model_of] for a in models) for models in out]  # per leaf: its model leaf's
 
     def _ridge_fit(self, x, u, x_next, F, lo, hi, ridges=(0.0,)) -> list[np.ndarray]:
         """Leaf models ``theta (n_feat, n)`` of ``x_next ~ F theta``, one per ridge in ``ridges``, from
@@ -325,14 +394,12 @@ class KDReachTube(AbstractModelFreeTube):
         module docstring's table)."""
         n = x.shape[1]
         mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
-        Fn = features((x - mid) / half, u, self.x_degree, self.u_degree, self.x_quadratic)
+        Fn = self._phi((x - mid) / half, u)
         # the normalised features of generic points are a linear map of the raw ones: Fn = F T
         rng = np.random.default_rng(0)
         xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
         us = rng.uniform(-1, 1, (xs.shape[0], u.shape[1])) * (np.abs(u).max(axis=0) + 1)
-        T = np.linalg.lstsq(features(xs, us, self.x_degree, self.u_degree, self.x_quadratic),
-                            features((xs - mid) / half, us, self.x_degree, self.u_degree, self.x_quadratic),
-                            rcond=None)[0]
+        T = np.linalg.lstsq(self._phi(xs, us), self._phi((xs - mid) / half, us), rcond=None)[0]
         energy = float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
         thetas = []
         for ridge in ridges:
@@ -345,6 +412,11 @@ class KDReachTube(AbstractModelFreeTube):
             theta[:n] += np.eye(n)  # the raw features begin with x
             thetas.append(theta)
         return thetas
+
+    def _phi(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The leaf models' features of pairs ``x (P, n)``, ``u (P, m)``."""
+        return features(x, u, self.x_degree, self.u_degree, self.x_quadratic,
+                        self.x_quadratic and self.xu_quadratic)
 
     def _set_margins(self, held) -> None:
         L = self.partition_.n_leaves
@@ -411,7 +483,7 @@ class KDReachTube(AbstractModelFreeTube):
         y = np.full(x.shape, np.nan)
         rows = np.flatnonzero(ok)
         rows = rows[np.argsort(leaf[rows], kind="stable")]
-        F = features(x[rows], u[rows], self.x_degree, self.u_degree, self.x_quadratic)
+        F = self._phi(x[rows], u[rows])
         cuts = np.searchsorted(leaf[rows], np.arange(self.partition_.n_leaves + 1))
         # per leaf, not by gathering theta_ per pair: (pairs, features, n) would not fit in memory
         for c in np.flatnonzero(np.diff(cuts)):
@@ -426,8 +498,20 @@ class KDReachTube(AbstractModelFreeTube):
         self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
         n, m = self.n_states_, self.n_inputs_
         self._n_linear = n * (1 + m * int(self.x_degree)) + m * int(self.u_degree) + 1
-        self.quad_ = _quadratic_forms(self.theta_[:, self._n_linear:], n) if self.x_quadratic else None
+        n_pairs = n * (n + 1) // 2
+        quad = self.theta_[:, self._n_linear:self._n_linear + n_pairs]
+        self.quad_ = _quadratic_forms(quad, n) if self.x_quadratic else None
+        # with xu_quadratic the forms depend on the input: H(u) = H_0 + sum_k u_k H_k (`_quad_at`)
+        self.quad_u_ = (self.theta_[:, self._n_linear + n_pairs:].reshape(-1, n_pairs, m, n)
+                        if self.x_quadratic and self.xu_quadratic else None)
         self._fp = None
+
+    def _quad_at(self, u_k: np.ndarray) -> np.ndarray | None:
+        """The leaves' quadratic forms ``(L, n, n, n)`` at the input ``u_k (m,)`` (None: affine models)."""
+        if self.quad_u_ is None:
+            return self.quad_
+        quad = self.theta_[:, self._n_linear:self._n_linear + self.quad_u_.shape[1]]
+        return _quadratic_forms(quad + np.einsum("cpkb,k->cpb", self.quad_u_, u_k), self.n_states_)
 
     def _check(self):
         if not hasattr(self, "theta_"):
@@ -523,7 +607,7 @@ class KDReachTube(AbstractModelFreeTube):
         ref = np.where(ref >= 0, ref, li[starts])  # a centre outside the root by rounding
         Q = self.frame_[ref]  # (K, n, n)
         QpT = np.swapaxes(Q, 1, 2)[ki]
-        H = self.quad_  # (L, n, n, n) or None
+        H = self._quad_at(u_k)  # (L, n, n, n) or None
         # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t (expanded at the box's middle)
         # and over the zonotope (expanded at its centre), per pair; the tighter of the two is kept
         dM, dv = M_all[li] - M_all[ref][ki], v_all[li] - v_all[ref][ki]
@@ -639,7 +723,8 @@ class KDReachTube(AbstractModelFreeTube):
     @classmethod
     def from_state(cls, meta, arrays):
         # options added later: their defaults, except the model's form (older tubes are affine in x)
-        obj = cls(**{"x_quadratic": False, "ridge": 0.0, **{k: meta[k] for k in _OPTIONS if k in meta}})
+        obj = cls(**{"x_quadratic": False, "ridge": 0.0,
+                     **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
@@ -655,7 +740,8 @@ class KDReachTube(AbstractModelFreeTube):
 
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
-            "max_pairs", "ridge", "train_per_feature")
+            "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
+            "model_share")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
