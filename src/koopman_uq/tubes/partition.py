@@ -141,8 +141,9 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     split_dim, split_value, left, right, model = [], [], [], [], []
 
     def split(pts: np.ndarray, ok, lo: np.ndarray, hi: np.ndarray):
-        """The first cut at the median of ``pts`` along their widest coordinates for which
-        ``ok(below)`` holds: (dimension, value, below, left box's hi, right box's lo), or None."""
+        """The first cut at the median of ``pts`` along their widest coordinates (relative to the
+        root) for which ``ok(dimension, value)`` holds: (dimension, value, the left box's hi, the right
+        box's lo), or None."""
         width = (pts.max(axis=0) - pts.min(axis=0)) / extent
         for d in np.argsort(-width, kind="stable"):
             if width[d] <= 0:
