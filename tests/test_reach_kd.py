@@ -279,9 +279,9 @@ def test_model_share_moves_whole_calibration_trajectories_into_the_fit():
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=30, dt=0.02)
     tube = KDReachTube(model_share=0.5)
     fit, held = tube._fit_and_margin_pairs(train, cal)
-    n_train, n_extra, n_traj = tube.model_pairs_
-    assert n_traj == 50 and n_train == 40 * 30 and 0 < n_extra <= n_train
-    assert len(fit) == n_train + n_extra and len(held) == 50 * 30
+    n_train = 40 * 30
+    assert np.array_equal(fit.x[:n_train], train.pairs().x)
+    assert 0 < len(fit) - n_train <= n_train and len(held) == 50 * 30  # 50 of the 100 trajectories
     joined = {row.tobytes() for row in fit.x[n_train:]}
     assert not joined & {row.tobytes() for row in held.x}  # no margin pair was fit on
     assert joined <= {row.tobytes() for row in cal.pairs().x}

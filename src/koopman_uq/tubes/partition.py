@@ -194,9 +194,8 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
             return (min(below.sum(), (~below).sum()) >= int(min_train)
                     and min(hb.sum(), (~hb).sum()) >= need_held)
         cut = split(pts, ok, lo, hi)
-        if cut is None:  # a model leaf
-            models.append(len(models))
-            return refine(hi_idx, lo, hi, models[-1])
+        if cut is None:  # a model leaf: the next index (leaves are appended in order)
+            return refine(hi_idx, lo, hi, model[-1] + 1 if model else 0)
         d, s, lhi, rlo = cut
         node = node_of(d, s)
         below, hb = pts[:, d] < s, held[hi_idx, d] < s
@@ -204,7 +203,6 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         right[node] = build(ti[~below], hi_idx[~hb], rlo, hi)
         return node
 
-    models: list[int] = []  # the model leaves so far
     build(np.arange(x_train.shape[0]), np.arange(held.shape[0]), root_lo.copy(), root_hi.copy())
     return KDPartition(model=np.array(model, dtype=np.int64), lo=np.array(leaves_lo), hi=np.array(leaves_hi),
                        split_dim=np.array(split_dim, dtype=np.int64),

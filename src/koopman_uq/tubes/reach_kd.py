@@ -328,25 +328,23 @@ class KDReachTube(AbstractModelFreeTube):
         (None without calibration data). With ``model_share > 0`` and margins to validate, that share
         of the calibration trajectories (evenly spread over them) joins the training pairs, thinned to
         at most as many as those; the margins are validated on the other trajectories alone."""
-        p = train.pairs()
-        if calibration is None:
-            return p, None
         share = float(self.model_share)
         if not 0 <= share < 1:
             raise ConfigError(f"model_share must be in [0, 1), got {self.model_share}")
+        p = train.pairs()
+        if calibration is None:
+            return p, None
         nt = calibration.n_trajectories
         j = np.arange(nt)
         into = np.floor((j + 1) * share) > np.floor(j * share)
         if self.margin != "auto" or not into.any() or into.all():
             return p, calibration.pairs()
         extra = calibration.subset(into).pairs()
-        nt_train = int(p.trajectory.max()) + 1
-        stride = max(1, int(np.ceil(len(extra) / len(p))))
-        keep = slice(None, None, stride)
+        keep = slice(None, None, max(1, int(np.ceil(len(extra) / len(p)))))
+        extra_traj = extra.trajectory[keep] + train.n_trajectories  # numbered after the training ones
         joined = type(p)(**{k: np.concatenate([getattr(p, k), getattr(extra, k)[keep]])
                             for k in ("x", "u", "x_next", "step")},
-                         trajectory=np.concatenate([p.trajectory, extra.trajectory[keep] + nt_train]))
-        self.model_pairs_ = (len(p), len(extra.x[keep]), int(into.sum()))
+                         trajectory=np.concatenate([p.trajectory, extra_traj]))
         return joined, calibration.subset(~into).pairs()
 
     def _leaf_models(self, p, F, pool: float, ridges=(0.0,)) -> list[tuple]:
@@ -501,17 +499,17 @@ class KDReachTube(AbstractModelFreeTube):
         n_pairs = n * (n + 1) // 2
         quad = self.theta_[:, self._n_linear:self._n_linear + n_pairs]
         self.quad_ = _quadratic_forms(quad, n) if self.x_quadratic else None
-        # with xu_quadratic the forms depend on the input: H(u) = H_0 + sum_k u_k H_k (`_quad_at`)
-        self.quad_u_ = (self.theta_[:, self._n_linear + n_pairs:].reshape(-1, n_pairs, m, n)
-                        if self.x_quadratic and self.xu_quadratic else None)
+        # with xu_quadratic the forms depend on the input: H(u) = H_0 + sum_k u_k H_k (`_quad_at`); the
+        # forms are linear in their coefficients, so the H_k are built once here, (L, n, n, n, m)
+        self.quad_u_ = None
+        if self.x_quadratic and self.xu_quadratic:
+            coef = self.theta_[:, self._n_linear + n_pairs:].reshape(-1, n_pairs, m, n)
+            self.quad_u_ = np.stack([_quadratic_forms(coef[:, :, k], n) for k in range(m)], axis=-1)
         self._fp = None
 
     def _quad_at(self, u_k: np.ndarray) -> np.ndarray | None:
         """The leaves' quadratic forms ``(L, n, n, n)`` at the input ``u_k (m,)`` (None: affine models)."""
-        if self.quad_u_ is None:
-            return self.quad_
-        quad = self.theta_[:, self._n_linear:self._n_linear + self.quad_u_.shape[1]]
-        return _quadratic_forms(quad + np.einsum("cpkb,k->cpb", self.quad_u_, u_k), self.n_states_)
+        return self.quad_ if self.quad_u_ is None else self.quad_ + self.quad_u_ @ u_k
 
     def _check(self):
         if not hasattr(self, "theta_"):
@@ -723,8 +721,7 @@ class KDReachTube(AbstractModelFreeTube):
     @classmethod
     def from_state(cls, meta, arrays):
         # options added later: their defaults, except the model's form (older tubes are affine in x)
-        obj = cls(**{"x_quadratic": False, "ridge": 0.0,
-                     **{k: meta[k] for k in _OPTIONS if k in meta}})
+        obj = cls(**{"x_quadratic": False, "ridge": 0.0, **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
