@@ -24,14 +24,16 @@ SYSTEM = FunctionSystem(_f, ("a", "b", "c"), ("u",), x0_box=(np.full(3, -1.0), n
 FORMS = {"quadratic in x and u": (True, True), "quadratic in x": (True, False), "affine": (False, False)}
 
 
-# the leaf models' forms; the first with its model leaves refined on the held-out states
+# the leaf models' forms; the first with its model leaves refined on the held-out states and margins
+# per axis
 @pytest.fixture(scope="module", params=list(FORMS.values()), ids=list(FORMS))
 def fitted(request):
     train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
     x_quadratic, xu_quadratic = request.param
     tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2, x_quadratic=x_quadratic,
-                       xu_quadratic=xu_quadratic, refine_held=50 if xu_quadratic else 0)
+                       xu_quadratic=xu_quadratic, refine_held=50 if xu_quadratic else 0,
+                       axis_margins=xu_quadratic)
     tube.fit(None, train, cal)
     if xu_quadratic:
         assert tube.partition_.n_leaves > int(tube.partition_.model_of.max()) + 1  # refined
@@ -165,7 +167,8 @@ def test_cost_grows_gently_with_the_dimension():
 def test_a_fit_on_the_same_data_is_reused_for_another_model(fitted):
     tube, train, cal = fitted
     options = dict(min_train=40, min_held=15, rebox_every=15, x_quadratic=tube.x_quadratic,
-                   xu_quadratic=tube.xu_quadratic, refine_held=tube.refine_held)
+                   xu_quadratic=tube.xu_quadratic, refine_held=tube.refine_held,
+                   axis_margins=tube.axis_margins)
     again = KDReachTube(order=2, **options).fit("another model", train, cal)
     assert np.array_equal(again.theta_, tube.theta_) and again.theta_ is not tube.theta_
     assert again.fit_time_s_ < tube.fit_time_s_
@@ -289,3 +292,22 @@ def test_model_share_moves_whole_calibration_trajectories_into_the_fit():
     assert len(fit0) == n_train and len(held0) == 100 * 30
     with pytest.raises(ConfigError, match="model_share"):
         KDReachTube(model_share=1.0)._fit_and_margin_pairs(train, cal)
+
+
+def test_axis_margins_are_at_most_the_leaf_margins_and_validated():
+    """A margin per axis of a leaf's frame is never larger than the leaf's one margin (its worst axis),
+    somewhere smaller, and still clean on the held-out pairs it was chosen on; the assumption names
+    them."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0)
+    one = KDReachTube(**opts).fit(None, train, cal)
+    axes = KDReachTube(axis_margins=True, **opts).fit(None, train, cal)
+    assert one.leaf_margin_.shape == (one.partition_.n_leaves,)
+    assert axes.leaf_margin_.shape == (one.partition_.n_leaves, 3)
+    assert np.all(axes.leaf_margin_ <= one.leaf_margin_[:, None])
+    assert np.any(axes.leaf_margin_ < one.leaf_margin_[:, None])
+    assert np.all(axes.widened_ <= one.widened_)
+    checks = [axes.check_assumption(None, cal.x[i], cal.u[i]) for i in range(cal.n_trajectories)]
+    assert sum(c.n_violations for c in checks) == 0
+    assert "m_ci" in axes.assumption and "m_ci" not in one.assumption

@@ -137,6 +137,39 @@ of the flow                                               2.0), 0 / 0; CSTR 2.0 
                                                           Duffing 2.0 s, 24 / 35 (default 0 / 14):
                                                           more check violations, and not run on the
                                                           reproduction: options, not the default
+margins per axis of the leaf's frame (axis_margins;      default 0.05-0.35 s, 6 / 0; xu_quadratic
+horizontal arm: the large needs sit on the velocity       0.31-0.65 s, 0 / 0; + refine_held 1000
+axes, the position axes need 0 but were widened alike)    0.36-0.94 s, 0 / 0 (the best so far; tests
+                                                          1-3 end where the set leaves the data's
+                                                          box). Alone on the other systems: the
+                                                          same horizons (unicycle 1.65-2.0 s), check
+                                                          violations CSTR 10 / 0 (default 8 / 0),
+                                                          Roessler 17 / 27 (same), drone 0 / 52 (0 /
+                                                          76), coupled Duffing 16 / 30 (0 / 14); Van
+                                                          der Pol (CLI flow, paper test) 7.0 s, 4 of
+                                                          139 957 fresh steps (default 1): option
+the same with refine_held 1000 and xu_quadratic on the   all 2.0 s as the default (unicycle 2.0 s
+other systems                                             on all 5), violations unicycle 9 / 3, CSTR
+                                                          11 / 0, Roessler 1 / 23, drone 0 / 60,
+                                                          Duffing 39 / 35; gravity arm 0.01-0.03 s:
+                                                          not the default
+margins by distance bands: a state within d_b (max-norm,  horizontal arm (axis, xu, refine 1000):
+normalised) of a training state gets margins validated    0.39-0.98 s against 0.36-0.94 s, 10 / 1
+on the held-out pairs within d_b (0.02 / 0.04 / 0.08)     violated (0 / 0): the reach set's width
+                                                          passes the bands within ~10 steps, and
+                                                          nearby held-out pairs understate the
+                                                          tails: built, measured, removed
+root box over the training and held-out states            horizontal arm 0.35-0.64 s (its outer
+                                                          leaves get the far pairs' margins): dropped
+one global quadratic model, residual boxes per leaf       global x, u quadratic fit on the arm:
+                                                          held-out residual up to 0.10 per step on
+                                                          w2, above the local leaves': not built
+safety 3 (instead of 2), all systems of the flow          violations CSTR 4 / 0, Roessler 7 / 20,
+                                                          drone 0 / 57, Duffing 0 / 0, but unicycle
+                                                          1.04-2.0 s, drone one test 0.44 s, Duffing
+                                                          one 1.7 s; the misses are 1.0-2.4x the
+                                                          box (unseen parts of a leaf), not a small
+                                                          shortfall: kept 2
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
@@ -174,12 +207,14 @@ _RIDGES = (0.0, 1e-6)  # likewise ridge="auto" (least squares is the tighter fit
 _REL_FLOOR = 1e-2
 
 
-def _assumption(margin: float, quadratic: bool = True) -> str:
+def _assumption(margin: float, quadratic: bool = True, per_axis: bool = False) -> str:
     form = "model (quadratic in x)" if quadratic else "affine model"
+    m = "m_ci" if per_axis else "m_c"
+    what = "the leaf's margin along axis i of its frame" if per_axis else "the leaf's margin"
     return ("the initial state is x0 (or lies in the given initial box), and whenever the true state "
             "x_k lies in a leaf c of the k-d partition the true one-step residual x_{k+1} - f_c(x_k, u_k) "
             f"of that leaf's {form} lies in the leaf's oriented box {{o_c + Q_c y : |y_i| <= "
-            f"(1 + 2 m_c) a_ci}} of its training residuals (m_c >= {margin:.4g}: the leaf's margin)")
+            f"(1 + 2 {m}) a_ci}} of its training residuals ({m} >= {margin:.4g}: {what})")
 
 
 class KDReachTube(AbstractModelFreeTube):
@@ -235,6 +270,10 @@ class KDReachTube(AbstractModelFreeTube):
         Share of the calibration trajectories whose pairs join the training pairs (at most as many)
         for the partition, the leaf models and their residual boxes; the margins are validated on the
         rest alone (0: models on the training pairs only).
+    axis_margins : bool
+        A margin per axis of every leaf's residual frame (``m_ci``), each from the held-out residuals
+        along that axis, instead of one per leaf set by its worst axis: an axis the leaf model gets
+        almost exactly (a position whose step is its velocity) no longer widens the others.
     """
 
     name = "reach-kd"
@@ -248,7 +287,7 @@ class KDReachTube(AbstractModelFreeTube):
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
                  ridge: float | str = "auto", train_per_feature: float = 7.0, xu_quadratic: bool = False,
-                 refine_held: int = 0, model_share: float = 0.0):
+                 refine_held: int = 0, model_share: float = 0.0, axis_margins: bool = False):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -270,6 +309,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.xu_quadratic = xu_quadratic
         self.refine_held = refine_held
         self.model_share = model_share
+        self.axis_margins = axis_margins
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -438,18 +478,26 @@ class KDReachTube(AbstractModelFreeTube):
     def _box_size(self, held) -> float:
         """Mean over the leaves of the 2-norm of their widened boxes' half-widths (every leaf counts
         alike: a prediction may cross leaves the held-out data seldom visit)."""
-        return float(np.linalg.norm(self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None]), axis=1).mean())
+        return float(np.linalg.norm(self._widened(), axis=1).mean())
+
+    def _widened(self) -> np.ndarray:
+        """The leaves' widened residual half-widths ``(L, n)``: ``a_c (1 + 2 m_c)``, per axis of their
+        frames where the margins are."""
+        m = self.leaf_margin_
+        return self.half_ * (1.0 + 2.0 * m.reshape(m.shape[0], -1))
 
     def _auto_margin(self, held):
         """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
-        ``safety`` x the 90th percentile of those (and ``min_margin``). Returns (base, per-leaf margins,
-        largest needed margin, number of held-out pairs used)."""
+        ``safety`` x the 90th percentile of those (and ``min_margin``); per axis of the leaf's frame with
+        ``axis_margins``. Returns (base, per-leaf margins ``(L,)`` or ``(L, n)``, largest needed margin,
+        number of held-out pairs used)."""
         leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_)
         ok = leaf >= 0
         # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
-        need_pair = np.maximum((np.abs(y[ok]).max(axis=1) - 1.0) / 2.0, 0.0)
+        excess = np.abs(y[ok]) if self.axis_margins else np.abs(y[ok]).max(axis=1, keepdims=True)
+        need_pair = np.maximum((excess - 1.0) / 2.0, 0.0)
         L = self.partition_.n_leaves
-        need = np.zeros(L)
+        need = np.zeros((L, need_pair.shape[1]))
         np.maximum.at(need, leaf[ok], need_pair)
         count = np.bincount(leaf[ok], minlength=L)
         seen = count > 0
@@ -458,20 +506,24 @@ class KDReachTube(AbstractModelFreeTube):
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
             part = self.partition_
             near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
-            around = np.nanquantile(np.where(near & seen[None], need[None], np.nan), q, axis=1)
-            need = np.maximum(need, np.nan_to_num(around))
+            for i in range(need.shape[1]):  # per axis: (L, L) at a time
+                around = np.nanquantile(np.where(near & seen[None], need[None, :, i], np.nan), q, axis=1)
+                need[:, i] = np.maximum(need[:, i], np.nan_to_num(around))
         safety, floor = float(self.safety), float(self.min_margin)
         # the base for leaves with few held-out pairs: the 90th percentile over the leaves with many
         # (their own needs are the better estimate of what a leaf needs), else over all that have any
         judged = count >= int(self.reliable)
         pool_of = judged if judged.sum() >= 10 else seen
-        base = max(floor, safety * float(np.quantile(own[pool_of], 0.9))) if pool_of.any() else floor
+        base = (np.maximum(floor, safety * np.quantile(own[pool_of], 0.9, axis=0)) if pool_of.any()
+                else np.full(need.shape[1], floor))
         if not seen.all():
             logger.info("%d of %d leaves have no held-out pair: they get the base margin",
                         int((~seen).sum()), L)
         # a leaf with `reliable` held-out pairs or more is judged on its own
         margin = np.maximum(base, safety * need)
-        return base, margin, float(need.max()), int(ok.sum())
+        if not self.axis_margins:
+            margin = margin[:, 0]
+        return float(base.min()), margin, float(need.max()), int(ok.sum())
 
     def _scaled_residuals(self, x, u, x_next, half):
         """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
@@ -493,7 +545,7 @@ class KDReachTube(AbstractModelFreeTube):
     def _prepare(self) -> None:
         """Per-leaf maps are built per input at propagation; here the widened half-widths and the
         quadratic forms."""
-        self.widened_ = self.half_ * (1.0 + 2.0 * self.leaf_margin_[:, None])
+        self.widened_ = self._widened()
         n, m = self.n_states_, self.n_inputs_
         self._n_linear = n * (1 + m * int(self.x_degree)) + m * int(self.u_degree) + 1
         n_pairs = n * (n + 1) // 2
@@ -679,11 +731,12 @@ class KDReachTube(AbstractModelFreeTube):
         if self.margin_source_.startswith("default"):
             warnings.append("margin not validated on held-out data")
         return TubeRadius(radius=radius, method=self.name, guarantee=SOUND,
-                          assumption=_assumption(self.margin_, self.x_quadratic), warnings=tuple(warnings))
+                          assumption=self.assumption, warnings=tuple(warnings))
 
     @property
     def assumption(self) -> str:
-        return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic)
+        return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic,
+                           self.axis_margins)
 
     # --- assumption check --------------------------------------------------------------------------
 
@@ -712,7 +765,7 @@ class KDReachTube(AbstractModelFreeTube):
                 "ridge_value": float(self.ridge_),
                 "margin_value": self.margin_, "margin_source": self.margin_source_,
                 "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
-                "assumption": _assumption(self.margin_, self.x_quadratic)}
+                "assumption": self.assumption}
         arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
                   "leaf_margin": self.leaf_margin_}
         arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
@@ -720,8 +773,10 @@ class KDReachTube(AbstractModelFreeTube):
 
     @classmethod
     def from_state(cls, meta, arrays):
-        # options added later: their defaults, except the model's form (older tubes are affine in x)
-        obj = cls(**{"x_quadratic": False, "ridge": 0.0, **{k: meta[k] for k in _OPTIONS if k in meta}})
+        # options added later: their defaults, except the model's form (older tubes are affine in x) and
+        # the margins (one per leaf)
+        obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False,
+                     **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
@@ -738,7 +793,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "model_share")
+            "model_share", "axis_margins")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
