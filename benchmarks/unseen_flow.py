@@ -10,7 +10,10 @@ whether it is finite at step 0 and holds the truth where finite, and the share o
 trajectories (seeds 777 / 778): steps failed and trajectories with a failure. The systems are written as a
 user would (`f(t, x, u, params)` in a module on PYTHONPATH).
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
+        [--option reach-kd.axis_margins=true ...]
+
+``--option`` items go to `certify` as they are (a variant of the tube; the data, fit and tests stay).
 """
 
 from __future__ import annotations
@@ -105,7 +108,7 @@ def _floats(row, key):
     return float(row[key]) if row.get(key, "") not in ("", "inf") else np.inf
 
 
-def run(name: str, work: Path, env) -> None:
+def run(name: str, work: Path, env, options=()) -> None:
     from koopman_uq.certify.certificate import load_certificate
     from koopman_uq.data import TrajectorySet
     from koopman_uq.evaluation import heldout_trajectories
@@ -120,7 +123,8 @@ def run(name: str, work: Path, env) -> None:
     cli(env, "simulate", *spec, "--trajectories", 1000, "--steps", 200, "--seed", 0,
         "--out", d / "data.npz")
     cli(env, "fit", "--data", d / "data.npz", "--model", "edmd", "--out", d / "m")
-    t_cert = cli(env, "certify", "--model", d / "m", "--data", d / "data.npz", "--no-progress")
+    t_cert = cli(env, "certify", "--model", d / "m", "--data", d / "data.npz", "--no-progress",
+                 *[a for o in options for a in ("--option", o)])
     data = TrajectorySet.load(d / "data.npz")
     X = data.x.reshape(-1, data.n_states)
     quarter = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0))) / 4
@@ -171,6 +175,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--systems", default=",".join(BOX))
     ap.add_argument("--work", default="/tmp/kuq_unseen_flow")
+    ap.add_argument("--option", action="append", default=[], help="passed to certify (repeatable)")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -179,7 +184,7 @@ def main() -> None:
     sys.path.insert(0, str(work))
     print(f"load before: {os.getloadavg()}")
     for name in args.systems.split(","):
-        run(name, work, env)
+        run(name, work, env, args.option)
     print(f"\nload after: {os.getloadavg()}")
 
 

@@ -329,3 +329,29 @@ def test_predict_truth_says_where_the_sound_assumption_fails(files, tmp_path, mo
     assert "assumption fails along --truth at step 3" in err and "not certified from step 4 on" in err
     header, rows = _read_csv(tmp_path / "p.csv")
     assert [r[3] == "" for r in rows] == [False] * 4 + [True] * 7
+
+
+def test_certify_passes_method_options_and_refuses_bad_ones(files, tmp_path):
+    """--option METHOD.NAME=VALUE reaches the method's constructor and is recorded; an unknown method
+    or option, a malformed item or an option value the method rejects is a one-line error that leaves
+    the previous certificate as it was."""
+    import json
+    import shutil
+
+    mdir = tmp_path / "m"
+    shutil.copytree(files / "model", mdir)
+    common = ("certify", "--model", mdir, "--data", files / "data.npz", "--method", "reach-kd",
+              "--max-steps", 30, "--calibration-trajectories", 60, "--no-progress")
+    rc, out, err = run(*common, "--option", "reach-kd.axis_margins=true", "--option", "reach-kd.safety=3")
+    assert rc == 0, err
+    assert "reach-kd               : options axis_margins=True, safety=3" in out
+    doc = json.loads((mdir / "certificate.json").read_text())
+    entry = doc["methods"]["reach-kd"]
+    assert entry["info"]["options"] == {"axis_margins": True, "safety": 3}
+    assert entry["state"]["axis_margins"] is True and entry["state"]["safety"] == 3
+    before = (mdir / "certificate.json").read_bytes()
+    fails(*common, "--option", "reach-kd.nope=1", match="tube method 'reach-kd' has no option 'nope'")
+    fails(*common, "--option", "hull.order=1", match="options for tube method 'hull', which is not fitted")
+    fails(*common, "--option", "axis_margins=true", match="expected METHOD.NAME=VALUE")
+    fails(*common, "--option", "reach-kd.rebox_every=0", match="failed with the given options")
+    assert (mdir / "certificate.json").read_bytes() == before

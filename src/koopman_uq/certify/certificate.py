@@ -16,6 +16,7 @@ import json
 import logging
 import time
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -243,17 +244,37 @@ def _from_json(doc: dict, arrays: dict) -> Certificate:
 
 # --- certify ----------------------------------------------------------------------------------------
 
-def _instantiate(cls: type, context: dict) -> AbstractTubeMethod:
-    """Construct a tube method, passing the certificate's shared quantities it accepts by name."""
+def _instantiate(cls: type, context: dict, options: Mapping | None = None) -> AbstractTubeMethod:
+    """Construct a tube method, passing the certificate's shared quantities it accepts by name, and
+    the user's ``options`` for it (keywords of its constructor, checked by `check_method_options`)."""
     params = inspect.signature(cls.__init__).parameters
-    return cls(**{k: v for k, v in context.items() if k in params and v is not None})
+    return cls(**{k: v for k, v in context.items() if k in params and v is not None}, **(options or {}))
+
+
+def check_method_options(method_options: Mapping | None, names) -> dict[str, dict]:
+    """``{method: {option: value}}`` for methods among ``names`` whose constructors take those options
+    by name; ConfigError otherwise, naming what they take."""
+    out = {}
+    for name, options in (method_options or {}).items():
+        if name not in names:
+            raise ConfigError(f"options for tube method {name!r}, which is not fitted here; the methods "
+                              f"fitted are {list(names)}")
+        params = inspect.signature(tube_method_class(name).__init__).parameters
+        takes = [k for k, v in params.items() if k != "self" and v.kind is v.POSITIONAL_OR_KEYWORD]
+        unknown = [k for k in options if k not in takes]
+        if unknown:
+            raise ConfigError(f"tube method {name!r} has no option {unknown[0]!r}; its options are "
+                              f"{', '.join(takes) or 'none'}")
+        out[name] = dict(options)
+    return out
 
 
 def certify(model, train, validation=None, calibration=None, methods=None, lipschitz_solver: str = "auto",
             max_steps: int = 1000, progress=None, kind: str = "inf", eps: float | None = None,
             s_max: int = 1000, default_method: str | None = None,
             calibration_record: dict | None = None, noise=None,
-            confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None) -> Certificate:
+            confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None,
+            method_options: Mapping | None = None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -278,6 +299,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     margin_calibration : held-out TrajectorySet on which the sound tubes validate their margins
         (default: ``calibration``, its first family if it has several;
         `koopman_uq.certify.calibration.CalibrationData.margins`).
+    method_options : ``{method: {option: value}}``, keywords of those methods' constructors (e.g.
+        ``{"reach-kd": {"axis_margins": True}}``), over the shared quantities; recorded per method.
     """
     model.check_fitted()
     if noise is not None:
@@ -288,6 +311,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         raise ConfigError(f"unknown tube method(s) {unknown}; choose from {sorted(TUBE_METHODS)}")
     if int(max_steps) != max_steps or max_steps < 1:
         raise ConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
+    method_options = check_method_options(method_options, names)
     n_total = 5 + len(names)
     done = 0
 
@@ -340,7 +364,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             try:
                 cls = tube_method_class(name)
                 held_out = margins if getattr(cls, "guarantee", SOUND) == SOUND else cal
-                method = _instantiate(cls, context).fit(model, train, calibration=held_out)
+                method = _instantiate(cls, context, method_options.get(name)).fit(model, train,
+                                                                                  calibration=held_out)
             except Exception as exc:  # noqa: BLE001 - a failing method is recorded, never fatal
                 errors[name] = f"{type(exc).__name__}: {exc}"
                 logger.warning("tube method %s failed: %s", name, errors[name])
@@ -353,6 +378,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                 held = _heldout_use(method, guarantee, held_out)
                 if held is not None:
                     info[name]["held_out"] = held
+                if name in method_options:
+                    info[name]["options"] = method_options[name]
             timings[f"method_{name}_s"] = time.perf_counter() - t0
             tick(f"tube method {name}")
 

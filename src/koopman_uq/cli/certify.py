@@ -25,6 +25,25 @@ def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
     return tuple(float(f) for f in split["fractions"]), int(split["seed"])
 
 
+def parse_method_options(items) -> dict[str, dict]:
+    """``--option METHOD.NAME=VALUE`` items as ``{method: {name: value}}`` (VALUE read as TOML)."""
+    import tomllib
+
+    out: dict[str, dict] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        method, dot, name = key.strip().rpartition(".")
+        if not eq or not dot or not method or not name.strip():
+            raise ConfigError(f"--option {item!r}: expected METHOD.NAME=VALUE, e.g. "
+                              "reach-kd.axis_margins=true")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        out.setdefault(method, {})[name.strip()] = value
+    return out
+
+
 @click.command("certify")
 @click.option("--model", "model_dir", required=True, type=click.Path(file_okay=False),
               help="Model folder written by `koopman-uq fit`.")
@@ -60,10 +79,13 @@ def recorded_split(model, model_dir: Path) -> tuple[tuple[float, ...], int]:
 @click.option("--confidence", type=click.FloatRange(0, 1, max_open=True), default=0.9, show_default=True,
               help="Calibrated tubes: probability over the calibration draw that the coverage given it is "
                    "at least the level (0 = the marginal guarantee only).")
+@click.option("--option", "options", multiple=True, metavar="METHOD.NAME=VALUE",
+              help="An option of a tube method's constructor (repeatable), e.g. reach-kd.axis_margins=true; "
+                   "VALUE is read as TOML (true, 3, 0.5, [0.1, 0.2]), else as text.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 def command(model_dir, data_path, methods, solver, calibration_path, calibration_source,
             calibration_trajectories, calibration_seed, max_steps, split_seed, noise_std, noise_bound,
-            confidence, progress) -> None:
+            confidence, options, progress) -> None:
     """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
     from koopman_uq.certify import calibration as calib
     from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
@@ -72,6 +94,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
     from koopman_uq.models import load_model
     from koopman_uq.noise import measurement_noise
 
+    method_options = parse_method_options(options)
     model_dir = Path(model_dir)
     model = load_model(model_dir)
     noise = measurement_noise(std=parse_levels(noise_std, "--noise-std"),
@@ -96,7 +119,12 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
         cert = certify(model, train, validation=validation, calibration=cal.calibrated_on,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
                        progress=callback, calibration_record=cal.record, noise=noise,
-                       confidence=confidence, margin_calibration=cal.margins)
+                       confidence=confidence, margin_calibration=cal.margins,
+                       method_options=method_options)
+    failed = [n for n in method_options if n in cert.method_errors]
+    if failed:  # what the user asked for did not work: say so, and keep the previous certificate
+        raise ConfigError(f"tube method {failed[0]!r} failed with the given options: "
+                          f"{cert.method_errors[failed[0]].splitlines()[0]}; nothing was written")
     cert.save(model_dir)
     click.echo(summary(cert, model_dir / CERTIFICATE_JSON))
 
@@ -135,6 +163,9 @@ def summary(cert, path) -> str:
             h = info["held_out"]
             lines.append(f"  {name:<22} : {h['role']} on {h['n_trajectories']} trajectories x "
                          f"{h['n_steps']} steps")
+        if "options" in info:
+            given = ", ".join(f"{k}={v!r}" for k, v in info["options"].items())
+            lines.append(f"  {name:<22} : options {given}")
     for name, err in cert.method_errors.items():
         lines.append(f"  method failed          : {name}: {err.splitlines()[0][:160]}")
     lines.append(f"  default sound method   : {cert.default_method}")
