@@ -170,6 +170,13 @@ safety 3 (instead of 2), all systems of the flow          violations CSTR 4 / 0,
                                                           one 1.7 s; the misses are 1.0-2.4x the
                                                           box (unseen parts of a leaf), not a small
                                                           shortfall: kept 2
+horizontal arm, axis + xu + refine 1000 (0.36-0.94 s):    smooth 0: the same; a base per judged leaf
+what else bounds it                                       from its judged neighbours (q90): 0.37-
+                                                          0.96 s; safety 1: 0.43-1.51 s, 25 / 0
+                                                          violated. The leaf of a test's x0 needs
+                                                          0.28 on its own, its neighbours ~5: the
+                                                          reach set, 0.4 wide in w2 after 0.15 s,
+                                                          covers the states that need it
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
@@ -519,7 +526,8 @@ class KDReachTube(AbstractModelFreeTube):
         if not seen.all():
             logger.info("%d of %d leaves have no held-out pair: they get the base margin",
                         int((~seen).sum()), L)
-        # a leaf with `reliable` held-out pairs or more is judged on its own
+        # every leaf gets at least the base (measured without it for the judged leaves: 2-3x the check
+        # violations, see the table)
         margin = np.maximum(base, safety * need)
         if not self.axis_margins:
             margin = margin[:, 0]
