@@ -174,9 +174,12 @@ horizontal arm, axis + xu + refine 1000 (0.36-0.94 s):    smooth 0: the same; a 
 what else bounds it                                       from its judged neighbours (q90): 0.37-
                                                           0.96 s; safety 1: 0.43-1.51 s, 25 / 0
                                                           violated. The leaf of a test's x0 needs
-                                                          0.28 on its own, its neighbours ~5: the
-                                                          reach set, 0.4 wide in w2 after 0.15 s,
-                                                          covers the states that need it
+                                                          0.28 on its own (1018 held-out pairs) and
+                                                          gets 10.6 (the base: 2 x the judged
+                                                          leaves' 90th percentile), and its judged
+                                                          neighbours' percentile is about the same;
+                                                          the reach set, 0.4 wide in w2 after
+                                                          0.15 s, meets the leaves that need it
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
