@@ -107,9 +107,14 @@ def _wait_for_port(port: int, proc, timeout: float) -> None:
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
 
 
+SUBSET = ("[quick.autoencoder]\nenabled = false\n[quick.evaluation]\nenabled = false\n"
+          "[quick.edmd]\nkernels = ['rlogr']\nseeds = [0]\n")
+
+
 def test_run_on_a_scheduler_started_by_hand(quick_serial, tmp_path):
-    """`dask scheduler` and `dask worker` on the loopback, as a user starts them; the run on them
-    writes the results.json of the in-process run."""
+    """`dask scheduler` and `dask worker` on the loopback, as a user starts them; a run on them (a
+    subset of the quick configuration, for time) gives the in-process run's numbers for its model.
+    The whole results.json across engines: `test_results_do_not_depend_on_the_number_of_workers`."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -124,9 +129,15 @@ def test_run_on_a_scheduler_started_by_hand(quick_serial, tmp_path):
         procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--nworkers", "1",
                                        "--no-dashboard", "--host", "127.0.0.1"], **quiet))
         out = tmp_path / "run"
-        rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--scheduler", address])
+        cfg = _write(tmp_path, SUBSET)
+        rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--config", str(cfg),
+                   "--scheduler", address])
         assert rc == 0
-        assert (out / "results.json").read_bytes() == (quick_serial[0] / "results.json").read_bytes()
+        first, second = _results(quick_serial[0]), _results(out)
+        assert set(second["models"]) == {"edmd-rlogr"}
+        a, b = first["models"]["edmd-rlogr"], second["models"]["edmd-rlogr"]
+        assert b["seeds"]["0"] == a["seeds"]["0"] and b["certification"] == a["certification"]
+        assert second["data"] == first["data"] and second["test"] == first["test"]
         manifest = json.loads((out / "manifest.json").read_text())
         assert manifest["engine"]["scheduler"] == address
     finally:
