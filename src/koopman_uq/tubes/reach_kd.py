@@ -172,8 +172,10 @@ safety 3 (instead of 2), all systems of the flow          violations CSTR 4 / 0,
                                                           shortfall: kept 2
 horizontal arm, axis + xu + refine 1000 (0.36-0.94 s):    smooth 0: the same; a base per judged leaf
 what else bounds it                                       from its judged neighbours (q90): 0.37-
-                                                          0.96 s; safety 1: 0.43-1.51 s, 25 / 0
-                                                          violated. The leaf of a test's x0 needs
+                                                          0.96 s; no base for judged leaves: 0.40-
+                                                          1.25 s, 5 / 0; safety 1: 0.43-1.51 s,
+                                                          25 / 0 violated (tests 1 and 3 stay at
+                                                          0.40-0.44 s in all). The leaf of a test's x0 needs
                                                           0.28 on its own (1018 held-out pairs) and
                                                           gets 10.6 (the base: 2 x the judged
                                                           leaves' 90th percentile), and its judged
