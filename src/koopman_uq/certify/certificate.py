@@ -248,7 +248,7 @@ def _instantiate(cls: type, context: dict, options: Mapping | None = None) -> Ab
     """Construct a tube method, passing the certificate's shared quantities it accepts by name, and
     the user's ``options`` for it (keywords of its constructor, checked by `check_method_options`)."""
     params = inspect.signature(cls.__init__).parameters
-    return cls(**{k: v for k, v in context.items() if k in params and v is not None}, **(options or {}))
+    return cls(**{**{k: v for k, v in context.items() if k in params and v is not None}, **(options or {})})
 
 
 def check_method_options(method_options: Mapping | None, names) -> dict[str, dict]:
@@ -260,7 +260,8 @@ def check_method_options(method_options: Mapping | None, names) -> dict[str, dic
             raise ConfigError(f"options for tube method {name!r}, which is not fitted here; the methods "
                               f"fitted are {list(names)}")
         params = inspect.signature(tube_method_class(name).__init__).parameters
-        takes = [k for k, v in params.items() if k != "self" and v.kind is v.POSITIONAL_OR_KEYWORD]
+        takes = [k for k, v in params.items()
+                 if k != "self" and v.kind in (v.POSITIONAL_OR_KEYWORD, v.KEYWORD_ONLY)]
         unknown = [k for k in options if k not in takes]
         if unknown:
             raise ConfigError(f"tube method {name!r} has no option {unknown[0]!r}; its options are "

@@ -175,10 +175,11 @@ what else bounds it                                       from its judged neighb
                                                           0.96 s; no base for judged leaves: 0.40-
                                                           1.25 s, 5 / 0; safety 1: 0.43-1.51 s,
                                                           25 / 0 violated (tests 1 and 3 stay at
-                                                          0.40-0.44 s in all). The leaf of a test's x0 needs
-                                                          0.28 on its own (1018 held-out pairs) and
-                                                          gets 10.6 (the base: 2 x the judged
-                                                          leaves' 90th percentile), and its judged
+                                                          0.40-0.44 s in all). The leaf of a test's
+                                                          x0 needs 0.28 on its own (1018 held-out
+                                                          pairs) and gets 10.6 (the base: 2 x the
+                                                          judged leaves' 90th percentile), and its
+                                                          judged
                                                           neighbours' percentile is about the same;
                                                           the reach set, 0.4 wide in w2 after
                                                           0.15 s, meets the leaves that need it
@@ -189,7 +190,8 @@ idle 2 cores: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 960 check s
 Lorenz 3.0 s, 6 of 39 996; cart-pole 1.04 s (finite 1.29 s), 0 of 39 945; quadrotor 3.0 s, 0 of
 39 964; before the ridge and the 7 pairs per feature: the same but cart-pole 1.29 s, 5 violated, and
 Lorenz 4). Where it falls short: two-link arms (with gravity 0.01-0.02 s, horizontal 0.03-0.33 s on
-the CLI flow; with every margin 0, 0.12-0.43 / 0.32-0.72 s: the leaf models limit them).
+the CLI flow, 0.36-0.94 s with ``xu_quadratic``, ``axis_margins`` and ``refine_held=1000``, which
+`koopman-uq certify --option` passes; the rows above say what bounds them).
 """
 
 from __future__ import annotations
