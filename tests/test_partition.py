@@ -89,3 +89,24 @@ def test_refined_leaves_tile_their_model_leaves_and_hold_enough_held_out_states(
     assert np.bincount(h_leaf[h_leaf >= 0], minlength=part.n_leaves)[refined[model]].min() >= 40
     back = KDPartition.from_arrays(part.arrays())
     assert np.array_equal(back.model_of, model) and np.array_equal(back.locate(held), h_leaf)
+
+
+def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
+    """The root grows to the held-out states where they lie beyond the training box, by at most the
+    given fraction of the training range, and not at all on a side without any; the leaves still tile
+    it, and held-out states in the extension are kept (counted by the leaves), those beyond it not."""
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0, 1, size=(4000, 2))
+    held = np.column_stack([rng.uniform(0.2, 1.3, 3000), rng.uniform(0.0, 1.04, 3000)])
+    plain = kd_partition(x, held, min_train=200, min_held=20)
+    part = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.1)
+    lo, hi, span = x.min(axis=0), x.max(axis=0), x.max(axis=0) - x.min(axis=0)
+    np.testing.assert_array_equal(plain.root_lo, lo)
+    np.testing.assert_array_equal(plain.root_hi, hi)
+    np.testing.assert_array_equal(part.root_lo, lo)  # no held-out state below the training box
+    np.testing.assert_allclose(part.root_hi, [hi[0] + 0.1 * span[0], held[:, 1].max()])
+    np.testing.assert_allclose(np.prod(part.hi - part.lo, axis=1).sum(), np.prod(part.root_hi - part.root_lo))
+    inside = np.all(held <= part.root_hi, axis=1)
+    assert 0 < (~inside).sum() and np.all(part.locate(held[inside]) >= 0)
+    assert np.all(part.locate(held[~inside]) == -1)
+    assert np.all(part.locate(x) >= 0)

@@ -120,11 +120,14 @@ class KDPartition:
 
 
 def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_train: int = 100,
-                 min_held: int = 30, refine_held: int = 0) -> KDPartition:
+                 min_held: int = 30, refine_held: int = 0, root_extension: float = 0.0) -> KDPartition:
     """Partition the bounding box of ``x_train (P, n)`` (see the module docstring).
 
     ``x_held (Q, n)`` are held-out states (None or empty: only ``min_train`` constrains the splits);
     held-out states outside the root are ignored. ``refine_held > 0``: model leaves refined on them.
+    ``root_extension``: the root reaches beyond the training states' bounding box toward the held-out
+    states, as far as they go but at most this fraction of the training states' range on every side
+    (the outer leaves grow; the cuts are still at medians of the training states).
     """
     x_train = np.asarray(x_train, dtype=float)
     if x_train.ndim != 2 or x_train.shape[0] < 1:
@@ -132,9 +135,13 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     if int(min_train) < 1:
         raise ConfigError(f"min_train must be >= 1, got {min_train}")
     n = x_train.shape[1]
-    root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
-    extent = np.where(root_hi > root_lo, root_hi - root_lo, 1.0)
     held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
+    root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
+    if float(root_extension) > 0 and held.shape[0]:
+        reach = float(root_extension) * (root_hi - root_lo)
+        root_lo = np.maximum(np.minimum(root_lo, held.min(axis=0)), root_lo - reach)
+        root_hi = np.minimum(np.maximum(root_hi, held.max(axis=0)), root_hi + reach)
+    extent = np.where(root_hi > root_lo, root_hi - root_lo, 1.0)
     held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
     need_held = int(min_held) if held.shape[0] else 0
     leaves_lo, leaves_hi = [], []

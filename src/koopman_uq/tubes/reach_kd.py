@@ -32,10 +32,11 @@ in ``[-|S_ij|, |S_ij|]``) and added to ``P``. Every ``rebox_every`` steps the pi
 are cut into leaves and re-boxed per leaf (a piece never grows much past its leaf: the difference
 terms grow with the square of its size), and the generators beyond ``order * n`` are boxed
 (Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
-bounding boxes from the prediction; once a box leaves the data's bounding box (where no leaf has
-data) it is infinite. Floating-point rounding of the set arithmetic is not bounded (relative 1e-15,
-far below the boxes). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no
-grid, gentle in n.
+bounding boxes from the prediction; once a box leaves the partition's root box (the training states'
+bounding box, extended toward the held-out states by at most ``root_extension`` x their range: no
+leaf reaches further) it is infinite. Floating-point rounding of the set arithmetic is not bounded
+(relative 1e-15, far below the boxes). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no
+vertex lists, no grid, gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
 per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
@@ -159,8 +160,6 @@ on the held-out pairs within d_b (0.02 / 0.04 / 0.08)     violated (0 / 0): the 
                                                           passes the bands within ~10 steps, and
                                                           nearby held-out pairs understate the
                                                           tails: built, measured, removed
-root box over the training and held-out states            horizontal arm 0.35-0.64 s (its outer
-                                                          leaves get the far pairs' margins): dropped
 one global quadratic model, residual boxes per leaf       global x, u quadratic fit on the arm:
                                                           held-out residual up to 0.10 per step on
                                                           w2, above the local leaves': not built
@@ -183,6 +182,32 @@ what else bounds it                                       from its judged neighb
                                                           neighbours' percentile is about the same;
                                                           the reach set, 0.4 wide in w2 after
                                                           0.15 s, meets the leaves that need it
+must-hold flow on 50 square-wave tests per system (x0    tests with r <= D/4 for >= 1 s (the tube
+uniform in the x0 box, seed 9; r <= D/4, the tube         ended at a failed check along the truth),
+withdrawn at a failed check), root box: the training      training box / + 10% / + 25%: drone 42 /
+box / extended toward the held-out states by at most      47 / 47, ball and beam 43 / 50 / 50,
+10% / 25% of its range (root_extension)                   unicycle 45 / 50 / 46, coupled Duffing
+                                                          49 / 49 / 49, Roessler 49 / 48 / 48, CSTR
+                                                          50 / 50 / 50, horizontal arm 0 / 0 / 0.
+                                                          Most misses at the training box were sets
+                                                          leaving it while the truth stayed inside.
+                                                          Fresh check violations (200 mix / 100
+                                                          square) at 10%: unicycle 37 / 0 (0 / 0;
+                                                          all in the extension, 1.04-1.17x the
+                                                          box), CSTR 11 / 0 (8 / 0), Roessler 6 / 8
+                                                          (17 / 27), drone 0 / 57 (0 / 76), Duffing
+                                                          0 / 14 (same), ball and beam 0 / 0; Van
+                                                          der Pol (CLI flow) 7.0 s, 0 of 139 989
+                                                          fresh steps: 10% kept (root_extension)
+whole root over the held-out states (no cap)              ball and beam 0 of 50 (its held-out states
+                                                          reach far: the outer leaves' fits and
+                                                          margins degrade), horizontal arm 0.35-
+                                                          0.64 s on the 5 tests: capped instead
+margins validated on simulate's square wave too (1000     violations drop (drone 76 -> 9, Roessler
+more calibration trajectories)                            44 -> 14, Duffing 14 -> 0, CSTR 8 -> 2)
+                                                          but 50-test passes drone 42 -> 42, Duffing
+                                                          49 -> 47, Roessler 49 -> 50; one 5-test
+                                                          drone test 2.0 -> 0.45 s: not kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
@@ -288,6 +313,13 @@ class KDReachTube(AbstractModelFreeTube):
         A margin per axis of every leaf's residual frame (``m_ci``), each from the held-out residuals
         along that axis, instead of one per leaf set by its worst axis: an axis the leaf model gets
         almost exactly (a position whose step is its velocity) no longer widens the others.
+    root_extension : float
+        The partition's root box reaches beyond the training states' bounding box toward the held-out
+        states, as far as they go but at most this fraction of the training states' range on every
+        side (`koopman_uq.tubes.partition.kd_partition`): the outer leaves grow, their models and
+        residual boxes stay fit on the training pairs and their margins are validated on the held-out
+        pairs there, so a reach set near the data's edge is not ended at once (0: the training box;
+        without held-out data it is the training box too).
     """
 
     name = "reach-kd"
@@ -301,7 +333,8 @@ class KDReachTube(AbstractModelFreeTube):
                  order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
                  ridge: float | str = "auto", train_per_feature: float = 7.0, xu_quadratic: bool = False,
-                 refine_held: int = 0, model_share: float = 0.0, axis_margins: bool = False):
+                 refine_held: int = 0, model_share: float = 0.0, axis_margins: bool = False,
+                 root_extension: float = 0.1):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -324,6 +357,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.refine_held = refine_held
         self.model_share = model_share
         self.axis_margins = axis_margins
+        self.root_extension = root_extension
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -351,7 +385,8 @@ class KDReachTube(AbstractModelFreeTube):
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
-                                       int(self.refine_held) if use_held else 0)
+                                       int(self.refine_held) if use_held else 0,
+                                       float(self.root_extension) if use_held else 0.0)
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
@@ -788,9 +823,9 @@ class KDReachTube(AbstractModelFreeTube):
 
     @classmethod
     def from_state(cls, meta, arrays):
-        # options added later: their defaults, except the model's form (older tubes are affine in x) and
-        # the margins (one per leaf)
-        obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False,
+        # options added later: their defaults, except the model's form (older tubes are affine in x), the
+        # margins (one per leaf) and the root (the training box)
+        obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
                      **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
@@ -808,7 +843,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "model_share", "axis_margins")
+            "model_share", "axis_margins", "root_extension")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
