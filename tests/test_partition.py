@@ -110,3 +110,5 @@ def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
     assert 0 < (~inside).sum() and np.all(part.locate(held[inside]) >= 0)
     assert np.all(part.locate(held[~inside]) == -1)
     assert np.all(part.locate(x) >= 0)
+    with pytest.raises(ConfigError, match="root_extension must be >= 0"):
+        kd_partition(x, held, min_train=200, root_extension=-0.1)

@@ -134,6 +134,9 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         raise DataError(f"x_train must be (P, n) with P >= 1, got shape {x_train.shape}")
     if int(min_train) < 1:
         raise ConfigError(f"min_train must be >= 1, got {min_train}")
+    if not float(root_extension) >= 0:
+        raise ConfigError(f"root_extension must be >= 0 (a fraction of the training range), got "
+                          f"{root_extension}")
     n = x_train.shape[1]
     held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
     root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
