@@ -188,7 +188,9 @@ withdrawn at a failed check), root box: the training      training box / + 10% /
 box / extended toward the held-out states by at most      47 / 47, ball and beam 43 / 50 / 50,
 10% / 25% of its range (root_extension)                   unicycle 45 / 50 / 46, coupled Duffing
                                                           49 / 49 / 49, Roessler 49 / 48 / 48, CSTR
-                                                          50 / 50 / 50, horizontal arm 0 / 0 / 0.
+                                                          50 / 50 / 50, horizontal arm 0 / 0 / 0;
+                                                          cart-pole (built-in, the same flow) 33 ->
+                                                          41 at 10% (median 1.08 -> 1.39 s).
                                                           Most misses at the training box were sets
                                                           leaving it while the truth stayed inside.
                                                           Fresh check violations (200 mix / 100
@@ -210,11 +212,11 @@ more calibration trajectories)                            44 -> 14, Duffing 14 -
                                                           drone test 2.0 -> 0.45 s: not kept
 ========================================================  =========================================
 
-The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-18,
-idle 2 cores: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 960 check steps violated;
-Lorenz 3.0 s, 6 of 39 996; cart-pole 1.04 s (finite 1.29 s), 0 of 39 945; quadrotor 3.0 s, 0 of
-39 964; before the ridge and the 7 pairs per feature: the same but cart-pole 1.29 s, 5 violated, and
-Lorenz 4). Where it falls short: two-link arms (with gravity 0.01-0.02 s, horizontal 0.03-0.33 s on
+The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
+2 cores, load 1.6-1.9: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 996 check steps
+violated; Lorenz 3.0 s, 3 of 40 000; cart-pole 1.00 s (finite 1.30 s), 0 of 40 000; quadrotor 3.0 s,
+0 of 39 999; before the root extension: the same but 6 Lorenz violations and cart-pole 1.04 s, on
+fewer checked steps). Where it falls short: two-link arms (with gravity 0.01-0.02 s, horizontal 0.03-0.33 s on
 the CLI flow, 0.36-0.94 s with ``xu_quadratic``, ``axis_margins`` and ``refine_held=1000``, which
 `koopman-uq certify --option` passes; the rows above say what bounds them).
 """
