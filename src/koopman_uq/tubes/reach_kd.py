@@ -191,8 +191,10 @@ box / extended toward the held-out states by at most      47 / 47, ball and beam
                                                           50 / 50 / 50, horizontal arm 0 / 0 / 0;
                                                           cart-pole (built-in, the same flow) 33 ->
                                                           41 at 10% (median 1.08 -> 1.39 s).
-                                                          Most misses at the training box were sets
-                                                          leaving it while the truth stayed inside.
+                                                          The misses at the training box were the
+                                                          reach set leaving it (drone 8 of 8,
+                                                          unicycle 5 of 5, ball and beam 7 of 7,
+                                                          whose truth itself leaves it in 7 tests).
                                                           Fresh check violations (200 mix / 100
                                                           square) at 10%: unicycle 37 / 0 (0 / 0;
                                                           all in the extension, 1.04-1.17x the
