@@ -354,4 +354,7 @@ def test_certify_passes_method_options_and_refuses_bad_ones(files, tmp_path):
     fails(*common, "--option", "hull.order=1", match="options for tube method 'hull', which is not fitted")
     fails(*common, "--option", "axis_margins=true", match="expected METHOD.NAME=VALUE")
     fails(*common, "--option", "reach-kd.rebox_every=0", match="failed with the given options")
+    # a certified quantity (here the hull tube's Lipschitz constant) is never an option
+    fails("certify", "--model", mdir, "--data", files / "data.npz", "--method", "hull", "--option",
+          "hull.lipschitz=0.001", match="'lipschitz' of tube method 'hull' is set by the certificate")
     assert (mdir / "certificate.json").read_bytes() == before

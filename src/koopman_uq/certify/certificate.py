@@ -244,24 +244,35 @@ def _from_json(doc: dict, arrays: dict) -> Certificate:
 
 # --- certify ----------------------------------------------------------------------------------------
 
+# what the certificate computes (or is told by its own arguments) and passes to the methods that take
+# it by name: never a user's method option, or a certified constant could be replaced by any number
+SHARED_QUANTITIES = ("lipschitz", "r_max", "residual_set", "invariant", "max_steps", "kind",
+                     "lipschitz_solver", "noise", "confidence")
+
+
 def _instantiate(cls: type, context: dict, options: Mapping | None = None) -> AbstractTubeMethod:
     """Construct a tube method, passing the certificate's shared quantities it accepts by name, and
     the user's ``options`` for it (keywords of its constructor, checked by `check_method_options`)."""
     params = inspect.signature(cls.__init__).parameters
-    return cls(**{**{k: v for k, v in context.items() if k in params and v is not None}, **(options or {})})
+    return cls(**{k: v for k, v in context.items() if k in params and v is not None}, **(options or {}))
 
 
 def check_method_options(method_options: Mapping | None, names) -> dict[str, dict]:
     """``{method: {option: value}}`` for methods among ``names`` whose constructors take those options
-    by name; ConfigError otherwise, naming what they take."""
+    by name, none of them a `SHARED_QUANTITIES` (the certificate sets those); ConfigError otherwise,
+    naming what they take."""
     out = {}
     for name, options in (method_options or {}).items():
         if name not in names:
             raise ConfigError(f"options for tube method {name!r}, which is not fitted here; the methods "
                               f"fitted are {list(names)}")
         params = inspect.signature(tube_method_class(name).__init__).parameters
-        takes = [k for k, v in params.items()
-                 if k != "self" and v.kind in (v.POSITIONAL_OR_KEYWORD, v.KEYWORD_ONLY)]
+        shared = [k for k in options if k in SHARED_QUANTITIES]
+        if shared:
+            raise ConfigError(f"{shared[0]!r} of tube method {name!r} is set by the certificate (computed "
+                              "and checked there, or from certify's own arguments), not by an option")
+        takes = [k for k, v in params.items() if k != "self" and k not in SHARED_QUANTITIES
+                 and v.kind in (v.POSITIONAL_OR_KEYWORD, v.KEYWORD_ONLY)]
         unknown = [k for k in options if k not in takes]
         if unknown:
             raise ConfigError(f"tube method {name!r} has no option {unknown[0]!r}; its options are "
@@ -358,6 +369,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
                "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
+    assert set(context) == set(SHARED_QUANTITIES), "SHARED_QUANTITIES must name the context"
     fitted, errors, info = {}, {}, {}
     with shared_predictions():  # the conformal tubes predict the calibration data once
         for name in names:
