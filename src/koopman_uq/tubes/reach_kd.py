@@ -212,6 +212,22 @@ more calibration trajectories)                            44 -> 14, Duffing 14 -
                                                           but 50-test passes drone 42 -> 42, Duffing
                                                           49 -> 47, Roessler 49 -> 50; one 5-test
                                                           drone test 2.0 -> 0.45 s: not kept
+order 8 / 12 / 16 / 24 / 32 (the same 50 tests per       cart-pole 41 / 43 / 45 / 46 / 46 of 50
+system; their misses at 8 were 0.83-0.99 s, the set      (median 1.39 / 1.44 / 1.49 / 1.51 /
+wrapped by the reduction's boxes)                         1.52 s), predict median 0.43 / 0.29 /
+                                                          0.40 / 0.42 / 0.49 s; drone, ball and
+                                                          beam, unicycle, Duffing, Roessler, CSTR,
+                                                          arm, Lorenz (30 tests), quadrotor (20):
+                                                          the same counts at 8 / 16 / 24; Van der
+                                                          Pol 7.01 s at all: 16 kept
+reduction boxing in the principal frame of the boxed      cart-pole 10 / 18 of 50 (Girard 41):
+generators (chosen by norm / by Girard's score)           dropped
+residual boxes also over 5-fold cross-validated           horizontal arm (xu_quadratic) base margin
+residuals (folds by trajectory: the leaf models'          51 -> 21 but widened boxes only 0.047 ->
+in-sample residuals understate held-out ones)             0.040 (median); cart-pole 41 -> 40 of
+                                                          50: dropped (the held-out pairs lie where
+                                                          no training trajectory went, not merely
+                                                          outside the fit)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
@@ -336,7 +352,7 @@ class KDReachTube(AbstractModelFreeTube):
                  safety: float = 2.0, min_margin: float = 0.05, default_margin: float = 1.0,
                  rebox_every: int = 50,
                  smooth: float = 0.5, pool: float | str = "auto",
-                 order: int = 8, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
+                 order: int = 16, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
                  ridge: float | str = "auto", train_per_feature: float = 7.0, xu_quadratic: bool = False,
                  refine_held: int = 0, model_share: float = 0.0, axis_margins: bool = False,
