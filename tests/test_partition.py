@@ -94,7 +94,8 @@ def test_refined_leaves_tile_their_model_leaves_and_hold_enough_held_out_states(
 def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
     """The root grows to the held-out states where they lie beyond the training box, by at most the
     given fraction of the training range, and not at all on a side without any; the leaves still tile
-    it, and held-out states in the extension are kept (counted by the leaves), those beyond it not."""
+    it, and held-out states in the extension are kept (counted by the leaves), those beyond it not; the
+    extension is cut off as leaves of their own that share the models of leaves inside."""
     rng = np.random.default_rng(4)
     x = rng.uniform(0, 1, size=(4000, 2))
     held = np.column_stack([rng.uniform(0.2, 1.3, 3000), rng.uniform(0.0, 1.04, 3000)])
@@ -110,5 +111,13 @@ def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
     assert 0 < (~inside).sum() and np.all(part.locate(held[inside]) >= 0)
     assert np.all(part.locate(held[~inside]) == -1)
     assert np.all(part.locate(x) >= 0)
+    # the extension is cut off as leaves of its own, each sharing the model of a leaf inside
+    beyond = np.any((part.lo > hi) | (part.hi <= lo), axis=1)
+    inside_leaf = ~beyond & np.all((part.lo >= lo) & (part.hi <= np.nextafter(hi, np.inf)), axis=1)
+    assert beyond.any() and np.all(beyond | inside_leaf)  # no leaf straddles the training box
+    assert not np.isin(part.locate(x), np.flatnonzero(beyond)).any()
+    model_of = part.model_of
+    assert set(model_of[beyond]) <= set(model_of[~beyond])
+    assert part.n_leaves > model_of.max() + 1
     with pytest.raises(ConfigError, match="root_extension must be >= 0"):
         kd_partition(x, held, min_train=200, root_extension=-0.1)

@@ -311,3 +311,28 @@ def test_axis_margins_are_at_most_the_leaf_margins_and_validated():
     checks = [axes.check_assumption(None, cal.x[i], cal.u[i]) for i in range(cal.n_trajectories)]
     assert sum(c.n_violations for c in checks) == 0
     assert "m_ci" in axes.assumption and "m_ci" not in one.assumption
+
+
+def test_a_leaf_beyond_the_training_box_has_a_margin_of_its_own():
+    """The root extension's leaves (beyond the training states' box) share the model of a leaf inside
+    and get at least its margin; a held-out pair there that the model misses widens only them: the
+    margins inside stay as they were."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0)
+    tube = KDReachTube(**opts).fit(None, train, cal)
+    part, x = tube.partition_, train.pairs().x
+    beyond = np.any((part.lo > x.max(axis=0)) | (part.hi <= x.min(axis=0)), axis=1)
+    assert beyond.any() and not np.isin(part.locate(x), np.flatnonzero(beyond)).any()
+    group = np.zeros(int(part.model_of.max()) + 1)
+    np.maximum.at(group, part.model_of, tube.leaf_margin_)
+    assert np.all(tube.leaf_margin_[beyond] >= group[part.model_of[beyond]])
+    # one held-out pair beyond, its input far outside the data: the leaf model misses it by far
+    held_leaf = part.locate(cal.x[:, :-1].reshape(-1, 3)).reshape(cal.n_trajectories, -1)
+    i, k = np.argwhere(np.isin(held_leaf, np.flatnonzero(beyond)))[0]
+    u = cal.u.copy()
+    u[i, k] = 40.0
+    wild = KDReachTube(**opts).fit(None, train, type(cal)(x=cal.x, u=u, dt=cal.dt))
+    assert np.array_equal(wild.partition_.lo, part.lo)
+    changed = wild.leaf_margin_ != tube.leaf_margin_
+    assert changed[held_leaf[i, k]] and not changed[~beyond].any()

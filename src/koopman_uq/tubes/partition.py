@@ -13,6 +13,11 @@ With ``refine_held``, a leaf of that tree (a *model leaf*: one model is fit on i
 split further at the median of its held-out states, as long as both halves keep ``refine_held`` of
 them: the finer leaves share their model leaf's model, but each gets its own margin, so a region the
 held-out states visit far from the training states does not widen the whole model leaf.
+
+With ``root_extension`` the root reaches beyond the training states' box toward the held-out states;
+the outer model leaves grow with it, and the parts of them beyond the training box are cut off as
+leaves of their own (one per coordinate on which the leaf reaches beyond: k + 1 leaves, not 2^k),
+sharing the model leaf's model: what the model does beyond its data does not decide the margin inside.
 """
 
 from __future__ import annotations
@@ -127,7 +132,8 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     held-out states outside the root are ignored. ``refine_held > 0``: model leaves refined on them.
     ``root_extension``: the root reaches beyond the training states' bounding box toward the held-out
     states, as far as they go but at most this fraction of the training states' range on every side
-    (the outer leaves grow; the cuts are still at medians of the training states).
+    (the outer model leaves grow; the cuts are still at medians of the training states, and the parts
+    beyond the training box become leaves of their own).
     """
     x_train = np.asarray(x_train, dtype=float)
     if x_train.ndim != 2 or x_train.shape[0] < 1:
@@ -140,6 +146,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     n = x_train.shape[1]
     held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
     root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
+    train_lo, train_above = root_lo.copy(), np.nextafter(root_hi, np.inf)
     if float(root_extension) > 0 and held.shape[0]:
         reach = float(root_extension) * (root_hi - root_lo)
         root_lo = np.maximum(np.minimum(root_lo, held.min(axis=0)), root_lo - reach)
@@ -195,6 +202,30 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         right[node] = refine(hi_idx[~below], rlo, hi, m)
         return node
 
+    def peel(hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray, m: int) -> int:
+        """Subtree of model leaf ``m`` over [lo, hi): the parts beyond the training states' box (the
+        root extension) cut off as leaves of their own, so that their margins are their own."""
+        for d in range(n):
+            if lo[d] < train_lo[d] < hi[d]:  # [lo, train_lo) is beyond
+                s = float(train_lo[d])
+            elif lo[d] < train_above[d] < hi[d]:  # [train_above, hi] is beyond; train_hi stays inside
+                s = float(train_above[d])
+            else:
+                continue
+            node = node_of(d, s)
+            below = held[hi_idx, d] < s
+            lhi, rlo = hi.copy(), lo.copy()
+            lhi[d], rlo[d] = s, s
+            # the part beyond is one leaf (cut no further); the rest is peeled on the other coordinates
+            if s == train_lo[d]:
+                left[node] = refine(hi_idx[below], lo, lhi, m)
+                right[node] = peel(hi_idx[~below], rlo, hi, m)
+            else:
+                left[node] = peel(hi_idx[below], lo, lhi, m)
+                right[node] = refine(hi_idx[~below], rlo, hi, m)
+            return node
+        return refine(hi_idx, lo, hi, m)
+
     def build(ti: np.ndarray, hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
         """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""
         pts = x_train[ti]
@@ -205,7 +236,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
                     and min(hb.sum(), (~hb).sum()) >= need_held)
         cut = split(pts, ok, lo, hi)
         if cut is None:  # a model leaf: the next index (leaves are appended in order)
-            return refine(hi_idx, lo, hi, model[-1] + 1 if model else 0)
+            return peel(hi_idx, lo, hi, model[-1] + 1 if model else 0)
         d, s, lhi, rlo = cut
         node = node_of(d, s)
         below, hb = pts[:, d] < s, held[hi_idx, d] < s

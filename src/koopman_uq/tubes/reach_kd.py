@@ -42,7 +42,10 @@ The margins are chosen on held-out data (the ``calibration`` set passed to ``fit
 per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
 its neighbours' (``smooth``: the quantile of the neighbours taken), times ``safety``, and at least a
 base: ``safety`` x the 90th percentile of the own needs of the leaves with ``reliable`` held-out
-pairs or more. ``pool="auto"`` fits the leaf models both on their own leaves and grown by half a
+pairs or more. The leaves beyond the training states' box (the root extension, cut off from the
+outer model leaves) are a population of their own: they neither smooth nor set the margins inside;
+each gets at least the largest margin of its model leaf's other leaves and the base of the leaves
+beyond. ``pool="auto"`` fits the leaf models both on their own leaves and grown by half a
 leaf, and keeps the one whose validated boxes, averaged over the held-out pairs, are smaller.
 
 Measured while building it (EDMD seed 0 on the paper's data unless said; 2 shared cores; horizon =
@@ -338,10 +341,11 @@ class KDReachTube(AbstractModelFreeTube):
     root_extension : float
         The partition's root box reaches beyond the training states' bounding box toward the held-out
         states, as far as they go but at most this fraction of the training states' range on every
-        side (`koopman_uq.tubes.partition.kd_partition`): the outer leaves grow, their models and
-        residual boxes stay fit on the training pairs and their margins are validated on the held-out
-        pairs there, so a reach set near the data's edge is not ended at once (0: the training box;
-        without held-out data it is the training box too).
+        side (`koopman_uq.tubes.partition.kd_partition`): the outer model leaves grow, their models
+        and residual boxes stay fit on the training pairs, and the parts beyond the training box are
+        leaves of their own with margins validated on the held-out pairs there, so a reach set near
+        the data's edge is not ended at once, nor widened inside by what the model misses beyond it
+        (0: the training box; without held-out data it is the training box too).
     """
 
     name = "reach-kd"
@@ -409,6 +413,10 @@ class KDReachTube(AbstractModelFreeTube):
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
                                        int(self.refine_held) if use_held else 0,
                                        float(self.root_extension) if use_held else 0.0)
+        # leaves beyond the training states' box (cut off by the root extension)
+        part = self.partition_
+        self._beyond = np.any((part.lo >= np.nextafter(p.x.max(axis=0), np.inf))
+                              | (part.hi <= p.x.min(axis=0)), axis=1)
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
@@ -547,9 +555,11 @@ class KDReachTube(AbstractModelFreeTube):
             self.margin_source_ = "user"
 
     def _box_size(self, held) -> float:
-        """Mean over the leaves of the 2-norm of their widened boxes' half-widths (every leaf counts
-        alike: a prediction may cross leaves the held-out data seldom visit)."""
-        return float(np.linalg.norm(self._widened(), axis=1).mean())
+        """Mean over the leaves inside the training states' box of the 2-norm of their widened boxes'
+        half-widths (every leaf counts alike: a prediction may cross leaves the held-out data seldom
+        visit; the thin leaves beyond, several per outer leaf, would outweigh those inside)."""
+        inside = ~getattr(self, "_beyond", np.zeros(self.partition_.n_leaves, dtype=bool))
+        return float(np.linalg.norm(self._widened()[inside], axis=1).mean())
 
     def _widened(self) -> np.ndarray:
         """The leaves' widened residual half-widths ``(L, n)``: ``a_c (1 + 2 m_c)``, per axis of their
@@ -573,26 +583,44 @@ class KDReachTube(AbstractModelFreeTube):
         count = np.bincount(leaf[ok], minlength=L)
         seen = count > 0
         own = need.copy()
+        # leaves beyond the training states' box (the root extension) extrapolate: their needs are not
+        # those of the leaves inside, and neither smooth nor set the margins there
+        beyond = getattr(self, "_beyond", np.zeros(L, dtype=bool))
         q = float(self.smooth)
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
             part = self.partition_
             near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
+            near &= seen[None] & (beyond[:, None] | ~beyond[None])
             for i in range(need.shape[1]):  # per axis: (L, L) at a time
-                around = np.nanquantile(np.where(near & seen[None], need[None, :, i], np.nan), q, axis=1)
+                around = np.nanquantile(np.where(near, need[None, :, i], np.nan), q, axis=1)
                 need[:, i] = np.maximum(need[:, i], np.nan_to_num(around))
         safety, floor = float(self.safety), float(self.min_margin)
-        # the base for leaves with few held-out pairs: the 90th percentile over the leaves with many
-        # (their own needs are the better estimate of what a leaf needs), else over all that have any
         judged = count >= int(self.reliable)
-        pool_of = judged if judged.sum() >= 10 else seen
-        base = (np.maximum(floor, safety * np.quantile(own[pool_of], 0.9, axis=0)) if pool_of.any()
-                else np.full(need.shape[1], floor))
+
+        def base_of(kind):
+            """The base for leaves of a kind with few held-out pairs: the 90th percentile of the own needs
+            of the leaves of that kind with many (the better estimate of what a leaf needs), else of
+            all of that kind with any."""
+            pool_of = judged & kind if (judged & kind).sum() >= 10 else seen & kind
+            return (np.maximum(floor, safety * np.quantile(own[pool_of], 0.9, axis=0)) if pool_of.any()
+                    else np.full(need.shape[1], floor))
+
+        base = base_of(~beyond)
         if not seen.all():
             logger.info("%d of %d leaves have no held-out pair: they get the base margin",
                         int((~seen).sum()), L)
         # every leaf gets at least the base (measured without it for the judged leaves: 2-3x the check
         # violations, see the table)
         margin = np.maximum(base, safety * need)
+        # a leaf beyond extrapolates its model leaf's fit: at least the margin of the rest of that model
+        # leaf (what it had before the extension was cut off as a leaf of its own), and the base of the
+        # leaves beyond
+        if beyond.any():
+            model_of = self.partition_.model_of
+            group = np.zeros((int(model_of.max()) + 1, margin.shape[1]))
+            np.maximum.at(group, model_of, margin)
+            margin[beyond] = np.maximum(np.maximum(margin[beyond], group[model_of[beyond]]),
+                                        base_of(beyond))
         if not self.axis_margins:
             margin = margin[:, 0]
         return float(base.min()), margin, float(need.max()), int(ok.sum())
