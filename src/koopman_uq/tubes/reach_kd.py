@@ -223,6 +223,26 @@ wrapped by the reduction's boxes)                         1.52 s), predict media
                                                           arm, Lorenz (30 tests), quadrotor (20):
                                                           the same counts at 8 / 16 / 24; Van der
                                                           Pol 7.01 s at all: 16 kept
+the extension's parts beyond the training box cut off   50 tests, r <= D/4 for >= 1 s, from / to
+as leaves of their own (their margins: at least their    (order 16): cart-pole 45 / 49, drone 47 /
+model leaf's largest and the base of the leaves beyond;  49, ball and beam, unicycle, CSTR 50 / 50,
+the needs beyond neither smooth nor set the margins      Duffing 49 / 49, Roessler 48 / 48, Lorenz
+inside, nor the pool score). Why: a drone test from      49 / 49, arm 0 / 0 (median 0.09 / 0.13 s),
+vz = -0.97 grew 0.014 per step on vz, its outer leaf's   quadrotor 20 / 20; r at 1 s (median)
+margin (4.4, the largest) set by held-out pairs beyond   cart-pole 1.2 / 0.74, ball and beam 0.62 /
+the data, where its model extrapolates; its own          0.46, unicycle 0.34 / 0.17, quadrotor
+part needed 0.05: after the cut 0.002 per step           0.14 / 0.09, the rest the same; fresh
+                                                          check violations (200 mix / 100 square)
+                                                          unicycle 37 / 0 -> 6 / 0, Lorenz 10 / 0 ->
+                                                          2 / 0, cart-pole 0 / 0 -> 0 / 1, the rest
+                                                          the same; Van der Pol 7.01 s, 0 of 139 989
+                                                          fresh steps (kept). Cut into 2^k parts
+                                                          per leaf: quadrotor 9802 leaves, predict
+                                                          2.9 s (k + 1: 1593, 0.4-0.9 s); without
+                                                          the base beyond: unicycle 86 / 0; pool
+                                                          scored over all leaves: Duffing 48 and
+                                                          Lorenz base 88 (the thin leaves beyond
+                                                          outweigh those inside)
 reduction boxing in the principal frame of the boxed      cart-pole 10 / 18 of 50 (Girard 41):
 generators (chosen by norm / by Girard's score)           dropped
 residual boxes also over 5-fold cross-validated           horizontal arm (xu_quadratic) base margin
