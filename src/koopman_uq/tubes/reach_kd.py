@@ -230,8 +230,8 @@ the needs beyond neither smooth nor set the margins      Duffing 49 / 49, Roessl
 inside, nor the pool score). Why: a drone test from      49 / 49, arm 0 / 0 (median 0.09 / 0.13 s),
 vz = -0.97 grew 0.014 per step on vz, its outer leaf's   quadrotor 20 / 20; r at 1 s (median)
 margin (4.4, the largest) set by held-out pairs beyond   cart-pole 1.2 / 0.74, ball and beam 0.62 /
-the data, where its model extrapolates; its own          0.46, unicycle 0.34 / 0.17, quadrotor
-part needed 0.05: after the cut 0.002 per step           0.14 / 0.09, the rest the same; fresh
+the data, where its model extrapolates; after the cut   0.46, unicycle 0.34 / 0.17, quadrotor
+its path's leaves have 0.05-0.09, 0.002 per step         0.14 / 0.09, the rest the same; fresh
                                                           check violations (200 mix / 100 square)
                                                           unicycle 37 / 0 -> 6 / 0, Lorenz 10 / 0 ->
                                                           2 / 0, cart-pole 0 / 0 -> 0 / 1, the rest
