@@ -254,14 +254,13 @@ in-sample residuals understate held-out ones)             0.040 (median); cart-p
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
-2 cores, load 1.6-1.9: r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 996 check steps
-violated; Lorenz 3.0 s, 3 of 40 000; cart-pole 1.00 s (finite 1.30 s), 0 of 40 000; quadrotor 3.0 s,
-0 of 39 999; before the root extension: the same but 6 Lorenz violations and cart-pole 1.04 s, on
-fewer checked steps). Where it falls short: two-link arms (with gravity 0.01-0.02 s; horizontal
-0.03-0.33 s on the CLI flow with the training box as root, 0.07-0.14 s with the root extension, and
-0.36-0.94 s with ``xu_quadratic``, ``axis_margins``, ``refine_held=1000`` and ``root_extension=0``
-(0.15-0.43 s with the extension), which `koopman-uq certify --option` passes; the rows above say what
-bounds them).
+after the extension was cut off as leaves of its own, 2 cores, load 1.2-1.6: r <= D/4 over the 3 s
+test: Van der Pol 3.0 s, 0 of 39 996 check steps violated; Lorenz 3.0 s, 4 of 40 000; cart-pole
+1.56 s (finite 1.64 s; before: 1.00 s, finite 1.30 s), 0 of 40 000; quadrotor 3.0 s, 0 of 39 999;
+peak memory 890 MB). Where it falls short: two-link arms (with gravity 0.01-0.02 s; horizontal
+0.10-0.17 s on the CLI flow, and 0.36-1.0 s with ``xu_quadratic``, ``axis_margins``,
+``refine_held=1000`` and ``root_extension=0`` (0.27-0.93 s with the extension), which `koopman-uq
+certify --option` passes; the rows above say what bounds them).
 """
 
 from __future__ import annotations
