@@ -432,10 +432,10 @@ class KDReachTube(AbstractModelFreeTube):
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
                                        int(self.refine_held) if use_held else 0,
                                        float(self.root_extension) if use_held else 0.0)
-        # leaves beyond the training states' box (cut off by the root extension)
-        part = self.partition_
-        self._beyond = np.any((part.lo >= np.nextafter(p.x.max(axis=0), np.inf))
-                              | (part.hi <= p.x.min(axis=0)), axis=1)
+        # leaves beyond the training states' box (cut off by the root extension; by their centres, so
+        # that a coordinate the training states hold constant puts no leaf beyond)
+        mid = (self.partition_.lo + self.partition_.hi) / 2
+        self._beyond = np.any((mid < p.x.min(axis=0)) | (mid > p.x.max(axis=0)), axis=1)
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
@@ -577,8 +577,7 @@ class KDReachTube(AbstractModelFreeTube):
         """Mean over the leaves inside the training states' box of the 2-norm of their widened boxes'
         half-widths (every leaf counts alike: a prediction may cross leaves the held-out data seldom
         visit; the thin leaves beyond, several per outer leaf, would outweigh those inside)."""
-        inside = ~getattr(self, "_beyond", np.zeros(self.partition_.n_leaves, dtype=bool))
-        return float(np.linalg.norm(self._widened()[inside], axis=1).mean())
+        return float(np.linalg.norm(self._widened()[~self._beyond], axis=1).mean())
 
     def _widened(self) -> np.ndarray:
         """The leaves' widened residual half-widths ``(L, n)``: ``a_c (1 + 2 m_c)``, per axis of their
@@ -604,7 +603,7 @@ class KDReachTube(AbstractModelFreeTube):
         own = need.copy()
         # leaves beyond the training states' box (the root extension) extrapolate: their needs are not
         # those of the leaves inside, and neither smooth nor set the margins there
-        beyond = getattr(self, "_beyond", np.zeros(L, dtype=bool))
+        beyond = self._beyond
         q = float(self.smooth)
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
             part = self.partition_
