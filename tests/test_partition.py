@@ -119,5 +119,10 @@ def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
     model_of = part.model_of
     assert set(model_of[beyond]) <= set(model_of[~beyond])
     assert part.n_leaves > model_of.max() + 1
+    assert np.array_equal(part.beyond_of, beyond) and not plain.beyond_of.any()  # the partition says so
+    back = part.arrays()
+    assert np.array_equal(KDPartition.from_arrays(back).beyond_of, beyond)
+    back.pop("beyond")  # a partition saved before the cut: no leaf beyond
+    assert not KDPartition.from_arrays(back).beyond_of.any()
     with pytest.raises(ConfigError, match="root_extension must be >= 0"):
         kd_partition(x, held, min_train=200, root_extension=-0.1)

@@ -44,11 +44,18 @@ class KDPartition:
     left: np.ndarray
     right: np.ndarray
     model: np.ndarray | None = None  # (L,) model leaf of every leaf (None: every leaf is its own)
+    beyond: np.ndarray | None = None  # (L,) leaf cut off beyond the training states' box (None: none)
 
     @property
     def model_of(self) -> np.ndarray:
         """``(L,)`` the model leaf of every leaf (`kd_partition`'s ``refine_held``)."""
         return np.arange(self.n_leaves) if self.model is None else self.model
+
+    @property
+    def beyond_of(self) -> np.ndarray:
+        """``(L,)`` whether every leaf lies beyond the training states' box (`kd_partition`'s
+        ``root_extension``)."""
+        return np.zeros(self.n_leaves, dtype=bool) if self.beyond is None else self.beyond
 
     @property
     def n_leaves(self) -> int:
@@ -114,14 +121,16 @@ class KDPartition:
     def arrays(self) -> dict[str, np.ndarray]:
         return {"lo": self.lo, "hi": self.hi, "split_dim": self.split_dim.astype(float),
                 "split_value": self.split_value, "left": self.left.astype(float),
-                "right": self.right.astype(float), "model": self.model_of.astype(float)}
+                "right": self.right.astype(float), "model": self.model_of.astype(float),
+                "beyond": self.beyond_of.astype(float)}
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> KDPartition:
         ints = {k: np.asarray(arrays[k]).astype(np.int64) for k in ("split_dim", "left", "right", "model")
                 if k in arrays}  # partitions saved before refine_held have no "model"
+        beyond = None if "beyond" not in arrays else np.asarray(arrays["beyond"]) > 0  # nor "beyond"
         return cls(lo=np.asarray(arrays["lo"], dtype=float), hi=np.asarray(arrays["hi"], dtype=float),
-                   split_value=np.asarray(arrays["split_value"], dtype=float), **ints)
+                   split_value=np.asarray(arrays["split_value"], dtype=float), beyond=beyond, **ints)
 
 
 def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_train: int = 100,
@@ -155,7 +164,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
     need_held = int(min_held) if held.shape[0] else 0
     leaves_lo, leaves_hi = [], []
-    split_dim, split_value, left, right, model = [], [], [], [], []
+    split_dim, split_value, left, right, model, beyond = [], [], [], [], [], []
 
     def split(pts: np.ndarray, ok, lo: np.ndarray, hi: np.ndarray):
         """The first cut at the median of ``pts`` along their widest coordinates (relative to the
@@ -181,8 +190,9 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         right.append(0)
         return len(split_dim) - 1
 
-    def refine(hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray, m: int) -> int:
-        """Subtree of model leaf ``m`` over [lo, hi), split on its held-out states."""
+    def refine(hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray, m: int, out: bool = False) -> int:
+        """Subtree of model leaf ``m`` over [lo, hi), split on its held-out states (``out``: beyond the
+        training states' box)."""
         pts = held[hi_idx]
         cut = None
         if int(refine_held) > 0 and pts.shape[0] >= 2 * int(refine_held):
@@ -194,12 +204,13 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
             leaves_lo.append(lo)
             leaves_hi.append(hi)
             model.append(m)
+            beyond.append(out)
             return -len(leaves_lo)
         d, s, lhi, rlo = cut
         node = node_of(d, s)
         below = pts[:, d] < s
-        left[node] = refine(hi_idx[below], lo, lhi, m)
-        right[node] = refine(hi_idx[~below], rlo, hi, m)
+        left[node] = refine(hi_idx[below], lo, lhi, m, out)
+        right[node] = refine(hi_idx[~below], rlo, hi, m, out)
         return node
 
     def peel(hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray, m: int) -> int:
@@ -218,11 +229,11 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
             lhi[d], rlo[d] = s, s
             # the part beyond is one leaf (cut no further); the rest is peeled on the other coordinates
             if s == train_lo[d]:
-                left[node] = refine(hi_idx[below], lo, lhi, m)
+                left[node] = refine(hi_idx[below], lo, lhi, m, out=True)
                 right[node] = peel(hi_idx[~below], rlo, hi, m)
             else:
                 left[node] = peel(hi_idx[below], lo, lhi, m)
-                right[node] = refine(hi_idx[~below], rlo, hi, m)
+                right[node] = refine(hi_idx[~below], rlo, hi, m, out=True)
             return node
         return refine(hi_idx, lo, hi, m)
 
@@ -245,7 +256,8 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         return node
 
     build(np.arange(x_train.shape[0]), np.arange(held.shape[0]), root_lo.copy(), root_hi.copy())
-    return KDPartition(model=np.array(model, dtype=np.int64), lo=np.array(leaves_lo), hi=np.array(leaves_hi),
+    return KDPartition(model=np.array(model, dtype=np.int64), beyond=np.array(beyond, dtype=bool),
+                       lo=np.array(leaves_lo), hi=np.array(leaves_hi),
                        split_dim=np.array(split_dim, dtype=np.int64),
                        split_value=np.array(split_value, dtype=float),
                        left=np.array(left, dtype=np.int64), right=np.array(right, dtype=np.int64))

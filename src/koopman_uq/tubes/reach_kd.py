@@ -432,23 +432,21 @@ class KDReachTube(AbstractModelFreeTube):
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
                                        int(self.refine_held) if use_held else 0,
                                        float(self.root_extension) if use_held else 0.0)
-        # leaves beyond the training states' box (cut off by the root extension; by their centres, so
-        # that a coordinate the training states hold constant puts no leaf beyond)
-        mid = (self.partition_.lo + self.partition_.hi) / 2
-        self._beyond = np.any((mid < p.x.min(axis=0)) | (mid > p.x.max(axis=0)), axis=1)
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
         ridges = _RIDGES if self.ridge == "auto" else (float(self.ridge),)
         if not all(r >= 0 for r in ridges):
             raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
+        # the held-out pairs' leaves and features: the same for every (pool, ridge) tried
+        held_by_leaf = None if held is None else self._by_leaf(held.x, held.u)
         best = None
         for q in pools:
             # the leaf pairs, normalised features and their map to the raw ones, once per pool
             for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges), strict=True):
                 self.pool_, self.ridge_ = q, rg
                 self.theta_, self.offset_, self.frame_, self.half_ = models
-                self._set_margins(held)
+                self._set_margins(held, held_by_leaf)
                 # the average size of the validated residual boxes the held-out pairs meet: what every
                 # step adds to the reach set
                 score = self._box_size(held) if held is not None else 0.0
@@ -554,11 +552,11 @@ class KDReachTube(AbstractModelFreeTube):
         return features(x, u, self.x_degree, self.u_degree, self.x_quadratic,
                         self.x_quadratic and self.xu_quadratic)
 
-    def _set_margins(self, held) -> None:
+    def _set_margins(self, held, by_leaf=None) -> None:
         L = self.partition_.n_leaves
         self.needed_margin_ = None
         if self.margin == "auto" and held is not None:
-            self.margin_, self.leaf_margin_, self.needed_margin_, n_held = self._auto_margin(held)
+            self.margin_, self.leaf_margin_, self.needed_margin_, n_held = self._auto_margin(held, by_leaf)
             self.margin_source_ = (f"auto: clean check on {n_held} held-out pairs (largest needed "
                                    f"{self.needed_margin_:.4g}) x {self.safety:g}; base {self.margin_:.4g}, "
                                    f"largest leaf margin {float(self.leaf_margin_.max()):.4g}")
@@ -577,7 +575,7 @@ class KDReachTube(AbstractModelFreeTube):
         """Mean over the leaves inside the training states' box of the 2-norm of their widened boxes'
         half-widths (every leaf counts alike: a prediction may cross leaves the held-out data seldom
         visit; the thin leaves beyond, several per outer leaf, would outweigh those inside)."""
-        return float(np.linalg.norm(self._widened()[~self._beyond], axis=1).mean())
+        return float(np.linalg.norm(self._widened()[~self.partition_.beyond_of], axis=1).mean())
 
     def _widened(self) -> np.ndarray:
         """The leaves' widened residual half-widths ``(L, n)``: ``a_c (1 + 2 m_c)``, per axis of their
@@ -585,12 +583,12 @@ class KDReachTube(AbstractModelFreeTube):
         m = self.leaf_margin_
         return self.half_ * (1.0 + 2.0 * m.reshape(m.shape[0], -1))
 
-    def _auto_margin(self, held):
+    def _auto_margin(self, held, by_leaf=None):
         """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
         ``safety`` x the 90th percentile of those (and ``min_margin``); per axis of the leaf's frame with
         ``axis_margins``. Returns (base, per-leaf margins ``(L,)`` or ``(L, n)``, largest needed margin,
         number of held-out pairs used)."""
-        leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_)
+        leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_, by_leaf)
         ok = leaf >= 0
         # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
         excess = np.abs(y[ok]) if self.axis_margins else np.abs(y[ok]).max(axis=1, keepdims=True)
@@ -603,7 +601,7 @@ class KDReachTube(AbstractModelFreeTube):
         own = need.copy()
         # leaves beyond the training states' box (the root extension) extrapolate: their needs are not
         # those of the leaves inside, and neither smooth nor set the margins there
-        beyond = self._beyond
+        beyond = self.partition_.beyond_of
         q = float(self.smooth)
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
             part = self.partition_
@@ -643,16 +641,21 @@ class KDReachTube(AbstractModelFreeTube):
             margin = margin[:, 0]
         return float(base.min()), margin, float(need.max()), int(ok.sum())
 
-    def _scaled_residuals(self, x, u, x_next, half):
-        """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
-        by ``half (L, n)``: ``(P,)``, ``(P, n)`` (rows of pairs outside the root are NaN)."""
+    def _by_leaf(self, x, u):
+        """Pairs ``x (P, n)``, ``u (P, m)`` grouped by leaf: the leaf of every pair ``(P,)`` (-1 outside
+        the root), the rows inside sorted by leaf, their features and every leaf's slice of them."""
         leaf = self.partition_.locate(x)
-        ok = leaf >= 0
-        y = np.full(x.shape, np.nan)
-        rows = np.flatnonzero(ok)
+        rows = np.flatnonzero(leaf >= 0)
         rows = rows[np.argsort(leaf[rows], kind="stable")]
-        F = self._phi(x[rows], u[rows])
         cuts = np.searchsorted(leaf[rows], np.arange(self.partition_.n_leaves + 1))
+        return leaf, rows, self._phi(x[rows], u[rows]), cuts
+
+    def _scaled_residuals(self, x, u, x_next, half, by_leaf=None):
+        """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
+        by ``half (L, n)``: ``(P,)``, ``(P, n)`` (rows of pairs outside the root are NaN). ``by_leaf``:
+        `_by_leaf` of ``x, u``, where it is at hand."""
+        leaf, rows, F, cuts = self._by_leaf(x, u) if by_leaf is None else by_leaf
+        y = np.full(x.shape, np.nan)
         # per leaf, not by gathering theta_ per pair: (pairs, features, n) would not fit in memory
         for c in np.flatnonzero(np.diff(cuts)):
             a, b = cuts[c], cuts[c + 1]
