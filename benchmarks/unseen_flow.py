@@ -10,6 +10,12 @@ whether it is finite at step 0 and holds the truth where finite, and the share o
 trajectories (seeds 777 / 778): steps failed and trajectories with a failure. The systems are written as a
 user would (`f(t, x, u, params)` in a module on PYTHONPATH).
 
+The last five (motor-driven pendulum, quadruple tank, kinematic bicycle, elastic joint, food chain) were
+added after the tube's defaults were chosen, and were run once, as they are: on 2026-12-20 all 25 of their
+tests kept r <= D/4 for 2.0 s (quadruple-tank test 1: 1.65 s), finite from step 0 with the truth inside,
+and inside `radius_calibrated` at every step; fresh check violations 2 / 0, 0 / 0, 4 / 0, 0 / 0 and 26 / 6
+(one trajectory each) of 40 000 / 20 000 steps; certify 41-162 s.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
@@ -87,11 +93,50 @@ def arm(t, x, u, params):
 
 def arm_flat(t, x, u, params):
     return _arm(x, u, 1.0, 0.0)
+
+
+def motorpend(t, x, u, params):
+    """Pendulum driven by a DC motor: angle, rate, armature current; voltage input."""
+    th, w, i = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([w, -9.81 * np.sin(th) - 0.2 * w + 2 * i, -5 * i - 0.5 * w + 5 * u[..., 0]], axis=-1)
+
+
+def quadtank(t, x, u, params):
+    """Four tanks: levels, outflows by Torricelli's law; two pumps, each feeding a lower and an upper tank."""
+    s = np.sqrt(np.maximum(x, 0.0))
+    return np.stack([-0.8 * s[..., 0] + 0.6 * s[..., 2] + 0.7 * u[..., 0],
+                     -0.8 * s[..., 1] + 0.6 * s[..., 3] + 0.6 * u[..., 1],
+                     -0.6 * s[..., 2] + 0.4 * u[..., 1], -0.6 * s[..., 3] + 0.3 * u[..., 0]], axis=-1)
+
+
+def bicycle(t, x, u, params):
+    """Kinematic bicycle: position, heading, speed; acceleration and steering (at most 0.5 rad)."""
+    psi, v = x[..., 2], x[..., 3]
+    return np.stack([v * np.cos(psi), v * np.sin(psi), v * np.tan(0.5 * u[..., 1]), u[..., 0] - 0.1 * v],
+                    axis=-1)
+
+
+def flexjoint(t, x, u, params):
+    """Single link with an elastic joint (Spong): link angle and rate, motor angle and rate; motor torque."""
+    q1, w1, q2, w2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.stack([w1, -10 * np.sin(q1) - 20 * (q1 - q2) - 0.1 * w1, w2,
+                     20 * (q1 - q2) + 5 * u[..., 0] - 0.1 * w2], axis=-1)
+
+
+def lotka(t, x, u, params):
+    """Three-level food chain (prey, predator, top predator); the input adds or removes prey."""
+    a, b, c = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([a * (1 - a - 0.5 * b) + 0.3 * u[..., 0], b * (-0.5 + a - 0.5 * c), c * (-0.3 + 0.5 * b)],
+                    axis=-1)
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
        "duffing2": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "ballbeam": ("-1:1,-1:1,-0.5:0.5,-1:1", "-1:1"),
-       "arm": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1"), "arm_flat": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1")}
+       "arm": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1"), "arm_flat": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1"),
+       # added after the tube's defaults were set, and not tuned on (see the module docstring)
+       "motorpend": ("-1:1,-1:1,-1:1", "-1:1"), "quadtank": ("0.2:1,0.2:1,0.2:1,0.2:1", "0:1,0:1"),
+       "bicycle": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1"), "flexjoint": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
+       "lotka": ("0.2:1,0.2:1,0.2:1", "-1:1")}
 MODULE = "kuq_unseen_systems"
 
 
