@@ -251,6 +251,22 @@ in-sample residuals understate held-out ones)             0.040 (median); cart-p
                                                           50: dropped (the held-out pairs lie where
                                                           no training trajectory went, not merely
                                                           outside the fit)
+horizontal arm, 5 CLI-flow tests: what fills the gaps     the held-out pairs > 8% of the range
+between training trajectories (xu_quadratic; the leaf     (max-norm) from any training state need
+models on the training pairs + half the calibration       4-30x a leaf's training box, those within
+trajectories, unthinned, 700 steps; margins on the        1% need 1.1-2.9x: the tests' own residuals
+other half)                                               are 0.0001 per step, the boxes 0.03. With
+                                                          the share: pool 0, ridge 0: 0.55-1.19 s
+                                                          (3 of 5 >= 1 s; base margin 5.7, fit
+                                                          20 s); pool and ridge auto: 0.34-1.07 s
+                                                          (fit 211 s); thinned to the training
+                                                          count (model_share as it is): 0.09-
+                                                          0.91 s; without xu_quadratic 0.26-0.44 s;
+                                                          the share's first 200 steps only 0.15-
+                                                          0.47 s; gravity arm 0.10-0.14 s (default
+                                                          0.01-0.02): not kept, the gravity arm
+                                                          stays far from 1 s and the other systems
+                                                          were not rerun
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
