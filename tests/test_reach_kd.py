@@ -106,6 +106,16 @@ def test_check_is_exact_and_flags_a_residual_outside(fitted):
     assert bad.n_violations >= 1 and bad.first_violation <= 6
 
 
+
+def test_a_trajectory_wholly_outside_the_partition_is_unchecked_not_an_error(fitted):
+    # e.g. a state constant along each trajectory, fresh ones beyond the training values (measured: a
+    # gain held as a state crashed the check, no pair being in any leaf)
+    tube, train, _ = fitted
+    x, u = train.x[0] + 10.0 * (tube.partition_.root_hi - tube.partition_.root_lo), train.u[0]
+    check = tube.check_assumption(None, x, u)
+    assert (check.n_checked, check.n_violations, check.n_unchecked) == (0, 0, u.shape[0])
+    assert check.first_violation is None and check.first_unchecked == 0
+
 def test_state_round_trip_gives_the_same_radius(fitted):
     tube, train, _ = fitted
     meta, arrays = tube.state()

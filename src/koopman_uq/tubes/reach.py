@@ -101,10 +101,10 @@ def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2,
     the order of ``numpy.triu_indices(n)``), and with ``xu_quadratic`` too by their products with every
     input, ``x_i x_j u_k`` (column ``pair * m + k``). ``x (P, n)``, ``u (P, m)``; returns
     ``(P, n (1 + m dx) + m du + 1 [+ n (n + 1) / 2 [x (1 + m)]])``."""
-    P = x.shape[0]
+    P, n, m = x.shape[0], x.shape[1], u.shape[1]
     cols = [x]
-    for j in range(1, int(x_degree) + 1):
-        cols.append((x[:, :, None] * (u**j)[:, None, :]).reshape(P, -1))
+    for j in range(1, int(x_degree) + 1):  # sizes spelled out: P may be 0 (no pair in a leaf)
+        cols.append((x[:, :, None] * (u**j)[:, None, :]).reshape(P, n * m))
     for j in range(1, int(u_degree) + 1):
         cols.append(u**j)
     cols.append(np.ones((P, 1)))
@@ -113,7 +113,7 @@ def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2,
         xx = x[:, i] * x[:, j]
         cols.append(xx)
         if xu_quadratic:
-            cols.append((xx[:, :, None] * u[:, None, :]).reshape(P, -1))
+            cols.append((xx[:, :, None] * u[:, None, :]).reshape(P, xx.shape[1] * m))
     return np.concatenate(cols, axis=1)
 
 
