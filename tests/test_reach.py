@@ -66,7 +66,7 @@ def test_polygon_operations_are_exact():
         assert ConvexHull(S).volume == pytest.approx(ConvexHull(ref).volume, rel=1e-9)
         lo, hi = rng.uniform(-1, 0, 2), rng.uniform(0, 1, 2)
         C2 = _clip2(list(P), list(lo), list(hi))
-        Cg = _clip(np.asarray(P), lo, hi)
+        Cg, _ = _clip(np.asarray(P), lo, hi)
         assert (C2 is None) == (Cg is None)
         if C2 is not None and len(C2) > 2:
             # clipping = the exact intersection: compare areas with a dense point test
@@ -101,7 +101,7 @@ def test_adversarial_residuals_inside_the_assumption_never_leave_the_reach_set(n
         sets = list(tube.reach_sets(x[0], u))
         tr = tube.radius(_Dt, x[0], u, Rollout(t=None, x=np.zeros((T + 1, n)), z=None))
         for k, pieces in enumerate(sets):
-            if pieces is None:
+            if isinstance(pieces, str):  # stopped, and why
                 assert np.all(np.isinf(tr.radius[k:]))
                 break
             assert _inside_union(x[k], pieces, tol=1e-9), (trial, k)

@@ -58,10 +58,15 @@ from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_f
 from koopman_uq.tubes.base import SOUND, AbstractModelFreeTube, TubeRadius
 
 logger = logging.getLogger(__name__)
-# In 3+ states the vertex lists of the pieces grow with every Minkowski sum: the propagation stops
-# (radius infinite from there) once it has hulled this many candidate vertices in all (measured: a
-# 3-state reactor's 700-step reference trajectory kept certify busy for over 12 minutes without it)
+# In 3+ states the vertex lists of the pieces grow with every Minkowski sum and every clip to a cell:
+# the propagation stops (radius infinite from there) once it has hulled this many candidate vertices in
+# all (measured: a 3-state reactor's 700-step reference trajectory kept certify busy for over 12 minutes
+# without it; counting the sums only, a 3-state food chain's spent 108 s in the clips' hulls)
 _MAX_HULL_POINTS = 5_000_000
+
+_LEAVES = "the reach set leaves the modelled cells"
+_COST = (f"the reach set's vertex lists passed the cost limit ({_MAX_HULL_POINTS:,} candidate vertices "
+         "hulled; 3+ states)")
 
 _CACHE = PropagationCache(200_000)  # steps in all (a step holds ~30 vertices: ~100 MB at most)
 _MARGIN_GRID = np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61)])
@@ -130,13 +135,15 @@ def _prune(P: np.ndarray) -> np.ndarray:
         return np.unique(P, axis=0)
 
 
-def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
-    """conv(P) intersected with the box [lo, hi], as a vertex list (exact), or None if empty.
+def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray | None, int]:
+    """conv(P) intersected with the box [lo, hi], as a vertex list (exact), or None if empty; and the
+    number of candidate vertices hulled on the way (the cost).
 
     For a half-space: conv(P) n H = conv(inside points, crossings of every segment inside-outside);
     every edge is such a segment, so no adjacency is needed.
     """
     n = P.shape[1]
+    hulled = 0
     for j in range(n):
         for bound, sign in ((hi[j], 1.0), (lo[j], -1.0)):
             s = sign * (P[:, j] - bound)
@@ -144,13 +151,14 @@ def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
             if inside.all():
                 continue
             if not inside.any():
-                return None
+                return None, hulled
             Pi, Po, si, so = P[inside], P[~inside], s[inside], s[~inside]
             t = si[:, None] / (si[:, None] - so[None, :])
             X = Pi[:, None, :] + t[..., None] * (Po[None, :, :] - Pi[:, None, :])
             X[..., j] = bound
+            hulled += Pi.shape[0] * (1 + Po.shape[0])
             P = _prune(np.concatenate([Pi, X.reshape(-1, n)]))
-    return P
+    return P, hulled
 
 
 class ReachTube(AbstractModelFreeTube):
@@ -504,9 +512,9 @@ class ReachTube(AbstractModelFreeTube):
         """Propagate the reach set from ``x0 (n,)`` (or from the box ``x0_set``: its vertices, clipped
         to the cells it touches) under ``u (T, m)``.
 
-        Yields, per step k = 0..T, a list of vertex arrays (one convex piece per cell), or None from
-        the step where the set leaves the modelled cells (or grows past ``max_pieces`` cells, or in
-        3+ states has hulled `_MAX_HULL_POINTS` candidate vertices in all).
+        Yields, per step k = 0..T, a list of vertex arrays (one convex piece per cell), or, at the
+        step where propagation stops, why (a string): the set leaves the modelled cells, grows past
+        ``max_pieces`` cells, or in 3+ states has hulled `_MAX_HULL_POINTS` candidate vertices in all.
         """
         self._check()
         n = self.n_states_
@@ -516,16 +524,16 @@ class ReachTube(AbstractModelFreeTube):
             x0 = x0 if x0_set is None else x0_set.center
             k0 = int(self._keys(x0[None])[0])
             if k0 < 0 or k0 not in self._index:
-                yield None
+                yield _LEAVES
                 return
             pieces = {k0: [tuple(x0)] if two else x0[None].copy()}
         else:
             lo, hi = x0_set.lower, x0_set.upper
             corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
             new: dict[int, list[np.ndarray]] = {}
-            if not self._distribute(_hull2([tuple(p) for p in corners.tolist()]) if two else corners,
-                                    lo, hi, two, new):
-                yield None
+            if self._distribute(_hull2([tuple(p) for p in corners.tolist()]) if two else corners,
+                                lo, hi, two, new) is None:
+                yield _LEAVES
                 return
             pieces = self._merge(new, two)
         wlist = {}
@@ -548,27 +556,34 @@ class ReachTube(AbstractModelFreeTube):
                 else:
                     work += V.shape[0] * Wv.shape[0]
                     if work > _MAX_HULL_POINTS:
-                        yield None
+                        yield _COST
                         return
                     Y = _prune(((V @ M.T + v)[:, None, :] + Wv[None]).reshape(-1, n))
                     ymin, ymax = Y.min(axis=0), Y.max(axis=0)
-                if not self._distribute(Y, ymin, ymax, two, new):
-                    yield None
+                hulled = self._distribute(Y, ymin, ymax, two, new)
+                if hulled is None:
+                    yield _LEAVES
+                    return
+                work += hulled
+                if work > _MAX_HULL_POINTS:
+                    yield _COST
                     return
             if len(new) > self.max_pieces:
-                yield None
+                yield f"the reach set spreads over more than max_pieces = {self.max_pieces} cells"
                 return
             pieces = self._merge(new, two)
             yield [np.asarray(V, dtype=float) for V in pieces.values()]
 
-    def _distribute(self, Y, ymin, ymax, two: bool, new: dict) -> bool:
+    def _distribute(self, Y, ymin, ymax, two: bool, new: dict) -> int | None:
         """Clip the convex piece ``Y`` (bounding box ``ymin``, ``ymax``) to every cell it touches and
-        append the parts to ``new[cell]``; False when it touches a cell without a model."""
+        append the parts to ``new[cell]``; returns the candidate vertices the clips hulled (0 in two
+        states: exact polygon clips), or None when it touches a cell without a model."""
         h = float(self.cell_size)
         eps = 1e-9 * h
         shape = np.asarray(self.grid_shape_)
         lo_i = np.floor((ymin - self.grid_lo_) / h).astype(np.int64)
         hi_i = np.floor((ymax - self.grid_lo_) / h).astype(np.int64)
+        hulled = 0
         for idx in itertools.product(*(range(a, b + 1) for a, b in zip(lo_i, hi_i, strict=True))):
             idx = np.asarray(idx)
             # the clip box is the closed cell grown by a hair: a state that `_keys` puts
@@ -578,16 +593,17 @@ class ReachTube(AbstractModelFreeTube):
             if two:
                 C = _clip2(Y, box_lo.tolist(), box_hi.tolist(), ymin, ymax)
             else:
-                C = _clip(Y, box_lo, box_hi)
+                C, cost = _clip(Y, box_lo, box_hi)
+                hulled += cost
             if C is None:
                 continue
             if np.any(idx < 0) or np.any(idx >= shape):
-                return False
+                return None
             dest = int(np.ravel_multi_index(tuple(idx), self.grid_shape_))
             if dest not in self._index:
-                return False
+                return None
             new.setdefault(dest, []).append(C)
-        return True
+        return hulled
 
     @staticmethod
     def _merge(new: dict, two: bool) -> dict:
@@ -614,9 +630,8 @@ class ReachTube(AbstractModelFreeTube):
             return hit
         out, message = [], None
         for k, sets in enumerate(self.reach_sets(x0, u, x0_set)):
-            if sets is None:
-                message = (f"the reach set leaves the modelled cells at step {k} "
-                           f"(t = {k * self.dt_:.3g} s): no bound from there on")
+            if isinstance(sets, str):
+                message = f"{sets} at step {k} (t = {k * self.dt_:.3g} s): no bound from there on"
                 break
             V = np.concatenate(sets)
             if V.shape[0] > self.n_states_ + 1:
