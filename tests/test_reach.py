@@ -108,6 +108,26 @@ def test_adversarial_residuals_inside_the_assumption_never_leave_the_reach_set(n
             assert np.linalg.norm(x[k]) <= tr.radius[k] + 1e-9
 
 
+def test_the_cost_limit_counts_the_clips_and_a_stop_says_why(monkeypatch):
+    import koopman_uq.tubes.reach as reach
+
+    # a clip's hulls are counted: a cube cut by a box costs its candidates, one inside costs nothing
+    cube = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+    _, cut = _clip(cube, np.full(3, -0.5), np.full(3, 0.5))
+    kept, free = _clip(cube, np.full(3, -2.0), np.full(3, 2.0))
+    assert cut > 0 and free == 0 and np.array_equal(kept, cube)
+    train, _, _, rng = _system(n=3, nt=80, T=50)
+    tube = ReachTube(cell_size=0.7, margin=0.2, pool_points=0, min_points=20, stop_radius=np.inf)
+    tube.fit(None, train)
+    x0, u = np.zeros(3), rng.uniform(-1, 1, (4, 1))
+    zero = Rollout(t=None, x=np.zeros((5, 3)), z=None)
+    assert np.isfinite(tube.radius(_Dt, x0, u, zero).radius).all()
+    monkeypatch.setattr(reach, "_MAX_HULL_POINTS", 1)
+    reach._CACHE.clear()
+    capped = tube.radius(_Dt, x0, u, zero)
+    assert np.isinf(capped.radius[1:]).all() and "cost limit" in " ".join(capped.warnings), capped.warnings
+
+
 def test_monte_carlo_trajectories_with_a_clean_check_stay_inside():
     train, val, traj, rng = _system(n=2, nt=80, T=60)
     tube = ReachTube(cell_size=0.5, pool_points=200, stop_radius=np.inf).fit(None, train, val)
