@@ -524,7 +524,7 @@ class ReachTube(AbstractModelFreeTube):
             x0 = x0 if x0_set is None else x0_set.center
             k0 = int(self._keys(x0[None])[0])
             if k0 < 0 or k0 not in self._index:
-                yield _LEAVES
+                yield "the initial state lies in no modelled cell"
                 return
             pieces = {k0: [tuple(x0)] if two else x0[None].copy()}
         else:
