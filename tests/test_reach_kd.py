@@ -106,7 +106,6 @@ def test_check_is_exact_and_flags_a_residual_outside(fitted):
     assert bad.n_violations >= 1 and bad.first_violation <= 6
 
 
-
 def test_a_trajectory_wholly_outside_the_partition_is_unchecked_not_an_error(fitted):
     # e.g. a state constant along each trajectory, fresh ones beyond the training values (measured: a
     # gain held as a state crashed the check, no pair being in any leaf)
@@ -115,6 +114,7 @@ def test_a_trajectory_wholly_outside_the_partition_is_unchecked_not_an_error(fit
     check = tube.check_assumption(None, x, u)
     assert (check.n_checked, check.n_violations, check.n_unchecked) == (0, 0, u.shape[0])
     assert check.first_violation is None and check.first_unchecked == 0
+
 
 def test_state_round_trip_gives_the_same_radius(fitted):
     tube, train, _ = fitted
