@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
+from koopman_uq.data import TrajectorySet
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 from koopman_uq.models.base import Rollout
 from koopman_uq.sets import Box
 from koopman_uq.systems import FunctionSystem
@@ -153,6 +154,12 @@ def test_bad_input():
         tube.radius(None, np.zeros(3), u, _roll(np.zeros((6, 3))), x0_set=Box(np.zeros(2), np.ones(2)))
     with pytest.raises(DimensionError, match="rollout"):
         tube.radius(None, np.zeros(3), u, _roll(np.zeros((4, 3))))
+    # a state the data hold at one value: said, not a tube that silently ends at step 1
+    x = train.x.copy()
+    x[..., 2] = 0.5
+    flat = TrajectorySet(x, train.u, train.dt, state_names=("a", "b", "c"))
+    with pytest.raises(DataError, match=r"state\(s\) c take a single value .*\(0.5\)"):
+        KDReachTube(min_train=20).fit(None, flat)
 
 
 def test_cost_grows_gently_with_the_dimension():

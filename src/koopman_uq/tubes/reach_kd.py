@@ -287,7 +287,7 @@ import logging
 import numpy as np
 
 from koopman_uq.bounds.lifting import check_box
-from koopman_uq.exceptions import ConfigError, DimensionError, NotFittedError
+from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
 from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_fit
@@ -440,6 +440,13 @@ class KDReachTube(AbstractModelFreeTube):
         if calibration is not None and calibration.n_states != n:
             raise DimensionError(f"calibration has {calibration.n_states} states, train {n}")
         p, held = self._fit_and_margin_pairs(train, calibration)
+        flat = np.flatnonzero(p.x.max(axis=0) == p.x.min(axis=0))
+        if flat.size:  # the root box has no width there: every reach set would leave it at step 1
+            names = [train.state_names[i] if i < len(train.state_names) else f"x{i}" for i in flat]
+            values = ", ".join(f"{p.x[0, i]:g}" for i in flat)
+            raise DataError(f"reach-kd: state(s) {', '.join(names)} take a single value in every training "
+                            f"state ({values}): the partition has no width there, so no reach set can stay "
+                            "inside it; drop such states from the data")
         self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
         F = self._phi(p.x, p.u)
         n_feat = F.shape[1]
