@@ -267,6 +267,23 @@ other half)                                               are 0.0001 per step, t
                                                           0.01-0.02): not kept, the gravity arm
                                                           stays far from 1 s and the other systems
                                                           were not rerun
+the same share, only pairs inside the training box      50 tests, >= 1 s (default): horizontal arm
+(the giant leaves of the 700-step calibration states     35 (0), cart-pole 49 (49), drone 47 (49),
+gone), with xu_quadratic, axis_margins, refine_held      ball and beam 50 (50), unicycle 39 (50),
+1000, pool 0, ridge 0 (fit 10-19 s): the horizontal     Duffing 49 (49), Roessler 45 (48), CSTR 46
+arm's 5 CLI-flow tests 0.97-1.80 s (4 of 5 >= 1 s)       (50), Lorenz 34 (49), gravity arm 0 (0,
+                                                          median 0.21 s); but
+                                                          fresh check violations (200 mix / 100
+                                                          square) arm 47 / 4 (0 / 0), cart-pole 47 /
+                                                          39 (0 / 1), Lorenz 137 / 73 (2 / 0), CSTR
+                                                          50 / 35 (11 / 0), Roessler 30 / 16 (7 /
+                                                          8), drone 46 / 58 (0 / 57): the base sinks
+                                                          to the floor (0.05), the leaves are 2-3x
+                                                          as many and their boxes tight, and fresh
+                                                          residuals exceed them by 1.05-3.4x in
+                                                          leaves with 500-800 held-out pairs
+                                                          (min_margin 0.5: cart-pole and CSTR the
+                                                          same, Lorenz 99 / 54): not kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
