@@ -520,6 +520,7 @@ class ReachTube(AbstractModelFreeTube):
         n = self.n_states_
         x0 = np.asarray(x0, dtype=float).reshape(n)
         two = n == 2
+        work = 0  # candidate vertices hulled so far (3+ states), against _MAX_HULL_POINTS
         if x0_set is None or not np.any(x0_set.half_widths > 0):
             x0 = x0 if x0_set is None else x0_set.center
             k0 = int(self._keys(x0[None])[0])
@@ -531,13 +532,13 @@ class ReachTube(AbstractModelFreeTube):
             lo, hi = x0_set.lower, x0_set.upper
             corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
             new: dict[int, list[np.ndarray]] = {}
-            if self._distribute(_hull2([tuple(p) for p in corners.tolist()]) if two else corners,
-                                lo, hi, two, new) is None:
+            work = self._distribute(_hull2([tuple(p) for p in corners.tolist()]) if two else corners,
+                                    lo, hi, two, new)
+            if work is None:
                 yield _LEAVES
                 return
             pieces = self._merge(new, two)
         wlist = {}
-        work = 0
         yield [np.asarray(V, dtype=float) for V in pieces.values()]
         for k in range(u.shape[0]):
             new: dict[int, list[np.ndarray]] = {}
