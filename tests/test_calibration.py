@@ -8,12 +8,14 @@ import pytest
 from test_cli import run
 
 from koopman_uq.certify.calibration import (
+    CALIBRATION_SEED,
     calibration_for,
     default_steps,
     heldout_calibration,
     simulated_calibration,
 )
 from koopman_uq.data import TrajectorySet
+from koopman_uq.evaluation import heldout_trajectories
 from koopman_uq.exceptions import ConfigError
 from koopman_uq.systems import make_system, random_dataset
 
@@ -67,6 +69,25 @@ def test_calibration_for_simulates_where_it_can_and_says_why_not():
     assert calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, source="heldout").record[
         "source"].startswith("held out")
     assert default_steps(200) == 700 and default_steps(900) == 900
+
+
+def test_simulated_calibration_draws_tube_data_of_the_data_length_and_measured_data_none():
+    """Where it simulates, `calibration_for` adds ``n_tube_trajectories`` trajectories of the data's
+    length under the mix (seed + 3), recorded; 0 draws none, and held-out calibration has none."""
+    data = random_dataset(make_system("lorenz"), seed=0, n_trajectories=40, n_steps=10)
+    sim = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_trajectories=12,
+                          n_tube_trajectories=30)
+    assert sim.tube_data.x.shape == (30, 11, 3)
+    assert sim.record["tube_data"]["seed"] == CALIBRATION_SEED + 3
+    assert sim.record["tube_data"]["n_trajectories"] == 30 and sim.record["tube_data"]["n_steps"] == 10
+    again = heldout_trajectories(30, 10, CALIBRATION_SEED + 3, make_system("lorenz"), data.dt)
+    np.testing.assert_array_equal(sim.tube_data.x, again.x)  # the mix, reproducible from the record
+    none = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_trajectories=12,
+                           n_tube_trajectories=0)
+    assert none.tube_data is None and "tube_data" not in none.record
+    assert calibration_for(None, data, (0.7, 0.2, 0.1), 0, 25).tube_data is None
+    with pytest.raises(ConfigError, match="tube trajectories"):
+        calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_tube_trajectories=-1)
 
 
 def _rows(path):

@@ -349,6 +349,9 @@ def test_certify_passes_method_options_and_refuses_bad_ones(files, tmp_path):
     entry = doc["methods"]["reach-kd"]
     assert entry["info"]["options"] == {"axis_margins": True, "safety": 3}
     assert entry["state"]["axis_margins"] is True and entry["state"]["safety"] == 3
+    # the simulated tube data join the leaf fits, and the certificate says how many
+    assert doc["splits"]["calibration_data"]["tube_data"]["n_trajectories"] == 4000
+    assert entry["info"]["tube_pairs"] > 0 and "pairs of the tube data" in out
     before = (mdir / "certificate.json").read_bytes()
     fails(*common, "--option", "reach-kd.nope=1", match="tube method 'reach-kd' has no option 'nope'")
     fails(*common, "--option", "hull.order=1", match="options for tube method 'hull', which is not fitted")

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from koopman_uq.data import TrajectorySet
+from koopman_uq.evaluation import heldout_trajectories
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 from koopman_uq.models.base import Rollout
 from koopman_uq.sets import Box
@@ -292,23 +293,38 @@ def test_least_squares_leaf_model_takes_collinear_features():
     np.testing.assert_allclose(F @ theta, F @ np.linalg.lstsq(F, x_next, rcond=None)[0], atol=1e-9)
 
 
-def test_model_share_moves_whole_calibration_trajectories_into_the_fit():
-    """model_share: that share of the calibration trajectories joins the fit (thinned to at most as many
-    pairs as the training ones), the margins are validated on the other trajectories alone."""
+def test_tube_data_pairs_inside_the_training_box_join_the_fit_and_switch_the_auto_options_on():
+    """tube_data: its pairs inside the training states' box (state and successor) join the fit, never
+    the margin pairs; "auto" turns xu_quadratic and axis_margins on with it (off without), and a
+    restored tube keeps what they resolved to."""
     train = random_dataset(SYSTEM, seed=0, n_trajectories=40, n_steps=30, dt=0.02)
-    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=30, dt=0.02)
-    tube = KDReachTube(model_share=0.5)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=60, n_steps=30, dt=0.02)
+    extra = heldout_trajectories(80, 30, 2, SYSTEM, 0.02)
+    tube = KDReachTube(tube_data=extra)
     fit, held = tube._fit_and_margin_pairs(train, cal)
     n_train = 40 * 30
-    assert np.array_equal(fit.x[:n_train], train.pairs().x)
-    assert 0 < len(fit) - n_train <= n_train and len(held) == 50 * 30  # 50 of the 100 trajectories
-    joined = {row.tobytes() for row in fit.x[n_train:]}
-    assert not joined & {row.tobytes() for row in held.x}  # no margin pair was fit on
-    assert joined <= {row.tobytes() for row in cal.pairs().x}
-    fit0, held0 = KDReachTube()._fit_and_margin_pairs(train, cal)
-    assert len(fit0) == n_train and len(held0) == 100 * 30
-    with pytest.raises(ConfigError, match="model_share"):
-        KDReachTube(model_share=1.0)._fit_and_margin_pairs(train, cal)
+    assert np.array_equal(fit.x[:n_train], train.pairs().x) and len(held) == 60 * 30
+    lo, hi = train.pairs().x.min(axis=0), train.pairs().x.max(axis=0)
+    e = extra.pairs()
+    inside = np.all((e.x >= lo) & (e.x <= hi) & (e.x_next >= lo) & (e.x_next <= hi), axis=1)
+    assert 0 < inside.sum() < len(e.x)  # some of the square waves leave the box: they stay out
+    np.testing.assert_array_equal(fit.x[n_train:], e.x[inside])
+    assert tube.n_tube_pairs_ == inside.sum()
+    small = train.subset(np.arange(4))  # 120 training pairs: at most 600 simulated ones join, evenly
+    fit_small, _ = KDReachTube(tube_data=extra)._fit_and_margin_pairs(small, cal)
+    assert 0 < len(fit_small) - 120 <= 5 * 120
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0)
+    with_data = KDReachTube(tube_data=extra, **opts).fit(None, train, cal)
+    without = KDReachTube(**opts).fit(None, train, cal)
+    assert with_data.xu_quadratic_ and with_data.axis_margins_
+    assert not without.xu_quadratic_ and not without.axis_margins_ and without.n_tube_pairs_ == 0
+    restored = KDReachTube.from_state(*with_data.state())
+    assert restored.xu_quadratic_ and restored.axis_margins_ and restored.n_tube_pairs_ == inside.sum()
+    np.testing.assert_array_equal(restored.theta_, with_data.theta_)
+    with pytest.raises(DimensionError, match="tube_data"):
+        KDReachTube(tube_data=extra._replace(dt=0.01))._fit_and_margin_pairs(train, cal)
+    with pytest.raises(ConfigError, match="xu_quadratic"):
+        KDReachTube(xu_quadratic="yes", **opts).fit(None, train, cal)
 
 
 def test_axis_margins_are_at_most_the_leaf_margins_and_validated():

@@ -12,7 +12,12 @@ the model was not fitted on. `certify` and `reproduce` get them from one place:
 - `heldout_calibration`: the trajectories of the data file outside the training split (its
   validation and test parts), when no simulator exists (measured data);
 - `calibration_for` chooses: simulated where the model's data name a system that can be rebuilt,
-  held out otherwise, and records which (with the reason) in a JSON-able record.
+  held out otherwise, and records which (with the reason) in a JSON-able record. Where it simulates,
+  it also draws `TUBE_TRAJECTORIES` trajectories of the data's length under the square-wave / i.i.d.
+  mix (``tube_data``) whose pairs join the reach-kd tube's leaf models (`koopman_uq.tubes.reach_kd`):
+  the tube bounds the residual on any input the user applies, and fitted on i.i.d.-input data alone
+  its leaf models miss where square waves go (a two-link arm: 40% of the held-out square-wave pairs
+  outside their leaf's training residual box, against 1% of the i.i.d. ones).
 
 Why the data's signal: a calibrated tube covers at its level only trajectories exchangeable with its
 calibration trajectories. Drawn like the data (x0 uniform in the same box, inputs by the same signal,
@@ -31,6 +36,7 @@ hence `CERTIFY_CALIBRATION_TRAJECTORIES`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -53,6 +59,9 @@ CERTIFY_CALIBRATION_TRAJECTORIES = 2000
 # Shortest simulated calibration (steps): the paper's 7 s test at 0.01 s, so the README's flow gets the
 # reproduction's calibration trajectories.
 MIN_CALIBRATION_STEPS = 700
+# Simulated trajectories (the data's length) for the reach-kd tube's leaf models (module docstring; the
+# measurements are in `koopman_uq.tubes.reach_kd`'s table)
+TUBE_TRAJECTORIES = 4000
 SOURCES = ("auto", "simulated", "heldout")
 _SIGNALS = ("half square waves between the input box's corners (per input: period uniform in "
             "0.2-1.2 s, random phase), half i.i.d. uniform in the input box")
@@ -76,6 +85,7 @@ class CalibrationData:
     record: dict
     margins: TrajectorySet | None = None  # validates the sound tubes' margins (None: ``data``)
     families: tuple[TrajectorySet, ...] | None = None  # calibrate the calibrated tubes (None: ``data``)
+    tube_data: TrajectorySet | None = None  # joins the reach-kd tube's leaf fits (None: the data only)
 
     @property
     def calibrated_on(self):
@@ -183,16 +193,33 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     return CalibrationData(cal.data, record, margins, tuple(families))
 
 
+def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int, n_trajectories: int,
+                    process_noise) -> CalibrationData:
+    """``cal`` with ``n_trajectories`` (0: none) fresh trajectories of the data's length under the
+    square-wave / i.i.d. mix (seed + 3) as ``tube_data``, recorded in ``record["tube_data"]``."""
+    if int(n_trajectories) < 0:
+        raise ConfigError(f"the number of tube trajectories must be >= 0, got {n_trajectories}")
+    if int(n_trajectories) == 0:
+        return cal
+    tube = simulated_calibration(system, data.n_steps, seed=seed + 3, n_trajectories=int(n_trajectories),
+                                 dt=data.dt, process_noise=process_noise)
+    record = dict(cal.record, tube_data={k: tube.record[k] for k in ("inputs", "seed", "n_trajectories",
+                                                                      "n_steps")})
+    return dataclasses.replace(cal, record=record, tube_data=tube.data)
+
+
 def calibration_for(system_record: Mapping | None, data: TrajectorySet, fractions, split_seed: int,
                     n_steps: int, source: str = "auto", seed: int = CALIBRATION_SEED,
                     n_trajectories: int = CERTIFY_CALIBRATION_TRAJECTORIES,
-                    data_name: str = "the data file") -> CalibrationData:
+                    data_name: str = "the data file",
+                    n_tube_trajectories: int = TUBE_TRAJECTORIES) -> CalibrationData:
     """Simulated calibration where ``system_record`` (the model's data provenance) rebuilds a
     simulator, held out from ``data`` otherwise (``source="auto"``); ``"simulated"`` fails with the
     reason when it cannot, ``"heldout"`` never simulates. Simulated trajectories are ``n_steps`` long,
     drawn at the data's dt, with the data's process noise (``data.noise["process_noise"]``) and under
     the data's recorded input signal (``system_record["simulation"]["signal"]``) where it is one of
-    `DATA_SIGNALS` (else half square waves, half i.i.d.). ConfigError when ``seed`` is the data's own
+    `DATA_SIGNALS` (else half square waves, half i.i.d.), with ``n_tube_trajectories`` more as
+    ``tube_data`` (see the module docstring). ConfigError when ``seed`` is the data's own
     recorded seed (the calibration would repeat the data's initial states)."""
     from koopman_uq.systems.registry import system_from_record
 
@@ -220,8 +247,9 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
             noise = data.noise.get("process_noise")
             cal = simulated_calibration(system, n_steps, seed=seed, n_trajectories=n_trajectories,
                                         dt=data.dt, process_noise=noise, signal=signal)
-            return cal if signal is None else _with_input_families(cal, system, n_steps, seed, data.dt, noise,
-                                                                   signal)
+            if signal is not None:
+                cal = _with_input_families(cal, system, n_steps, seed, data.dt, noise, signal)
+            return _with_tube_data(cal, system, data, seed, n_tube_trajectories, noise)
     cal = heldout_calibration(data, fractions, split_seed, name=data_name)
     cal.record["why_not_simulated"] = why_not
     logger.info("calibrating on %d held-out trajectories of %s (%s)", cal.data.n_trajectories, data_name,

@@ -247,7 +247,7 @@ def _from_json(doc: dict, arrays: dict) -> Certificate:
 # what the certificate computes (or is told by its own arguments) and passes to the methods that take
 # it by name: never a user's method option, or a certified constant could be replaced by any number
 SHARED_QUANTITIES = ("lipschitz", "r_max", "residual_set", "invariant", "max_steps", "kind",
-                     "lipschitz_solver", "noise", "confidence")
+                     "lipschitz_solver", "noise", "confidence", "tube_data")
 
 
 def _instantiate(cls: type, context: dict, options: Mapping | None = None) -> AbstractTubeMethod:
@@ -286,7 +286,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             s_max: int = 1000, default_method: str | None = None,
             calibration_record: dict | None = None, noise=None,
             confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None,
-            method_options: Mapping | None = None) -> Certificate:
+            method_options: Mapping | None = None, tube_data=None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -313,6 +313,9 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         `koopman_uq.certify.calibration.CalibrationData.margins`).
     method_options : ``{method: {option: value}}``, keywords of those methods' constructors (e.g.
         ``{"reach-kd": {"axis_margins": True}}``), over the shared quantities; recorded per method.
+    tube_data : simulated TrajectorySet of the true system whose pairs join the training pairs of the
+        tubes that take it (reach-kd's leaf models;
+        `koopman_uq.certify.calibration.CalibrationData.tube_data`), or None.
     """
     model.check_fitted()
     if noise is not None:
@@ -368,7 +371,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         None if cal is None else calibration_families(cal)[0])
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
-               "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence}
+               "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence,
+               "tube_data": tube_data}
     assert set(context) == set(SHARED_QUANTITIES), "SHARED_QUANTITIES must name the context"
     fitted, errors, info = {}, {}, {}
     with shared_predictions():  # the conformal tubes predict the calibration data once
@@ -391,6 +395,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                 held = _heldout_use(method, guarantee, held_out)
                 if held is not None:
                     info[name]["held_out"] = held
+                if getattr(method, "n_tube_pairs_", 0):
+                    info[name]["tube_pairs"] = int(method.n_tube_pairs_)  # simulated pairs in its fit
                 if name in method_options:
                     info[name]["options"] = method_options[name]
             timings[f"method_{name}_s"] = time.perf_counter() - t0

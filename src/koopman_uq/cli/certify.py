@@ -82,10 +82,14 @@ def parse_method_options(items) -> dict[str, dict]:
 @click.option("--option", "options", multiple=True, metavar="METHOD.NAME=VALUE",
               help="An option of a tube method's constructor (repeatable), e.g. reach-kd.axis_margins=true; "
                    "VALUE is read as TOML (true, 3, 0.5, [0.1, 0.2]), else as text.")
+@click.option("--tube-trajectories", type=click.IntRange(min=0), default=4000,
+              show_default=True,
+              help="Where calibration is simulated: trajectories of the data's length (square waves and "
+                   "i.i.d. inputs) whose pairs join the reach-kd tube's leaf models (0: none).")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 def command(model_dir, data_path, methods, solver, calibration_path, calibration_source,
             calibration_trajectories, calibration_seed, max_steps, split_seed, noise_std, noise_bound,
-            confidence, options, progress) -> None:
+            confidence, options, tube_trajectories, progress) -> None:
     """Certify MODEL: Lipschitz constant, residual set W, invariant set, tubes; writes certificate.json."""
     from koopman_uq.certify import calibration as calib
     from koopman_uq.certify.certificate import CERTIFICATE_JSON, certify
@@ -113,14 +117,14 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
         record = ((model.fit_info_ or {}).get("data") or {}).get("system") or data.system
         cal = calib.calibration_for(record, data, fractions, seed, max_steps, source=calibration_source,
                                     seed=calibration_seed, n_trajectories=calibration_trajectories,
-                                    data_name=str(data_path))
+                                    data_name=str(data_path), n_tube_trajectories=tube_trajectories)
 
     with progress_bar(progress, "certify", "step") as callback:
         cert = certify(model, train, validation=validation, calibration=cal.calibrated_on,
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
                        progress=callback, calibration_record=cal.record, noise=noise,
                        confidence=confidence, margin_calibration=cal.margins,
-                       method_options=method_options)
+                       method_options=method_options, tube_data=cal.tube_data)
     failed = [n for n in method_options if n in cert.method_errors]
     if failed:  # what the user asked for did not work: say so, and keep the previous certificate
         raise ConfigError(f"tube method {failed[0]!r} failed with the given options: "
@@ -158,11 +162,18 @@ def summary(cert, path) -> str:
         lines.append(f"  held-out trajectories  : {what}: {cal['n_trajectories']} x {cal['n_steps']} steps")
         if "why_not_simulated" in cal:
             lines.append(f"    (not simulated: {cal['why_not_simulated']})")
+        if "tube_data" in cal:
+            t = cal["tube_data"]
+            lines.append(f"  tube data              : simulated (seed {t['seed']}): {t['n_trajectories']} x "
+                         f"{t['n_steps']} steps, square waves and i.i.d. inputs")
     for name, info in cert.method_info.items():
         if "held_out" in info:
             h = info["held_out"]
             lines.append(f"  {name:<22} : {h['role']} on {h['n_trajectories']} trajectories x "
                          f"{h['n_steps']} steps")
+        if "tube_pairs" in info:
+            lines.append(f"  {name:<22} : leaf models also fit on {info['tube_pairs']} pairs of the "
+                         "tube data")
         if "options" in info:
             given = ", ".join(f"{k}={v!r}" for k, v in info["options"].items())
             lines.append(f"  {name:<22} : options {given}")

@@ -138,11 +138,15 @@ def cached_fit(method, train, calibration, fit) -> None:
 
 def fit_key(method, *datasets) -> str:
     """Digest of a method's class, its ``__init__`` options and the TrajectorySets (or None) it is
-    fitted on."""
+    fitted on; an option that is a TrajectorySet (reach-kd's ``tube_data``) is digested by content."""
+    from koopman_uq.data import TrajectorySet
+
     options = {k: getattr(method, k) for k in inspect.signature(type(method).__init__).parameters
                if k != "self"}
-    h = hashlib.sha1(f"{type(method).__qualname__}{sorted(options.items())!r}".encode())
-    for data in datasets:
+    data_options = sorted(k for k, v in options.items() if isinstance(v, TrajectorySet))
+    plain = sorted((k, v) for k, v in options.items() if k not in data_options)
+    h = hashlib.sha1(f"{type(method).__qualname__}{plain!r}{data_options!r}".encode())
+    for data in (*datasets, *(options[k] for k in data_options)):
         if data is None:
             h.update(b"none")
             continue

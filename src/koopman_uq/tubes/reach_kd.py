@@ -284,6 +284,34 @@ arm's 5 CLI-flow tests 0.97-1.80 s (4 of 5 >= 1 s)       (50), Lorenz 34 (49), g
                                                           leaves with 500-800 held-out pairs
                                                           (min_margin 0.5: cart-pole and CSTR the
                                                           same, Lorenz 99 / 54): not kept
+why the arm's margins: held-out needs by input family     horizontal arm, leaf models on the training
+(needed widening of the leaf's training residual box,     pairs + 1000 i.i.d. ones of 700 steps:
+per held-out pair, 1 = inside)                           i.i.d. pairs q90 / q99 0.54 / 1.1 (1% > 1),
+                                                          square-wave pairs 4.3 / 14 (40% > 1): the
+                                                          leaf models miss where square waves drive
+                                                          the arm, and the data (i.i.d.) never go
+leaf models on the training pairs + simulated ones:      20 square-wave tests per system (seed 9),
+4000 trajectories x 200 steps under the square-wave /    >= 1 s (50-test default above): horizontal
+i.i.d. mix, their pairs inside the training box (tube_    arm 13 (0; median 1.33 s), gravity arm 0
+data; `certify` draws them where it simulates), with     (0; 0.21 s), cart-pole 19, drone, ball and
+xu_quadratic and axis_margins                            beam, unicycle, Duffing, CSTR, Lorenz 20,
+                                                          Roessler 19; r at 1 s (median) cart-pole
+                                                          0.12 (0.74), drone 0.012 (0.09), ball and
+                                                          beam 0.17 (0.46), unicycle 0.07 (0.17);
+                                                          fresh check violations (200 mix / 100
+                                                          square) arm 1 / 0 (0 / 0), cart-pole 1 / 4
+                                                          (0 / 1), drone 11 / 2 (0 / 57), ball and
+                                                          beam 0 / 0, unicycle 19 / 0 (6 / 0),
+                                                          Duffing 3 / 10 (0 / 14), Roessler 9 / 2
+                                                          (7 / 8), CSTR 0 / 0 (11 / 0), Lorenz 4 / 1
+                                                          (2 / 0), gravity arm 16 / 9; fit 37-180 s.
+                                                          Kept: the "auto" options (on with tube
+                                                          data). The same without xu_quadratic and
+                                                          axis_margins: arm 3 of 20, 32 / 0; with
+                                                          all the simulated pairs (the root grows):
+                                                          8 of 20, 12 / 0; 1000 i.i.d. trajectories
+                                                          of 700 steps in place of the mix: 1-3 of
+                                                          20
 ========================================================  =========================================
 
 The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
@@ -317,6 +345,9 @@ logger = logging.getLogger(__name__)
 _CACHE = PropagationCache(200_000)  # per-process LRU of propagated reach sets (they ignore the model)
 _POOLS = (0.0, 0.5)  # pool="auto" fits both and keeps the one with the smaller validated boxes
 _RIDGES = (0.0, 1e-6)  # likewise ridge="auto" (least squares is the tighter fit where the pairs fill a leaf)
+# tube_data's pairs join the fit thinned to at most this many per training pair (the measured setting:
+# the arm's 750 000 simulated pairs in its box, every other one of them, with 140 000 training pairs)
+_TUBE_PAIRS_PER_TRAIN = 5
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
 # round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
@@ -374,22 +405,27 @@ class KDReachTube(AbstractModelFreeTube):
         Ridge penalty of the leaf models, relative to the mean squared norm of their normalised
         features (`_ridge_fit`; 0: least squares); "auto": 0 or 1e-6, whichever (with the pool) gives
         the smaller validated boxes on the held-out data.
-    xu_quadratic : bool
+    xu_quadratic : bool or "auto"
         With ``x_quadratic``: the quadratic forms depend on the input too (the products ``x_i x_j u_k``
         added; ``H(u) = H_0 + sum_k u_k H_k`` at every step), e.g. an arm's inverse inertia times its
-        torque, which varies with the configuration.
+        torque, which varies with the configuration. "auto": with ``tube_data`` (the pairs to fill the
+        larger model).
     refine_held : int
         Model leaves are split further on the held-out states while both halves keep this many
         (`koopman_uq.tubes.partition.kd_partition`): the finer leaves share their model leaf's model
         and residual box, each with its own margin (0: none).
-    model_share : float
-        Share of the calibration trajectories whose pairs join the training pairs (at most as many)
-        for the partition, the leaf models and their residual boxes; the margins are validated on the
-        rest alone (0: models on the training pairs only).
-    axis_margins : bool
+    tube_data : TrajectorySet or None
+        Simulated trajectories of the true system (`certify` passes
+        `koopman_uq.certify.calibration.CalibrationData.tube_data`: square waves and i.i.d. inputs)
+        whose pairs inside the training states' bounding box (state and successor), thinned evenly to at
+        most 5 per training pair, join the training pairs for the partition, the leaf models and their
+        residual boxes; the margins are still validated on the held-out data alone (None: the training
+        pairs only).
+    axis_margins : bool or "auto"
         A margin per axis of every leaf's residual frame (``m_ci``), each from the held-out residuals
         along that axis, instead of one per leaf set by its worst axis: an axis the leaf model gets
-        almost exactly (a position whose step is its velocity) no longer widens the others.
+        almost exactly (a position whose step is its velocity) no longer widens the others. "auto":
+        with ``tube_data`` (see the module docstring's table).
     root_extension : float
         The partition's root box reaches beyond the training states' bounding box toward the held-out
         states, as far as they go but at most this fraction of the training states' range on every
@@ -410,9 +446,9 @@ class KDReachTube(AbstractModelFreeTube):
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 16, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
                  x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
-                 ridge: float | str = "auto", train_per_feature: float = 7.0, xu_quadratic: bool = False,
-                 refine_held: int = 0, model_share: float = 0.0, axis_margins: bool = False,
-                 root_extension: float = 0.1):
+                 ridge: float | str = "auto", train_per_feature: float = 7.0,
+                 xu_quadratic: bool | str = "auto", refine_held: int = 0, tube_data=None,
+                 axis_margins: bool | str = "auto", root_extension: float = 0.1):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -433,7 +469,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.train_per_feature = train_per_feature
         self.xu_quadratic = xu_quadratic
         self.refine_held = refine_held
-        self.model_share = model_share
+        self.tube_data = tube_data
         self.axis_margins = axis_margins
         self.root_extension = root_extension
 
@@ -446,13 +482,25 @@ class KDReachTube(AbstractModelFreeTube):
         and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
         cached_fit(self, train, calibration, self._fit)
-        logger.info("reach-kd tube: %d leaves, margin %.4g (%s), %.2f s", self.partition_.n_leaves,
-                    self.margin_, self.margin_source_, self.fit_time_s_)
+        logger.info("reach-kd tube: %d leaves, %d simulated pairs joined, margin %.4g (%s), %.2f s",
+                    self.partition_.n_leaves, self.n_tube_pairs_, self.margin_, self.margin_source_,
+                    self.fit_time_s_)
         return self
+
+    def _resolved(self, option: str) -> bool:
+        """An option that may be "auto": on where ``tube_data`` is given."""
+        value = getattr(self, option)
+        if isinstance(value, str):
+            if value != "auto":
+                raise ConfigError(f"{option} must be true, false or 'auto', got {value!r}")
+            return self.tube_data is not None
+        return bool(value)
 
     def _fit(self, train, calibration) -> None:
         if int(self.rebox_every) < 1:
             raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
+        self.xu_quadratic_ = self._resolved("xu_quadratic")
+        self.axis_margins_ = self._resolved("axis_margins")
         n, m = train.n_states, train.n_inputs
         if calibration is not None and calibration.n_states != n:
             raise DimensionError(f"calibration has {calibration.n_states} states, train {n}")
@@ -500,28 +548,30 @@ class KDReachTube(AbstractModelFreeTube):
         self._prepare()
 
     def _fit_and_margin_pairs(self, train, calibration):
-        """The pairs the partition and the leaf models are fit on, and those that validate the margins
-        (None without calibration data). With ``model_share > 0`` and margins to validate, that share
-        of the calibration trajectories (evenly spread over them) joins the training pairs, thinned to
-        at most as many as those; the margins are validated on the other trajectories alone."""
-        share = float(self.model_share)
-        if not 0 <= share < 1:
-            raise ConfigError(f"model_share must be in [0, 1), got {self.model_share}")
+        """The pairs the partition and the leaf models are fit on (the training pairs and those of
+        ``tube_data`` inside the training states' box), and those that validate the margins (None
+        without calibration data)."""
         p = train.pairs()
-        if calibration is None:
-            return p, None
-        nt = calibration.n_trajectories
-        j = np.arange(nt)
-        into = np.floor((j + 1) * share) > np.floor(j * share)
-        if self.margin != "auto" or not into.any() or into.all():
-            return p, calibration.pairs()
-        extra = calibration.subset(into).pairs()
-        keep = slice(None, None, max(1, int(np.ceil(len(extra) / len(p)))))
-        extra_traj = extra.trajectory[keep] + train.n_trajectories  # numbered after the training ones
-        joined = type(p)(**{k: np.concatenate([getattr(p, k), getattr(extra, k)[keep]])
+        held = None if calibration is None else calibration.pairs()
+        self.n_tube_pairs_ = 0
+        if self.tube_data is None:
+            return p, held
+        extra = self.tube_data
+        if (extra.n_states, extra.n_inputs) != (train.n_states, train.n_inputs) or extra.dt != train.dt:
+            raise DimensionError(f"tube_data has n={extra.n_states}, m={extra.n_inputs}, dt={extra.dt:g} but "
+                                 f"the training data n={train.n_states}, m={train.n_inputs}, dt={train.dt:g}")
+        e = extra.pairs()
+        lo, hi = p.x.min(axis=0), p.x.max(axis=0)
+        # inside the box only: the root stays the data's, and no sparse outer leaf grows from them
+        # (measured: all of them, the arm's tests 13 -> 8 of 20 at >= 1 s; see the table)
+        keep = np.flatnonzero(np.all((e.x >= lo) & (e.x <= hi) & (e.x_next >= lo) & (e.x_next <= hi), axis=1))
+        # thinned evenly to a bounded share of the data: the fit's cost follows the user's data
+        keep = keep[::max(1, int(np.ceil(keep.size / (_TUBE_PAIRS_PER_TRAIN * len(p.x)))))]
+        self.n_tube_pairs_ = int(keep.size)
+        joined = type(p)(**{k: np.concatenate([getattr(p, k), getattr(e, k)[keep]])
                             for k in ("x", "u", "x_next", "step")},
-                         trajectory=np.concatenate([p.trajectory, extra_traj]))
-        return joined, calibration.subset(~into).pairs()
+                         trajectory=np.concatenate([p.trajectory, e.trajectory[keep] + train.n_trajectories]))
+        return joined, held
 
     def _leaf_models(self, p, F, pool: float, ridges=(0.0,)) -> list[tuple]:
         """Per ridge in ``ridges``, per leaf: the model ``theta (L, n_feat, n)`` and its residual box
@@ -590,7 +640,7 @@ class KDReachTube(AbstractModelFreeTube):
     def _phi(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The leaf models' features of pairs ``x (P, n)``, ``u (P, m)``."""
         return features(x, u, self.x_degree, self.u_degree, self.x_quadratic,
-                        self.x_quadratic and self.xu_quadratic)
+                        self.x_quadratic and getattr(self, "xu_quadratic_", self._resolved("xu_quadratic")))
 
     def _set_margins(self, held, by_leaf=None) -> None:
         L = self.partition_.n_leaves
@@ -631,7 +681,7 @@ class KDReachTube(AbstractModelFreeTube):
         leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_, by_leaf)
         ok = leaf >= 0
         # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
-        excess = np.abs(y[ok]) if self.axis_margins else np.abs(y[ok]).max(axis=1, keepdims=True)
+        excess = np.abs(y[ok]) if self.axis_margins_ else np.abs(y[ok]).max(axis=1, keepdims=True)
         need_pair = np.maximum((excess - 1.0) / 2.0, 0.0)
         L = self.partition_.n_leaves
         need = np.zeros((L, need_pair.shape[1]))
@@ -677,7 +727,7 @@ class KDReachTube(AbstractModelFreeTube):
             np.maximum.at(group, model_of, margin)
             margin[beyond] = np.maximum(np.maximum(margin[beyond], group[model_of[beyond]]),
                                         base_of(beyond))
-        if not self.axis_margins:
+        if not self.axis_margins_:
             margin = margin[:, 0]
         return float(base.min()), margin, float(need.max()), int(ok.sum())
 
@@ -715,7 +765,7 @@ class KDReachTube(AbstractModelFreeTube):
         # with xu_quadratic the forms depend on the input: H(u) = H_0 + sum_k u_k H_k (`_quad_at`); the
         # forms are linear in their coefficients, so the H_k are built once here, (L, n, n, n, m)
         self.quad_u_ = None
-        if self.x_quadratic and self.xu_quadratic:
+        if self.x_quadratic and self.xu_quadratic_:
             coef = self.theta_[:, self._n_linear + n_pairs:].reshape(-1, n_pairs, m, n)
             self.quad_u_ = np.stack([_quadratic_forms(coef[:, :, k], n) for k in range(m)], axis=-1)
         self._fp = None
@@ -897,7 +947,7 @@ class KDReachTube(AbstractModelFreeTube):
     @property
     def assumption(self) -> str:
         return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic,
-                           self.axis_margins)
+                           getattr(self, "axis_margins_", self._resolved("axis_margins")))
 
     # --- assumption check --------------------------------------------------------------------------
 
@@ -920,7 +970,10 @@ class KDReachTube(AbstractModelFreeTube):
 
     def state(self):
         self._check()
+        # the "auto" options as they were resolved: a restored tube has no tube_data to resolve them by
         meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
+                "xu_quadratic": self.xu_quadratic_, "axis_margins": self.axis_margins_,
+                "n_tube_pairs": self.n_tube_pairs_,
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
                 "ridge_value": float(self.ridge_),
@@ -938,6 +991,8 @@ class KDReachTube(AbstractModelFreeTube):
         # margins (one per leaf) and the root (the training box)
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
                      **{k: meta[k] for k in _OPTIONS if k in meta}})
+        obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
+        obj.n_tube_pairs_ = int(meta.get("n_tube_pairs", 0))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
@@ -954,7 +1009,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "model_share", "axis_margins", "root_extension")
+            "axis_margins", "root_extension")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
