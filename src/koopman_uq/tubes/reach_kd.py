@@ -330,6 +330,7 @@ import hashlib
 import logging
 
 import numpy as np
+import scipy.linalg
 
 from koopman_uq.bounds.lifting import check_box
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
@@ -595,11 +596,13 @@ class KDReachTube(AbstractModelFreeTube):
             grow = pool * (m_hi[c] - m_lo[c])
             g_lo, g_hi = m_lo[c] - grow, m_hi[c] + grow
             cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
-            idx = cand[np.all((p.x[cand] >= g_lo) & (p.x[cand] <= g_hi), axis=1)]
-            fits = self._ridge_fit(p.x[idx], p.u[idx], p.x_next[idx], F[idx], g_lo, g_hi, ridges)
+            xc = p.x[cand]
+            idx = cand[np.all((xc >= g_lo) & (xc <= g_hi), axis=1)]
+            Fi, x_next = F[idx], p.x_next[idx]  # gathered once: the largest arrays of the fit
+            fits = self._ridge_fit(p.x[idx], p.u[idx], x_next, Fi, g_lo, g_hi, ridges)
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
-                r = p.x_next[idx] - F[idx] @ th
+                r = x_next - Fi @ th
                 frame[c] = _principal_axes(r)
                 y = r @ frame[c]
                 lo, hi = y.min(axis=0), y.max(axis=0)
@@ -618,20 +621,23 @@ class KDReachTube(AbstractModelFreeTube):
         module docstring's table)."""
         n = x.shape[1]
         mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
-        Fn = self._phi((x - mid) / half, u)
-        # the normalised features of generic points are a linear map of the raw ones: Fn = F T
+        # the normalised features are a linear map of the raw ones, Fn = F T (the same polynomials),
+        # found on generic points of the region and applied to the pairs (cheaper than their features)
         rng = np.random.default_rng(0)
         xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
         us = rng.uniform(-1, 1, (xs.shape[0], u.shape[1])) * (np.abs(u).max(axis=0) + 1)
         T = np.linalg.lstsq(self._phi(xs, us), self._phi((xs - mid) / half, us), rcond=None)[0]
+        Fn = F @ T
         energy = float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
         thetas = []
         for ridge in ridges:
             lam = float(ridge) * energy
             if lam > 0:
                 theta_n = np.linalg.solve(Fn.T @ Fn + lam * np.eye(Fn.shape[1]), Fn.T @ (x_next - x))
-            else:  # least squares (minimum norm where the features are collinear, e.g. a constant input)
-                theta_n = np.linalg.lstsq(Fn, x_next - x, rcond=None)[0]
+            else:  # least squares (minimum norm where the features are collinear, e.g. a constant input;
+                # LAPACK's complete orthogonal factorisation: the same solution as the SVD, 2-3x faster)
+                theta_n = scipy.linalg.lstsq(Fn, x_next - x, lapack_driver="gelsy",
+                                             cond=np.finfo(float).eps * max(Fn.shape))[0]
             theta = T @ theta_n
             theta[:n] += np.eye(n)  # the raw features begin with x
             thetas.append(theta)
