@@ -5,7 +5,8 @@ Data budget, the same for every system: ``--trajectories`` (1000) x ``--steps`` 
 from the system's x0 box under i.i.d. uniform inputs in its input box (200 000 pairs), split
 0.7/0.2/0.1 by trajectory; EDMD (default options) on the train split. ``certify`` as the CLI does
 without ``--calibration``: every tube method, the held-out trajectories simulated fresh
-(``--cal-trajectories`` x ``--cal-steps``, seed 2024), the validation split for W and r_max. Test: one
+(``--cal-trajectories`` x ``--cal-steps``, seed 2024), ``--tube-trajectories`` of ``--steps`` under the
+square-wave / i.i.d. mix for reach-kd's leaf fits (seed 2027), the validation split for W and r_max. Test: one
 square wave (Korda & Mezic's, amplitude 1 on every input) of ``--test-steps`` from x0 = the centre of
 the x0 box shifted by a quarter of its width along (+, -, +, ...) (Van der Pol: the paper's x0).
 Held-out evaluation: ``--n-check`` fresh i.i.d.-input trajectories of ``--steps`` steps (seed 99) for the
@@ -25,7 +26,7 @@ import time
 
 import numpy as np
 
-from koopman_uq.certify.calibration import simulated_calibration
+from koopman_uq.certify.calibration import CALIBRATION_SEED, TUBE_TRAJECTORIES, simulated_calibration
 from koopman_uq.certify.certificate import certify
 from koopman_uq.data import TrajectorySet
 from koopman_uq.models.base import Rollout
@@ -66,9 +67,14 @@ def run(name: str, args) -> list[dict]:
     train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
     model = EDMD().fit(train)
     cal = simulated_calibration(system, args.cal_steps, n_trajectories=args.cal_trajectories).data
+    # the CLI's tube data: the data's length under the square-wave / i.i.d. mix (0: none, the old default)
+    tube_data = (simulated_calibration(system, args.steps, seed=CALIBRATION_SEED + 3,
+                                       n_trajectories=args.tube_trajectories).data
+                 if args.tube_trajectories else None)
     t_setup = time.perf_counter() - t0
     t0 = time.perf_counter()
-    cert = certify(model, train, validation=val, calibration=cal, max_steps=max(args.test_steps, args.steps))
+    cert = certify(model, train, validation=val, calibration=cal, max_steps=max(args.test_steps, args.steps),
+                   tube_data=tube_data)
     t_cert = time.perf_counter() - t0
     X = train.x.reshape(-1, train.n_states)
     quarter = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0))) / 4
@@ -125,13 +131,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--cal-trajectories", type=int, default=1000)
     ap.add_argument("--cal-steps", type=int, default=700)
+    ap.add_argument("--tube-trajectories", type=int, default=TUBE_TRAJECTORIES,
+                    help="simulated trajectories for reach-kd's leaf fits, as certify draws them (0: none)")
     ap.add_argument("--test-steps", type=int, default=300)
     ap.add_argument("--n-check", type=int, default=200)
     ap.add_argument("--n-eval", type=int, default=20)
-    ap.add_argument("--quick", action="store_true", help="200 x 100 data, 100 calibration, 20 checks")
+    ap.add_argument("--quick", action="store_true", help="200 x 100 data, 100 calibration, 400 tube trajectories, 20 checks")
     args = ap.parse_args()
     if args.quick:
         args.trajectories, args.steps, args.cal_trajectories, args.cal_steps = 200, 100, 100, 300
+        args.tube_trajectories = 400
         args.n_check, args.n_eval = 20, 5
     print(f"load before: {os.getloadavg()}")
     rows = []
