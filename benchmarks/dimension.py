@@ -136,7 +136,8 @@ def main() -> None:
     ap.add_argument("--test-steps", type=int, default=300)
     ap.add_argument("--n-check", type=int, default=200)
     ap.add_argument("--n-eval", type=int, default=20)
-    ap.add_argument("--quick", action="store_true", help="200 x 100 data, 100 calibration, 400 tube trajectories, 20 checks")
+    ap.add_argument("--quick", action="store_true",
+                    help="200 x 100 data, 100 calibration, 400 tube trajectories, 20 checks")
     args = ap.parse_args()
     if args.quick:
         args.trajectories, args.steps, args.cal_trajectories, args.cal_steps = 200, 100, 100, 300

@@ -325,6 +325,9 @@ def test_tube_data_pairs_inside_the_training_box_join_the_fit_and_switch_the_aut
         KDReachTube(tube_data=extra._replace(dt=0.01))._fit_and_margin_pairs(train, cal)
     with pytest.raises(ConfigError, match="xu_quadratic"):
         KDReachTube(xu_quadratic="yes", **opts).fit(None, train, cal)
+    # "auto" keeps the input-dependent forms to models of at most 50 features (their cost)
+    assert tube._resolved("xu_quadratic", 4, 2) and not tube._resolved("xu_quadratic", 6, 2)
+    assert not KDReachTube()._resolved("xu_quadratic", 2, 1)
 
 
 def test_axis_margins_are_at_most_the_leaf_margins_and_validated():

@@ -349,6 +349,10 @@ _RIDGES = (0.0, 1e-6)  # likewise ridge="auto" (least squares is the tighter fit
 # tube_data's pairs join the fit thinned to at most this many per training pair (the measured setting:
 # the arm's 750 000 simulated pairs in its box, every other one of them, with 140 000 training pairs)
 _TUBE_PAIRS_PER_TRAIN = 5
+# xu_quadratic="auto" stays off above this many leaf-model features: the fit's cost grows with their
+# square (4 states, 2 inputs: 47, fit 87 s with tube data; 6 states, 2 inputs: 86, fit 860 s before
+# the fit was made 2.2x faster)
+_MAX_AUTO_FEATURES = 50
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
 # round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
@@ -410,7 +414,8 @@ class KDReachTube(AbstractModelFreeTube):
         With ``x_quadratic``: the quadratic forms depend on the input too (the products ``x_i x_j u_k``
         added; ``H(u) = H_0 + sum_k u_k H_k`` at every step), e.g. an arm's inverse inertia times its
         torque, which varies with the configuration. "auto": with ``tube_data`` (the pairs to fill the
-        larger model).
+        larger model) while the model keeps at most 50 features (4 states and 2 inputs: 47; its fit's
+        cost grows with their square).
     refine_held : int
         Model leaves are split further on the held-out states while both halves keep this many
         (`koopman_uq.tubes.partition.kd_partition`): the finer leaves share their model leaf's model
@@ -488,21 +493,26 @@ class KDReachTube(AbstractModelFreeTube):
                     self.fit_time_s_)
         return self
 
-    def _resolved(self, option: str) -> bool:
-        """An option that may be "auto": on where ``tube_data`` is given."""
+    def _resolved(self, option: str, n: int | None = None, m: int | None = None) -> bool:
+        """An option that may be "auto": on where ``tube_data`` is given; ``xu_quadratic`` only while
+        the leaf model keeps at most `_MAX_AUTO_FEATURES` features for ``n`` states, ``m`` inputs."""
         value = getattr(self, option)
         if isinstance(value, str):
             if value != "auto":
                 raise ConfigError(f"{option} must be true, false or 'auto', got {value!r}")
-            return self.tube_data is not None
+            if option != "xu_quadratic" or n is None:
+                return self.tube_data is not None
+            size = features(np.zeros((0, n)), np.zeros((0, m)), self.x_degree, self.u_degree,
+                            self.x_quadratic, self.x_quadratic).shape[1]
+            return self.tube_data is not None and size <= _MAX_AUTO_FEATURES
         return bool(value)
 
     def _fit(self, train, calibration) -> None:
         if int(self.rebox_every) < 1:
             raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
-        self.xu_quadratic_ = self._resolved("xu_quadratic")
-        self.axis_margins_ = self._resolved("axis_margins")
         n, m = train.n_states, train.n_inputs
+        self.xu_quadratic_ = self._resolved("xu_quadratic", n, m)
+        self.axis_margins_ = self._resolved("axis_margins")
         if calibration is not None and calibration.n_states != n:
             raise DimensionError(f"calibration has {calibration.n_states} states, train {n}")
         p, held = self._fit_and_margin_pairs(train, calibration)
@@ -646,7 +656,8 @@ class KDReachTube(AbstractModelFreeTube):
     def _phi(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The leaf models' features of pairs ``x (P, n)``, ``u (P, m)``."""
         return features(x, u, self.x_degree, self.u_degree, self.x_quadratic,
-                        self.x_quadratic and getattr(self, "xu_quadratic_", self._resolved("xu_quadratic")))
+                        self.x_quadratic and getattr(self, "xu_quadratic_",
+                                                     self._resolved("xu_quadratic", x.shape[1], u.shape[1])))
 
     def _set_margins(self, held, by_leaf=None) -> None:
         L = self.partition_.n_leaves
