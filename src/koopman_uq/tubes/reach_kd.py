@@ -353,6 +353,10 @@ _TUBE_PAIRS_PER_TRAIN = 5
 # square (4 states, 2 inputs: 47, fit 87 s with tube data; 6 states, 2 inputs: 86, fit 860 s before
 # the fit was made 2.2x faster)
 _MAX_AUTO_FEATURES = 50
+# a leaf model is fit on at most this many pairs per feature (evenly thinned; its residual box on all):
+# with pool 0.5 a leaf of a 6-state partition grows to ~64x its pairs (quadrotor with tube data: fit
+# 644 s -> see the table)
+_FIT_ROWS_PER_FEATURE = 100
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
 # round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
@@ -609,7 +613,10 @@ class KDReachTube(AbstractModelFreeTube):
             xc = p.x[cand]
             idx = cand[np.all((xc >= g_lo) & (xc <= g_hi), axis=1)]
             Fi, x_next = F[idx], p.x_next[idx]  # gathered once: the largest arrays of the fit
-            fits = self._ridge_fit(p.x[idx], p.u[idx], x_next, Fi, g_lo, g_hi, ridges)
+            # the fit on at most _FIT_ROWS_PER_FEATURE x n_feat of them (evenly): it is determined long
+            # before, and a grown leaf holds 2^n x its own pairs; the residual box still covers them all
+            s = slice(None, None, max(1, int(np.ceil(idx.size / (_FIT_ROWS_PER_FEATURE * F.shape[1])))))
+            fits = self._ridge_fit(p.x[idx[s]], p.u[idx[s]], x_next[s], Fi[s], g_lo, g_hi, ridges)
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
                 r = x_next - Fi @ th
