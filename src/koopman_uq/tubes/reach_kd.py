@@ -6,7 +6,8 @@ held-out pairs, so the number of leaves follows the data (about ``pairs / min_tr
 ``(range / h)^n`` like a grid. In every leaf c a one-step model ``x+ ~ f_c(x, u) = Theta_c^T phi(x, u)``,
 ``phi = [x, x (x) u, u, u^2, 1, x_i x_j (i <= j)]`` (for a known input ``f_c(x) = M_c x + v_c +
 (x^T H_co x)_o``, quadratic in x; ``xu_quadratic`` adds ``x_i x_j u_k``, so that ``H_c`` depends on u
-too; ``x_quadratic=False`` drops the products: affine), is fit on the training pairs in the leaf
+too; ``x_quadratic=False`` drops the products: affine), is fit on the training pairs (with those of
+``tube_data``, simulated under square waves and i.i.d. inputs, inside the training box) in the leaf
 grown by ``pool`` x its width on every side (the step ``x+ - x``, by ridge regression on features
 normalised to that region: `KDReachTube._ridge_fit`). With ``refine_held`` the leaves of that tree
 (model leaves) are split further on the held-out states: below, "leaf" is such a finer leaf, and its
@@ -311,17 +312,33 @@ xu_quadratic and axis_margins                            beam, unicycle, Duffing
                                                           all the simulated pairs (the root grows):
                                                           8 of 20, 12 / 0; 1000 i.i.d. trajectories
                                                           of 700 steps in place of the mix: 1-3 of
-                                                          20
+                                                          20. Through the CLI (benchmarks/unseen_
+                                                          flow.py, 5 tests, fresh checks 200 mix /
+                                                          100 square; before in brackets):
+                                                          horizontal arm 1.0-2.0 s (0.10-0.17),
+                                                          0 / 0 (0 / 0); gravity arm 0.03-0.26 s
+                                                          (0.01-0.02); drone, unicycle, motor
+                                                          pendulum, quadruple tank (1.65-2.0),
+                                                          bicycle, elastic joint, food chain 2.0 s
+                                                          on every test; violations drone 20 / 37,
+                                                          unicycle 28 / 24, motor pendulum 23 / 1
+                                                          (2 / 0), quadruple tank 51 / 0 (0 / 0),
+                                                          bicycle 1 / 0 (4 / 0), elastic joint 0 /
+                                                          3 (0 / 0), food chain 3 / 6 (26 / 6);
+                                                          certify 80-273 s at load 2-3.4 (41-162 s)
+a leaf model fit on at most 100 pairs per feature        quadrotor fit with tube data 644 -> 145 s
+(evenly thinned; its residual box on all of them)        (pool 0.5 grows a 6-state leaf ~64x), the
+                                                          horizontal arm's CLI flow the same (1.0-
+                                                          2.0 s, 0 / 0), certify 183 -> 117 s
 ========================================================  =========================================
 
-The 2- to 6-state figures of the final tube are printed by ``benchmarks/dimension.py`` (2026-12-20,
-after the extension was cut off as leaves of its own, 2 cores, load 1.2-1.6: r <= D/4 over the 3 s
-test: Van der Pol 3.0 s, 0 of 39 996 check steps violated; Lorenz 3.0 s, 4 of 40 000; cart-pole
-1.56 s (finite 1.64 s; before: 1.00 s, finite 1.30 s), 0 of 40 000; quadrotor 3.0 s, 0 of 39 999;
-peak memory 890 MB). Where it falls short: two-link arms (with gravity 0.01-0.02 s; horizontal
-0.10-0.17 s on the CLI flow, and 0.36-1.0 s with ``xu_quadratic``, ``axis_margins``,
-``refine_held=1000`` and ``root_extension=0`` (0.27-0.93 s with the extension), which `koopman-uq
-certify --option` passes; the rows above say what bounds them).
+The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
+are printed by ``benchmarks/dimension.py --tube-trajectories 0`` (2026-12-20, 2 cores, load 1.2-1.6:
+r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 996 check steps violated; Lorenz 3.0 s, 4 of
+40 000; cart-pole 1.56 s, 0 of 40 000; quadrotor 3.0 s, 0 of 39 999; peak memory 890 MB); without the
+flag it fits as `certify` does, with the tube data. Where it falls short: the two-link arm under
+gravity (a chaotic double pendulum: 0.03-0.26 s through the CLI with the tube data, 0.01-0.02 s
+without); the rows above say what bounds it.
 """
 
 from __future__ import annotations
