@@ -372,3 +372,22 @@ def test_a_leaf_beyond_the_training_box_has_a_margin_of_its_own():
     assert np.array_equal(wild.partition_.lo, part.lo)
     changed = wild.leaf_margin_ != tube.leaf_margin_
     assert changed[held_leaf[i, k]] and not changed[~beyond].any()
+
+
+def test_a_thinned_leaf_fit_still_boxes_every_training_residual(monkeypatch):
+    """With at most a few pairs per feature in a leaf model's fit, the model changes, but its
+    residual box is still taken over every training pair of the leaf: none lies outside it."""
+    import koopman_uq.tubes.reach_kd as reach_kd
+    from koopman_uq.tubes._common import FITTED_STATES
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, pool=0.0, ridge=0.0, margin=0.0)
+    full = KDReachTube(**opts).fit(None, train)
+    monkeypatch.setattr(reach_kd, "_FIT_ROWS_PER_FEATURE", 2)
+    FITTED_STATES.clear()  # the same options and data: the cached full fit would come back
+    thin = KDReachTube(**opts).fit(None, train)
+    assert not np.allclose(thin.theta_, full.theta_)  # the cap was active
+    p = train.pairs()
+    leaf, y = thin._scaled_residuals(p.x, p.u, p.x_next, thin.half_)
+    FITTED_STATES.clear()  # no later fit with these options may find the thinned one
+    assert np.all(leaf >= 0) and np.abs(y).max() <= 1 + 1e-9

@@ -372,7 +372,7 @@ _TUBE_PAIRS_PER_TRAIN = 5
 _MAX_AUTO_FEATURES = 50
 # a leaf model is fit on at most this many pairs per feature (evenly thinned; its residual box on all):
 # with pool 0.5 a leaf of a 6-state partition grows to ~64x its pairs (quadrotor with tube data: fit
-# 644 s -> see the table)
+# 644 s -> 145 s, the horizontal arm the same: see the table)
 _FIT_ROWS_PER_FEATURE = 100
 # smallest residual half-width of a leaf, relative to its largest: an axis along which the residuals
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
