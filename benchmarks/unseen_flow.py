@@ -14,7 +14,9 @@ The last five (motor-driven pendulum, quadruple tank, kinematic bicycle, elastic
 added after the tube's defaults were chosen, and were run once, as they are: on 2026-12-20 all 25 of their
 tests kept r <= D/4 for 2.0 s (quadruple-tank test 1: 1.65 s), finite from step 0 with the truth inside,
 and inside `radius_calibrated` at every step; fresh check violations 2 / 0, 0 / 0, 4 / 0, 0 / 0 and 26 / 6
-(one trajectory each) of 40 000 / 20 000 steps; certify 41-162 s.
+(one trajectory each) of 40 000 / 20 000 steps; certify 41-162 s. With `certify`'s tube data (the
+same day, later): all 25 for 2.0 s, violations 23 / 1, 51 / 0, 1 / 0, 0 / 3 and 3 / 6, certify 80-273 s
+at load 2-3.4; the horizontal arm's 5 tests 1.0-2.0 s (before 0.10-0.17 s), 0 / 0.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
