@@ -123,6 +123,7 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
     assert held["n_scored_trajectories"] == 150 and path_state_families(cert) == [50, 50, 50]
     assert cal["families"][1]["n_trajectories"] == 100 and cal["margins"]["mix"]["seed"] == 6
     assert cal["families"][2]["seed"] == 7 and "square wave" in cal["families"][2]["inputs"]
+    assert "tube_data" not in cal  # only reach-kd fits on tube data, and it is not among the methods
     # the default calibration-conditional rank (confidence 0.9), named in the label
     path = cert["methods"]["conformal-path"]
     assert path["state"]["confidence"] == 0.9 and "with confidence 0.9" in path["info"]["assumption"]

@@ -36,10 +36,9 @@ hence `CERTIFY_CALIBRATION_TRAJECTORIES`.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -205,7 +204,7 @@ def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int
                                  dt=data.dt, process_noise=process_noise)
     record = dict(cal.record, tube_data={k: tube.record[k] for k in ("inputs", "seed", "n_trajectories",
                                                                       "n_steps")})
-    return dataclasses.replace(cal, record=record, tube_data=tube.data)
+    return replace(cal, record=record, tube_data=tube.data)
 
 
 def calibration_for(system_record: Mapping | None, data: TrajectorySet, fractions, split_seed: int,

@@ -111,13 +111,15 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
     parts = data.split(fractions, seed=seed)
     train, validation = parts[0], (parts[1] if len(parts) > 1 else None)
     max_steps = calib.default_steps(data.n_steps) if max_steps is None else max_steps
+    # only reach-kd fits on the tube data: none to draw where it is not among the methods
+    n_tube = tube_trajectories if not methods or "reach-kd" in methods else 0
     if calibration_path:
         cal = calib.file_calibration(TrajectorySet.load(calibration_path), str(calibration_path))
     else:
         record = ((model.fit_info_ or {}).get("data") or {}).get("system") or data.system
         cal = calib.calibration_for(record, data, fractions, seed, max_steps, source=calibration_source,
                                     seed=calibration_seed, n_trajectories=calibration_trajectories,
-                                    data_name=str(data_path), n_tube_trajectories=tube_trajectories)
+                                    data_name=str(data_path), n_tube_trajectories=n_tube)
 
     with progress_bar(progress, "certify", "step") as callback:
         cert = certify(model, train, validation=validation, calibration=cal.calibrated_on,
