@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from koopman_uq.certify.calibration import CALIBRATION_SEED, TUBE_TRAJECTORIES, simulated_calibration
+from koopman_uq.certify.calibration import TUBE_TRAJECTORIES, simulated_calibration, simulated_tube_data
 from koopman_uq.certify.certificate import certify
 from koopman_uq.data import TrajectorySet
 from koopman_uq.models.base import Rollout
@@ -68,8 +68,7 @@ def run(name: str, args) -> list[dict]:
     model = EDMD().fit(train)
     cal = simulated_calibration(system, args.cal_steps, n_trajectories=args.cal_trajectories).data
     # the CLI's tube data: the data's length under the square-wave / i.i.d. mix (0: none, the old default)
-    tube_data = (simulated_calibration(system, args.steps, seed=CALIBRATION_SEED + 3,
-                                       n_trajectories=args.tube_trajectories).data
+    tube_data = (simulated_tube_data(system, args.steps, n_trajectories=args.tube_trajectories).data
                  if args.tube_trajectories else None)
     t_setup = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -13,6 +13,7 @@ from koopman_uq.certify.calibration import (
     default_steps,
     heldout_calibration,
     simulated_calibration,
+    simulated_tube_data,
 )
 from koopman_uq.data import TrajectorySet
 from koopman_uq.evaluation import heldout_trajectories
@@ -82,6 +83,9 @@ def test_simulated_calibration_draws_tube_data_of_the_data_length_and_measured_d
     assert sim.record["tube_data"]["n_trajectories"] == 30 and sim.record["tube_data"]["n_steps"] == 10
     again = heldout_trajectories(30, 10, CALIBRATION_SEED + 3, make_system("lorenz"), data.dt)
     np.testing.assert_array_equal(sim.tube_data.x, again.x)  # the mix, reproducible from the record
+    # the one place the benchmarks draw it from too
+    np.testing.assert_array_equal(simulated_tube_data(make_system("lorenz"), 10, n_trajectories=30,
+                                                      dt=data.dt).data.x, again.x)
     none = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_trajectories=12,
                            n_tube_trajectories=0)
     assert none.tube_data is None and "tube_data" not in none.record

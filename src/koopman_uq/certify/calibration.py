@@ -192,16 +192,25 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     return CalibrationData(cal.data, record, margins, tuple(families))
 
 
+def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
+                        n_trajectories: int = TUBE_TRAJECTORIES, dt: float = 0.01,
+                        process_noise=None) -> CalibrationData:
+    """The tube data `certify` draws with calibration seed ``seed`` (module docstring):
+    ``n_trajectories`` fresh trajectories of ``n_steps`` (the data's length) under the square-wave /
+    i.i.d. mix, seeded ``seed + 3`` (the calibration families take ``seed`` to ``seed + 2``)."""
+    return simulated_calibration(system, n_steps, seed=seed + 3, n_trajectories=n_trajectories, dt=dt,
+                                 process_noise=process_noise)
+
+
 def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int, n_trajectories: int,
                     process_noise) -> CalibrationData:
-    """``cal`` with ``n_trajectories`` (0: none) fresh trajectories of the data's length under the
-    square-wave / i.i.d. mix (seed + 3) as ``tube_data``, recorded in ``record["tube_data"]``."""
+    """``cal`` with ``n_trajectories`` (0: none) of `simulated_tube_data` as ``tube_data``, recorded in
+    ``record["tube_data"]``."""
     if int(n_trajectories) < 0:
         raise ConfigError(f"the number of tube trajectories must be >= 0, got {n_trajectories}")
     if int(n_trajectories) == 0:
         return cal
-    tube = simulated_calibration(system, data.n_steps, seed=seed + 3, n_trajectories=int(n_trajectories),
-                                 dt=data.dt, process_noise=process_noise)
+    tube = simulated_tube_data(system, data.n_steps, seed, int(n_trajectories), data.dt, process_noise)
     record = dict(cal.record, tube_data={k: tube.record[k] for k in ("inputs", "seed", "n_trajectories",
                                                                       "n_steps")})
     return replace(cal, record=record, tube_data=tube.data)

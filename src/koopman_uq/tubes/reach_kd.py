@@ -632,8 +632,8 @@ class KDReachTube(AbstractModelFreeTube):
             Fi, x_next = F[idx], p.x_next[idx]  # gathered once: the largest arrays of the fit
             # the fit on at most _FIT_ROWS_PER_FEATURE x n_feat of them (evenly): it is determined long
             # before, and a grown leaf holds 2^n x its own pairs; the residual box still covers them all
-            s = slice(None, None, max(1, int(np.ceil(idx.size / (_FIT_ROWS_PER_FEATURE * F.shape[1])))))
-            fits = self._ridge_fit(p.x[idx[s]], p.u[idx[s]], x_next[s], Fi[s], g_lo, g_hi, ridges)
+            fit = slice(None, None, max(1, int(np.ceil(idx.size / (_FIT_ROWS_PER_FEATURE * F.shape[1])))))
+            fits = self._ridge_fit(p.x[idx[fit]], p.u[idx[fit]], x_next[fit], Fi[fit], g_lo, g_hi, ridges)
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
                 r = x_next - Fi @ th
@@ -679,9 +679,10 @@ class KDReachTube(AbstractModelFreeTube):
 
     def _phi(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The leaf models' features of pairs ``x (P, n)``, ``u (P, m)``."""
-        return features(x, u, self.x_degree, self.u_degree, self.x_quadratic,
-                        self.x_quadratic and getattr(self, "xu_quadratic_",
-                                                     self._resolved("xu_quadratic", x.shape[1], u.shape[1])))
+        # resolved once by the fit; an unfitted tube (no tube data yet) resolves it here
+        xu = (self.xu_quadratic_ if hasattr(self, "xu_quadratic_")
+              else self._resolved("xu_quadratic", x.shape[1], u.shape[1]))
+        return features(x, u, self.x_degree, self.u_degree, self.x_quadratic, self.x_quadratic and xu)
 
     def _set_margins(self, held, by_leaf=None) -> None:
         L = self.partition_.n_leaves
@@ -988,7 +989,8 @@ class KDReachTube(AbstractModelFreeTube):
     @property
     def assumption(self) -> str:
         return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic,
-                           getattr(self, "axis_margins_", self._resolved("axis_margins")))
+                           self.axis_margins_ if hasattr(self, "axis_margins_")
+                           else self._resolved("axis_margins"))
 
     # --- assumption check --------------------------------------------------------------------------
 
