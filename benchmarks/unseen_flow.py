@@ -10,13 +10,21 @@ whether it is finite at step 0 and holds the truth where finite, and the share o
 trajectories (seeds 777 / 778): steps failed and trajectories with a failure. The systems are written as a
 user would (`f(t, x, u, params)` in a module on PYTHONPATH).
 
-The last five (motor-driven pendulum, quadruple tank, kinematic bicycle, elastic joint, food chain) were
-added after the tube's defaults were chosen, and were run once, as they are: on 2026-12-20 all 25 of their
+Five (motor-driven pendulum, quadruple tank, kinematic bicycle, elastic joint, food chain) were added
+after the tube's defaults were chosen, and were run once, as they are: on 2026-12-20 all 25 of their
 tests kept r <= D/4 for 2.0 s (quadruple-tank test 1: 1.65 s), finite from step 0 with the truth inside,
 and inside `radius_calibrated` at every step; fresh check violations 2 / 0, 0 / 0, 4 / 0, 0 / 0 and 26 / 6
 (one trajectory each) of 40 000 / 20 000 steps; certify 41-162 s. With `certify`'s tube data (the
 same day, later): all 25 for 2.0 s, violations 23 / 1, 51 / 0, 1 / 0, 0 / 3 and 3 / 6, certify 80-273 s
 at load 2-3.4; the horizontal arm's 5 tests 1.0-2.0 s (before 0.10-0.17 s), 0 / 0.
+
+The last three (acrobot, two masses on springs, epidemic) were added on 2026-12-21 and run once, as they
+are (load about 1-2): the mass chain 1.19-2.0 s and the epidemic 2.0 s on all 5 tests, inside
+`radius_calibrated` at every step, violations 6 / 9 and 0 / 1, certify 99 and 86 s (quadruple tank,
+rerun: 90 s); the acrobot **0.29-0.69 s** (every reach set leaves the data's box first), calibrated at
+every step, violations 17 / 8, certify 115 s; the two-link arm under gravity 0.03-0.26 s, calibrated
+share 0.93 on its test 4 (1.0 on the rest; 0.99 of 300 more such tests fully inside). Why these two fall
+short: `benchmarks/local_fit_floor.py`.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
@@ -130,6 +138,32 @@ def lotka(t, x, u, params):
     a, b, c = x[..., 0], x[..., 1], x[..., 2]
     return np.stack([a * (1 - a - 0.5 * b) + 0.3 * u[..., 0], b * (-0.5 + a - 0.5 * c), c * (-0.3 + 0.5 * b)],
                     axis=-1)
+
+def acrobot(t, x, u, params):
+    """Acrobot (Spong): unit links and masses, centres of mass at mid-link, q1 = 0 hanging down,
+    torque 2u at the elbow only, joint friction 0.1."""
+    q1, q2, w1, w2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    g, inertia = 9.81, 1 / 12
+    d1 = 0.25 + 1 + 0.25 + np.cos(q2) + 2 * inertia
+    d2 = 0.25 + 0.5 * np.cos(q2) + inertia
+    phi2 = 0.5 * g * np.sin(q1 + q2)
+    phi1 = -0.5 * w2**2 * np.sin(q2) - w1 * w2 * np.sin(q2) + 1.5 * g * np.sin(q1) + phi2
+    a2 = (2 * u[..., 0] - 0.1 * w2 + d2 / d1 * (phi1 + 0.1 * w1) - 0.5 * w1**2 * np.sin(q2) - phi2) / (
+        0.25 + inertia - d2**2 / d1)
+    a1 = -(d2 * a2 + phi1 + 0.1 * w1) / d1
+    return np.stack([w1, w2, a1, a2], axis=-1)
+
+
+def masschain(t, x, u, params):
+    """Two masses on springs (linear), force on the first."""
+    p1, p2, v1, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.stack([v1, v2, -2 * p1 + p2 - 0.2 * v1 + u[..., 0], p1 - p2 - 0.2 * v2], axis=-1)
+
+
+def sir(t, x, u, params):
+    """Epidemic (susceptible, infected, recovered shares); the input in [0, 1] is a vaccination rate."""
+    s, i = x[..., 0], x[..., 1]
+    return np.stack([-3 * s * i - 0.5 * u[..., 0] * s, 3 * s * i - i, i + 0.5 * u[..., 0] * s], axis=-1)
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -138,7 +172,10 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        # added after the tube's defaults were set, and not tuned on (see the module docstring)
        "motorpend": ("-1:1,-1:1,-1:1", "-1:1"), "quadtank": ("0.2:1,0.2:1,0.2:1,0.2:1", "0:1,0:1"),
        "bicycle": ("-1:1,-1:1,-1:1,-1:1", "-1:1,-1:1"), "flexjoint": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
-       "lotka": ("0.2:1,0.2:1,0.2:1", "-1:1")}
+       "lotka": ("0.2:1,0.2:1,0.2:1", "-1:1"),
+       # added on 2026-12-21 and run once, as they are (see the module docstring)
+       "acrobot": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "masschain": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
+       "sir": ("0.5:1,0.01:0.2,0:0.3", "0:1")}
 MODULE = "kuq_unseen_systems"
 
 

@@ -620,7 +620,8 @@ class ConformalPathTube(_ConformalBase):
         q = np.concatenate([x_hat[:, :T], u], axis=-1)
         q = (q - self.reference_center_) / self.reference_scale_
         k = int(self.n_neighbors)
-        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k)
+        # every core (the same distances; 16 -> 11 s for 1.4 million queries on 2 shared cores)
+        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k, workers=-1)
         dist = dist.reshape(q.shape[0], T, k) if k > 1 else dist.reshape(q.shape[0], T, 1)
         return dist.mean(axis=-1)
 

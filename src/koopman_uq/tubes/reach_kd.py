@@ -330,15 +330,37 @@ a leaf model fit on at most 100 pairs per feature        quadrotor fit with tube
 (evenly thinned; its residual box on all of them)        (pool 0.5 grows a 6-state leaf ~64x), the
                                                           horizontal arm's CLI flow the same (1.0-
                                                           2.0 s, 0 / 0), certify 183 -> 117 s
+acrobot (added to the CLI flow after the defaults, run    r <= D/4 for 0.29-0.69 s on the 5 tests:
+once): what bounds it (per step, the largest piece)      the set leaves the data's box first. Up to
+                                                          ~0.4 s its width grows by the widened
+                                                          boxes of the leaves it meets (0.007-0.034
+                                                          per step: the training box x 5.2, the
+                                                          per-axis base margin 2.1 binding on every
+                                                          leaf of the tests), then it meets sparse
+                                                          outer leaves (boxes 0.2-0.7, margins ~10)
+                                                          and grows ~0.5 per step. Margins x 0.5 /
+                                                          0.25 / 0 (oracles, unvalidated): 0.34-
+                                                          0.82 / 0.53-1.01 / 0.59-1.40 s
+what no partition beats (benchmarks/local_fit_floor.py:   acrobot 0.002 (0.0004-0.013), gravity arm
+the leaf model fit on the 600 pairs nearest each test     0.017 (0.0014-0.62), horizontal arm
+state, its largest residual there; the EDMD error's       0.00033; EDMD above D/4 within 1 s on
+own passes above D/4 within 1 s on 50 square-wave        12 / 3 / 0 of 50 tests (no
+tests; a perturbation of x0 stretched in 1 s)            sound radius about it can stay below);
+                                                          stretch 7.4 / 6 / 1.2 x. Mass
+                                                          chain, epidemic, quadruple tank: 3e-8,
+                                                          5e-8, 1.4e-6 per step, 0 of 50
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
 are printed by ``benchmarks/dimension.py --tube-trajectories 0`` (2026-12-20, 2 cores, load 1.2-1.6:
 r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 996 check steps violated; Lorenz 3.0 s, 4 of
 40 000; cart-pole 1.56 s, 0 of 40 000; quadrotor 3.0 s, 0 of 39 999; peak memory 890 MB); without the
-flag it fits as `certify` does, with the tube data. Where it falls short: the two-link arm under
-gravity (a chaotic double pendulum: 0.03-0.26 s through the CLI with the tube data, 0.01-0.02 s
-without); the rows above say what bounds it.
+flag it fits as `certify` does, with the tube data. Where it falls short: fast chaotic systems at
+this data budget, the two-link arm under gravity (a double pendulum: 0.03-0.26 s through the CLI with
+the tube data, 0.01-0.02 s without) and the acrobot (0.29-0.69 s); the last two rows say what bounds
+them: even a local model fit on the 600 pairs nearest the test leaves per-step boxes whose sum over
+1 s, stretched by the dynamics, passes D/4, and on 6-24% of such tests the EDMD prediction itself
+leaves D/4 of the truth within 1 s.
 """
 
 from __future__ import annotations
