@@ -15,9 +15,13 @@ $(STAMP): pyproject.toml constraints.txt
 reproduce: $(STAMP)
 	$(BIN)/koopman-uq reproduce --out runs/paper
 
+# the suite on two processes, a test file per process at a time (its module fixtures, e.g. the quick
+# reproduction, run once): 270 -> 211 s on 2 cores
+TEST_PROCESSES ?= 2
+
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/pytest
+	$(BIN)/pytest -n $(TEST_PROCESSES) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
