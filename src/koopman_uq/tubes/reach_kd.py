@@ -358,9 +358,11 @@ r <= D/4 over the 3 s test: Van der Pol 3.0 s, 0 of 39 996 check steps violated;
 flag it fits as `certify` does, with the tube data. Where it falls short: fast chaotic systems at
 this data budget, the two-link arm under gravity (a double pendulum: 0.03-0.26 s through the CLI with
 the tube data, 0.01-0.02 s without) and the acrobot (0.29-0.69 s); the last two rows say what bounds
-them: even a local model fit on the 600 pairs nearest the test leaves per-step boxes whose sum over
-1 s, stretched by the dynamics, passes D/4, and on 6-24% of such tests the EDMD prediction itself
-leaves D/4 of the truth within 1 s.
+them. On the arm even a local model fit on the 600 pairs nearest the test leaves 0.017 per step (1.7
+over 1 s before the dynamics stretch it 6x; D/4 = 9.4). On the acrobot that floor (0.002) would leave
+room; its held-out residuals need the leaf boxes widened 5x (6-7% of them outside their leaf's training
+box), and only without margins do its tests reach 1 s. On 6-24% of such tests the EDMD prediction
+itself leaves D/4 of the truth within 1 s, where no sound radius about it can stay below.
 """
 
 from __future__ import annotations
