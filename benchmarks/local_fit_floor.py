@@ -40,7 +40,7 @@ STEPS = (0, 10, 30, 60, 100)
 
 
 def run(d: Path, neighbours: int) -> None:
-    from koopman_uq.certify.calibration import TUBE_TRAJECTORIES, simulated_tube_data
+    from koopman_uq.certify.calibration import simulated_tube_data
     from koopman_uq.certify.certificate import load_certificate
     from koopman_uq.data import TrajectorySet
     from koopman_uq.models import load_model
@@ -52,9 +52,10 @@ def run(d: Path, neighbours: int) -> None:
     model = load_model(d / "m")
     tube = load_certificate(d / "m").methods["reach-kd"]
     system = system_from_record(data.system)
-    record = load_certificate(d / "m").splits["calibration_data"]  # the tube data certify drew
-    n_tube = int(record.get("tube_data", {}).get("n_trajectories", TUBE_TRAJECTORIES))
-    tube.tube_data = simulated_tube_data(system, data.n_steps, int(record["seed"]), n_tube, data.dt).data
+    record = load_certificate(d / "m").splits["calibration_data"]
+    if "tube_data" in record:  # the tube data certify drew (none where it did not simulate)
+        tube.tube_data = simulated_tube_data(system, data.n_steps, int(record["seed"]),
+                                             int(record["tube_data"]["n_trajectories"]), data.dt).data
     p, _ = tube._fit_and_margin_pairs(data, None)
     X = data.x.reshape(-1, data.n_states)
     scale = X.max(axis=0) - X.min(axis=0)
