@@ -2,16 +2,18 @@
 
 For a system that `benchmarks/unseen_flow.py` has run (its work folder holds ``data.npz``, the fitted
 model ``m`` with its certificate and the tests ``t0.npz``...), per test and step k (0, 10, 30, 60, 100)
-along the true trajectory: the ``--neighbours`` fit pairs nearest the true state (the data's pairs and
-the reach-kd tube's simulated ones inside the training box, as `certify` joins them; distances in units
-of the training box's range), the reach-kd leaf model (its features, ridge 1e-6) fitted on them, and
-the largest residual of that fit over them: the per-step half-width a leaf of that many pairs around
-the test would get before any margin. Also: how far the EDMD prediction itself is from the truth
-(the sound radius is measured from the prediction, so it can never be smaller), on the tests and on 50
-more square-wave tests (x0 uniform in the system's box, seed 9): on how many it passes a quarter of the
-training box's diagonal (D/4, the issue-10 line) within 1 s, where no sound radius can stay below it;
-and how much the true system stretches a small perturbation of x0 under the test's input over 1 s
-(what any reach set multiplies its per-step widths by).
+along the true trajectory: the ``--neighbours`` fit pairs nearest the true state (the pairs of all the
+data's trajectories, not only its training split, and the reach-kd tube's simulated ones inside their
+box, as `certify` joins them; distances in units of the data box's range), the reach-kd leaf model
+(its features, ridge 1e-6) fitted on them, and the largest residual of that fit over them: the
+per-step half-width a leaf of that many pairs around the test would get before any margin.
+
+Also how far the EDMD prediction itself is from the truth (the sound radius is measured from the
+prediction, so it can never be smaller), on the tests and on 50 more square-wave tests (x0 uniform in
+the system's box, seed 9): on how many it passes a quarter of the training box's diagonal (D/4, the
+issue-10 line) within 1 s, where no sound radius can stay below it; and how much the true system
+stretches a small perturbation of x0 under the test's input over 1 s (what any reach set multiplies
+its per-step widths by).
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/local_fit_floor.py --work /tmp/kuq_unseen_flow \
         --systems arm,arm_flat [--neighbours 600]
@@ -50,13 +52,14 @@ def run(d: Path, neighbours: int) -> None:
 
     data = TrajectorySet.load(d / "data.npz")
     model = load_model(d / "m")
-    tube = load_certificate(d / "m").methods["reach-kd"]
+    cert = load_certificate(d / "m")
+    tube = cert.methods["reach-kd"]
     system = system_from_record(data.system)
-    record = load_certificate(d / "m").splits["calibration_data"]
+    record = cert.splits["calibration_data"]
     if "tube_data" in record:  # the tube data certify drew (none where it did not simulate)
         tube.tube_data = simulated_tube_data(system, data.n_steps, int(record["seed"]),
                                              int(record["tube_data"]["n_trajectories"]), data.dt).data
-    p, _ = tube._fit_and_margin_pairs(data, None)
+    p, _ = tube._fit_and_margin_pairs(data, None)  # all the data's trajectories: a floor, not the fit
     X = data.x.reshape(-1, data.n_states)
     scale = X.max(axis=0) - X.min(axis=0)
     quarter = float(np.linalg.norm(scale)) / 4
