@@ -341,6 +341,11 @@ once): what bounds it (per step, the largest piece)      the set leaves the data
                                                           and grows ~0.5 per step. Margins x 0.5 /
                                                           0.25 / 0 (oracles, unvalidated): 0.34-
                                                           0.82 / 0.53-1.01 / 0.59-1.40 s
+acrobot: residual boxes over the leaves' exact leave-     boxes 1.44x the in-sample ones (median
+one-out residuals (hat matrix), margins validated as     leaf), widened boxes after the margins
+before                                                    0.021 -> 0.020 (median), r <= D/4 0.26-
+                                                          0.61 s (0.29-0.69), fresh violations 5 / 3
+                                                          (17 / 8): no tighter, not kept
 what no partition beats (benchmarks/local_fit_floor.py:   acrobot 0.002 (0.0004-0.013), gravity arm
 the leaf model fit on the 600 pairs nearest each test     0.017 (0.0014-0.62), horizontal arm
 state, its largest residual there; the EDMD error's       0.00033; EDMD above D/4 within 1 s on
