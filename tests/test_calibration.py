@@ -9,6 +9,8 @@ from test_cli import run
 
 from koopman_uq.certify.calibration import (
     CALIBRATION_SEED,
+    CERTIFY_CALIBRATION_TRAJECTORIES,
+    TUBE_TRAJECTORIES,
     calibration_for,
     default_steps,
     heldout_calibration,
@@ -92,6 +94,17 @@ def test_simulated_calibration_draws_tube_data_of_the_data_length_and_measured_d
     assert calibration_for(None, data, (0.7, 0.2, 0.1), 0, 25).tube_data is None
     with pytest.raises(ConfigError, match="tube trajectories"):
         calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_tube_trajectories=-1)
+
+
+def test_certify_cli_defaults_are_the_library_constants():
+    """`koopman-uq certify` spells its defaults out (the CLI imports the library lazily, so --help
+    stays fast): they must be the constants `calibration_for` and the benchmarks use."""
+    from koopman_uq.cli.certify import command
+
+    defaults = {p.name: p.default for p in command.params}
+    assert defaults["calibration_trajectories"] == CERTIFY_CALIBRATION_TRAJECTORIES
+    assert defaults["calibration_seed"] == CALIBRATION_SEED
+    assert defaults["tube_trajectories"] == TUBE_TRAJECTORIES
 
 
 def _rows(path):
