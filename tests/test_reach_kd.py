@@ -391,3 +391,27 @@ def test_a_thinned_leaf_fit_still_boxes_every_training_residual(monkeypatch):
     leaf, y = thin._scaled_residuals(p.x, p.u, p.x_next, thin.half_)
     FITTED_STATES.clear()  # no later fit with these options may find the thinned one
     assert np.all(leaf >= 0) and np.abs(y).max() <= 1 + 1e-9
+
+
+def test_a_linear_system_is_not_violated_by_rounding_alone():
+    """RK4 of a linear system is linear in (x, u): every leaf model fits it exactly, and its residual
+    box would be rounding-sized (1e-16) with fresh residuals outside it by rounding alone. The boxes'
+    rounding floor keeps every fresh step inside, at a negligible width."""
+    def chain(t, x, u, params):  # two masses on springs, force on the first
+        p1, p2, v1, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        return np.stack([v1, v2, -2 * p1 + p2 - 0.2 * v1 + u[..., 0], p1 - p2 - 0.2 * v2], axis=-1)
+
+    system = FunctionSystem(chain, [f"x{i}" for i in range(4)], ["u"],
+                            x0_box=(np.full(4, -1.0), np.full(4, 1.0)), input_box=(np.array([-1.0]), np.array([1.0])))
+    train = random_dataset(system, seed=0, n_trajectories=200, n_steps=50, dt=0.01)
+    cal = random_dataset(system, seed=1, n_trajectories=100, n_steps=50, dt=0.01)
+    tube = KDReachTube(pool=0.0, ridge=0.0).fit(None, train, cal)
+    scale = np.abs(train.x).max()
+    assert tube.half_.min() >= 1e-13 * scale  # the floor, not the fit's rounding-sized residuals
+    fresh = random_dataset(system, seed=2, n_trajectories=300, n_steps=50, dt=0.01)
+    checks = [tube.check_assumption(None, fresh.x[j], fresh.u[j]) for j in range(fresh.n_trajectories)]
+    assert sum(c.n_checked for c in checks) > 0.9 * fresh.n_trajectories * fresh.n_steps
+    assert sum(c.n_violations for c in checks) == 0
+    r = tube.radius(None, fresh.x[0, 0], fresh.u[0], _roll(fresh.x[0])).radius
+    assert np.all(r[np.isfinite(r)] < 1e-6)  # the floor costs nothing a user would see
+    assert np.isfinite(r[:20]).all()

@@ -13,7 +13,8 @@ normalised to that region: `KDReachTube._ridge_fit`). With ``refine_held`` the l
 (model leaves) are split further on the held-out states: below, "leaf" is such a finer leaf, and its
 model and residual box are its model leaf's. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
-a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest) and
+a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest, and
+1e-12 of the size of the residual's terms, above their rounding) and
 ``m_c`` the leaf's margin.
 
 Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
@@ -36,7 +37,7 @@ terms grow with the square of its size), and the generators beyond ``order * n``
 bounding boxes from the prediction; once a box leaves the partition's root box (the training states'
 bounding box, extended toward the held-out states by at most ``root_extension`` x their range: no
 leaf reaches further) it is infinite. Floating-point rounding of the set arithmetic is not bounded
-(relative 1e-15, far below the boxes). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no
+(relative 1e-15; every residual box is at least 1e-12 of the size of its terms). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no
 vertex lists, no grid, gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
@@ -354,6 +355,17 @@ tests; a perturbation of x0 stretched in 1 s)            sound radius about it c
                                                           stretch 7.4 / 6 / 1.2 x. Mass
                                                           chain, epidemic, quadruple tank: 3e-8,
                                                           5e-8, 1.4e-6 per step, 0 of 50
+one-step pairs of the simulator joined to the fit and    gravity arm (5 CLI-flow tests, r <= D/4):
+the margins' pairs: (x, u) uniform in the training box   0.14-0.30 s uniform, 0.06-0.32 s short
+(400 000 / 200 000), or 40 000 / 20 000 trajectories of  (0.03-0.26 s as fitted); quadruple tank,
+10 steps from the x0 box (the tests' start is visited    short: square-wave tests (200) with a
+by one step of every trajectory only)                     failed check 3 -> 6: not kept
+residual boxes at least 1e-12 of the size of the         mass chain (linear: the leaf models fit
+residual's terms (|x_next| + |F| |theta|; rounding is     exactly, boxes ~2e-16): square-wave tests
+~n_feat x 1e-16 of it)                                    (200) with a violation 7 -> 0, r at 1 s
+                                                          2e-13 -> 1e-9; two of the CLI flow's 5
+                                                          tests had been withdrawn at 1.19 and
+                                                          1.77 s by rounding (kept)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -407,6 +419,12 @@ _FIT_ROWS_PER_FEATURE = 100
 # hardly vary (e.g. a state whose dynamics the leaf model gets exactly) would otherwise be violated by
 # round-off-sized excursions (measured: 20 of 28 held-out violations on Van der Pol at 1e-9)
 _REL_FLOOR = 1e-2
+# smallest residual half-width of a leaf, relative to the size of the terms of its residual
+# x_next - F theta (rounding makes an error up to ~n_feat x 1e-16 of that size): a leaf model that fits
+# exactly (a linear system: RK4 is linear in x and u) has rounding-sized residuals, and fresh ones fell
+# outside by rounding alone (measured: a 4-state mass chain, boxes ~2e-16, 8 of 200 square-wave tests
+# withdrawn; 1e-12 of the terms' size adds ~1e-10 to its radius over 2 s)
+_ROUND_FLOOR = 1e-12
 
 
 def _assumption(margin: float, quadratic: bool = True, per_axis: bool = False) -> str:
@@ -663,14 +681,17 @@ class KDReachTube(AbstractModelFreeTube):
             # before, and a grown leaf holds 2^n x its own pairs; the residual box still covers them all
             fit = slice(None, None, max(1, int(np.ceil(idx.size / (_FIT_ROWS_PER_FEATURE * F.shape[1])))))
             fits = self._ridge_fit(p.x[idx[fit]], p.u[idx[fit]], x_next[fit], Fi[fit], g_lo, g_hi, ridges)
+            F_abs, x_abs = np.abs(Fi), float(np.abs(x_next).max(initial=0.0))
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
                 r = x_next - Fi @ th
+                size = x_abs + float((F_abs @ np.abs(th)).max(initial=0.0))  # the terms of r
                 frame[c] = _principal_axes(r)
                 y = r @ frame[c]
                 lo, hi = y.min(axis=0), y.max(axis=0)
                 offset[c] = frame[c] @ ((lo + hi) / 2)
-                half[c] = np.maximum((hi - lo) / 2, _REL_FLOOR * max(float((hi - lo).max()) / 2, 1e-300))
+                half[c] = np.maximum((hi - lo) / 2, max(_REL_FLOOR * float((hi - lo).max()) / 2,
+                                                        _ROUND_FLOOR * size, 1e-300))
         return [tuple(a[model_of] for a in models) for models in out]  # per leaf: its model leaf's
 
     def _ridge_fit(self, x, u, x_next, F, lo, hi, ridges=(0.0,)) -> list[np.ndarray]:
