@@ -402,7 +402,8 @@ def test_a_linear_system_is_not_violated_by_rounding_alone():
         return np.stack([v1, v2, -2 * p1 + p2 - 0.2 * v1 + u[..., 0], p1 - p2 - 0.2 * v2], axis=-1)
 
     system = FunctionSystem(chain, [f"x{i}" for i in range(4)], ["u"],
-                            x0_box=(np.full(4, -1.0), np.full(4, 1.0)), input_box=(np.array([-1.0]), np.array([1.0])))
+                            x0_box=(np.full(4, -1.0), np.full(4, 1.0)),
+                            input_box=(np.array([-1.0]), np.array([1.0])))
     train = random_dataset(system, seed=0, n_trajectories=200, n_steps=50, dt=0.01)
     cal = random_dataset(system, seed=1, n_trajectories=100, n_steps=50, dt=0.01)
     tube = KDReachTube(pool=0.0, ridge=0.0).fit(None, train, cal)
