@@ -164,6 +164,54 @@ def sir(t, x, u, params):
     """Epidemic (susceptible, infected, recovered shares); the input in [0, 1] is a vaccination rate."""
     s, i = x[..., 0], x[..., 1]
     return np.stack([-3 * s * i - 0.5 * u[..., 0] * s, 3 * s * i - i, i + 0.5 * u[..., 0] * s], axis=-1)
+
+
+def dcmotor(t, x, u, params):
+    """DC motor position servo (linear): angle, rate, current; voltage."""
+    th, w, i = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([w, -0.5 * w + 2 * i, -3 * i - 0.5 * w + 4 * u[..., 0]], axis=-1)
+
+
+def mooregreitzer(t, x, u, params):
+    """Moore-Greitzer compressor (mass flow, pressure rise, stall amplitude); throttle input."""
+    phi, psi, r = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([-psi - 1.5 * phi**2 - 0.5 * phi**3 - 3 * phi * r, phi + 1 - u[..., 0],
+                     -7 * r**2 - 7 * r * (2 * phi + phi**2)], axis=-1)
+
+
+def vdp2(t, x, u, params):
+    """Two coupled Van der Pol oscillators (mu 1, coupling 0.5), force on the first."""
+    p1, v1, p2, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.stack([v1, (1 - p1**2) * v1 - p1 + 0.5 * (p2 - p1) + u[..., 0],
+                     v2, (1 - p2**2) * v2 - p2 + 0.5 * (p1 - p2)], axis=-1)
+
+
+def rotpend(t, x, u, params):
+    """Rotary pendulum: arm angle and pendulum angle (0 hanging down), their rates; arm torque."""
+    th, al, w, wa = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    acc = 3 * u[..., 0] - 0.2 * w
+    return np.stack([w, wa, acc, -9.81 * np.sin(al) + 0.5 * np.cos(al) * acc - 0.05 * wa], axis=-1)
+
+
+def bergman(t, x, u, params):
+    """Bergman minimal model, time in units of 30 min: glucose (mg/dL), remote insulin action (1/min),
+    plasma insulin (mU/L); insulin infusion input."""
+    G, X, I = x[..., 0], x[..., 1], x[..., 2]
+    return 30 * np.stack([-0.03 * (G - 90) - X * G, -0.02 * X + 1e-5 * (I - 10),
+                          -0.3 * (I - 10) + u[..., 0]], axis=-1)
+
+
+def cstr_k(t, x, u, params):
+    """The reactor above in kelvin: T = 350 + 50 T', Tj = 300 + 50 Tj', coolant 300 + 20 u'."""
+    xn = np.stack([x[..., 0], (x[..., 1] - 350) / 50, (x[..., 2] - 300) / 50], axis=-1)
+    d = cstr(t, xn, (u - 300) / 20, params)
+    return np.stack([d[..., 0], 50 * d[..., 1], 50 * d[..., 2]], axis=-1)
+
+
+def tank_cm(t, x, u, params):
+    """The quadruple tank above with levels in cm (10 + 20 h) and pump voltages in V (10 u)."""
+    d = quadtank(t, (x - 10) / 20, u / 10, params)
+    return 20 * d
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -175,7 +223,12 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "lotka": ("0.2:1,0.2:1,0.2:1", "-1:1"),
        # added on 2026-12-21 and run once, as they are (see the module docstring)
        "acrobot": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "masschain": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
-       "sir": ("0.5:1,0.01:0.2,0:0.3", "0:1")}
+       "sir": ("0.5:1,0.01:0.2,0:0.3", "0:1"),
+       # added on 2026-12-21 (session 12) and run once, as they are; the last two in physical units
+       "dcmotor": ("-1:1,-1:1,-1:1", "-1:1"), "mooregreitzer": ("-1:1,-1:1,0:1", "0:2"),
+       "vdp2": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "rotpend": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
+       "bergman": ("80:200,0:0.02,10:50", "0:10"),
+       "cstr_k": ("0:1,300:400,250:350", "280:320"), "tank_cm": ("14:30,14:30,14:30,14:30", "0:10,0:10")}
 MODULE = "kuq_unseen_systems"
 
 

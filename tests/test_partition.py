@@ -126,3 +126,22 @@ def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
     assert not KDPartition.from_arrays(back).beyond_of.any()
     with pytest.raises(ConfigError, match="root_extension must be >= 0"):
         kd_partition(x, held, min_train=200, root_extension=-0.1)
+
+
+def test_root_covers_a_given_box_within_the_extension_only():
+    """``cover`` (the data's x0 box) joins the held-out states in what the root reaches to, by at most
+    the extension; the parts beyond the training box are leaves of their own."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0.1, 1, size=(4000, 2))
+    held = rng.uniform(0.1, 1, size=(2000, 2))
+    lo, hi, span = x.min(axis=0), x.max(axis=0), x.max(axis=0) - x.min(axis=0)
+    part = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.1,
+                        cover=(np.array([0.095, -5.0]), np.array([1.0, 1.0])))
+    np.testing.assert_allclose(part.root_lo, [min(lo[0], 0.095), lo[1] - 0.1 * span[1]])  # capped
+    np.testing.assert_array_equal(part.root_hi, [1.0, 1.0])  # the cover's top, beyond the data
+    assert part.locate(np.array([[0.095, 0.5]]))[0] >= 0
+    assert part.beyond_of[part.locate(np.array([[0.095, 0.5], [0.5, lo[1] - 0.05]]))].all()
+    assert not part.beyond_of[part.locate(x)].any()
+    np.testing.assert_allclose(np.prod(part.hi - part.lo, axis=1).sum(), np.prod(part.root_hi - part.root_lo))
+    plain = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.0, cover=(lo - 1, hi + 1))
+    np.testing.assert_array_equal(plain.root_lo, lo)  # no extension: the training box

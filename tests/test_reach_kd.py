@@ -416,3 +416,25 @@ def test_a_linear_system_is_not_violated_by_rounding_alone():
     r = tube.radius(None, fresh.x[0, 0], fresh.u[0], _roll(fresh.x[0])).radius
     assert np.all(r[np.isfinite(r)] < 1e-6)  # the floor costs nothing a user would see
     assert np.isfinite(r[:20]).all()
+
+
+def test_a_start_anywhere_in_the_recorded_x0_box_is_inside_the_partition():
+    """The root covers the data's recorded x0 box: a corner of it, beyond every training state, is
+    checked and has a finite radius from step 0."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
+    record = {"x0_box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]}
+    corner = np.array([-1.0, -1.0, 1.0])
+    assert np.any(corner < train.x.reshape(-1, 3).min(axis=0)) or np.any(corner > train.x.max(axis=(0, 1)))
+    u = np.full((30, 1), 0.5)
+    x = simulate(SYSTEM, corner, u, 0.02).x[0]
+    fits = {}
+    for system in (None, record):
+        tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2)
+        fits[str(system)] = tube.fit(None, train._replace(system=system), cal)
+    bare, covered = fits["None"], fits[str(record)]
+    assert bare.check_assumption(None, x, u).first_unchecked == 0  # beyond the training box
+    check = covered.check_assumption(None, x, u)
+    assert check.first_unchecked != 0 and check.n_violations == 0
+    r = covered.radius(None, corner, u, _roll(x)).radius
+    assert np.isfinite(r[0]) and np.isfinite(r[1])

@@ -138,7 +138,8 @@ def cached_fit(method, train, calibration, fit) -> None:
 
 def fit_key(method, *datasets) -> str:
     """Digest of a method's class, its ``__init__`` options and the TrajectorySets (or None) it is
-    fitted on; an option that is a TrajectorySet (reach-kd's ``tube_data``) is digested by content."""
+    fitted on (their content and recorded x0 box); an option that is a TrajectorySet (reach-kd's
+    ``tube_data``) is digested alike."""
     from koopman_uq.data import TrajectorySet
 
     options = {k: getattr(method, k) for k in inspect.signature(type(method).__init__).parameters
@@ -151,6 +152,7 @@ def fit_key(method, *datasets) -> str:
             h.update(b"none")
             continue
         h.update(np.float64(data.dt).tobytes())
+        h.update(repr((data.system or {}).get("x0_box")).encode())  # reach-kd's root covers it
         for a in (data.x, data.u):
             h.update(repr(a.shape).encode())
             h.update(np.ascontiguousarray(a).tobytes())

@@ -134,7 +134,8 @@ class KDPartition:
 
 
 def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_train: int = 100,
-                 min_held: int = 30, refine_held: int = 0, root_extension: float = 0.0) -> KDPartition:
+                 min_held: int = 30, refine_held: int = 0, root_extension: float = 0.0,
+                 cover=None) -> KDPartition:
     """Partition the bounding box of ``x_train (P, n)`` (see the module docstring).
 
     ``x_held (Q, n)`` are held-out states (None or empty: only ``min_train`` constrains the splits);
@@ -142,7 +143,9 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     ``root_extension``: the root reaches beyond the training states' bounding box toward the held-out
     states, as far as they go but at most this fraction of the training states' range on every side
     (the outer model leaves grow; the cuts are still at medians of the training states, and the parts
-    beyond the training box become leaves of their own).
+    beyond the training box become leaves of their own). ``cover`` ``(lo, hi)``: a box the root reaches
+    to as well, within the same bound (the domain the data's initial states were drawn from: a test
+    starts there, and a start just beyond the training states would leave the partition at once).
     """
     x_train = np.asarray(x_train, dtype=float)
     if x_train.ndim != 2 or x_train.shape[0] < 1:
@@ -156,10 +159,16 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
     root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
     train_lo, train_above = root_lo.copy(), np.nextafter(root_hi, np.inf)
-    if float(root_extension) > 0 and held.shape[0]:
+    if float(root_extension) > 0:
+        want_lo, want_hi = root_lo.copy(), root_hi.copy()
+        if held.shape[0]:
+            want_lo, want_hi = np.minimum(want_lo, held.min(axis=0)), np.maximum(want_hi, held.max(axis=0))
+        if cover is not None:
+            c_lo, c_hi = (np.asarray(b, dtype=float).reshape(n) for b in cover)
+            want_lo, want_hi = np.minimum(want_lo, c_lo), np.maximum(want_hi, c_hi)
         reach = float(root_extension) * (root_hi - root_lo)
-        root_lo = np.maximum(np.minimum(root_lo, held.min(axis=0)), root_lo - reach)
-        root_hi = np.minimum(np.maximum(root_hi, held.max(axis=0)), root_hi + reach)
+        root_lo = np.maximum(want_lo, root_lo - reach)
+        root_hi = np.minimum(want_hi, root_hi + reach)
     extent = np.where(root_hi > root_lo, root_hi - root_lo, 1.0)
     held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
     need_held = int(min_held) if held.shape[0] else 0

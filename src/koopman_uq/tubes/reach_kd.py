@@ -35,10 +35,11 @@ are cut into leaves and re-boxed per leaf (a piece never grows much past its lea
 terms grow with the square of its size), and the generators beyond ``order * n`` are boxed
 (Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
 bounding boxes from the prediction; once a box leaves the partition's root box (the training states'
-bounding box, extended toward the held-out states by at most ``root_extension`` x their range: no
-leaf reaches further) it is infinite. Floating-point rounding of the set arithmetic is not bounded
-(relative 1e-15; every residual box is at least 1e-12 of the size of its terms). Cost per step:
-O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid, gentle in n.
+bounding box, extended toward the held-out states and over the data's recorded x0 box by at most
+``root_extension`` x their range: no leaf reaches further) it is infinite. Floating-point rounding of
+the set arithmetic is not bounded (relative 1e-15; every residual box is at least 1e-12 of the size
+of its terms). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid,
+gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
 per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
@@ -366,6 +367,10 @@ residual's terms (|x_next| + |F| |theta|; rounding is     exactly, boxes ~2e-16)
                                                           2e-13 -> 1e-9; two of the CLI flow's 5
                                                           tests had been withdrawn at 1.19 and
                                                           1.77 s by rounding (kept)
+the root over the data's recorded x0 box too (within     square-wave tests (200, x0 uniform in the
+the same 10% cap): a start beyond every training and      box) with a failed check: Bergman 2 -> 1,
+held-out state was unchecked at step 0, its tube gone     quadruple tank 3 -> 2, reactor in kelvin
+                                                          1 -> 0 (each: one start outside) (kept)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -425,6 +430,19 @@ _REL_FLOOR = 1e-2
 # outside by rounding alone (measured: a 4-state mass chain, boxes ~2e-16, 8 of 200 square-wave tests
 # withdrawn; 1e-12 of the terms' size adds ~1e-10 to its radius over 2 s)
 _ROUND_FLOOR = 1e-12
+
+
+def _x0_box(data) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box the data's initial states were drawn from, as its provenance records it (None for
+    measured data, or a record without one of the data's dimension)."""
+    box = (getattr(data, "system", None) or {}).get("x0_box")
+    try:
+        lo, hi = (np.asarray(b, dtype=float) for b in box)
+    except (TypeError, ValueError):
+        return None
+    n = data.n_states
+    ok = lo.shape == (n,) and hi.shape == (n,) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+    return (lo, hi) if ok and np.all(lo <= hi) else None
 
 
 def _assumption(margin: float, quadratic: bool = True, per_axis: bool = False) -> str:
@@ -502,8 +520,10 @@ class KDReachTube(AbstractModelFreeTube):
         with ``tube_data`` (see the module docstring's table).
     root_extension : float
         The partition's root box reaches beyond the training states' bounding box toward the held-out
-        states, as far as they go but at most this fraction of the training states' range on every
-        side (`koopman_uq.tubes.partition.kd_partition`): the outer model leaves grow, their models
+        states and over the box the data's initial states were drawn from (``train.system["x0_box"]``
+        where the data record it: a test starts there), as far as they go but at most this fraction
+        of the training states' range on every side (`koopman_uq.tubes.partition.kd_partition`):
+        the outer model leaves grow, their models
         and residual boxes stay fit on the training pairs, and the parts beyond the training box are
         leaves of their own with margins validated on the held-out pairs there, so a reach set near
         the data's edge is not ended at once, nor widened inside by what the model misses beyond it
@@ -598,7 +618,8 @@ class KDReachTube(AbstractModelFreeTube):
         use_held = held is not None and self.margin == "auto"
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
                                        int(self.refine_held) if use_held else 0,
-                                       float(self.root_extension) if use_held else 0.0)
+                                       float(self.root_extension) if use_held else 0.0,
+                                       cover=_x0_box(train))
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
