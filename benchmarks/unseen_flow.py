@@ -26,6 +26,16 @@ every step, violations 17 / 8, certify 115 s; the two-link arm under gravity 0.0
 share 0.93 on its test 4 (1.0 on the rest; 0.99 of 300 more such tests fully inside). Why these two fall
 short: `benchmarks/local_fit_floor.py`.
 
+Seven more were added on 2026-12-21 (session 12) and run once, as they are, with the residual boxes'
+rounding floor: a DC motor (linear), the Moore-Greitzer compressor, two coupled Van der Pol
+oscillators, a rotary pendulum and the Bergman glucose-insulin model (in mg/dL, 1/min and mU/L), and
+two in physical units (the reactor in kelvin, the quadruple tank in cm and V). All 35 tests kept r <=
+D/4 for 2.0 s (one coupled Van der Pol test 1.8 s), finite from step 0 with the truth inside, and inside
+`radius_calibrated` at every step; fresh check violations 0 / 0 on all but the compressor (8 / 6) and
+the tank in cm (51 / 0, as the tank in its own units); certify 42-64 s at load 1-2. The mass chain,
+rerun with the floor: 2.0 s on all 5 tests (1.19 and 1.77 s before: rounding-sized boxes), 0 / 0
+(6 / 9), certify 68 s.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
