@@ -371,6 +371,13 @@ the root over the data's recorded x0 box too (within     square-wave tests (200,
 the same 10% cap): a start beyond every training and      box) with a failed check: Bergman 2 -> 1,
 held-out state was unchecked at step 0, its tube gone     quadruple tank 3 -> 2, reactor in kelvin
                                                           1 -> 0 (each: one start outside) (kept)
+a third of the tube data under simulate's square wave    square-wave tests (200) with a failed
+(`--signal square`, the README's test signal), and      check: Moore-Greitzer 5 -> 2, quadruple
+1000 such trajectories more to validate the margins     tank 2 -> 1, drone 2 -> 0, but coupled
+                                                          Duffing 2 -> 5; horizons the same (2.0 s);
+                                                          gravity arm (all of them added) 0.04-0.24
+                                                          s: mixed, and tuned to one signal: not
+                                                          kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
