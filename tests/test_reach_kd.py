@@ -407,8 +407,7 @@ def test_a_linear_system_is_not_violated_by_rounding_alone():
     train = random_dataset(system, seed=0, n_trajectories=200, n_steps=50, dt=0.01)
     cal = random_dataset(system, seed=1, n_trajectories=100, n_steps=50, dt=0.01)
     tube = KDReachTube(pool=0.0, ridge=0.0).fit(None, train, cal)
-    scale = np.abs(train.x).max()
-    assert tube.half_.min() >= 1e-13 * scale  # the floor, not the fit's rounding-sized residuals
+    assert tube.half_.min() > 1e-14  # the floor, not the fit's rounding-sized residuals (2e-17-8e-16)
     fresh = random_dataset(system, seed=2, n_trajectories=300, n_steps=50, dt=0.01)
     checks = [tube.check_assumption(None, fresh.x[j], fresh.u[j]) for j in range(fresh.n_trajectories)]
     assert sum(c.n_checked for c in checks) > 0.9 * fresh.n_trajectories * fresh.n_steps

@@ -434,8 +434,8 @@ _REL_FLOOR = 1e-2
 # smallest residual half-width of a leaf, relative to the size of the terms of its residual
 # x_next - F theta (rounding makes an error up to ~n_feat x 1e-16 of that size): a leaf model that fits
 # exactly (a linear system: RK4 is linear in x and u) has rounding-sized residuals, and fresh ones fell
-# outside by rounding alone (measured: a 4-state mass chain, boxes ~2e-16, 8 of 200 square-wave tests
-# withdrawn; 1e-12 of the terms' size adds ~1e-10 to its radius over 2 s)
+# outside by rounding alone (measured: a 4-state mass chain, boxes ~2e-16, 7 of 200 square-wave tests
+# withdrawn by it; 1e-12 of the terms' size adds ~1e-9 to its radius over 1 s)
 _ROUND_FLOOR = 1e-12
 
 
@@ -530,11 +530,11 @@ class KDReachTube(AbstractModelFreeTube):
         states and over the box the data's initial states were drawn from (``train.system["x0_box"]``
         where the data record it: a test starts there), as far as they go but at most this fraction
         of the training states' range on every side (`koopman_uq.tubes.partition.kd_partition`):
-        the outer model leaves grow, their models
-        and residual boxes stay fit on the training pairs, and the parts beyond the training box are
-        leaves of their own with margins validated on the held-out pairs there, so a reach set near
-        the data's edge is not ended at once, nor widened inside by what the model misses beyond it
-        (0: the training box; without held-out data it is the training box too).
+        the outer model leaves grow, their models and residual boxes stay fit on the training pairs,
+        and the parts beyond the training box are leaves of their own with margins validated on the
+        held-out pairs there, so a reach set near the data's edge is not ended at once, nor widened
+        inside by what the model misses beyond it (0: the training box; without held-out data it is
+        the training box too).
     """
 
     name = "reach-kd"
