@@ -1,0 +1,110 @@
+"""The issue-10 Must-hold, test by test, on many fresh square-wave tests per system.
+
+For each system that `benchmarks/unseen_flow.py` has run (its work folder holds ``data.npz`` and the
+fitted model ``m`` with its certificate): ``--tests`` trajectories of 200 steps under `simulate`'s
+square wave (``--signal square``) from x0 uniform in the system's x0 box (seed 9), each predicted
+with the certificate exactly as `predict --truth` does (`koopman_uq.certify.certificate.
+prediction_radii`: the sound radius withdrawn after the first failed check along the truth). A test
+passes when the sound radius is finite at step 0, holds the truth wherever it is finite, and stays at
+or below a quarter of the training box's diagonal (D/4) for at least 1.0 s, and when
+``radius_calibrated`` exists at every step with the truth inside it at >= 95% of the steps. Prints
+per system the tests passed, the time r <= D/4 (median, least) and why each failing test fails.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
+        --systems quadtank,arm_flat [--tests 50]
+
+Measured 2026-12-21 (session 12; 50 tests each, load 1-2): of the 21 systems other than the two
+chaotic ones, 1018 of 1050 tests pass. Each failure has one cause:
+- the horizontal two-link arm passes 34 of 50 (r > D/4 at 0.29-0.92 s on the rest);
+- a failed check before 1 s fails 9 tests: motor pendulum 2, drone, Roessler, coupled Duffing, mass
+  chain (its truth leaves the partition), Bergman, elastic joint and Moore-Greitzer 1 each; three of
+  these fail at step 15, where the wave first switches (from the top of the input box to the bottom);
+- a calibrated share below 0.95 fails 7 tests (0.41-0.93): the reactor in kelvin 3, Bergman 2, the
+  rotary pendulum and the elastic joint 1 each. Of 50 paths, 0.95 path coverage allows about 2.5 that
+  are not inside at every step.
+
+The chaotic ones pass 0 (arm under gravity, r > D/4 at 0.03-0.36 s) and 1 (acrobot, 0.26-0.96 s) of
+50. The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, DC motor, coupled Van der Pol,
+ball and beam, bicycle, food chain, tank in cm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run(folder: Path, n_tests: int) -> None:
+    import koopman_uq.certify.certificate as cc
+    from koopman_uq.data import TrajectorySet
+    from koopman_uq.models import load_model
+    from koopman_uq.systems.base import simulate
+    from koopman_uq.systems.registry import system_from_record
+    from koopman_uq.systems.signals import box_square_wave
+
+    t0 = time.perf_counter()
+    cert = cc.load_certificate(folder / "m")
+    model = load_model(folder / "m")
+    data = TrajectorySet.load(folder / "data.npz")
+    system = system_from_record(data.system)
+    states = data.x.reshape(-1, data.n_states)
+    quarter = float(np.linalg.norm(states.max(axis=0) - states.min(axis=0))) / 4
+    x0 = np.random.default_rng(9).uniform(*system.x0_box, size=(n_tests, system.n_states))
+    wave = box_square_wave(200, data.dt, system.input_box, kind="korda")
+    tests = simulate(system, x0, np.broadcast_to(wave, (n_tests,) + wave.shape).copy(), data.dt)
+    loaded, cc.load_certificate = cc.load_certificate, lambda _folder: cert  # read it once, not per test
+    try:
+        passed, below_for, why = 0, [], {}
+        for j in range(n_tests):
+            x, u = tests.x[j], tests.u[j]
+            rollout = model.predict(x[0], u)
+            radii = cc.prediction_radii(folder / "m", model, x[0], u, rollout, x_true=x)
+            r, r_cal = radii["radius"], radii["radius_calibrated"]
+            err = np.linalg.norm(rollout.x - x, axis=1)
+            finite = np.isfinite(r)
+            below = r <= quarter
+            held = (int(np.argmin(below)) if not below.all() else below.size) * data.dt
+            share = float(np.mean(err <= r_cal))
+            calibrated = bool(np.isfinite(r_cal).all()) and share >= 0.95
+            inside = bool(np.all(err[finite] <= r[finite]))
+            below_for.append(min(held, 200 * data.dt))
+            if finite[0] and inside and held >= 1.0 - 1e-9 and calibrated:
+                passed += 1
+                continue
+            check = radii.get("check")
+            if check is not None and check.first_failure is not None and check.first_failure * data.dt < 1.0:
+                why[j] = f"failed check at step {check.first_failure}"
+            elif not inside:
+                why[j] = "truth outside the sound radius"
+            elif held < 1.0 - 1e-9:
+                why[j] = f"r > D/4 at {held:.2f} s"
+            else:
+                why[j] = f"calibrated share {share:.3f}"
+    finally:
+        cc.load_certificate = loaded
+    held = np.array(below_for)
+    print(f"{folder.name}: {passed} of {n_tests} tests pass; r <= D/4 for median {np.median(held):.2f} s, "
+          f"least {held.min():.2f} s; {time.perf_counter() - t0:.0f} s", flush=True)
+    for j, reason in why.items():
+        print(f"  test {j}: {reason}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", required=True, help="the work folder of benchmarks/unseen_flow.py")
+    ap.add_argument("--systems", required=True, help="comma-separated, as unseen_flow.py names them")
+    ap.add_argument("--tests", type=int, default=50)
+    args = ap.parse_args()
+    work = Path(args.work)
+    sys.path.insert(0, str(work))  # the systems' module, as the flow wrote it
+    print(f"load before: {__import__('os').getloadavg()}")
+    for name in args.systems.split(","):
+        run(work / name, args.tests)
+
+
+if __name__ == "__main__":
+    main()
