@@ -378,6 +378,9 @@ a third of the tube data under simulate's square wave    square-wave tests (200)
                                                           gravity arm (all of them added) 0.04-0.24
                                                           s: mixed, and tuned to one signal: not
                                                           kept
+root extension 25% instead of 10% (horizontal arm, 50   34 of 50 tests >= 1 s either way (median
+fresh square-wave tests: 8 of 200 truths leave the      1.27 -> 1.47 s): not what bounds it
+data box by 10-20% of its range within 1 s)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
