@@ -39,7 +39,7 @@ import numpy as np
 
 
 def run(folder: Path, n_tests: int) -> None:
-    import koopman_uq.certify.certificate as cc
+    from koopman_uq.certify.certificate import load_certificate, prediction_radii
     from koopman_uq.data import TrajectorySet
     from koopman_uq.models import load_model
     from koopman_uq.systems.base import simulate
@@ -47,7 +47,7 @@ def run(folder: Path, n_tests: int) -> None:
     from koopman_uq.systems.signals import box_square_wave
 
     t0 = time.perf_counter()
-    cert = cc.load_certificate(folder / "m")
+    cert = load_certificate(folder / "m")
     model = load_model(folder / "m")
     data = TrajectorySet.load(folder / "data.npz")
     system = system_from_record(data.system)
@@ -56,36 +56,32 @@ def run(folder: Path, n_tests: int) -> None:
     x0 = np.random.default_rng(9).uniform(*system.x0_box, size=(n_tests, system.n_states))
     wave = box_square_wave(200, data.dt, system.input_box, kind="korda")
     tests = simulate(system, x0, np.broadcast_to(wave, (n_tests,) + wave.shape).copy(), data.dt)
-    loaded, cc.load_certificate = cc.load_certificate, lambda _folder: cert  # read it once, not per test
-    try:
-        passed, below_for, why = 0, [], {}
-        for j in range(n_tests):
-            x, u = tests.x[j], tests.u[j]
-            rollout = model.predict(x[0], u)
-            radii = cc.prediction_radii(folder / "m", model, x[0], u, rollout, x_true=x)
-            r, r_cal = radii["radius"], radii["radius_calibrated"]
-            err = np.linalg.norm(rollout.x - x, axis=1)
-            finite = np.isfinite(r)
-            below = r <= quarter
-            held = (int(np.argmin(below)) if not below.all() else below.size) * data.dt
-            share = float(np.mean(err <= r_cal))
-            calibrated = bool(np.isfinite(r_cal).all()) and share >= 0.95
-            inside = bool(np.all(err[finite] <= r[finite]))
-            below_for.append(min(held, 200 * data.dt))
-            if finite[0] and inside and held >= 1.0 - 1e-9 and calibrated:
-                passed += 1
-                continue
-            check = radii.get("check")
-            if check is not None and check.first_failure is not None and check.first_failure * data.dt < 1.0:
-                why[j] = f"failed check at step {check.first_failure}"
-            elif not inside:
-                why[j] = "truth outside the sound radius"
-            elif held < 1.0 - 1e-9:
-                why[j] = f"r > D/4 at {held:.2f} s"
-            else:
-                why[j] = f"calibrated share {share:.3f}"
-    finally:
-        cc.load_certificate = loaded
+    passed, below_for, why = 0, [], {}
+    for j in range(n_tests):
+        x, u = tests.x[j], tests.u[j]
+        rollout = model.predict(x[0], u)
+        radii = prediction_radii(cert, model, x[0], u, rollout, x_true=x)  # the certificate read once
+        r, r_cal = radii["radius"], radii["radius_calibrated"]
+        err = np.linalg.norm(rollout.x - x, axis=1)
+        finite = np.isfinite(r)
+        below = r <= quarter
+        lasted = (int(np.argmin(below)) if not below.all() else below.size) * data.dt
+        share = float(np.mean(err <= r_cal))
+        calibrated = bool(np.isfinite(r_cal).all()) and share >= 0.95
+        inside = bool(np.all(err[finite] <= r[finite]))
+        below_for.append(min(lasted, 200 * data.dt))
+        if finite[0] and inside and lasted >= 1.0 - 1e-9 and calibrated:
+            passed += 1
+            continue
+        check = radii.get("check")
+        if check is not None and check.first_failure is not None and check.first_failure * data.dt < 1.0:
+            why[j] = f"failed check at step {check.first_failure}"
+        elif not inside:
+            why[j] = "truth outside the sound radius"
+        elif lasted < 1.0 - 1e-9:
+            why[j] = f"r > D/4 at {lasted:.2f} s"
+        else:
+            why[j] = f"calibrated share {share:.3f}"
     held = np.array(below_for)
     print(f"{folder.name}: {passed} of {n_tests} tests pass; r <= D/4 for median {np.median(held):.2f} s, "
           f"least {held.min():.2f} s; {time.perf_counter() - t0:.0f} s", flush=True)

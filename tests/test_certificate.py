@@ -74,6 +74,7 @@ def test_save_load_round_trip_and_prediction_radii(setup, tmp_path):
     np.testing.assert_array_equal(loaded.invariant.half_widths, cert.invariant.half_widths)
     out = prediction_radii(tmp_path, model, x0, u, roll)
     np.testing.assert_array_equal(out["radius"], a["paper-box"].radius)
+    np.testing.assert_array_equal(prediction_radii(loaded, model, x0, u, roll)["radius"], out["radius"])
     assert "radius_calibrated" not in out
     est = prediction_radii(tmp_path, model, x0, u, roll, method="paper-mrpi")
     np.testing.assert_array_equal(est["radius"], a["paper-mrpi"].radius)

@@ -492,7 +492,8 @@ def _reference(cert: Certificate, model, data, split: str) -> dict | None:
 
 def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None,
                      level: float = 0.95, x0_set=None, x_true=None) -> dict:
-    """Radii for one prediction from the certificate in ``model_dir``.
+    """Radii for one prediction from the certificate in ``model_dir`` (or ``model_dir`` itself, a
+    loaded `Certificate`: many predictions with one certificate read once).
 
     Returns {} without a certificate; else ``"radius"`` (T+1,): the sound radius of ``method`` (if
     it is sound, or an estimate asked for by name) or of the default sound method (``inf`` where
@@ -507,7 +508,7 @@ def prediction_radii(model_dir, model, x0, u, rollout, method: str | None = None
     checked along it (``"check"``: its `AssumptionCheck`); from the step after the first residual
     that fails the check or cannot be checked the sound radius is ``inf``: it is not certified there.
     """
-    cert = load_certificate(model_dir)
+    cert = model_dir if isinstance(model_dir, Certificate) else load_certificate(model_dir)
     if cert is None:
         return {}
     cert.check_model(model)

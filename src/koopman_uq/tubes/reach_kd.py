@@ -362,8 +362,8 @@ the margins' pairs: (x, u) uniform in the training box   0.14-0.30 s uniform, 0.
 10 steps from the x0 box (the tests' start is visited    short: square-wave tests (200) with a
 by one step of every trajectory only)                     failed check 3 -> 6: not kept
 residual boxes at least 1e-12 of the size of the         mass chain (linear: the leaf models fit
-residual's terms (|x_next| + |F| |theta|; rounding is     exactly, boxes ~2e-16): square-wave tests
-~n_feat x 1e-16 of it)                                    (200) with a violation 7 -> 0, r at 1 s
+residual's terms (|x_next| + max|F| |theta|; rounding   exactly, boxes ~2e-16): square-wave tests
+is ~n_feat x 1e-16 of it)                                 (200) with a violation 7 -> 0, r at 1 s
                                                           2e-13 -> 1e-9; two of the CLI flow's 5
                                                           tests had been withdrawn at 1.19 and
                                                           1.77 s by rounding (kept)
@@ -445,7 +445,7 @@ _ROUND_FLOOR = 1e-12
 def _x0_box(data) -> tuple[np.ndarray, np.ndarray] | None:
     """The box the data's initial states were drawn from, as its provenance records it (None for
     measured data, or a record without one of the data's dimension)."""
-    box = (getattr(data, "system", None) or {}).get("x0_box")
+    box = (data.system or {}).get("x0_box")
     try:
         lo, hi = (np.asarray(b, dtype=float) for b in box)
     except (TypeError, ValueError):
@@ -712,11 +712,14 @@ class KDReachTube(AbstractModelFreeTube):
             # before, and a grown leaf holds 2^n x its own pairs; the residual box still covers them all
             fit = slice(None, None, max(1, int(np.ceil(idx.size / (_FIT_ROWS_PER_FEATURE * F.shape[1])))))
             fits = self._ridge_fit(p.x[idx[fit]], p.u[idx[fit]], x_next[fit], Fi[fit], g_lo, g_hi, ridges)
-            F_abs, x_abs = np.abs(Fi), float(np.abs(x_next).max(initial=0.0))
+            # the size of the terms of r = x_next - F theta, bounded by the features' largest values: no
+            # copy of F nor a second product (measured: the mass chain's fit 29-36 s either way)
+            f_max = np.maximum(Fi.max(axis=0, initial=0.0), -Fi.min(axis=0, initial=0.0))
+            x_max = float(np.abs(x_next).max(initial=0.0))
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
                 r = x_next - Fi @ th
-                size = x_abs + float((F_abs @ np.abs(th)).max(initial=0.0))  # the terms of r
+                size = x_max + float((f_max @ np.abs(th)).max(initial=0.0))
                 frame[c] = _principal_axes(r)
                 y = r @ frame[c]
                 lo, hi = y.min(axis=0), y.max(axis=0)
