@@ -381,6 +381,15 @@ a third of the tube data under simulate's square wave    square-wave tests (200)
 root extension 25% instead of 10% (horizontal arm, 50   34 of 50 tests >= 1 s either way (median
 fresh square-wave tests: 8 of 200 truths leave the      1.27 -> 1.47 s): not what bounds it
 data box by 10-20% of its range within 1 s)
+smallest margin (min_margin) 0.25 instead of 0.05 (the   square-wave tests (200 per system, seed 9)
+base of well-fit systems sat at it: a leaf box x 1.1;    with a failed check before 1 s, 21 systems
+the misses there needed 1.07-1.34x, of leaves with       of the CLI flow: 38 -> 28 (motor pendulum
+100-250 training pairs)                                   6 -> 0, reactor 2 -> 0, reactor in kelvin
+                                                          2 -> 0, unicycle 1 -> 0, Bergman 1 -> 0;
+                                                          the rest in leaves with margins 1.6-5, the
+                                                          same); r <= D/4 on 30 of them: the same
+                                                          times on every system (613 of 630 >= 1 s,
+                                                          612 before) (kept)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -545,7 +554,7 @@ class KDReachTube(AbstractModelFreeTube):
     _propagations = _CACHE
 
     def __init__(self, min_train: int = 50, min_held: int = 20, margin: float | str = "auto",
-                 safety: float = 2.0, min_margin: float = 0.05, default_margin: float = 1.0,
+                 safety: float = 2.0, min_margin: float = 0.25, default_margin: float = 1.0,
                  rebox_every: int = 50,
                  smooth: float = 0.5, pool: float | str = "auto",
                  order: int = 16, reliable: int = 200, x_degree: int = 1, u_degree: int = 2,
