@@ -13,19 +13,21 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50]
 
-Measured 2026-12-21 (session 12; 50 tests each, load 1-2): of the 21 systems other than the two
-chaotic ones, 1018 of 1050 tests pass. Each failure has one cause:
+Measured 2026-12-21 (session 13, reach-kd's smallest margin 0.25; 50 tests each, load 2-4): of the
+21 systems other than the two chaotic ones, 1021 of 1050 tests pass (session 12, smallest margin 0.05:
+1018). Each failure has one cause:
 - the horizontal two-link arm passes 34 of 50 (r > D/4 at 0.29-0.92 s on the rest);
-- a failed check before 1 s fails 9 tests: motor pendulum 2, drone, Roessler, coupled Duffing, mass
-  chain (its truth leaves the partition), Bergman, elastic joint and Moore-Greitzer 1 each; three of
-  these fail at step 15, where the wave first switches (from the top of the input box to the bottom);
+- a failed check before 1 s fails 6 tests (before: 9; the motor pendulum's 2 and Bergman's 1 are
+  gone): drone, Roessler, coupled Duffing, mass chain (its truth leaves the partition), elastic joint
+  and Moore-Greitzer 1 each; three of them fail at step 15, where the wave first switches (from the
+  top of the input box to the bottom);
 - a calibrated share below 0.95 fails 7 tests (0.41-0.93): the reactor in kelvin 3, Bergman 2, the
   rotary pendulum and the elastic joint 1 each. Of 50 paths, 0.95 path coverage allows about 2.5 that
   are not inside at every step.
 
 The chaotic ones pass 0 (arm under gravity, r > D/4 at 0.03-0.36 s) and 1 (acrobot, 0.26-0.96 s) of
-50. The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, DC motor, coupled Van der Pol,
-ball and beam, bicycle, food chain, tank in cm.
+50 (session 12). The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, motor pendulum,
+DC motor, coupled Van der Pol, ball and beam, bicycle, food chain, tank in cm.
 """
 
 from __future__ import annotations

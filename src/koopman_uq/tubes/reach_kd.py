@@ -390,6 +390,18 @@ the misses there needed 1.07-1.34x, of leaves with       of the CLI flow: 38 -> 
                                                           same); r <= D/4 on 30 of them: the same
                                                           times on every system (613 of 630 >= 1 s,
                                                           612 before) (kept)
+residual boxes at least eps x the training states' range  square-wave tests (200) with a failed
+along each frame axis (|diag(range) q|): the misses of    check before 1 s at eps 0 / 1e-8 / 1e-7 /
+the flow sat in boxes of 1e-10-1e-4 (Roessler's ~5e-10:   1e-6 / 1e-5: Roessler 3 / 9 / 3 / 0 / 0,
+a quadratic vector field fit almost exactly), exceeded    Moore-Greitzer 3 / 2 / 2 / 3 / 5 (r <= D/4
+1.01-1.8x                                                 >= 1 s on 30: 29 / 29 / 29 / 27 / 20),
+                                                          drone 2 / - / - / 3 / 0, coupled Duffing
+                                                          4 / - / - / 4 / 9, quadruple tank 4 / - /
+                                                          - / 2 / 2, food chain 1 / - / - / 0 / 0:
+                                                          the floor moves the needs the margins are
+                                                          validated on, so misses move too, and
+                                                          expanding systems (the compressor) pay
+                                                          for its width: not kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
