@@ -36,6 +36,13 @@ the tank in cm (51 / 0, as the tank in its own units); certify 42-64 s at load 1
 rerun with the floor: 2.0 s on all 5 tests (1.19 and 1.77 s before: rounding-sized boxes), 0 / 0
 (6 / 9), certify 68 s.
 
+Rerun on 2026-12-21 (session 13) with reach-kd's smallest margin 0.25 (0.05 before), at load 3-4: the
+same times on the 21 systems other than the two chaotic ones (all 2.0 s but the horizontal arm's 1.0,
+1.35, 1.33, 1.8 s and one coupled Van der Pol test's 1.8 s), every test finite from step 0 with the
+truth inside and inside `radius_calibrated` at every step; fresh check violations motor pendulum 3 / 0
+(21 / 1 before), unicycle 7 / 12 (16 / 24), epidemic 6 / 0 (0 / 1), bicycle 0 / 0 (3 / 0), the rest the
+same; certify 71-139 s.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
@@ -293,7 +300,7 @@ def run(name: str, work: Path, env, options=()) -> None:
         r_cal = np.array([_floats(r, "radius_calibrated") for r in table])
         ok = r_sound <= quarter
         finite = np.isfinite(r_sound)
-        rows.append({"r<=D/4 s": round((np.argmin(ok) if not ok.all() else ok.size) * 0.01, 2),
+        rows.append({"r<=D/4 s": round(float(np.argmin(ok) if not ok.all() else ok.size) * data.dt, 2),
                      "finite at 0": bool(finite[0]),
                      "inside where finite": bool(np.all(err[finite] <= r_sound[finite])),
                      "calibrated at every step": bool(np.isfinite(r_cal).all()),
