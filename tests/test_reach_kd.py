@@ -141,6 +141,16 @@ def test_margins_are_validated_on_the_held_out_pairs(fitted):
     assert "margin not validated on held-out data" in unvalidated.radius(None, x[0], u, _roll(x)).warnings
 
 
+def test_every_leaf_box_is_widened_by_at_least_the_smallest_margin(fitted):
+    """A leaf whose held-out residuals all lie inside its training box still gets ``min_margin``: the
+    box of a few hundred training pairs understates where fresh residuals fall."""
+    tube, train, cal = fitted
+    assert tube.margin_ >= tube.min_margin and tube.leaf_margin_.min() >= tube.min_margin
+    wide = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0, min_margin=2.0).fit(None, train, cal)
+    assert wide.leaf_margin_.min() >= 2.0
+    assert np.all(wide._widened() >= 5.0 * wide.half_ * (1 - 1e-12))
+
+
 def test_bad_input():
     with pytest.raises(NotFittedError):
         KDReachTube().check_assumption(None, np.zeros((3, 3)), np.zeros((2, 1)))
