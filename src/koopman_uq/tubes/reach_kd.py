@@ -402,6 +402,14 @@ a quadratic vector field fit almost exactly), exceeded    Moore-Greitzer 3 / 2 /
                                                           validated on, so misses move too, and
                                                           expanding systems (the compressor) pay
                                                           for its width: not kept
+horizontal arm at the 0.25 smallest margin: what ends     its 30 fresh tests' tubes end where a
+the tests short of 1 s (base margin 0.25; smooth 0.25,    piece's box leaves the root box, at r
+reliable 100, min_held 40: the same 19 of 30)             0.2-1.2 (D/4 = 1.79) with the truth
+                                                          0.1-0.65 inside it. Not built: clipping
+                                                          the set to the root (an assumption that
+                                                          the truth stays in the data's box) would
+                                                          make the radius of a system that leaves
+                                                          the data finite, and say nothing
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
