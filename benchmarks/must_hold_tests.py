@@ -26,7 +26,7 @@ Measured 2026-12-21 (session 13, reach-kd's smallest margin 0.25; 50 tests each,
   are not inside at every step.
 
 The chaotic ones pass 0 (arm under gravity, r > D/4 at 0.03-0.36 s) and 1 (acrobot, 0.26-0.96 s) of
-50 (session 12). The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, motor pendulum,
+50, as in session 12. The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, motor pendulum,
 DC motor, coupled Van der Pol, ball and beam, bicycle, food chain, tank in cm.
 """
 

@@ -386,7 +386,7 @@ base of well-fit systems sat at it: a leaf box x 1.1;    with a failed check bef
 the misses there needed 1.07-1.34x, of leaves with       of the CLI flow: 38 -> 28 (motor pendulum
 100-250 training pairs)                                   6 -> 0, reactor 2 -> 0, reactor in kelvin
                                                           2 -> 0, unicycle 1 -> 0, Bergman 1 -> 0;
-                                                          the rest in leaves with margins 1.6-5, the
+                                                          the rest in leaves with margins 1.7-5.7, the
                                                           same); r <= D/4 on 30 of them: the same
                                                           times on every system (613 of 630 >= 1 s,
                                                           612 before) (kept)
