@@ -2,7 +2,8 @@
 
 For each system that `benchmarks/unseen_flow.py` has run (its work folder holds ``data.npz`` and the
 fitted model ``m`` with its certificate): ``--tests`` trajectories of 200 steps under `simulate`'s
-square wave (``--signal square``) from x0 uniform in the system's x0 box (seed 9), each predicted
+square wave (``--signal square``; with ``--period P`` a square wave of period P s, on every input
+alike) from x0 uniform in the system's x0 box (seed 9), each predicted
 with the certificate exactly as `predict --truth` does (`koopman_uq.certify.certificate.
 prediction_radii`: the sound radius withdrawn after the first failed check along the truth). A test
 passes when the sound radius is finite at step 0, holds the truth wherever it is finite, and stays at
@@ -11,7 +12,7 @@ or below a quarter of the training box's diagonal (D/4) for at least 1.0 s, and 
 per system the tests passed, the time r <= D/4 (median, least) and why each failing test fails.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
-        --systems quadtank,arm_flat [--tests 50]
+        --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
 Measured 2026-12-21 (session 13, reach-kd's smallest margin 0.25; 50 tests each, load 2-4): of the
 21 systems other than the two chaotic ones, 1021 of 1050 tests pass (session 12, smallest margin 0.05:
@@ -28,6 +29,14 @@ Measured 2026-12-21 (session 13, reach-kd's smallest margin 0.25; 50 tests each,
 The chaotic ones pass 0 (arm under gravity, r > D/4 at 0.03-0.36 s) and 1 (acrobot, 0.26-0.96 s) of
 50, as in session 12. The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, motor pendulum,
 DC motor, coupled Van der Pol, ball and beam, bicycle, food chain, tank in cm.
+
+The test signal matters (session 13, the same folders, 50 tests each; load 1-2). With ``--period``
+0.1 / 0.3 / 0.6 / 1.0 s: unicycle 50 / 50 / 50 / 43, drone 48 / 49 / 47 / 35, quadruple tank 50 / 50 /
+48 / 24, reactor 50 / 50 / 50 / 24; at 0.1 and 1.0 s Roessler 50 / 38, bicycle 50 / 42, ball and beam
+50 / 35, epidemic 50 / 50. Under the slow wave (0.5 s at a corner of the input box) most failures are
+a calibrated share below 0.95 (down to 0.2: the calibrated tubes cover at their level the families
+they are calibrated on, and a slow wave is a small, harder part of the square-wave mix's periods of
+0.2-1.2 s), the rest failed checks (the margins are validated on the same families).
 """
 
 from __future__ import annotations
@@ -40,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 
-def run(folder: Path, n_tests: int) -> None:
+def run(folder: Path, n_tests: int, period: float | None = None) -> None:
     from koopman_uq.certify.certificate import load_certificate, prediction_radii
     from koopman_uq.data import TrajectorySet
     from koopman_uq.models import load_model
@@ -56,7 +65,9 @@ def run(folder: Path, n_tests: int) -> None:
     states = data.x.reshape(-1, data.n_states)
     quarter = float(np.linalg.norm(states.max(axis=0) - states.min(axis=0))) / 4
     x0 = np.random.default_rng(9).uniform(*system.x0_box, size=(n_tests, system.n_states))
-    wave = box_square_wave(200, data.dt, system.input_box, kind="korda")
+    # simulate's test signal, or a square wave of another period (the tube is validated on the former)
+    wave = (box_square_wave(200, data.dt, system.input_box, kind="korda") if period is None else
+            box_square_wave(200, data.dt, system.input_box, kind="period", period=period))
     tests = simulate(system, x0, np.broadcast_to(wave, (n_tests,) + wave.shape).copy(), data.dt)
     passed, below_for, why = 0, [], {}
     for j in range(n_tests):
@@ -96,12 +107,14 @@ def main() -> None:
     ap.add_argument("--work", required=True, help="the work folder of benchmarks/unseen_flow.py")
     ap.add_argument("--systems", required=True, help="comma-separated, as unseen_flow.py names them")
     ap.add_argument("--tests", type=int, default=50)
+    ap.add_argument("--period", type=float, default=None,
+                    help="test under a square wave of this period (s) instead of simulate's --signal square")
     args = ap.parse_args()
     work = Path(args.work)
     sys.path.insert(0, str(work))  # the systems' module, as the flow wrote it
     print(f"load before: {__import__('os').getloadavg()}")
     for name in args.systems.split(","):
-        run(work / name, args.tests)
+        run(work / name, args.tests, args.period)
 
 
 if __name__ == "__main__":
