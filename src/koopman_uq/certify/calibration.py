@@ -62,8 +62,17 @@ MIN_CALIBRATION_STEPS = 700
 # measurements are in `koopman_uq.tubes.reach_kd`'s table)
 TUBE_TRAJECTORIES = 4000
 SOURCES = ("auto", "simulated", "heldout")
-_SIGNALS = ("half square waves between the input box's corners (per input: period uniform in "
-            "0.2-1.2 s, random phase), half i.i.d. uniform in the input box")
+# the square waves of the mix: period uniform in this range (s); the slow family's, longer (see
+# `_with_input_families`)
+MIX_PERIODS = (0.2, 1.2)
+SLOW_PERIODS = (0.8, 2.4)
+
+
+def _mix_text(period_range) -> str:
+    return (f"half square waves between the input box's corners (per input: period uniform in "
+            f"{period_range[0]:g}-{period_range[1]:g} s, random phase), half i.i.d. uniform in the input box")
+
+
 _DATA_SIGNAL_TEXT = {
     "random": "the data's signal: i.i.d. uniform in the input box at every step",
     "square": "the data's signal: Korda's square wave between the input box's corners, switching every 0.3 s",
@@ -101,19 +110,20 @@ def default_steps(data_steps: int) -> int:
 
 def simulated_calibration(system, n_steps: int, seed: int = CALIBRATION_SEED,
                           n_trajectories: int = CALIBRATION_TRAJECTORIES, dt: float = 0.01,
-                          process_noise=None, signal: str | None = None) -> CalibrationData:
+                          process_noise=None, signal: str | None = None,
+                          period_range: tuple[float, float] = MIX_PERIODS) -> CalibrationData:
     """``n_trajectories`` fresh trajectories of ``system`` in its domain, ``n_steps`` steps of ``dt``,
     seeded by ``seed``, with the data's process noise when it had some (it is part of the dynamics the
     tubes must cover; measurement noise is declared to certify apart). Inputs: ``signal`` (one of
     `DATA_SIGNALS`, as `simulate` draws the data: `signal_dataset`), or None for half square waves,
-    half i.i.d. inputs (`heldout_trajectories`)."""
+    half i.i.d. inputs (`heldout_trajectories`, the waves' periods uniform in ``period_range`` s)."""
     from koopman_uq.evaluation import heldout_trajectories
     from koopman_uq.systems.datasets import signal_dataset
 
     if signal is None:
         data = heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,
-                                    dt=dt, process_noise=process_noise)
-        inputs, function = _SIGNALS, "koopman_uq.evaluation.heldout_trajectories"
+                                    dt=dt, process_noise=process_noise, period_range=period_range)
+        inputs, function = _mix_text(period_range), "koopman_uq.evaluation.heldout_trajectories"
     else:
         data = signal_dataset(system, signal, seed, n_trajectories, n_steps, dt, process_noise=process_noise)
         inputs, function = _DATA_SIGNAL_TEXT[signal], "koopman_uq.systems.datasets.signal_dataset"
@@ -167,15 +177,28 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     wave on every input alike (``signal="square"``, seed + 2), from x0 uniform in the box. Calibrated
     on i.i.d. inputs alone they covered square-wave tests of systems whose data were i.i.d. at 0.91 (a
     3-state reactor: 91% of the steps of one 2 s test) and 0.88 (a two-link arm) of the steps; on the
-    mix too, 1.0 and 0.925-0.935."""
+    mix too, 1.0 and 0.925-0.935.
+
+    A fourth family, slow square waves (periods uniform in `SLOW_PERIODS`, random phase; seed + 4),
+    calibrates the calibrated tubes and, half of it, validates the margins too: a wave held at a corner
+    of the input box for 0.5 s (a 1 s period) is a small, harder part of the mix. Measured without it,
+    50 tests under a 1 s-period wave (benchmarks/must_hold_tests.py --period 1.0) passed on 43 / 35 / 24
+    / 24 of 50 (unicycle, drone, quadruple tank, reactor; mostly a calibrated share below 0.95), with it
+    45 / 43 / 49 / 50, and under simulate's own wave 50 / 49 / 50 / 50 either way."""
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
     mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
                                 dt=dt, process_noise=process_noise)
     # every other one of the mix: half square waves, half i.i.d. (the mix's first half are the waves)
     own, theirs = cal.data.subset(np.arange(half)), mix.data.subset(np.arange(0, 2 * half, 2))
-    margins = own._replace(x=np.concatenate([own.x, theirs.x]), u=np.concatenate([own.u, theirs.u]),
-                           x_true=None)
+    # the slow waves: the square-wave half of a mix of twice as many trajectories
+    B = cal.data.n_trajectories
+    slow = simulated_calibration(system, n_steps, seed=seed + 4, n_trajectories=2 * B, dt=dt,
+                                 process_noise=process_noise, period_range=SLOW_PERIODS).data
+    slow = slow.subset(np.arange(B))
+    slow_half = slow.subset(np.arange(0, 2 * half, 2))
+    margins = own._replace(x=np.concatenate([own.x, theirs.x, slow_half.x]),
+                           u=np.concatenate([own.u, theirs.u, slow_half.u]), x_true=None)
     families = [cal.data, mix.data]
     described = [{"family": 1, "draw": "the data's signal (above)",
                   "n_trajectories": cal.data.n_trajectories},
@@ -186,8 +209,14 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
         families.append(square.data)
         described.append({"family": 3, "draw": "simulate's test signal", **{
             k: square.record[k] for k in ("inputs", "seed", "n_trajectories", "n_steps")}})
+    families.append(slow)
+    described.append({"family": len(families), "draw": "slow square waves", "seed": seed + 4,
+                      "inputs": (f"square waves between the input box's corners (per input: period uniform "
+                                 f"in {SLOW_PERIODS[0]:g}-{SLOW_PERIODS[1]:g} s, random phase)"),
+                      "n_trajectories": slow.n_trajectories, "n_steps": slow.n_steps})
     record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
-                                       "of_calibration": half, "of_mix": half, "mix": dict(mix.record)},
+                                       "of_calibration": half, "of_mix": half, "of_slow": half,
+                                       "mix": dict(mix.record)},
                   families=described)
     return CalibrationData(cal.data, record, margins, tuple(families))
 
@@ -197,7 +226,8 @@ def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
                         process_noise=None) -> CalibrationData:
     """The tube data `certify` draws with calibration seed ``seed`` (module docstring):
     ``n_trajectories`` fresh trajectories of ``n_steps`` (the data's length) under the square-wave /
-    i.i.d. mix, seeded ``seed + 3`` (the calibration families take ``seed`` to ``seed + 2``)."""
+    i.i.d. mix, seeded ``seed + 3`` (the calibration families take ``seed`` to ``seed + 2`` and
+    ``seed + 4``)."""
     return simulated_calibration(system, n_steps, seed=seed + 3, n_trajectories=n_trajectories, dt=dt,
                                  process_noise=process_noise)
 
