@@ -181,10 +181,12 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
 
     A fourth family, slow square waves (periods uniform in `SLOW_PERIODS`, random phase; seed + 4),
     calibrates the calibrated tubes and, half of it, validates the margins too: a wave held at a corner
-    of the input box for 0.5 s (a 1 s period) is a small, harder part of the mix. Measured without it,
-    50 tests under a 1 s-period wave (benchmarks/must_hold_tests.py --period 1.0) passed on 43 / 35 / 24
-    / 24 of 50 (unicycle, drone, quadruple tank, reactor; mostly a calibrated share below 0.95), with it
-    45 / 43 / 49 / 50, and under simulate's own wave 50 / 49 / 50 / 50 either way."""
+    of the input box for 0.5 s (a 1 s period) is a small, harder part of the mix. Measured through
+    `certify` (benchmarks/must_hold_tests.py, 50 tests each): under a 1 s-period wave (``--period 1.0``)
+    unicycle, drone, quadruple tank and reactor passed 43 / 35 / 24 / 24 of 50 without it (mostly a
+    calibrated share below 0.95) and 45 / 44 / 49 / 50 with it; under simulate's own wave 50 / 49 / 50 /
+    50 either way. Its price: the calibrated radius is the largest of the families' (Van der Pol's README
+    flow: 0.42 -> 0.91 at 1 s; the sound radius and its 7.00 s the same)."""
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
     mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
