@@ -37,9 +37,10 @@ The test signal matters (session 13, the same folders, 50 tests each; load 1-2).
 a calibrated share below 0.95 (down to 0.2: the calibrated tubes cover at their level the families
 they are calibrated on, and a slow wave is a small, harder part of the square-wave mix's periods of
 0.2-1.2 s), the rest failed checks (the margins are validated on the same families). Since then
-`certify` adds a family of slow square waves (`koopman_uq.certify.calibration`); recertified, the
-first four pass 45 / 44 / 49 / 50 of 50 under the 1 s-period wave and 50 / 49 / 50 / 50 under
-simulate's (the other systems were not rerun with it).
+`certify` calibrates the calibrated tubes on a family of slow square waves too
+(`koopman_uq.certify.calibration`); recertified, the first four pass 45 / 43 / 42 / 49 of 50 under the
+1 s-period wave, the rest failed checks (the sound tube is unchanged: its margins are not validated on
+that family; the other systems were not rerun with it).
 """
 
 from __future__ import annotations

@@ -142,7 +142,7 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
     assert cal["families"][1]["n_trajectories"] == 100 and cal["margins"]["mix"]["seed"] == 6
     assert cal["families"][2]["seed"] == 7 and "square wave" in cal["families"][2]["inputs"]
     assert cal["families"][3]["seed"] == 9 and "0.8-2.4 s" in cal["families"][3]["inputs"]
-    assert cal["margins"]["n_trajectories"] == 150 and cal["margins"]["of_slow"] == 50
+    assert cal["margins"]["n_trajectories"] == 100  # the slow family calibrates only
     assert "tube_data" not in cal  # only reach-kd fits on tube data, and it is not among the methods
     # the default calibration-conditional rank (confidence 0.9), named in the label
     path = cert["methods"]["conformal-path"]
@@ -245,8 +245,7 @@ def test_calibration_without_a_data_signal_is_the_mix_and_a_repeated_seed_is_ref
 
 def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path):
     # the calibrated tubes calibrate on the draw like the data; the sound tubes' margins are validated
-    # on half of it plus as many trajectories under the square-wave / i.i.d. mix and as many slow square
-    # waves (any input a user applies)
+    # on half of it plus as many trajectories under the square-wave / i.i.d. mix (any input a user applies)
     from koopman_uq.certify.certificate import certify
     from koopman_uq.models.edmd import EDMD
 
@@ -254,10 +253,9 @@ def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path)
     assert run("simulate", "--trajectories", 60, "--steps", 40, "--seed", 3, "--out", out)[0] == 0
     data = TrajectorySet.load(out)
     cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 60, n_trajectories=41)
-    assert cal.margins.n_trajectories == 60 and cal.record["margins"]["of_calibration"] == 20
+    assert cal.margins.n_trajectories == 40 and cal.record["margins"]["of_calibration"] == 20
     np.testing.assert_array_equal(cal.margins.x[:20], cal.data.x[:20])
     assert set(np.unique(cal.margins.u[20:30])) == {-1.0, 1.0}  # the mix's square waves
-    assert set(np.unique(cal.margins.u[40:])) == {-1.0, 1.0}  # the slow ones
     assert np.unique(cal.data.u).size > 1000  # the calibration itself stays i.i.d. like the data
     train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
     cert = certify(EDMD(n_centers=10).fit(train), train, validation=val, calibration=cal.data,
@@ -265,4 +263,4 @@ def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path)
                    confidence=None)
     held = {name: info.get("held_out") for name, info in cert.method_info.items()}
     assert held["conformal-step"]["n_trajectories"] == 41 and held["conformal-step"]["role"] == "calibrated"
-    assert held["reach-kd"]["role"] == "margins validated" and held["reach-kd"]["n_trajectories"] == 60
+    assert held["reach-kd"]["role"] == "margins validated" and held["reach-kd"]["n_trajectories"] == 40

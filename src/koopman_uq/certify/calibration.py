@@ -180,13 +180,15 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     mix too, 1.0 and 0.925-0.935.
 
     A fourth family, slow square waves (periods uniform in `SLOW_PERIODS`, random phase; seed + 4),
-    calibrates the calibrated tubes and, half of it, validates the margins too: a wave held at a corner
-    of the input box for 0.5 s (a 1 s period) is a small, harder part of the mix. Measured through
-    `certify` (benchmarks/must_hold_tests.py, 50 tests each): under a 1 s-period wave (``--period 1.0``)
-    unicycle, drone, quadruple tank and reactor passed 43 / 35 / 24 / 24 of 50 without it (mostly a
-    calibrated share below 0.95) and 45 / 44 / 49 / 50 with it; under simulate's own wave 50 / 49 / 50 /
-    50 either way. Its price: the calibrated radius is the largest of the families' (Van der Pol's README
-    flow: 0.42 -> 0.91 at 1 s; the sound radius and its 7.00 s the same)."""
+    calibrates the calibrated tubes: a wave held at a corner of the input box for 0.5 s (a 1 s period)
+    is a small, harder part of the mix. Measured through `certify` (benchmarks/must_hold_tests.py, 50
+    tests each, under a 1 s-period wave: ``--period 1.0``): unicycle, drone, quadruple tank and reactor
+    passed 43 / 35 / 24 / 24 of 50 without it (mostly a calibrated share below 0.95) and 45 / 43 / 42 /
+    49 with it; the rest fail the sound tube's check. It does not validate the margins: with half of it
+    among their pairs those four passed 45 / 44 / 49 / 50, but the horizontal two-link arm's tests under
+    simulate's wave 24 of 50 instead of 34. Its price: the calibrated radius is the largest of the
+    families' (Van der Pol's README flow: 0.42 -> 0.91 at 1 s).
+"""
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
     mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
@@ -198,9 +200,8 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     slow = simulated_calibration(system, n_steps, seed=seed + 4, n_trajectories=2 * B, dt=dt,
                                  process_noise=process_noise, period_range=SLOW_PERIODS).data
     slow = slow.subset(np.arange(B))
-    slow_half = slow.subset(np.arange(0, 2 * half, 2))
-    margins = own._replace(x=np.concatenate([own.x, theirs.x, slow_half.x]),
-                           u=np.concatenate([own.u, theirs.u, slow_half.u]), x_true=None)
+    margins = own._replace(x=np.concatenate([own.x, theirs.x]), u=np.concatenate([own.u, theirs.u]),
+                           x_true=None)
     families = [cal.data, mix.data]
     described = [{"family": 1, "draw": "the data's signal (above)",
                   "n_trajectories": cal.data.n_trajectories},
@@ -217,8 +218,7 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
                                  f"in {SLOW_PERIODS[0]:g}-{SLOW_PERIODS[1]:g} s, random phase)"),
                       "n_trajectories": slow.n_trajectories, "n_steps": slow.n_steps})
     record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
-                                       "of_calibration": half, "of_mix": half, "of_slow": half,
-                                       "mix": dict(mix.record)},
+                                       "of_calibration": half, "of_mix": half, "mix": dict(mix.record)},
                   families=described)
     return CalibrationData(cal.data, record, margins, tuple(families))
 
