@@ -264,3 +264,18 @@ def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path)
     held = {name: info.get("held_out") for name, info in cert.method_info.items()}
     assert held["conformal-step"]["n_trajectories"] == 41 and held["conformal-step"]["role"] == "calibrated"
     assert held["reach-kd"]["role"] == "margins validated" and held["reach-kd"]["n_trajectories"] == 40
+
+
+def test_the_slow_family_is_square_waves_only_and_the_square_half_of_a_mix_alike():
+    """``square_share=1`` gives only square waves (every input at a corner of its box), and the same
+    trajectories as the square-wave half of a mix of twice as many: the streams are drawn in order."""
+    from koopman_uq.evaluation import heldout_trajectories
+
+    only = heldout_trajectories(n_trajectories=6, n_steps=30, seed=3, square_share=1.0,
+                                period_range=(0.8, 2.4))
+    half = heldout_trajectories(n_trajectories=12, n_steps=30, seed=3, period_range=(0.8, 2.4))
+    assert set(np.unique(only.u)) == {-1.0, 1.0}
+    np.testing.assert_array_equal(only.u, half.u[:6])
+    np.testing.assert_array_equal(only.x, half.x[:6])
+    with pytest.raises(ConfigError, match="square_share"):
+        heldout_trajectories(n_trajectories=4, n_steps=5, square_share=1.5)

@@ -35,11 +35,13 @@ HORIZON_THRESHOLD = 1.0
 
 def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int = 0, system=None,
                          dt: float = 0.01, x0_box=None, input_box=None,
-                         period_range: tuple[float, float] = (0.2, 1.2), process_noise=None) -> TrajectorySet:
+                         period_range: tuple[float, float] = (0.2, 1.2), process_noise=None,
+                         square_share: float = 0.5) -> TrajectorySet:
     """Fresh trajectories of ``system`` (default ``VanDerPol()``) in its data domain: x0 uniform in
-    ``x0_box``; the first half under square waves switching between the corners of ``input_box``
-    (per input: period uniform in ``period_range`` seconds, phase uniform in one period; with several
-    inputs every second one of them has one period and phase for all inputs), the rest
+    ``x0_box``; the first ``square_share`` of them (half) under square waves switching between the
+    corners of ``input_box`` (per input: period uniform in ``period_range`` seconds, phase uniform in
+    one period; with several inputs every second one of them has one period and phase for all inputs),
+    the rest
     under i.i.d. inputs uniform in ``input_box``. The boxes default to the system's (``system.x0_box``,
     ``system.input_box``; ``[-1, 1]^2`` and ``[-1, 1]`` for Van der Pol). ``process_noise`` (half-widths
     W, scalar or ``(n,)``) adds uniform disturbances after every step, as `simulate` does. Seeded by
@@ -65,7 +67,9 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
     n, m = system.n_states, system.n_inputs
     s_x, s_sq, s_u = np.random.SeedSequence(int(seed)).spawn(3)
     x0 = np.random.default_rng(s_x).uniform(low, high, size=(nt, n))
-    n_sq = nt // 2
+    if not 0.0 <= float(square_share) <= 1.0:
+        raise ConfigError(f"square_share must be in [0, 1], got {square_share!r}")
+    n_sq = int(nt * float(square_share))  # nt // 2 by default
     rng_sq = np.random.default_rng(s_sq)
     u = np.empty((nt, T, m))
     for i in range(n_sq):

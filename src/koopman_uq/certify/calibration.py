@@ -62,17 +62,11 @@ MIN_CALIBRATION_STEPS = 700
 # measurements are in `koopman_uq.tubes.reach_kd`'s table)
 TUBE_TRAJECTORIES = 4000
 SOURCES = ("auto", "simulated", "heldout")
-# the square waves of the mix: period uniform in this range (s); the slow family's, longer (see
+_SIGNALS = ("half square waves between the input box's corners (per input: period uniform in "
+            "0.2-1.2 s, random phase), half i.i.d. uniform in the input box")
+# the square waves of the slow calibration family: period uniform in this range (s; see
 # `_with_input_families`)
-MIX_PERIODS = (0.2, 1.2)
 SLOW_PERIODS = (0.8, 2.4)
-
-
-def _mix_text(period_range) -> str:
-    return (f"half square waves between the input box's corners (per input: period uniform in "
-            f"{period_range[0]:g}-{period_range[1]:g} s, random phase), half i.i.d. uniform in the input box")
-
-
 _DATA_SIGNAL_TEXT = {
     "random": "the data's signal: i.i.d. uniform in the input box at every step",
     "square": "the data's signal: Korda's square wave between the input box's corners, switching every 0.3 s",
@@ -110,20 +104,19 @@ def default_steps(data_steps: int) -> int:
 
 def simulated_calibration(system, n_steps: int, seed: int = CALIBRATION_SEED,
                           n_trajectories: int = CALIBRATION_TRAJECTORIES, dt: float = 0.01,
-                          process_noise=None, signal: str | None = None,
-                          period_range: tuple[float, float] = MIX_PERIODS) -> CalibrationData:
+                          process_noise=None, signal: str | None = None) -> CalibrationData:
     """``n_trajectories`` fresh trajectories of ``system`` in its domain, ``n_steps`` steps of ``dt``,
     seeded by ``seed``, with the data's process noise when it had some (it is part of the dynamics the
     tubes must cover; measurement noise is declared to certify apart). Inputs: ``signal`` (one of
     `DATA_SIGNALS`, as `simulate` draws the data: `signal_dataset`), or None for half square waves,
-    half i.i.d. inputs (`heldout_trajectories`, the waves' periods uniform in ``period_range`` s)."""
+    half i.i.d. inputs (`heldout_trajectories`)."""
     from koopman_uq.evaluation import heldout_trajectories
     from koopman_uq.systems.datasets import signal_dataset
 
     if signal is None:
         data = heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,
-                                    dt=dt, process_noise=process_noise, period_range=period_range)
-        inputs, function = _mix_text(period_range), "koopman_uq.evaluation.heldout_trajectories"
+                                    dt=dt, process_noise=process_noise)
+        inputs, function = _SIGNALS, "koopman_uq.evaluation.heldout_trajectories"
     else:
         data = signal_dataset(system, signal, seed, n_trajectories, n_steps, dt, process_noise=process_noise)
         inputs, function = _DATA_SIGNAL_TEXT[signal], "koopman_uq.systems.datasets.signal_dataset"
@@ -189,17 +182,17 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     simulate's wave 24 of 50 instead of 34. Its price: the calibrated radius is the largest of the
     families' (Van der Pol's README flow: 0.42 -> 0.91 at 1 s).
 """
+    from koopman_uq.evaluation import heldout_trajectories
+
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
     mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
                                 dt=dt, process_noise=process_noise)
     # every other one of the mix: half square waves, half i.i.d. (the mix's first half are the waves)
     own, theirs = cal.data.subset(np.arange(half)), mix.data.subset(np.arange(0, 2 * half, 2))
-    # the slow waves: the square-wave half of a mix of twice as many trajectories
-    B = cal.data.n_trajectories
-    slow = simulated_calibration(system, n_steps, seed=seed + 4, n_trajectories=2 * B, dt=dt,
-                                 process_noise=process_noise, period_range=SLOW_PERIODS).data
-    slow = slow.subset(np.arange(B))
+    slow = heldout_trajectories(n_trajectories=cal.data.n_trajectories, n_steps=n_steps, seed=seed + 4,
+                                system=system, dt=dt, process_noise=process_noise, period_range=SLOW_PERIODS,
+                                square_share=1.0)
     margins = own._replace(x=np.concatenate([own.x, theirs.x]), u=np.concatenate([own.u, theirs.u]),
                            x_true=None)
     families = [cal.data, mix.data]
