@@ -447,3 +447,84 @@ def test_a_start_anywhere_in_the_recorded_x0_box_is_inside_the_partition():
     assert check.first_unchecked != 0 and check.n_violations == 0
     r = covered.radius(None, corner, u, _roll(x)).radius
     assert np.isfinite(r[0]) and np.isfinite(r[1])
+
+
+def _excursions():
+    """Slow square waves on SYSTEM (held at a corner of the input box for 0.6 s): they drive it
+    where the i.i.d. inputs of the training data seldom go."""
+    return heldout_trajectories(60, 60, 5, SYSTEM, 0.02, period_range=(1.2, 1.2), square_share=1.0)
+
+
+def test_excursion_pairs_raise_only_the_margins_of_the_leaves_they_visit():
+    """excursion_data: every leaf's margin is at least what the excursion pairs in it need (times the
+    safety), so none of them is outside its widened box; a leaf they do not visit keeps its margin,
+    and the base (set by the held-out pairs alone) is the same."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    slow = _excursions()
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0, root_extension=0.0)  # the same root
+    plain = KDReachTube(**opts).fit(None, train, cal)
+    raised = KDReachTube(excursion_data=slow, **opts).fit(None, train, cal)
+    assert np.array_equal(plain.partition_.lo, raised.partition_.lo)
+    assert raised.margin_ == plain.margin_ and np.all(raised.leaf_margin_ >= plain.leaf_margin_)
+    visited = np.zeros(plain.partition_.n_leaves, bool)
+    p = slow.pairs()
+    leaf = raised.partition_.locate(p.x)
+    visited[leaf[leaf >= 0]] = True
+    assert np.any(raised.leaf_margin_ > plain.leaf_margin_)
+    assert np.array_equal(raised.leaf_margin_[~visited], plain.leaf_margin_[~visited])
+    checks = [raised.check_assumption(None, slow.x[i], slow.u[i]) for i in range(slow.n_trajectories)]
+    assert sum(c.n_violations for c in checks) == 0 and sum(c.n_checked for c in checks) > 0
+    assert sum(plain.check_assumption(None, slow.x[i], slow.u[i]).n_violations
+               for i in range(slow.n_trajectories)) > 0  # without them, some of those pairs were outside
+    assert "excursion pairs" in raised.margin_source_
+    with pytest.raises(DimensionError, match="excursion_data"):
+        KDReachTube(excursion_data=slow._replace(dt=0.01), **opts).fit(None, train, cal)
+
+
+def test_the_root_reaches_toward_the_excursions_within_a_quarter_of_the_range():
+    """root_extension "auto": 0.25 of the training range with excursion data, toward their states
+    (and the held-out ones) as far as they go; 0.1 without; a restored tube keeps the resolved value.
+    (The data record no x0 box here: the root covers it too where they do.)"""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    slow = _excursions()
+    x = train.pairs().x
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    held = cal.pairs().x
+    states = np.concatenate([slow.x.reshape(-1, 3), held])
+    for data, share in ((slow, 0.25), (None, 0.1)):
+        tube = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0, excursion_data=data).fit(
+            None, train, cal)
+        reach = states if data is not None else held
+        want_lo = np.maximum(np.minimum(lo, reach.min(axis=0)), lo - share * (hi - lo))
+        want_hi = np.minimum(np.maximum(hi, reach.max(axis=0)), hi + share * (hi - lo))
+        np.testing.assert_allclose(tube.partition_.root_lo, want_lo)
+        np.testing.assert_allclose(tube.partition_.root_hi, want_hi)
+        assert tube.root_extension_ == share
+        assert KDReachTube.from_state(*tube.state()).root_extension_ == share
+    with pytest.raises(ConfigError, match="root_extension"):
+        KDReachTube(root_extension="far").fit(None, train, cal)
+
+
+def test_a_leaf_model_is_fit_on_its_part_inside_the_training_box(monkeypatch):
+    """The root extension's leaves are cut off the outer model leaves, but a model leaf's fit region
+    is its part inside the training states' box grown by the pool: the extension does not widen it."""
+    import koopman_uq.tubes.reach_kd as reach_kd
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    regions = []
+    fit = reach_kd.KDReachTube._ridge_fit
+    monkeypatch.setattr(reach_kd.KDReachTube, "_ridge_fit",
+                        lambda self, x, u, x_next, F, lo, hi, ridges=(0.0,): regions.append((lo, hi)) or
+                        fit(self, x, u, x_next, F, lo, hi, ridges))
+    tube = KDReachTube(min_train=40, min_held=15, pool=0.5, ridge=0.0, root_extension=0.25).fit(
+        None, train, cal)
+    part = tube.partition_
+    assert part.beyond_of.any()
+    for c, (lo, hi) in enumerate(regions):
+        own = (part.model_of == c) & ~part.beyond_of
+        m_lo, m_hi = part.lo[own].min(axis=0), part.hi[own].max(axis=0)
+        np.testing.assert_allclose(lo, m_lo - 0.5 * (m_hi - m_lo))
+        np.testing.assert_allclose(hi, m_hi + 0.5 * (m_hi - m_lo))

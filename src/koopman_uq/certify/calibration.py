@@ -88,6 +88,7 @@ class CalibrationData:
     margins: TrajectorySet | None = None  # validates the sound tubes' margins (None: ``data``)
     families: tuple[TrajectorySet, ...] | None = None  # calibrate the calibrated tubes (None: ``data``)
     tube_data: TrajectorySet | None = None  # joins the reach-kd tube's leaf fits (None: the data only)
+    excursions: TrajectorySet | None = None  # raise the reach-kd margins where they go (None: none)
 
     @property
     def calibrated_on(self):
@@ -177,10 +178,15 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     is a small, harder part of the mix. Measured through `certify` (benchmarks/must_hold_tests.py, 50
     tests each, under a 1 s-period wave: ``--period 1.0``): unicycle, drone, quadruple tank and reactor
     passed 43 / 35 / 24 / 24 of 50 without it (mostly a calibrated share below 0.95) and 45 / 43 / 42 /
-    49 with it; the rest fail the sound tube's check. It does not validate the margins: with half of it
-    among their pairs those four passed 45 / 44 / 49 / 50, but the horizontal two-link arm's tests under
-    simulate's wave 24 of 50 instead of 34. Its price: the calibrated radius is the largest of the
-    families' (Van der Pol's README flow: 0.42 -> 0.91 at 1 s).
+    49 with it; the rest failed the sound tube's check. Its price: the calibrated radius is the largest
+    of the families' (Van der Pol's README flow: 0.42 -> 0.91 at 1 s).
+
+    Every other trajectory of it is ``excursions``: they raise the reach-kd margins of the leaves they
+    visit, and the partition's root reaches toward them (`koopman_uq.tubes.reach_kd`,
+    ``excursion_data``). Most of the failed checks left under the slow wave were its truths leaving
+    the data's box (the unicycle: all 22 of 200, 10-25% of the range beyond it within 1 s). Among the
+    margins' pairs instead (setting the base and the neighbours' margins too), half of this family cost
+    the horizontal two-link arm's tests under simulate's wave 24 of 50 instead of 34.
 """
     from koopman_uq.evaluation import heldout_trajectories
 
@@ -210,10 +216,15 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
                       "inputs": (f"square waves between the input box's corners (per input: period uniform "
                                  f"in {SLOW_PERIODS[0]:g}-{SLOW_PERIODS[1]:g} s, random phase)"),
                       "n_trajectories": slow.n_trajectories, "n_steps": slow.n_steps})
+    # every other slow wave: what the sound tube's leaves they visit need (`koopman_uq.tubes.reach_kd`)
+    excursions = slow.subset(np.arange(0, slow.n_trajectories, 2))
     record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
-                                       "of_calibration": half, "of_mix": half, "mix": dict(mix.record)},
+                                       "of_calibration": half, "of_mix": half, "mix": dict(mix.record),
+                                       "excursions": {"n_trajectories": excursions.n_trajectories,
+                                                      "n_steps": excursions.n_steps,
+                                                      "of_family": len(families)}},
                   families=described)
-    return CalibrationData(cal.data, record, margins, tuple(families))
+    return CalibrationData(cal.data, record, margins, tuple(families), excursions=excursions)
 
 
 def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,

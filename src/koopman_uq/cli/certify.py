@@ -126,7 +126,8 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
                        methods=list(methods) or None, lipschitz_solver=solver, max_steps=max_steps,
                        progress=callback, calibration_record=cal.record, noise=noise,
                        confidence=confidence, margin_calibration=cal.margins,
-                       method_options=method_options, tube_data=cal.tube_data)
+                       method_options=method_options, tube_data=cal.tube_data,
+                       excursion_data=cal.excursions)
     failed = [n for n in method_options if n in cert.method_errors]
     if failed:  # what the user asked for did not work: say so, and keep the previous certificate
         raise ConfigError(f"tube method {failed[0]!r} failed with the given options: "
@@ -168,6 +169,11 @@ def summary(cert, path) -> str:
             t = cal["tube_data"]
             lines.append(f"  tube data              : simulated (seed {t['seed']}): {t['n_trajectories']} x "
                          f"{t['n_steps']} steps, square waves and i.i.d. inputs")
+        excursions = (cal.get("margins") or {}).get("excursions")
+        if excursions:
+            lines.append(f"  excursions             : {excursions['n_trajectories']} x {excursions['n_steps']} "
+                         f"steps of the slow square waves (family {excursions['of_family']}) raise "
+                         "the margins where they go")
     for name, info in cert.method_info.items():
         if "held_out" in info:
             h = info["held_out"]

@@ -35,8 +35,8 @@ are cut into leaves and re-boxed per leaf (a piece never grows much past its lea
 terms grow with the square of its size), and the generators beyond ``order * n`` are boxed
 (Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
 bounding boxes from the prediction; once a box leaves the partition's root box (the training states'
-bounding box, extended toward the held-out states and over the data's recorded x0 box by at most
-``root_extension`` x their range: no leaf reaches further) it is infinite. Floating-point rounding of
+bounding box, extended toward the held-out and excursion states and over the data's recorded x0 box
+by at most ``root_extension`` x their range: no leaf reaches further) it is infinite. Floating-point rounding of
 the set arithmetic is not bounded (relative 1e-15; every residual box is at least 1e-12 of the size
 of its terms). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid,
 gentle in n.
@@ -48,8 +48,11 @@ base: ``safety`` x the 90th percentile of the own needs of the leaves with ``rel
 pairs or more. The leaves beyond the training states' box (the root extension, cut off from the
 outer model leaves) are a population of their own: they neither smooth nor set the margins inside;
 each gets at least the largest margin of its model leaf's other leaves and the base of the leaves
-beyond. ``pool="auto"`` fits the leaf models both on their own leaves and grown by half a
-leaf, and keeps the one whose validated boxes, averaged over the held-out pairs, are smaller.
+beyond. Excursions (``excursion_data``: `certify` passes slow square waves, which drive the system
+where the data seldom go) raise every leaf they visit to ``safety`` x what their pairs there need;
+they set neither the base nor the neighbours' margins. ``pool="auto"`` fits the leaf models both on
+their own leaves and grown by half a leaf (a model leaf's part inside the training box), and keeps
+the one whose validated boxes, averaged over the held-out pairs, are smaller.
 
 Measured while building it (EDMD seed 0 on the paper's data unless said; 2 shared cores; horizon =
 radius <= 1 on the paper's test). "val" = the validation split held out (200 trajectories x 200
@@ -410,6 +413,31 @@ reliable 100, min_held 40: the same 19 of 30)             0.2-1.2 (D/4 = 1.79) w
                                                           the truth stays in the data's box) would
                                                           make the radius of a system that leaves
                                                           the data finite, and say nothing
+the reach set cut to the root box where it leaves it      horizontal arm (30 tests) 19 -> 22 of 30
+(the truth's staying in the root then assumed, and        >= 1 s (median 1.23 -> 1.40 s), but 0.66
+checked)                                                  -> 11 s of propagation per test (the cut
+                                                          sets meet many more leaves); acrobot 1 ->
+                                                          1 of 30: not built
+the slow square waves of certify's fourth family          tests (200) with a failed check before 1
+(half of it) raising the margins of the leaves they       s under Korda's wave / a 1 s-period wave:
+visit only (not the base, not the neighbours); root      quadruple tank 4 / 27 -> 2 / 18, drone 2
+10%                                                       / 31 -> 2 / 29, unicycle 0 / 22 -> 0 /
+                                                          22; horizontal arm 19 of 30 >= 1 s either
+                                                          way. What is left under the slow wave is
+                                                          mostly the truth leaving the root (the
+                                                          unicycle's 22: its states 10-25% of the
+                                                          range beyond the training box within 1 s)
+the same, the root reaching up to 25% toward them and     unicycle 0 / 22 -> 0 / 2, quadruple tank
+the held-out states                                       4 / 27 -> 0 / 4, drone 2 / 31 -> 2 / 5;
+                                                          horizontal arm 19 -> 17 of 30 >= 1 s
+                                                          (median 1.23 -> 1.08 s): the outer model
+                                                          leaves' fit regions (pool 0.5 x their
+                                                          width) grew with the extension
+model leaves fit on their part inside the training box    horizontal arm at 10%: 19 of 30, the same;
+(grown by the pool), root up to 25%                       at 25%: 22 of 30 (median 1.46 s); reactor
+                                                          with the excursions: 0 / 1 -> 0 / 0 (kept,
+                                                          with the excursions: ``excursion_data``,
+                                                          root_extension "auto")
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -482,6 +510,17 @@ def _x0_box(data) -> tuple[np.ndarray, np.ndarray] | None:
     n = data.n_states
     ok = lo.shape == (n,) and hi.shape == (n,) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
     return (lo, hi) if ok and np.all(lo <= hi) else None
+
+
+def _cover(x0_box, excursions) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box the partition's root reaches to (within its cap): the data's x0 box and the excursion
+    pairs' states (either may be None)."""
+    boxes = [b for b in (x0_box, None if excursions is None else (
+        np.minimum(excursions.x.min(axis=0), excursions.x_next.min(axis=0)),
+        np.maximum(excursions.x.max(axis=0), excursions.x_next.max(axis=0)))) if b is not None]
+    if not boxes:
+        return None
+    return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
 
 
 def _assumption(margin: float, quadratic: bool = True, per_axis: bool = False) -> str:
@@ -557,7 +596,7 @@ class KDReachTube(AbstractModelFreeTube):
         along that axis, instead of one per leaf set by its worst axis: an axis the leaf model gets
         almost exactly (a position whose step is its velocity) no longer widens the others. "auto":
         with ``tube_data`` (see the module docstring's table).
-    root_extension : float
+    root_extension : float or "auto"
         The partition's root box reaches beyond the training states' bounding box toward the held-out
         states and over the box the data's initial states were drawn from (``train.system["x0_box"]``
         where the data record it: a test starts there), as far as they go but at most this fraction
@@ -566,7 +605,15 @@ class KDReachTube(AbstractModelFreeTube):
         and the parts beyond the training box are leaves of their own with margins validated on the
         held-out pairs there, so a reach set near the data's edge is not ended at once, nor widened
         inside by what the model misses beyond it (0: the training box; without held-out data it is
-        the training box too).
+        the training box too). "auto": 0.25 with ``excursion_data`` (whose states it then reaches
+        toward too), else 0.1 (the reproduction's setting, measured there; see the module docstring's
+        table). A model leaf's fit region is its part inside the training box, grown by ``pool``.
+    excursion_data : TrajectorySet or None
+        Held-out trajectories of the true system under inputs that take it where the data seldom go
+        (`certify` passes `koopman_uq.certify.calibration.CalibrationData.excursions`: slow square
+        waves). The root reaches toward their states (within ``root_extension``), and every leaf's
+        margin is raised to hold their pairs in it, times ``safety``; they set neither the base nor
+        the neighbours' margins (None: no such trajectories).
     """
 
     name = "reach-kd"
@@ -581,7 +628,8 @@ class KDReachTube(AbstractModelFreeTube):
                  x_quadratic: bool = True, max_leaves_met: int = 2000, max_pairs: int = 5000,
                  ridge: float | str = "auto", train_per_feature: float = 7.0,
                  xu_quadratic: bool | str = "auto", refine_held: int = 0, tube_data=None,
-                 axis_margins: bool | str = "auto", root_extension: float = 0.1):
+                 axis_margins: bool | str = "auto", root_extension: float | str = "auto",
+                 excursion_data=None):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -605,6 +653,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.tube_data = tube_data
         self.axis_margins = axis_margins
         self.root_extension = root_extension
+        self.excursion_data = excursion_data
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -655,10 +704,12 @@ class KDReachTube(AbstractModelFreeTube):
         n_feat = F.shape[1]
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
+        excursions = self._excursion_pairs(train) if use_held else None
+        self.root_extension_ = self._root_extension()
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
                                        int(self.refine_held) if use_held else 0,
-                                       float(self.root_extension) if use_held else 0.0,
-                                       cover=_x0_box(train))
+                                       self.root_extension_ if use_held else 0.0,
+                                       cover=_cover(_x0_box(train), excursions))
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
@@ -667,6 +718,7 @@ class KDReachTube(AbstractModelFreeTube):
             raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
         # the held-out pairs' leaves and features: the same for every (pool, ridge) tried
         held_by_leaf = None if held is None else self._by_leaf(held.x, held.u)
+        excursions_by_leaf = None if excursions is None else self._by_leaf(excursions.x, excursions.u)
         best = None
         for q in pools:
             # the leaf pairs, normalised features and their map to the raw ones, once per pool
@@ -674,6 +726,8 @@ class KDReachTube(AbstractModelFreeTube):
                 self.pool_, self.ridge_ = q, rg
                 self.theta_, self.offset_, self.frame_, self.half_ = models
                 self._set_margins(held, held_by_leaf)
+                if excursions is not None:
+                    self._raise_to_excursions(excursions, excursions_by_leaf)
                 # the average size of the validated residual boxes the held-out pairs meet: what every
                 # step adds to the reach set
                 score = self._box_size(held) if held is not None else 0.0
@@ -685,6 +739,42 @@ class KDReachTube(AbstractModelFreeTube):
                                     f"{list(ridges)}): the smaller validated residual boxes on the "
                                     "held-out pairs")
         self._prepare()
+
+    def _root_extension(self) -> float:
+        """``root_extension`` as resolved: "auto" is 0.25 with ``excursion_data``, else 0.1."""
+        value = self.root_extension
+        if isinstance(value, str):
+            if value != "auto":
+                raise ConfigError(f"root_extension must be a fraction >= 0 or 'auto', got {value!r}")
+            return 0.25 if self.excursion_data is not None else 0.1
+        return float(value)
+
+    def _excursion_pairs(self, train):
+        """The pairs of ``excursion_data`` (None without it), checked against the training data."""
+        e = self.excursion_data
+        if e is None:
+            return None
+        if (e.n_states, e.n_inputs) != (train.n_states, train.n_inputs) or e.dt != train.dt:
+            raise DimensionError(f"excursion_data has n={e.n_states}, m={e.n_inputs}, dt={e.dt:g} but the "
+                                 f"training data n={train.n_states}, m={train.n_inputs}, dt={train.dt:g}")
+        return e.pairs()
+
+    def _raise_to_excursions(self, pairs, by_leaf) -> None:
+        """Every leaf's margin at least ``safety`` x the smallest margin that holds the excursion pairs
+        in it: their own leaf only (they neither set the base nor reach the neighbours: they go where
+        the data seldom do, and raising every margin to them shortened the tubes elsewhere)."""
+        L = self.partition_.n_leaves
+        leaf, y = self._scaled_residuals(pairs.x, pairs.u, pairs.x_next, self.half_, by_leaf)
+        ok = leaf >= 0
+        excess = np.abs(y[ok]) if self.axis_margins_ else np.abs(y[ok]).max(axis=1, keepdims=True)
+        need = np.zeros((L, excess.shape[1]))
+        np.maximum.at(need, leaf[ok], np.maximum((excess - 1.0) / 2.0, 0.0))
+        margin = self.leaf_margin_.reshape(L, -1)
+        raised = np.maximum(margin, float(self.safety) * need)
+        n_raised = int(np.any(raised > margin, axis=1).sum())
+        self.leaf_margin_ = raised if self.axis_margins_ else raised[:, 0]
+        self.margin_source_ += (f"; {n_raised} leaves raised to hold the {int(ok.sum())} excursion pairs "
+                                f"inside the root (largest needed {float(need.max(initial=0.0)):.4g})")
 
     def _fit_and_margin_pairs(self, train, calibration):
         """The pairs the partition and the leaf models are fit on (the training pairs and those of
@@ -722,10 +812,13 @@ class KDReachTube(AbstractModelFreeTube):
         leaf = part.locate(p.x)
         model_of = part.model_of
         L, Lm = part.n_leaves, int(model_of.max()) + 1
-        # a model leaf's box: the union of its (refined) leaves
+        # a model leaf's box: the union of its (refined) leaves inside the training states' box (grown by
+        # the pool, the parts beyond would widen the fit region of the outer leaves with the root
+        # extension: the horizontal arm at 25%, 17 instead of 22 of 30 tests >= 1 s; see the table)
+        inside = ~part.beyond_of
         m_lo, m_hi = np.full((Lm, n), np.inf), np.full((Lm, n), -np.inf)
-        np.minimum.at(m_lo, model_of, part.lo)
-        np.maximum.at(m_hi, model_of, part.hi)
+        np.minimum.at(m_lo, model_of[inside], part.lo[inside])
+        np.maximum.at(m_hi, model_of[inside], part.hi[inside])
         out = [(np.zeros((Lm, F.shape[1], n)), np.zeros((Lm, n)), np.zeros((Lm, n, n)), np.zeros((Lm, n)))
                for _ in ridges]
         order = np.argsort(leaf, kind="stable")
@@ -1129,6 +1222,7 @@ class KDReachTube(AbstractModelFreeTube):
         # the "auto" options as they were resolved: a restored tube has no tube_data to resolve them by
         meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
                 "xu_quadratic": self.xu_quadratic_, "axis_margins": self.axis_margins_,
+                "root_extension": self.root_extension_,
                 "n_tube_pairs": self.n_tube_pairs_,
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
@@ -1148,6 +1242,7 @@ class KDReachTube(AbstractModelFreeTube):
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
                      **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
+        obj.root_extension_ = obj._root_extension()
         obj.n_tube_pairs_ = int(meta.get("n_tube_pairs", 0))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
