@@ -14,33 +14,35 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
-Measured 2026-12-21 (session 13, reach-kd's smallest margin 0.25; 50 tests each, load 2-4): of the
-21 systems other than the two chaotic ones, 1021 of 1050 tests pass (session 12, smallest margin 0.05:
-1018). Each failure has one cause:
-- the horizontal two-link arm passes 34 of 50 (r > D/4 at 0.29-0.92 s on the rest);
-- a failed check before 1 s fails 6 tests (before: 9; the motor pendulum's 2 and Bergman's 1 are
-  gone): drone, Roessler, coupled Duffing, mass chain (its truth leaves the partition), elastic joint
-  and Moore-Greitzer 1 each; three of them fail at step 15, where the wave first switches (from the
-  top of the input box to the bottom);
-- a calibrated share below 0.95 fails 7 tests (0.41-0.93): the reactor in kelvin 3, Bergman 2, the
-  rotary pendulum and the elastic joint 1 each. Of 50 paths, 0.95 path coverage allows about 2.5 that
-  are not inside at every step.
+Measured 2026-12-21 (session 14: every folder recertified by `certify` with the slow-wave family
+calibrating the calibrated tubes and, every other one of its waves, raising reach-kd's margins where
+it goes, its root reaching up to 25% toward them: ``excursion_data``; 50 tests each, load 2-3). Of
+the 21 systems other than the two chaotic ones, under `simulate`'s wave 1021 of 1050 tests pass, under
+a 1 s-period wave (``--period 1.0``) 977. Each failure has one cause. Under `simulate`'s wave:
+- r > D/4 before 1 s: the horizontal two-link arm 20 (it passes 30 of 50, at 0.24-0.85 s on the rest)
+  and Moore-Greitzer 2 (0.15 and 0.23 s);
+- a failed check before 1 s: 5 (drone 2, one of them at step 0; Moore-Greitzer, coupled Duffing,
+  Roessler 1 each);
+- a calibrated share below 0.95: 2 (Bergman 0.64, the reactor in kelvin 0.92).
+Under the 1 s-period wave most failures are failed checks (the truth's states beyond the root or
+residuals beyond their leaf's margin): the horizontal arm passes 12, the rotary pendulum 39, ball and
+beam and Moore-Greitzer 44, the drone 47, coupled Duffing 48, seven others 49 and the other eight 50.
+The chaotic ones pass 0 (arm under gravity) and 0 (acrobot; 1 under the slow wave) of 50.
 
-The chaotic ones pass 0 (arm under gravity, r > D/4 at 0.03-0.36 s) and 1 (acrobot, 0.26-0.96 s) of
-50, as in session 12. The rest pass all 50: quadruple tank, epidemic, unicycle, reactor, motor pendulum,
-DC motor, coupled Van der Pol, ball and beam, bicycle, food chain, tank in cm.
-
-The test signal matters (session 13, the same folders, 50 tests each; load 1-2). With ``--period``
-0.1 / 0.3 / 0.6 / 1.0 s: unicycle 50 / 50 / 50 / 43, drone 48 / 49 / 47 / 35, quadruple tank 50 / 50 /
-48 / 24, reactor 50 / 50 / 50 / 24; at 0.1 and 1.0 s Roessler 50 / 38, bicycle 50 / 42, ball and beam
-50 / 35, epidemic 50 / 50. Under the slow wave (0.5 s at a corner of the input box) most failures are
-a calibrated share below 0.95 (down to 0.2: the calibrated tubes cover at their level the families
-they are calibrated on, and a slow wave is a small, harder part of the square-wave mix's periods of
-0.2-1.2 s), the rest failed checks (the margins are validated on the same families). Since then
-`certify` calibrates the calibrated tubes on a family of slow square waves too
-(`koopman_uq.certify.calibration`); recertified, the first four pass 45 / 43 / 42 / 49 of 50 under the
-1 s-period wave, the rest failed checks (the sound tube is unchanged: its margins are not validated on
-that family; the other systems were not rerun with it).
+Before (session 13, the same folders and tests, without the excursions): under `simulate`'s wave
+1021 of 1050 without the slow family, 1026 with it calibrating the calibrated tubes alone (the four
+systems whose calibrated share had failed, rerun: reactor in kelvin 47 -> 49, Bergman 48 -> 49,
+elastic joint 48 -> 49, rotary pendulum 49 -> 50; the rest cannot lose by it: their sound tubes are
+the same and a calibrated radius only grows); the horizontal arm 34, the drone and Moore-Greitzer 49.
+The excursions cost those three 4, 1 and 2 tests under `simulate`'s wave (the arm: the root reaching
+toward the slow waves' states, 36 -> 31 of 50 with the root at 25% either way; see reach-kd's table).
+Under the 1 s-period wave, with the slow family calibrating alone: unicycle 45, drone 43, quadruple
+tank 42, reactor 49 (now 50 / 47 / 49 / 50); without it 43 / 35 / 24 / 24, and Roessler 38, bicycle
+42, ball and beam 35 (now 49 / 49 / 44). Most of what the slow wave failed with the family calibrating
+alone were the truth leaving the training box by 10-25% of its range within 1 s (the unicycle: all 22
+of 200 failed checks), where no leaf reached. By period (0.1 / 0.3 / 0.6 / 1.0 s, without the
+family): unicycle 50 / 50 / 50 / 43, drone 48 / 49 / 47 / 35, quadruple tank 50 / 50 / 48 / 24, reactor
+50 / 50 / 50 / 24.
 """
 
 from __future__ import annotations

@@ -430,14 +430,23 @@ visit only (not the base, not the neighbours); root      quadruple tank 4 / 27 -
 the same, the root reaching up to 25% toward them and     unicycle 0 / 22 -> 0 / 2, quadruple tank
 the held-out states                                       4 / 27 -> 0 / 4, drone 2 / 31 -> 2 / 5;
                                                           horizontal arm 19 -> 17 of 30 >= 1 s
-                                                          (median 1.23 -> 1.08 s): the outer model
-                                                          leaves' fit regions (pool 0.5 x their
-                                                          width) grew with the extension
-model leaves fit on their part inside the training box    horizontal arm at 10%: 19 of 30, the same;
-(grown by the pool), root up to 25%                       at 25%: 22 of 30 (median 1.46 s); reactor
-                                                          with the excursions: 0 / 1 -> 0 / 0 (kept,
-                                                          with the excursions: ``excursion_data``,
-                                                          root_extension "auto")
+                                                          (median 1.23 -> 1.08 s)
+model leaves fit on their part inside the training box    horizontal arm, 50 tests >= 1 s (median):
+(grown by the pool; before, the extension's leaves        root 10% 34 (1.27 s, as before), 25% 36
+widened the outer ones' fit regions), and then: the      (1.47 s); with the excursions' states in
+root at 10% / 25% / 25% toward the excursions too / and   the root 31, raising the margins too 30
+the excursions raising the margins                        (1.08 s). Moore-Greitzer 49 / 49 / 47 /
+                                                          47; drone (the last two) 48 / 48, 49
+                                                          before. Kept: the
+                                                          last (``excursion_data``, root_extension
+                                                          "auto"), for the slow waves; through
+                                                          certify, 50 tests on each of 21 systems
+                                                          (benchmarks/must_hold_tests.py): under
+                                                          Korda's wave 1021 pass (1026 with the
+                                                          slow family calibrating alone), under a
+                                                          1 s-period wave 977 (unicycle 45 -> 50,
+                                                          quadruple tank 42 -> 49, drone 43 -> 47,
+                                                          reactor 49 -> 50)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
