@@ -171,9 +171,9 @@ def summary(cert, path) -> str:
                          f"{t['n_steps']} steps, square waves and i.i.d. inputs")
         excursions = (cal.get("margins") or {}).get("excursions")
         if excursions:
-            lines.append(f"  excursions             : {excursions['n_trajectories']} x {excursions['n_steps']} "
-                         f"steps of the slow square waves (family {excursions['of_family']}) raise "
-                         "the margins where they go")
+            lines.append(f"  excursions             : {excursions['n_trajectories']} x "
+                         f"{excursions['n_steps']} steps of the slow square waves (family "
+                         f"{excursions['of_family']}) raise the margins where they go")
     for name, info in cert.method_info.items():
         if "held_out" in info:
             h = info["held_out"]

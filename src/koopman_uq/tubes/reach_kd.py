@@ -36,10 +36,10 @@ terms grow with the square of its size), and the generators beyond ``order * n``
 (Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
 bounding boxes from the prediction; once a box leaves the partition's root box (the training states'
 bounding box, extended toward the held-out and excursion states and over the data's recorded x0 box
-by at most ``root_extension`` x their range: no leaf reaches further) it is infinite. Floating-point rounding of
-the set arithmetic is not bounded (relative 1e-15; every residual box is at least 1e-12 of the size
-of its terms). Cost per step: O(pairs (piece, leaf met) x n^2 x order): no vertex lists, no grid,
-gentle in n.
+by at most ``root_extension`` x their range: no leaf reaches further) it is infinite.
+Floating-point rounding of the set arithmetic is not bounded (relative 1e-15; every residual box is
+at least 1e-12 of the size of its terms). Cost per step: O(pairs (piece, leaf met) x n^2 x order):
+no vertex lists, no grid, gentle in n.
 
 The margins are chosen on held-out data (the ``calibration`` set passed to ``fit``; never the test):
 per leaf, the smallest margin that puts all its held-out residuals inside, raised to the largest of
