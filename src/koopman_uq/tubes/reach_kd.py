@@ -714,10 +714,10 @@ class KDReachTube(AbstractModelFreeTube):
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
         excursions = self._excursion_pairs(train) if use_held else None
-        self.root_extension_ = self._root_extension()
+        extension = self._root_extension()
+        self.root_extension_ = extension if use_held else 0.0  # as applied: none without held-out data
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
-                                       int(self.refine_held) if use_held else 0,
-                                       self.root_extension_ if use_held else 0.0,
+                                       int(self.refine_held) if use_held else 0, self.root_extension_,
                                        cover=_cover(_x0_box(train), excursions))
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
@@ -823,7 +823,7 @@ class KDReachTube(AbstractModelFreeTube):
         L, Lm = part.n_leaves, int(model_of.max()) + 1
         # a model leaf's box: the union of its (refined) leaves inside the training states' box (grown by
         # the pool, the parts beyond would widen the fit region of the outer leaves with the root
-        # extension: the horizontal arm at 25%, 17 instead of 22 of 30 tests >= 1 s; see the table)
+        # extension: the horizontal arm at 25%, 17 of 30 tests >= 1 s; so, 36 of 50; see the table)
         inside = ~part.beyond_of
         m_lo, m_hi = np.full((Lm, n), np.inf), np.full((Lm, n), -np.inf)
         np.minimum.at(m_lo, model_of[inside], part.lo[inside])
