@@ -521,6 +521,15 @@ def _x0_box(data) -> tuple[np.ndarray, np.ndarray] | None:
     return (lo, hi) if ok and np.all(lo <= hi) else None
 
 
+def _like_train(data, train, name: str):
+    """``data`` (trajectories of the true system passed as option ``name``), checked to have the
+    training data's states, inputs and dt (DimensionError otherwise)."""
+    if (data.n_states, data.n_inputs) != (train.n_states, train.n_inputs) or data.dt != train.dt:
+        raise DimensionError(f"{name} has n={data.n_states}, m={data.n_inputs}, dt={data.dt:g} but the "
+                             f"training data n={train.n_states}, m={train.n_inputs}, dt={train.dt:g}")
+    return data
+
+
 def _cover(x0_box, excursions) -> tuple[np.ndarray, np.ndarray] | None:
     """The box the partition's root reaches to (within its cap): the data's x0 box and the excursion
     pairs' states (either may be None)."""
@@ -760,29 +769,21 @@ class KDReachTube(AbstractModelFreeTube):
 
     def _excursion_pairs(self, train):
         """The pairs of ``excursion_data`` (None without it), checked against the training data."""
-        e = self.excursion_data
-        if e is None:
+        if self.excursion_data is None:
             return None
-        if (e.n_states, e.n_inputs) != (train.n_states, train.n_inputs) or e.dt != train.dt:
-            raise DimensionError(f"excursion_data has n={e.n_states}, m={e.n_inputs}, dt={e.dt:g} but the "
-                                 f"training data n={train.n_states}, m={train.n_inputs}, dt={train.dt:g}")
-        return e.pairs()
+        return _like_train(self.excursion_data, train, "excursion_data").pairs()
 
     def _raise_to_excursions(self, pairs, by_leaf) -> None:
         """Every leaf's margin at least ``safety`` x the smallest margin that holds the excursion pairs
         in it: their own leaf only (they neither set the base nor reach the neighbours: they go where
         the data seldom do, and raising every margin to them shortened the tubes elsewhere)."""
         L = self.partition_.n_leaves
-        leaf, y = self._scaled_residuals(pairs.x, pairs.u, pairs.x_next, self.half_, by_leaf)
-        ok = leaf >= 0
-        excess = np.abs(y[ok]) if self.axis_margins_ else np.abs(y[ok]).max(axis=1, keepdims=True)
-        need = np.zeros((L, excess.shape[1]))
-        np.maximum.at(need, leaf[ok], np.maximum((excess - 1.0) / 2.0, 0.0))
+        need, count = self._leaf_needs(pairs, by_leaf)
         margin = self.leaf_margin_.reshape(L, -1)
         raised = np.maximum(margin, float(self.safety) * need)
         n_raised = int(np.any(raised > margin, axis=1).sum())
         self.leaf_margin_ = raised if self.axis_margins_ else raised[:, 0]
-        self.margin_source_ += (f"; {n_raised} leaves raised to hold the {int(ok.sum())} excursion pairs "
+        self.margin_source_ += (f"; {n_raised} leaves raised to hold the {int(count.sum())} excursion pairs "
                                 f"inside the root (largest needed {float(need.max(initial=0.0)):.4g})")
 
     def _fit_and_margin_pairs(self, train, calibration):
@@ -794,11 +795,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.n_tube_pairs_ = 0
         if self.tube_data is None:
             return p, held
-        extra = self.tube_data
-        if (extra.n_states, extra.n_inputs) != (train.n_states, train.n_inputs) or extra.dt != train.dt:
-            raise DimensionError(f"tube_data has n={extra.n_states}, m={extra.n_inputs}, dt={extra.dt:g} but "
-                                 f"the training data n={train.n_states}, m={train.n_inputs}, dt={train.dt:g}")
-        e = extra.pairs()
+        e = _like_train(self.tube_data, train, "tube_data").pairs()
         lo, hi = p.x.min(axis=0), p.x.max(axis=0)
         # inside the box only: the root stays the data's, and no sparse outer leaf grows from them
         # (measured: all of them, the arm's tests 13 -> 8 of 20 at >= 1 s; see the table)
@@ -935,15 +932,8 @@ class KDReachTube(AbstractModelFreeTube):
         ``safety`` x the 90th percentile of those (and ``min_margin``); per axis of the leaf's frame with
         ``axis_margins``. Returns (base, per-leaf margins ``(L,)`` or ``(L, n)``, largest needed margin,
         number of held-out pairs used)."""
-        leaf, y = self._scaled_residuals(held.x, held.u, held.x_next, self.half_, by_leaf)
-        ok = leaf >= 0
-        # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
-        excess = np.abs(y[ok]) if self.axis_margins_ else np.abs(y[ok]).max(axis=1, keepdims=True)
-        need_pair = np.maximum((excess - 1.0) / 2.0, 0.0)
+        need, count = self._leaf_needs(held, by_leaf)
         L = self.partition_.n_leaves
-        need = np.zeros((L, need_pair.shape[1]))
-        np.maximum.at(need, leaf[ok], need_pair)
-        count = np.bincount(leaf[ok], minlength=L)
         seen = count > 0
         own = need.copy()
         # leaves beyond the training states' box (the root extension) extrapolate: their needs are not
@@ -986,7 +976,20 @@ class KDReachTube(AbstractModelFreeTube):
                                         base_of(beyond))
         if not self.axis_margins_:
             margin = margin[:, 0]
-        return float(base.min()), margin, float(need.max()), int(ok.sum())
+        return float(base.min()), margin, float(need.max()), int(count.sum())
+
+    def _leaf_needs(self, pairs, by_leaf=None):
+        """Per leaf the smallest margin that holds the residuals of ``pairs`` in it, ``(L, n)`` with
+        ``axis_margins`` (per axis of its frame) else ``(L, 1)``, and how many of them it holds ``(L,)``
+        (pairs outside the root count nowhere)."""
+        leaf, y = self._scaled_residuals(pairs.x, pairs.u, pairs.x_next, self.half_, by_leaf)
+        ok = leaf >= 0
+        # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2
+        excess = np.abs(y[ok]) if self.axis_margins_ else np.abs(y[ok]).max(axis=1, keepdims=True)
+        L = self.partition_.n_leaves
+        need = np.zeros((L, excess.shape[1]))
+        np.maximum.at(need, leaf[ok], np.maximum((excess - 1.0) / 2.0, 0.0))
+        return need, np.bincount(leaf[ok], minlength=L)
 
     def _by_leaf(self, x, u):
         """Pairs ``x (P, n)``, ``u (P, m)`` grouped by leaf: the leaf of every pair ``(P,)`` (-1 outside
