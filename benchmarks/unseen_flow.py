@@ -229,6 +229,35 @@ def tank_cm(t, x, u, params):
     """The quadruple tank above with levels in cm (10 + 20 h) and pump voltages in V (10 u)."""
     d = quadtank(t, (x - 10) / 20, u / 10, params)
     return 20 * d
+
+def pmsm(t, x, u, params):
+    """Permanent-magnet synchronous motor (scaled): d- and q-axis currents and speed; d/q voltages."""
+    i_d, i_q, w = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([-i_d + w * i_q + u[..., 0], -i_q - w * i_d - 0.5 * w + u[..., 1],
+                     0.5 * i_q - 0.2 * w], axis=-1)
+
+
+def chemostat(t, x, u, params):
+    """Chemostat: biomass, substrate, product (Monod growth, yield 0.5, feed 1); dilution rate input."""
+    X, S, P = x[..., 0], x[..., 1], x[..., 2]
+    mu = S / (0.5 + S)
+    D = u[..., 0]
+    return np.stack([(mu - D) * X, D * (1 - S) - 2 * mu * X, mu * X - D * P], axis=-1)
+
+
+def tora(t, x, u, params):
+    """Translational oscillator with a rotating actuator (coupling 0.2, light damping); rotor torque."""
+    p, v, th, w = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    eps, c, s = 0.2, np.cos(x[..., 2]), np.sin(x[..., 2])
+    spring = -p - 0.1 * v + eps * w**2 * s
+    torque = u[..., 0] - 0.1 * w
+    den = 1 - eps**2 * c**2
+    return np.stack([v, (spring - eps * c * torque) / den, w, (torque - eps * c * spring) / den], axis=-1)
+
+
+def lorenz96(t, x, u, params):
+    """Lorenz-96 with four sites, the forcing as the input."""
+    return (np.roll(x, -1, axis=-1) - np.roll(x, 2, axis=-1)) * np.roll(x, 1, axis=-1) - x + u[..., :1]
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -245,7 +274,10 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "dcmotor": ("-1:1,-1:1,-1:1", "-1:1"), "mooregreitzer": ("-1:1,-1:1,0:1", "0:2"),
        "vdp2": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "rotpend": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
        "bergman": ("80:200,0:0.02,10:50", "0:10"),
-       "cstr_k": ("0:1,300:400,250:350", "280:320"), "tank_cm": ("14:30,14:30,14:30,14:30", "0:10,0:10")}
+       "cstr_k": ("0:1,300:400,250:350", "280:320"), "tank_cm": ("14:30,14:30,14:30,14:30", "0:10,0:10"),
+       # added on 2026-12-21 (session 15) and run once, as they are (see the module docstring)
+       "pmsm": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "chemostat": ("0.1:0.5,0.1:1,0:0.5", "0.1:0.6"),
+       "tora": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "lorenz96": ("-1:1,-1:1,-1:1,-1:1", "0:2")}
 MODULE = "kuq_unseen_systems"
 
 

@@ -10,6 +10,8 @@ from test_cli import run
 from koopman_uq.certify.calibration import (
     CALIBRATION_SEED,
     CERTIFY_CALIBRATION_TRAJECTORIES,
+    SLOW_PERIODS,
+    TUBE_SLOW_SHARE,
     TUBE_TRAJECTORIES,
     calibration_for,
     default_steps,
@@ -80,14 +82,21 @@ def test_simulated_calibration_draws_tube_data_of_the_data_length_and_measured_d
     data = random_dataset(make_system("lorenz"), seed=0, n_trajectories=40, n_steps=10)
     sim = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_trajectories=12,
                           n_tube_trajectories=30)
-    assert sim.tube_data.x.shape == (30, 11, 3)
-    assert sim.record["tube_data"]["seed"] == CALIBRATION_SEED + 3
-    assert sim.record["tube_data"]["n_trajectories"] == 30 and sim.record["tube_data"]["n_steps"] == 10
+    n_slow = round(TUBE_SLOW_SHARE * 30)
+    assert n_slow > 0 and sim.tube_data.x.shape == (30 + n_slow, 11, 3)
+    tube = sim.record["tube_data"]
+    assert tube["seed"] == CALIBRATION_SEED + 3 and tube["slow_seed"] == CALIBRATION_SEED + 5
+    assert tube["n_trajectories"] == 30 + n_slow and tube["n_slow"] == n_slow and tube["n_steps"] == 10
+    # the mix, then the slow square waves: reproducible from the record
     again = heldout_trajectories(30, 10, CALIBRATION_SEED + 3, make_system("lorenz"), data.dt)
-    np.testing.assert_array_equal(sim.tube_data.x, again.x)  # the mix, reproducible from the record
+    np.testing.assert_array_equal(sim.tube_data.x[:30], again.x)
+    slow = heldout_trajectories(n_slow, 10, CALIBRATION_SEED + 5, make_system("lorenz"), data.dt,
+                                period_range=SLOW_PERIODS, square_share=1.0)
+    np.testing.assert_array_equal(sim.tube_data.x[30:], slow.x)
+    np.testing.assert_array_equal(sim.tube_data.u[30:], slow.u)
     # the one place the benchmarks draw it from too
     np.testing.assert_array_equal(simulated_tube_data(make_system("lorenz"), 10, n_trajectories=30,
-                                                      dt=data.dt).data.x, again.x)
+                                                      dt=data.dt).data.x, sim.tube_data.x)
     none = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_trajectories=12,
                            n_tube_trajectories=0)
     assert none.tube_data is None and "tube_data" not in none.record

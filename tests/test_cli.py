@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from koopman_uq.certify.calibration import TUBE_TRAJECTORIES
+from koopman_uq.certify.calibration import TUBE_SLOW_SHARE, TUBE_TRAJECTORIES
 from koopman_uq.cli import main
 from koopman_uq.data import TrajectorySet
 from koopman_uq.models import load_model
@@ -351,7 +351,9 @@ def test_certify_passes_method_options_and_refuses_bad_ones(files, tmp_path):
     assert entry["info"]["options"] == {"axis_margins": True, "safety": 3}
     assert entry["state"]["axis_margins"] is True and entry["state"]["safety"] == 3
     # the simulated tube data join the leaf fits, and the certificate says how many
-    assert doc["splits"]["calibration_data"]["tube_data"]["n_trajectories"] == TUBE_TRAJECTORIES
+    tube = doc["splits"]["calibration_data"]["tube_data"]
+    assert tube["n_trajectories"] == TUBE_TRAJECTORIES + round(TUBE_SLOW_SHARE * TUBE_TRAJECTORIES)
+    assert tube["n_slow"] == round(TUBE_SLOW_SHARE * TUBE_TRAJECTORIES) and "slow square waves" in out
     assert entry["info"]["tube_pairs"] > 0 and "pairs of the tube data" in out
     before = (mdir / "certificate.json").read_bytes()
     fails(*common, "--option", "reach-kd.nope=1", match="tube method 'reach-kd' has no option 'nope'")

@@ -14,10 +14,11 @@ the model was not fitted on. `certify` and `reproduce` get them from one place:
 - `calibration_for` chooses: simulated where the model's data name a system that can be rebuilt,
   held out otherwise, and records which (with the reason) in a JSON-able record. Where it simulates,
   it also draws `TUBE_TRAJECTORIES` trajectories of the data's length under the square-wave / i.i.d.
-  mix (``tube_data``) whose pairs join the reach-kd tube's leaf models (`koopman_uq.tubes.reach_kd`):
-  the tube bounds the residual on any input the user applies, and fitted on i.i.d.-input data alone
-  its leaf models miss where square waves go (a two-link arm: 40% of the held-out square-wave pairs
-  outside their leaf's training residual box, against 1% of the i.i.d. ones).
+  mix and half as many under slow square waves (``tube_data``, `simulated_tube_data`) whose pairs
+  join the reach-kd tube's leaf models (`koopman_uq.tubes.reach_kd`): the tube bounds the residual on
+  any input the user applies, and fitted on i.i.d.-input data alone its leaf models miss where square
+  waves go (a two-link arm: 40% of the held-out square-wave pairs outside their leaf's training
+  residual box, against 1% of the i.i.d. ones).
 
 Why the data's signal: a calibrated tube covers at its level only trajectories exchangeable with its
 calibration trajectories. Drawn like the data (x0 uniform in the same box, inputs by the same signal,
@@ -61,6 +62,8 @@ MIN_CALIBRATION_STEPS = 700
 # Simulated trajectories (the data's length) for the reach-kd tube's leaf models (module docstring; the
 # measurements are in `koopman_uq.tubes.reach_kd`'s table)
 TUBE_TRAJECTORIES = 4000
+# ... and this share of as many more under slow square waves (`simulated_tube_data`)
+TUBE_SLOW_SHARE = 0.5
 SOURCES = ("auto", "simulated", "heldout")
 _SIGNALS = ("half square waves between the input box's corners (per input: period uniform in "
             "0.2-1.2 s, random phase), half i.i.d. uniform in the input box")
@@ -232,10 +235,33 @@ def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
                         process_noise=None) -> CalibrationData:
     """The tube data `certify` draws with calibration seed ``seed`` (module docstring):
     ``n_trajectories`` fresh trajectories of ``n_steps`` (the data's length) under the square-wave /
-    i.i.d. mix, seeded ``seed + 3`` (the calibration families take ``seed`` to ``seed + 2`` and
-    ``seed + 4``)."""
-    return simulated_calibration(system, n_steps, seed=seed + 3, n_trajectories=n_trajectories, dt=dt,
-                                 process_noise=process_noise)
+    i.i.d. mix, seeded ``seed + 3``, and `TUBE_SLOW_SHARE` x as many under slow square waves (periods
+    uniform in `SLOW_PERIODS`, seed + 5; the calibration families take ``seed`` to ``seed + 2`` and
+    ``seed + 4``).
+
+    Why the slow waves: a wave held at a corner of the input box drives the state where i.i.d. inputs
+    and fast waves seldom go, and the leaf models fitted without it miss there, so the margins the
+    excursions raise there are large (a 4-state rotor oscillator: leaves raised to 60-200x their
+    training box). Measured on the sound tube (50 tests of 2 s each, the Must-hold's radius and
+    check; before -> after): the rotor oscillator 27 -> 46 under `simulate`'s wave and 24 -> 39 under a
+    1 s-period wave, Moore-Greitzer 47 -> 49, the drone 48 -> 50 and 47 -> 49 (1 s), the unicycle 50 ->
+    50 (1 s), the quadruple tank 49 -> 48 (1 s), the horizontal two-link arm 30 -> 29."""
+    from koopman_uq.evaluation import heldout_trajectories
+
+    mix = simulated_calibration(system, n_steps, seed=seed + 3, n_trajectories=n_trajectories, dt=dt,
+                                process_noise=process_noise)
+    n_slow = int(round(TUBE_SLOW_SHARE * int(n_trajectories)))
+    if n_slow == 0:
+        return mix
+    slow = heldout_trajectories(n_trajectories=n_slow, n_steps=n_steps, seed=seed + 5, system=system, dt=dt,
+                                process_noise=process_noise, period_range=SLOW_PERIODS, square_share=1.0)
+    data = mix.data._replace(x=np.concatenate([mix.data.x, slow.x]), u=np.concatenate([mix.data.u, slow.u]),
+                            x_true=None)
+    record = dict(mix.record, n_trajectories=data.n_trajectories, n_slow=n_slow, slow_seed=seed + 5,
+                  inputs=(f"{mix.record['inputs']} ({int(n_trajectories)}); square waves between the input "
+                          f"box's corners (per input: period uniform in {SLOW_PERIODS[0]:g}-"
+                          f"{SLOW_PERIODS[1]:g} s, random phase) ({n_slow})"))
+    return CalibrationData(data, record)
 
 
 def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int, n_trajectories: int,
@@ -247,8 +273,8 @@ def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int
     if int(n_trajectories) == 0:
         return cal
     tube = simulated_tube_data(system, data.n_steps, seed, int(n_trajectories), data.dt, process_noise)
-    record = dict(cal.record, tube_data={k: tube.record[k] for k in ("inputs", "seed", "n_trajectories",
-                                                                      "n_steps")})
+    record = dict(cal.record, tube_data={k: tube.record[k] for k in (
+        "inputs", "seed", "n_trajectories", "n_steps", "n_slow", "slow_seed") if k in tube.record})
     return replace(cal, record=record, tube_data=tube.data)
 
 

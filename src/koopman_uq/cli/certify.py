@@ -168,7 +168,8 @@ def summary(cert, path) -> str:
         if "tube_data" in cal:
             t = cal["tube_data"]
             lines.append(f"  tube data              : simulated (seed {t['seed']}): {t['n_trajectories']} x "
-                         f"{t['n_steps']} steps, square waves and i.i.d. inputs")
+                         f"{t['n_steps']} steps, square waves and i.i.d. inputs"
+                         + (f" ({t['n_slow']} of them slow square waves)" if t.get("n_slow") else ""))
         excursions = (cal.get("margins") or {}).get("excursions")
         if excursions:
             lines.append(f"  excursions             : {excursions['n_trajectories']} x "
