@@ -6,7 +6,8 @@ from the system's x0 box under i.i.d. uniform inputs in its input box (200 000 p
 0.7/0.2/0.1 by trajectory; EDMD (default options) on the train split. ``certify`` as the CLI does
 without ``--calibration``: every tube method, the held-out trajectories simulated fresh
 (``--cal-trajectories`` x ``--cal-steps``, seed 2024), ``--tube-trajectories`` of ``--steps`` under the
-square-wave / i.i.d. mix for reach-kd's leaf fits (seed 2027), the validation split for W and r_max. Test: one
+square-wave / i.i.d. mix (seed 2027) and half as many under slow square waves (seed 2029) for reach-kd's
+leaf fits, the validation split for W and r_max. Test: one
 square wave (Korda & Mezic's, amplitude 1 on every input) of ``--test-steps`` from x0 = the centre of
 the x0 box shifted by a quarter of its width along (+, -, +, ...) (Van der Pol: the paper's x0).
 Held-out evaluation: ``--n-check`` fresh i.i.d.-input trajectories of ``--steps`` steps (seed 99) for the

@@ -43,6 +43,15 @@ truth inside and inside `radius_calibrated` at every step; fresh check violation
 (21 / 1 before), unicycle 7 / 12 (16 / 24), epidemic 6 / 0 (0 / 1), bicycle 0 / 0 (3 / 0), the rest the
 same; certify 71-139 s.
 
+Four more were added on 2026-12-21 (session 15) and run once, as they are, before any change: a
+permanent-magnet synchronous motor and a chemostat (3 states), a translational oscillator with a
+rotating actuator and a four-site Lorenz-96 (4 states). The motor, the chemostat and Lorenz-96 kept
+r <= D/4 for 2.0 s on all 5 tests, finite from step 0 with the truth inside, inside
+`radius_calibrated` at every step; fresh check violations 5 / 0, 31 / 2 and 2 / 0; certify 79-83 s
+(load 1-2.4). The rotor oscillator: 0.1, 0.71, 0.9, 2.0 and 2.0 s (the margins of its leaves at and
+beyond the box's edge: reach-kd's table), inside everywhere, violations 0 / 0, certify 85 s. What
+followed: the slow square waves in `certify`'s tube data (`benchmarks/must_hold_tests.py`).
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 

@@ -447,6 +447,27 @@ the excursions raising the margins                        (1.08 s). Moore-Greitz
                                                           1 s-period wave 977 (unicycle 45 -> 50,
                                                           quadruple tank 42 -> 49, drone 43 -> 47,
                                                           reactor 49 -> 50)
+the tube data with slow square waves too (half as many    sound part of the Must-hold, 50 tests
+as the mix, periods 0.8-2.4 s, the data's length:        (r <= D/4 for 1 s, truth inside, check),
+`certify`'s `simulated_tube_data`): the leaf models      Korda's / 1 s-period wave: rotor
+fit where a wave held at a corner drives the state       oscillator 27 -> 46 / 24 -> 39, Moore-
+                                                          Greitzer 47 -> 49, drone 48 -> 50 / 47 ->
+                                                          49, unicycle 50 / 50, quadruple tank 49 ->
+                                                          48 (1 s), horizontal arm 30 -> 29 (kept;
+                                                          through certify: benchmarks/
+                                                          must_hold_tests.py)
+what bounds the rotor oscillator and the horizontal      in memory, unsound: the leaves beyond the
+arm (their margins set to the base, in memory)           training box at the base 43 / 47 of 50
+                                                          (27 / 30 as fitted), the leaves inside at
+                                                          the base 47 / 42, all 50 / 50. The arm's
+                                                          truths go beyond the box (its leaves
+                                                          there add 10-60x an inner leaf's box per
+                                                          step)
+and the leaves beyond the box fit on the tube data's      rotor oscillator 46 -> 41, horizontal arm
+pairs beyond it in their own grown region (where it      29 -> 29: not kept
+holds enough; their own margins)
+and the partition grown from all the tube data's pairs    rotor oscillator 46 -> 18, horizontal arm
+(beyond the box too)                                      29 -> 20, fit 113-167 s: not kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
