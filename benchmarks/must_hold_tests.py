@@ -14,7 +14,21 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
-Measured 2026-12-21 (session 14: every folder recertified by `certify` with the slow-wave family
+Measured 2026-12-21 (session 15: every folder recertified by `certify` with half as many slow square
+waves as the mix joining the tube data the reach-kd leaf models are fit on, `simulated_tube_data`;
+50 tests each, load 2-2.6, the chaotic two not rerun). The 21 systems below: under `simulate`'s wave
+1025 of 1050 (1021 before), under the 1 s-period wave 974 (977). Under `simulate`'s wave: r > D/4
+before 1 s only on the horizontal arm (21: it passes 29, 30 before); a failed check 2 (Moore-
+Greitzer and coupled Duffing, at step 15; 5 before); a calibrated share below 0.95 the same 2 (Bergman
+0.64, the reactor in kelvin 0.92). Moore-Greitzer 47 -> 49, the drone 48 -> 50. Under the 1 s-period
+wave: Moore-Greitzer 44 -> 50, the drone 47 -> 49, but Bergman 49 -> 41 (its reach sets leave the
+root at 0.34-0.97 s: leaves at the insulin's equilibrium under a held input are fit on pairs of one
+input value, and the held-out pairs there need their boxes widened up to 2e9x; reach-kd's table);
+the others within one test. The four systems added this session (unseen_flow.py): the rotor
+oscillator 46 (27 with the mix alone) and 39, the motor 50 and 45, the chemostat 49 and 49, Lorenz-96
+50 and 48: all 25, 1220 of 1250 and 1155.
+
+Session 14: every folder recertified by `certify` with the slow-wave family
 calibrating the calibrated tubes and, every other one of its waves, raising reach-kd's margins where
 it goes, its root reaching up to 25% toward them: ``excursion_data``; 50 tests each, load 2-3). Of
 the 21 systems other than the two chaotic ones, under `simulate`'s wave 1021 of 1050 tests pass, under

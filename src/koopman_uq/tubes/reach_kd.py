@@ -468,6 +468,17 @@ pairs beyond it in their own grown region (where it      29 -> 29: not kept
 holds enough; their own margins)
 and the partition grown from all the tube data's pairs    rotor oscillator 46 -> 18, horizontal arm
 (beyond the box too)                                      29 -> 20, fit 113-167 s: not kept
+what the slow waves cost Bergman under a 1 s-period      its leaves at the insulin's equilibrium (a
+wave (49 -> 41 of 50 through certify; the reach sets     held input of 0) are fit on pairs of that
+leave the root at 0.34-0.97 s)                           one input: the held-out pairs there need
+                                                          their boxes widened up to 2e9x (0.2x
+                                                          before), widening them to 1.3 per step
+the partition split on the slow waves' pairs thinned     Bergman (1 s wave) 41 -> 39 of 50, largest
+to one per cell of a 100^(n+m) grid (the models fit on   leaf margin 1.9e9 -> 1.4e7: not kept
+all of them)
+the partition split on the training and mix pairs only   Bergman (1 s wave) 41 -> 43 (largest leaf
+(the slow waves' pairs join the leaf fits alone)          margin 0.72), rotor oscillator 46 -> 41:
+                                                          not kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
