@@ -52,6 +52,16 @@ r <= D/4 for 2.0 s on all 5 tests, finite from step 0 with the truth inside, ins
 beyond the box's edge: reach-kd's table), inside everywhere, violations 0 / 0, certify 85 s. What
 followed: the slow square waves in `certify`'s tube data (`benchmarks/must_hold_tests.py`).
 
+Three more were added later that day and run once, as they are, with the slow waves in the tube data
+(load 1-2.7): a ship's manoeuvring model (3 states) kept r <= D/4 for 2.0 s on all 5 tests (50 of 50
+in must_hold_tests.py), violations 0 / 0, certify 2-3 min. Two fail at once: the two-link arm under
+gravity near its hanging equilibrium with torques 5 x u (0.19-0.41 s; 0 of 50: under the square wave
+its truths swing beyond the data's box, where the leaves extrapolate, as the horizontal arm's do),
+and a cart with an upright pendulum (unstable: 0.02-0.29 s; 0 of 50: the pendulum falls and spins in
+the data, and leaves near upright reach over 10 rad of the angle with their pairs at one end, so
+their models, fit over the whole leaf, leave residual boxes of 0.2-0.4 per step; reach-kd's table).
+Violations 0 / 1 and 0 / 0, certify 154 and 121 s.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
@@ -267,6 +277,32 @@ def tora(t, x, u, params):
 def lorenz96(t, x, u, params):
     """Lorenz-96 with four sites, the forcing as the input."""
     return (np.roll(x, -1, axis=-1) - np.roll(x, 2, axis=-1)) * np.roll(x, 1, axis=-1) - x + u[..., :1]
+
+
+def arm_hanging(t, x, u, params):
+    """The two-link arm under gravity near its hanging equilibrium (the first angle from straight
+    down), torques 5 x u."""
+    return _arm(x - np.array([np.pi / 2, 0.0, 0.0, 0.0]), 5 * u, 1.0, 9.81)
+
+
+def ship(t, x, u, params):
+    """Ship manoeuvring (scaled): surge and sway speeds, yaw rate; thrust and rudder."""
+    su, sv, r = x[..., 0], x[..., 1], x[..., 2]
+    thrust, rudder = u[..., 0], u[..., 1]
+    return np.stack([thrust - 0.5 * su * np.abs(su) + sv * r,
+                     -su * r - 0.8 * sv - 0.3 * sv * np.abs(sv) + 0.2 * su * rudder,
+                     -r + 0.5 * su * rudder - 0.1 * sv], axis=-1)
+
+
+def cartpole_up(t, x, u, params):
+    """Cart with an upright pendulum (unstable; angle 0 up), cart 1 kg, bob 0.1 kg, length 0.5 m,
+    force 5 x u, light damping."""
+    v, th, w = x[..., 1], x[..., 2], x[..., 3]
+    s, c = np.sin(th), np.cos(th)
+    force, den = 5 * u[..., 0] - 0.1 * v, 1 + 0.1 * s**2
+    acc = (force + 0.1 * 0.5 * w**2 * s - 0.1 * 9.81 * s * c) / den
+    alpha = (-force * c - 0.1 * 0.5 * w**2 * s * c + 1.1 * 9.81 * s) / (0.5 * den) - 0.05 * w
+    return np.stack([v, acc, w, alpha], axis=-1)
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -286,7 +322,11 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "cstr_k": ("0:1,300:400,250:350", "280:320"), "tank_cm": ("14:30,14:30,14:30,14:30", "0:10,0:10"),
        # added on 2026-12-21 (session 15) and run once, as they are (see the module docstring)
        "pmsm": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "chemostat": ("0.1:0.5,0.1:1,0:0.5", "0.1:0.6"),
-       "tora": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "lorenz96": ("-1:1,-1:1,-1:1,-1:1", "0:2")}
+       "tora": ("-1:1,-1:1,-1:1,-1:1", "-1:1"), "lorenz96": ("-1:1,-1:1,-1:1,-1:1", "0:2"),
+       # added on 2026-12-21 (session 15, later) and run once, as they are
+       "arm_hanging": ("-0.5:0.5,-0.5:0.5,-1:1,-1:1", "-1:1,-1:1"),
+       "ship": ("0.2:1,-0.3:0.3,-0.3:0.3", "0:1,-1:1"),
+       "cartpole_up": ("-0.5:0.5,-0.5:0.5,-0.3:0.3,-0.5:0.5", "-1:1")}
 MODULE = "kuq_unseen_systems"
 
 

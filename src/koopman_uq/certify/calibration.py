@@ -245,7 +245,8 @@ def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
     training box). Measured on the sound tube (50 tests of 2 s each, the Must-hold's radius and
     check; before -> after): the rotor oscillator 27 -> 46 under `simulate`'s wave and 24 -> 39 under a
     1 s-period wave, Moore-Greitzer 47 -> 49, the drone 48 -> 50 and 47 -> 49 (1 s), the unicycle 50 ->
-    50 (1 s), the quadruple tank 49 -> 48 (1 s), the horizontal two-link arm 30 -> 29."""
+    50 (1 s), the quadruple tank 49 -> 48 (1 s), the horizontal two-link arm 30 -> 29; through
+    `certify`, Bergman's tests under the 1 s wave 49 -> 41 (reach-kd's table says why)."""
     from koopman_uq.evaluation import heldout_trajectories
 
     mix = simulated_calibration(system, n_steps, seed=seed + 3, n_trajectories=n_trajectories, dt=dt,

@@ -85,7 +85,8 @@ def parse_method_options(items) -> dict[str, dict]:
 @click.option("--tube-trajectories", type=click.IntRange(min=0), default=4000,
               show_default=True,
               help="Where calibration is simulated: trajectories of the data's length (square waves and "
-                   "i.i.d. inputs) whose pairs join the reach-kd tube's leaf models (0: none).")
+                   "i.i.d. inputs), and half as many more under slow square waves, whose pairs join the "
+                   "reach-kd tube's leaf models (0: none).")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 def command(model_dir, data_path, methods, solver, calibration_path, calibration_source,
             calibration_trajectories, calibration_seed, max_steps, split_seed, noise_std, noise_bound,

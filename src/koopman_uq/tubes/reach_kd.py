@@ -479,6 +479,20 @@ all of them)
 the partition split on the training and mix pairs only   Bergman (1 s wave) 41 -> 43 (largest leaf
 (the slow waves' pairs join the leaf fits alone)          margin 0.72), rotor oscillator 46 -> 41:
                                                           not kept
+what ends a cart with an upright pendulum at once (0 of  its leaves near upright reach over 10 rad
+50 tests, r <= D/4 for 0.02-0.29 s; the pendulum falls   of the angle (a median cut would leave a
+and spins in the data)                                    side under min_train), their pairs at one
+                                                          end: fit over the whole leaf grown by the
+                                                          pool, their residual boxes are 0.2-0.4 per
+                                                          step (the data's largest step 0.26).
+                                                          Not built: cutting the empty part of such
+                                                          a leaf off as a leaf sharing its model
+                                                          (as the root extension's are); it changes
+                                                          most partitions (leaves whose training
+                                                          pairs span < 25% of them along some axis:
+                                                          6-37% of the leaves of drone, ship, rotor
+                                                          oscillator, Bergman), so it needs the
+                                                          whole rerun
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
