@@ -485,14 +485,15 @@ and spins in the data)                                    side under min_train),
                                                           end: fit over the whole leaf grown by the
                                                           pool, their residual boxes are 0.2-0.4 per
                                                           step (the data's largest step 0.26).
-                                                          Not built: cutting the empty part of such
-                                                          a leaf off as a leaf sharing its model
-                                                          (as the root extension's are); it changes
-                                                          most partitions (leaves whose training
-                                                          pairs span < 25% of them along some axis:
-                                                          6-37% of the leaves of drone, ship, rotor
-                                                          oscillator, Bergman), so it needs the
-                                                          whole rerun
+                                                          Tried: a model leaf's empty part (over
+                                                          half its width on one side) cut off as a
+                                                          leaf sharing its model, as the root
+                                                          extension's are: the cart-pole's median
+                                                          0.12 -> 0.17 s, still 0 of 50; the
+                                                          hanging arm the same (0, 0.28 s): not
+                                                          kept. Both move fast where their data
+                                                          are sparse; what would serve them is data
+                                                          there, not a finer cut
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
