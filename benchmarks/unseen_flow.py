@@ -54,7 +54,7 @@ followed: the slow square waves in `certify`'s tube data (`benchmarks/must_hold_
 
 Three more were added later that day and run once, as they are, with the slow waves in the tube data
 (load 1-2.7): a ship's manoeuvring model (3 states) kept r <= D/4 for 2.0 s on all 5 tests (50 of 50
-in must_hold_tests.py), violations 0 / 0, certify 2-3 min. Two fail at once: the two-link arm under
+in must_hold_tests.py), violations 0 / 0, certify 78 s. Two fail at once: the two-link arm under
 gravity near its hanging equilibrium with torques 5 x u (0.19-0.41 s; 0 of 50: under the square wave
 its truths swing beyond the data's box, where the leaves extrapolate, as the horizontal arm's do),
 and a cart with an upright pendulum (unstable: 0.02-0.29 s; 0 of 50: the pendulum falls and spins in
