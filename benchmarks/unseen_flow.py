@@ -56,10 +56,12 @@ Three more were added later that day and run once, as they are, with the slow wa
 (load 1-2.7): a ship's manoeuvring model (3 states) kept r <= D/4 for 2.0 s on all 5 tests (50 of 50
 in must_hold_tests.py), violations 0 / 0, certify 78 s. Two fail at once: the two-link arm under
 gravity near its hanging equilibrium with torques 5 x u (0.19-0.41 s; 0 of 50: under the square wave
-its truths swing beyond the data's box, where the leaves extrapolate, as the horizontal arm's do),
+its truths swing beyond the data's box, where the leaves extrapolate, as the horizontal arm's do: of
+200 such tests all leave it by over 10% of its range within 1 s, 67 by over 25%),
 and a cart with an upright pendulum (unstable: 0.02-0.29 s; 0 of 50: the pendulum falls and spins in
 the data, and leaves near upright reach over 10 rad of the angle with their pairs at one end, so
-their models, fit over the whole leaf, leave residual boxes of 0.2-0.4 per step; reach-kd's table).
+their models, fit over the whole leaf, leave residual boxes of 0.2-0.4 per step; reach-kd's table;
+its truths stay in the box: 58 of 200 leave it within 1 s, none by 10%).
 Violations 0 / 1 and 0 / 0, certify 154 and 121 s.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
