@@ -61,7 +61,9 @@ its truths swing beyond the data's box, where the leaves extrapolate, as the hor
 and a cart with an upright pendulum (unstable: 0.02-0.29 s; 0 of 50: the pendulum falls and spins in
 the data, and leaves near upright reach over 10 rad of the angle with their pairs at one end, so
 their models, fit over the whole leaf, leave residual boxes of 0.2-0.4 per step; reach-kd's table;
-its truths stay in the box: 58 of 200 leave it within 1 s, none by 10%).
+its truths stay in the box: 58 of 200 leave it within 1 s, none by 10%). On 14 of those 50 tests
+(the arm: 4) the EDMD prediction's own error exceeds D/4 before 1 s, where no sound radius can stay
+below it; the cart-pole's median error at 1 s is 4.6 (D/4 = 7.3).
 Violations 0 / 1 and 0 / 0, certify 154 and 121 s.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
