@@ -476,6 +476,9 @@ leave the root at 0.34-0.97 s)                           one input: the held-out
 the partition split on the slow waves' pairs thinned     Bergman (1 s wave) 41 -> 39 of 50, largest
 to one per cell of a 100^(n+m) grid (the models fit on   leaf margin 1.9e9 -> 1.4e7: not kept
 all of them)
+a quarter as many slow waves as the mix (0.5 kept)       Bergman (1 s wave) 41 -> 49, rotor
+                                                          oscillator 46 -> 39: not switched (one
+                                                          system each way; the rest not rerun)
 the partition split on the training and mix pairs only   Bergman (1 s wave) 41 -> 43 (largest leaf
 (the slow waves' pairs join the leaf fits alone)          margin 0.72), rotor oscillator 46 -> 41:
                                                           not kept
