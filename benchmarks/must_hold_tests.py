@@ -28,7 +28,8 @@ the others within one test. The four systems added this session (unseen_flow.py)
 oscillator 46 (27 with the mix alone) and 39, the motor 50 and 45, the chemostat 49 and 49, Lorenz-96
 50 and 48: all 25, 1220 of 1250 and 1155. Added after the rerun, under `simulate`'s wave: a ship
 50, the arm under gravity near its hanging equilibrium 0 (r <= D/4 for median 0.29 s), a cart with
-an upright pendulum 0 (median 0.12 s): unseen_flow.py's docstring says why.
+an upright pendulum 0 (median 0.12 s): unseen_flow.py's docstring says why. The chaotic two, rerun:
+the arm under gravity 0 and 0 (median 0.16 s), the acrobot 1 and 1 (0.52 and 0.68 s).
 
 Session 14: every folder recertified by `certify` with the slow-wave family
 calibrating the calibrated tubes and, every other one of its waves, raising reach-kd's margins where
