@@ -70,6 +70,8 @@ _SIGNALS = ("half square waves between the input box's corners (per input: perio
 # the square waves of the slow calibration family: period uniform in this range (s; see
 # `_with_input_families`)
 SLOW_PERIODS = (0.8, 2.4)
+_SLOW_SIGNALS = (f"square waves between the input box's corners (per input: period uniform in "
+                 f"{SLOW_PERIODS[0]:g}-{SLOW_PERIODS[1]:g} s, random phase)")
 _DATA_SIGNAL_TEXT = {
     "random": "the data's signal: i.i.d. uniform in the input box at every step",
     "square": "the data's signal: Korda's square wave between the input box's corners, switching every 0.3 s",
@@ -190,18 +192,14 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     the data's box (the unicycle: all 22 of 200, 10-25% of the range beyond it within 1 s). Among the
     margins' pairs instead (setting the base and the neighbours' margins too), half of this family cost
     the horizontal two-link arm's tests under simulate's wave 24 of 50 instead of 34.
-"""
-    from koopman_uq.evaluation import heldout_trajectories
-
+    """
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
     mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
                                 dt=dt, process_noise=process_noise)
     # every other one of the mix: half square waves, half i.i.d. (the mix's first half are the waves)
     own, theirs = cal.data.subset(np.arange(half)), mix.data.subset(np.arange(0, 2 * half, 2))
-    slow = heldout_trajectories(n_trajectories=cal.data.n_trajectories, n_steps=n_steps, seed=seed + 4,
-                                system=system, dt=dt, process_noise=process_noise, period_range=SLOW_PERIODS,
-                                square_share=1.0)
+    slow = _slow_waves(system, cal.data.n_trajectories, n_steps, seed + 4, dt, process_noise)
     margins = own._replace(x=np.concatenate([own.x, theirs.x]), u=np.concatenate([own.u, theirs.u]),
                            x_true=None)
     families = [cal.data, mix.data]
@@ -216,8 +214,7 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
             k: square.record[k] for k in ("inputs", "seed", "n_trajectories", "n_steps")}})
     families.append(slow)
     described.append({"family": len(families), "draw": "slow square waves", "seed": seed + 4,
-                      "inputs": (f"square waves between the input box's corners (per input: period uniform "
-                                 f"in {SLOW_PERIODS[0]:g}-{SLOW_PERIODS[1]:g} s, random phase)"),
+                      "inputs": _SLOW_SIGNALS,
                       "n_trajectories": slow.n_trajectories, "n_steps": slow.n_steps})
     # every other slow wave: what the sound tube's leaves they visit need (`koopman_uq.tubes.reach_kd`)
     excursions = slow.subset(np.arange(0, slow.n_trajectories, 2))
@@ -247,22 +244,27 @@ def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
     1 s-period wave, Moore-Greitzer 47 -> 49, the drone 48 -> 50 and 47 -> 49 (1 s), the unicycle 50 ->
     50 (1 s), the quadruple tank 49 -> 48 (1 s), the horizontal two-link arm 30 -> 29; through
     `certify`, Bergman's tests under the 1 s wave 49 -> 41 (reach-kd's table says why)."""
-    from koopman_uq.evaluation import heldout_trajectories
-
     mix = simulated_calibration(system, n_steps, seed=seed + 3, n_trajectories=n_trajectories, dt=dt,
                                 process_noise=process_noise)
     n_slow = int(round(TUBE_SLOW_SHARE * int(n_trajectories)))
     if n_slow == 0:
         return mix
-    slow = heldout_trajectories(n_trajectories=n_slow, n_steps=n_steps, seed=seed + 5, system=system, dt=dt,
-                                process_noise=process_noise, period_range=SLOW_PERIODS, square_share=1.0)
+    slow = _slow_waves(system, n_slow, n_steps, seed + 5, dt, process_noise)
     data = mix.data._replace(x=np.concatenate([mix.data.x, slow.x]), u=np.concatenate([mix.data.u, slow.u]),
                             x_true=None)
     record = dict(mix.record, n_trajectories=data.n_trajectories, n_slow=n_slow, slow_seed=seed + 5,
-                  inputs=(f"{mix.record['inputs']} ({int(n_trajectories)}); square waves between the input "
-                          f"box's corners (per input: period uniform in {SLOW_PERIODS[0]:g}-"
-                          f"{SLOW_PERIODS[1]:g} s, random phase) ({n_slow})"))
+                  inputs=f"{mix.record['inputs']} ({int(n_trajectories)}); {_SLOW_SIGNALS} ({n_slow})")
     return CalibrationData(data, record)
+
+
+def _slow_waves(system, n_trajectories: int, n_steps: int, seed: int, dt: float, process_noise):
+    """Trajectories under slow square waves (`_SLOW_SIGNALS`) from x0 uniform in the system's box: the
+    calibration's fourth family and part of the tube data."""
+    from koopman_uq.evaluation import heldout_trajectories
+
+    return heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,
+                                dt=dt, process_noise=process_noise, period_range=SLOW_PERIODS,
+                                square_share=1.0)
 
 
 def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int, n_trajectories: int,
