@@ -128,6 +128,29 @@ def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
         kd_partition(x, held, min_train=200, root_extension=-0.1)
 
 
+def test_leaves_inside_the_training_box_do_not_depend_on_the_extension():
+    """The extension changes only the leaves beyond the training box: inside it the same leaves (boxes
+    and model leaves) for every extension, though held-out states beyond it and a wider root would
+    change which coordinate is widest and which cuts keep enough held-out states."""
+    rng = np.random.default_rng(6)
+    x = rng.uniform(0, 1, size=(6000, 3)) ** 2  # dense near 0: leaves of many sizes
+    held = np.concatenate([rng.uniform(0, 1, size=(3000, 3)) ** 2,
+                           rng.uniform([-0.8, 0.0, 0.0], [0.0, 1.0, 1.6], size=(3000, 3))])
+    inner = []
+    for extension in (0.0, 0.1, 0.25, 0.5):
+        part = kd_partition(x, held, min_train=150, min_held=20, refine_held=40, root_extension=extension)
+        keep = ~part.beyond_of
+        order = np.lexsort(part.lo[keep].T)
+        inner.append((part.lo[keep][order], part.hi[keep][order], part.model_of[keep][order]))
+        if extension:
+            assert part.beyond_of.any() and part.root_lo[0] < x[:, 0].min()
+    for lo, hi, model in inner[1:]:
+        np.testing.assert_array_equal(lo, inner[0][0])
+        np.testing.assert_array_equal(np.minimum(hi, x.max(axis=0)), np.minimum(inner[0][1], x.max(axis=0)))
+        # the model leaves are numbered in the same order: the same grouping
+        assert np.array_equal(model, inner[0][2])
+
+
 def test_root_covers_a_given_box_within_the_extension_only():
     """``cover`` (the data's x0 box) joins the held-out states in what the root reaches to, by at most
     the extension; the parts beyond the training box are leaves of their own."""

@@ -482,8 +482,8 @@ def test_excursion_pairs_raise_only_the_margins_of_the_leaves_they_visit():
         KDReachTube(excursion_data=slow._replace(dt=0.01), **opts).fit(None, train, cal)
 
 
-def test_the_root_reaches_toward_the_excursions_within_a_quarter_of_the_range():
-    """root_extension "auto": 0.25 of the training range with excursion data, toward their states
+def test_the_root_reaches_toward_the_excursions_within_half_the_range():
+    """root_extension "auto": 0.5 of the training range with excursion data, toward their states
     (and the held-out ones) as far as they go; 0.1 without; a restored tube keeps the resolved value.
     (The data record no x0 box here: the root covers it too where they do.)"""
     train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
@@ -493,7 +493,7 @@ def test_the_root_reaches_toward_the_excursions_within_a_quarter_of_the_range():
     lo, hi = x.min(axis=0), x.max(axis=0)
     held = cal.pairs().x
     states = np.concatenate([slow.x.reshape(-1, 3), held])
-    for data, share in ((slow, 0.25), (None, 0.1)):
+    for data, share in ((slow, 0.5), (None, 0.1)):
         tube = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0, excursion_data=data).fit(
             None, train, cal)
         reach = states if data is not None else held

@@ -18,6 +18,9 @@ With ``root_extension`` the root reaches beyond the training states' box toward 
 the outer model leaves grow with it, and the parts of them beyond the training box are cut off as
 leaves of their own (one per coordinate on which the leaf reaches beyond: k + 1 leaves, not 2^k),
 sharing the model leaf's model: what the model does beyond its data does not decide the margin inside.
+The tree inside the training box is the same whatever the extension: the widths are relative to the
+training states' range, and only the held-out states inside the training box count toward
+``min_held`` there.
 """
 
 from __future__ import annotations
@@ -169,9 +172,14 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         reach = float(root_extension) * (root_hi - root_lo)
         root_lo = np.maximum(want_lo, root_lo - reach)
         root_hi = np.minimum(want_hi, root_hi + reach)
-    extent = np.where(root_hi > root_lo, root_hi - root_lo, 1.0)
+    # the tree inside the training box independent of the extension (module docstring; before, a 50%
+    # extension changed the rotor oscillator's inner leaves, their fits and margins: 46 -> 33 of 50
+    # tests; see reach-kd's table)
+    span = x_train.max(axis=0) - train_lo
+    extent = np.where(span > 0, span, 1.0)
     held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
-    need_held = int(min_held) if held.shape[0] else 0
+    in_train = np.all((held >= train_lo) & (held < train_above), axis=1)
+    need_held = int(min_held) if in_train.any() else 0
     leaves_lo, leaves_hi = [], []
     split_dim, split_value, left, right, model, beyond = [], [], [], [], [], []
 
@@ -250,8 +258,10 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""
         pts = x_train[ti]
 
+        inner = hi_idx[in_train[hi_idx]]
+
         def ok(d, s):
-            below, hb = pts[:, d] < s, held[hi_idx, d] < s
+            below, hb = pts[:, d] < s, held[inner, d] < s
             return (min(below.sum(), (~below).sum()) >= int(min_train)
                     and min(hb.sum(), (~hb).sum()) >= need_held)
         cut = split(pts, ok, lo, hi)

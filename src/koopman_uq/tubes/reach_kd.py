@@ -673,7 +673,7 @@ class KDReachTube(AbstractModelFreeTube):
         and the parts beyond the training box are leaves of their own with margins validated on the
         held-out pairs there, so a reach set near the data's edge is not ended at once, nor widened
         inside by what the model misses beyond it (0: the training box; without held-out data it is
-        the training box too). "auto": 0.25 with ``excursion_data`` (whose states it then reaches
+        the training box too). "auto": 0.5 with ``excursion_data`` (whose states it then reaches
         toward too), else 0.1 (the reproduction's setting, measured there; see the module docstring's
         table). A model leaf's fit region is its part inside the training box, grown by ``pool``.
     excursion_data : TrajectorySet or None
@@ -809,12 +809,12 @@ class KDReachTube(AbstractModelFreeTube):
         self._prepare()
 
     def _root_extension(self) -> float:
-        """``root_extension`` as resolved: "auto" is 0.25 with ``excursion_data``, else 0.1."""
+        """``root_extension`` as resolved: "auto" is 0.5 with ``excursion_data``, else 0.1."""
         value = self.root_extension
         if isinstance(value, str):
             if value != "auto":
                 raise ConfigError(f"root_extension must be a fraction >= 0 or 'auto', got {value!r}")
-            return 0.25 if self.excursion_data is not None else 0.1
+            return 0.5 if self.excursion_data is not None else 0.1
         return float(value)
 
     def _excursion_pairs(self, train):
