@@ -4,10 +4,12 @@ the calibrated path-wise tube (conformal-path) on 2-, 3-, 4- and 6-state systems
 Data budget, the same for every system: ``--trajectories`` (1000) x ``--steps`` (200) steps of 0.01 s
 from the system's x0 box under i.i.d. uniform inputs in its input box (200 000 pairs), split
 0.7/0.2/0.1 by trajectory; EDMD (default options) on the train split. ``certify`` as the CLI does
-without ``--calibration``: every tube method, the held-out trajectories simulated fresh
-(``--cal-trajectories`` x ``--cal-steps``, seed 2024), ``--tube-trajectories`` of ``--steps`` under the
-square-wave / i.i.d. mix (seed 2027) and half as many under slow square waves (seed 2029) for reach-kd's
-leaf fits, the validation split for W and r_max. Test: one
+without ``--calibration`` (`koopman_uq.certify.calibration.calibration_for`): every tube method, the
+held-out trajectories simulated fresh (``--cal-trajectories`` x ``--cal-steps``, seed 2024, with the
+CLI's further input families, its margin split and its slow-wave excursions), ``--tube-trajectories`` of
+``--steps`` under the square-wave / i.i.d. mix (seed 2027) and half as many under slow square waves
+(seed 2029) for reach-kd's leaf fits, the validation split for W and r_max. With
+``--tube-trajectories 0``: as `reproduce` certifies, on the fresh mix alone, no tube data. Test: one
 square wave (Korda & Mezic's, amplitude 1 on every input) of ``--test-steps`` from x0 = the centre of
 the x0 box shifted by a quarter of its width along (+, -, +, ...) (Van der Pol: the paper's x0).
 Held-out evaluation: ``--n-check`` fresh i.i.d.-input trajectories of ``--steps`` steps (seed 99) for the
@@ -27,7 +29,7 @@ import time
 
 import numpy as np
 
-from koopman_uq.certify.calibration import TUBE_TRAJECTORIES, simulated_calibration, simulated_tube_data
+from koopman_uq.certify.calibration import TUBE_TRAJECTORIES, calibration_for, simulated_calibration
 from koopman_uq.certify.certificate import certify
 from koopman_uq.data import TrajectorySet
 from koopman_uq.models.base import Rollout
@@ -67,14 +69,17 @@ def run(name: str, args) -> list[dict]:
     data = random_dataset(system, seed=0, n_trajectories=args.trajectories, n_steps=args.steps)
     train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
     model = EDMD().fit(train)
-    cal = simulated_calibration(system, args.cal_steps, n_trajectories=args.cal_trajectories).data
-    # the CLI's tube data: the data's length under the square-wave / i.i.d. mix (0: none, the old default)
-    tube_data = (simulated_tube_data(system, args.steps, n_trajectories=args.tube_trajectories).data
-                 if args.tube_trajectories else None)
+    if args.tube_trajectories:  # what `certify` draws: its calibration families, margin split,
+        # excursions (slow square waves) and tube data
+        cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, args.cal_steps, source="simulated",
+                              n_trajectories=args.cal_trajectories, n_tube_trajectories=args.tube_trajectories)
+        extra = dict(margin_calibration=cal.margins, tube_data=cal.tube_data, excursion_data=cal.excursions)
+    else:  # as `reproduce` fits it: fresh trajectories under the square-wave / i.i.d. mix alone
+        cal, extra = simulated_calibration(system, args.cal_steps, n_trajectories=args.cal_trajectories), {}
     t_setup = time.perf_counter() - t0
     t0 = time.perf_counter()
-    cert = certify(model, train, validation=val, calibration=cal, max_steps=max(args.test_steps, args.steps),
-                   tube_data=tube_data)
+    cert = certify(model, train, validation=val, calibration=cal.calibrated_on,
+                   max_steps=max(args.test_steps, args.steps), **extra)
     t_cert = time.perf_counter() - t0
     X = train.x.reshape(-1, train.n_states)
     quarter = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0))) / 4

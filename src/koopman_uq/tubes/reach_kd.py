@@ -497,6 +497,23 @@ and spins in the data)                                    side under min_train),
                                                           kept. Both move fast where their data
                                                           are sparse; what would serve them is data
                                                           there, not a finer cut
+what ends the rotary pendulum and ball and beam under     the truth leaving the root: every one of
+a 1 s-period wave (39 and 44 of 50)                       their 17 failed checks is a state beyond
+                                                          the training box by the 25% cap, 0.31-
+                                                          0.58 s into a wave held at a corner
+the root at 50% toward the excursions (as the tree       rotary pendulum 1 s 39 -> 50, ball and
+was built: widths relative to the root, the held-out     beam 44 -> 50, but the rotor oscillator
+states in the extension counting toward min_held)        46 -> 33 / 39 -> 30: its leaves inside
+                                                          the training box changed (median margin
+                                                          0.97 -> 1.67), not kept
+the tree inside the training box independent of the      simulate's / 1 s wave, 50 tests: root
+extension (widths relative to the training range, only  25% / 50% / 100%: rotor oscillator 44 / 39,
+held-out states inside it counting there), the root at   43 / 38, 43 / 38; rotary pendulum 50 / 39,
+25% / 50% / 100% toward the excursions                    50 / 50, -; ball and beam 50 / 44, 50 /
+                                                          50, -; Bergman 49 / 43, 49 / 43, 49 / 43;
+                                                          at 50%: horizontal arm 29 / 12 -> 30 /
+                                                          17, drone 50 / 49 (as before). Kept: 50%
+                                                          (root_extension "auto")
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
