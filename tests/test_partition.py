@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from koopman_uq.exceptions import ConfigError, DataError
-from koopman_uq.tubes.partition import KDPartition, kd_partition
+from koopman_uq.tubes.partition import BANDS, KDPartition, kd_partition
 
 
 def _cloud(seed=0, n=3):
@@ -131,7 +131,8 @@ def test_root_reaches_toward_the_held_out_states_by_at_most_the_extension():
 def test_leaves_inside_the_training_box_do_not_depend_on_the_extension():
     """The extension changes only the leaves beyond the training box: inside it the same leaves (boxes
     and model leaves) for every extension, though held-out states beyond it and a wider root would
-    change which coordinate is widest and which cuts keep enough held-out states."""
+    change which coordinate is widest and which cuts keep enough held-out states. Beyond it, the
+    leaves are cut at the bands."""
     rng = np.random.default_rng(6)
     x = rng.uniform(0, 1, size=(6000, 3)) ** 2  # dense near 0: leaves of many sizes
     held = np.concatenate([rng.uniform(0, 1, size=(3000, 3)) ** 2,
@@ -144,6 +145,10 @@ def test_leaves_inside_the_training_box_do_not_depend_on_the_extension():
         inner.append((part.lo[keep][order], part.hi[keep][order], part.model_of[keep][order]))
         if extension:
             assert part.beyond_of.any() and part.root_lo[0] < x[:, 0].min()
+        if extension > BANDS[0]:  # the extension is cut at the band: no leaf straddles it
+            cut = x[:, 0].min() - BANDS[0] * np.ptp(x[:, 0])
+            assert not np.any((part.lo[:, 0] < cut) & (part.hi[:, 0] > cut))
+            assert np.any(part.hi[:, 0] == cut) and part.root_lo[0] < cut
     for lo, hi, model in inner[1:]:
         np.testing.assert_array_equal(lo, inner[0][0])
         np.testing.assert_array_equal(np.minimum(hi, x.max(axis=0)), np.minimum(inner[0][1], x.max(axis=0)))

@@ -371,7 +371,7 @@ def test_a_leaf_beyond_the_training_box_has_a_margin_of_its_own():
     beyond = np.any((part.lo > x.max(axis=0)) | (part.hi <= x.min(axis=0)), axis=1)
     assert beyond.any() and not np.isin(part.locate(x), np.flatnonzero(beyond)).any()
     group = np.zeros(int(part.model_of.max()) + 1)
-    np.maximum.at(group, part.model_of, tube.leaf_margin_)
+    np.maximum.at(group, part.model_of[~beyond], tube.leaf_margin_[~beyond])  # its leaves inside
     assert np.all(tube.leaf_margin_[beyond] >= group[part.model_of[beyond]])
     # one held-out pair beyond, its input far outside the data: the leaf model misses it by far
     held_leaf = part.locate(cal.x[:, :-1].reshape(-1, 3)).reshape(cal.n_trajectories, -1)

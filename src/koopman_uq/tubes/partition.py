@@ -16,8 +16,8 @@ held-out states visit far from the training states does not widen the whole mode
 
 With ``root_extension`` the root reaches beyond the training states' box toward the held-out states;
 the outer model leaves grow with it, and the parts of them beyond the training box are cut off as
-leaves of their own (one per coordinate on which the leaf reaches beyond: k + 1 leaves, not 2^k),
-sharing the model leaf's model: what the model does beyond its data does not decide the margin inside.
+leaves of their own (one per coordinate on which the leaf reaches beyond: k + 1 leaves, not 2^k; each
+cut further in bands, `BANDS`, and refined on its held-out states), sharing the model leaf's model: what the model does beyond its data does not decide the margin inside.
 The tree inside the training box is the same whatever the extension: the widths are relative to the
 training states' range, and only the held-out states inside the training box count toward
 ``min_held`` there.
@@ -30,6 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from koopman_uq.exceptions import ConfigError, DataError
+
+# the root extension beyond the training box is cut at these fractions of the training range from it
+# (measured: at one band to 50%, the flexible joint's tests 50 -> 46 of 50 under a 1 s wave, the
+# margins near the box set by pairs far beyond it; see reach-kd's table)
+BANDS = (0.25,)
 
 
 @dataclass(frozen=True)
@@ -244,15 +249,31 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
             below = held[hi_idx, d] < s
             lhi, rlo = hi.copy(), lo.copy()
             lhi[d], rlo[d] = s, s
-            # the part beyond is one leaf (cut no further); the rest is peeled on the other coordinates
+            # the part beyond is cut in bands only (`beyond`); the rest is peeled on the other coordinates
             if s == train_lo[d]:
-                left[node] = refine(hi_idx[below], lo, lhi, m, out=True)
+                left[node] = beyond_bands(hi_idx[below], lo, lhi, m, d, -1)
                 right[node] = peel(hi_idx[~below], rlo, hi, m)
             else:
                 left[node] = peel(hi_idx[below], lo, lhi, m)
-                right[node] = refine(hi_idx[~below], rlo, hi, m, out=True)
+                right[node] = beyond_bands(hi_idx[~below], rlo, hi, m, d, +1)
             return node
         return refine(hi_idx, lo, hi, m)
+
+    def beyond_bands(hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray, m: int, d: int, side: int) -> int:
+        """Subtree of the part of model leaf ``m`` beyond the training box along ``d`` (below it: side
+        -1, above: +1), cut at `BANDS` x the training range from the box: the margins near the data are
+        not set by pairs far beyond it."""
+        for band in BANDS:
+            s = float(train_lo[d] - band * span[d] if side < 0 else train_above[d] + band * span[d])
+            if lo[d] < s < hi[d]:
+                node = node_of(d, s)
+                below = held[hi_idx, d] < s
+                lhi, rlo = hi.copy(), lo.copy()
+                lhi[d], rlo[d] = s, s
+                left[node] = beyond_bands(hi_idx[below], lo, lhi, m, d, side)
+                right[node] = beyond_bands(hi_idx[~below], rlo, hi, m, d, side)
+                return node
+        return refine(hi_idx, lo, hi, m, out=True)
 
     def build(ti: np.ndarray, hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
         """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""

@@ -1032,13 +1032,14 @@ class KDReachTube(AbstractModelFreeTube):
         # every leaf gets at least the base (measured without it for the judged leaves: 2-3x the check
         # violations, see the table)
         margin = np.maximum(base, safety * need)
-        # a leaf beyond extrapolates its model leaf's fit: at least the margin of the rest of that model
-        # leaf (what it had before the extension was cut off as a leaf of its own), and the base of the
-        # leaves beyond
+        # a leaf beyond extrapolates its model leaf's fit: at least the margin of that model leaf's
+        # leaves inside the training box (what it had before the extension was cut off as leaves of
+        # its own; not the other leaves beyond: the far bands would set the near ones), and the base
+        # of the leaves beyond
         if beyond.any():
             model_of = self.partition_.model_of
             group = np.zeros((int(model_of.max()) + 1, margin.shape[1]))
-            np.maximum.at(group, model_of, margin)
+            np.maximum.at(group, model_of[~beyond], margin[~beyond])
             margin[beyond] = np.maximum(np.maximum(margin[beyond], group[model_of[beyond]]),
                                         base_of(beyond))
         if not self.axis_margins_:
