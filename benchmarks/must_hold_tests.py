@@ -14,7 +14,20 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
-Measured 2026-12-21 (session 15: every folder recertified by `certify` with half as many slow square
+Measured 2026-12-21, session 16: every folder recertified by `certify` with the partition inside
+the training box independent of the root extension and the root reaching 50% toward the excursions
+(25% before; reach-kd's table), 50 tests each, load 2-3.8 (up to four streams). The 25 non-chaotic
+systems: under `simulate`'s wave 1220 of 1250 (1220 before), under the 1 s-period wave 1180 (1155).
+Under the 1 s wave: rotary pendulum 39 -> 50, ball and beam 44 -> 50 (their failed checks were all
+the truth leaving the 25% root), horizontal arm 12 -> 20, Bergman 41 -> 43, coupled Duffing 48 ->
+50, six others +1; flexible joint 50 -> 46 and Moore-Greitzer 50 -> 46 (their leaves inside changed
+with the partition: the flexible joint's pool="auto" now picks 0, whose largest validated box is
+0.43), Lorenz-96 and the rotor oscillator -1. Under `simulate`'s wave: horizontal arm 29 -> 32,
+chemostat +1, Moore-Greitzer 49 -> 47, rotor oscillator 46 -> 44. Rerun too: the hanging arm 0 and 0
+(median 0.29 / 0.24 s), the upright cart-pole 0 and 0 (median 0.08 s), the ship 50 and 50; the chaotic
+two not rerun.
+
+Session 15 ( every folder recertified by `certify` with half as many slow square
 waves as the mix joining the tube data the reach-kd leaf models are fit on, `simulated_tube_data`;
 50 tests each, load 2-2.6, the chaotic two not rerun). The 21 systems below: under `simulate`'s wave
 1025 of 1050 (1021 before), under the 1 s-period wave 974 (977). Under `simulate`'s wave: r > D/4

@@ -513,7 +513,28 @@ held-out states inside it counting there), the root at   43 / 38, 43 / 38; rotar
                                                           50, -; Bergman 49 / 43, 49 / 43, 49 / 43;
                                                           at 50%: horizontal arm 29 / 12 -> 30 /
                                                           17, drone 50 / 49 (as before). Kept: 50%
-                                                          (root_extension "auto")
+                                                          (root_extension "auto"); with the bands
+                                                          below, through certify on the 25 non-
+                                                          chaotic systems (must_hold_tests.py):
+                                                          1220 -> 1220 / 1155 -> 1180 of 1250
+and the extension's leaves cut in bands (at 25% of the   flexible joint 50 / 46 -> 50 / 46,
+range from the box: partition.BANDS; a leaf beyond       Moore-Greitzer 47 / 46 -> 47 / 46, rotor
+taking the margin of its model leaf's leaves inside      oscillator 43 / 38 -> 44 / 38, six others
+only): the flexible joint had fallen 50 -> 46 (1 s)      the same: kept for what it states (pairs
+                                                          far beyond do not set the margins near
+                                                          the box), not for a measured gain. The
+                                                          flexible joint's 4 come from its leaves
+                                                          inside: pool="auto" now picks 0 (mean
+                                                          validated box 7.3e-4, the largest 0.43;
+                                                          0.5 before, largest 0.009)
+pool 0.5 instead of "auto" (flexible joint, rotor         flexible joint 50 / 46 -> 49 / 50, rotor
+oscillator)                                               oscillator 44 / 38 -> 44 / 38: not
+                                                          switched (one system, one test net)
+the root at least 10% beyond the training box on every   Bergman (1 s wave, sound part) 43 -> 44,
+side, where no held-out state goes too (in memory)       Moore-Greitzer 46 -> 47: the reach set
+                                                          leaves the root on a side the truth never
+                                                          nears; not kept (a test each, leaves no
+                                                          held-out pair validates)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
