@@ -17,10 +17,10 @@ held-out states visit far from the training states does not widen the whole mode
 With ``root_extension`` the root reaches beyond the training states' box toward the held-out states;
 the outer model leaves grow with it, and the parts of them beyond the training box are cut off as
 leaves of their own (one per coordinate on which the leaf reaches beyond: k + 1 leaves, not 2^k; each
-cut further in bands, `BANDS`, and refined on its held-out states), sharing the model leaf's model: what the model does beyond its data does not decide the margin inside.
-The tree inside the training box is the same whatever the extension: the widths are relative to the
-training states' range, and only the held-out states inside the training box count toward
-``min_held`` there.
+cut further in bands, `BANDS`, and refined on its held-out states), sharing the model leaf's model:
+what the model does beyond its data does not decide the margin inside. The tree inside the training
+box is the same whatever the extension: the widths are relative to the training states' range, and
+only the held-out states inside the training box count toward ``min_held`` there.
 """
 
 from __future__ import annotations
