@@ -31,9 +31,10 @@ import numpy as np
 
 from koopman_uq.exceptions import ConfigError, DataError
 
-# the root extension beyond the training box is cut at these fractions of the training range from it
-# (measured: at one band to 50%, the flexible joint's tests 50 -> 46 of 50 under a 1 s wave, the
-# margins near the box set by pairs far beyond it; see reach-kd's table)
+# the root extension beyond the training box is cut at these fractions of the training range from it,
+# so that the pairs far beyond it do not set the margins near it (with the root at 50%, on 22 systems:
+# the horizontal arm, whose truths go beyond the box, 47 -> 52 of 100 tests, 20 others the same; see
+# reach-kd's table)
 BANDS = (0.25,)
 
 
@@ -249,7 +250,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
             below = held[hi_idx, d] < s
             lhi, rlo = hi.copy(), lo.copy()
             lhi[d], rlo[d] = s, s
-            # the part beyond is cut in bands only (`beyond`); the rest is peeled on the other coordinates
+            # the part beyond is cut in bands only (`beyond_bands`); the rest is peeled on the others
             if s == train_lo[d]:
                 left[node] = beyond_bands(hi_idx[below], lo, lhi, m, d, -1)
                 right[node] = peel(hi_idx[~below], rlo, hi, m)
@@ -278,8 +279,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     def build(ti: np.ndarray, hi_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
         """Node index (>= 0) or -1 - leaf index of the subtree over the box [lo, hi)."""
         pts = x_train[ti]
-
-        inner = hi_idx[in_train[hi_idx]]
+        inner = hi_idx[in_train[hi_idx]]  # the held-out states inside the training box
 
         def ok(d, s):
             below, hb = pts[:, d] < s, held[inner, d] < s

@@ -517,16 +517,16 @@ held-out states inside it counting there), the root at   43 / 38, 43 / 38; rotar
                                                           below, through certify on the 25 non-
                                                           chaotic systems (must_hold_tests.py):
                                                           1220 -> 1220 / 1155 -> 1180 of 1250
-and the extension's leaves cut in bands (at 25% of the   flexible joint 50 / 46 -> 50 / 46,
-range from the box: partition.BANDS; a leaf beyond       Moore-Greitzer 47 / 46 -> 47 / 46, rotor
-taking the margin of its model leaf's leaves inside      oscillator 43 / 38 -> 44 / 38, six others
-only): the flexible joint had fallen 50 -> 46 (1 s)      the same: kept for what it states (pairs
-                                                          far beyond do not set the margins near
-                                                          the box), not for a measured gain. The
-                                                          flexible joint's 4 come from its leaves
-                                                          inside: pool="auto" now picks 0 (mean
-                                                          validated box 7.3e-4, the largest 0.43;
-                                                          0.5 before, largest 0.009)
+and the extension's leaves cut in bands (at 25% of the   horizontal arm 30 / 17 -> 32 / 20 (its
+range from the box: partition.BANDS; a leaf beyond       truths go beyond the box), rotor
+taking the margin of its model leaf's leaves inside      oscillator 43 / 38 -> 44 / 38, the other
+only): the flexible joint had fallen 50 -> 46 (1 s)      20 of 22 the same (kept). The flexible
+                                                          joint's 4 (and Moore-Greitzer's) are
+                                                          not the extension's: its leaves inside
+                                                          changed with the partition, and
+                                                          pool="auto" now picks 0 (mean validated
+                                                          box 7.3e-4 but the largest 0.43; 0.5
+                                                          before, the largest 0.009)
 pool 0.5 instead of "auto" (flexible joint, rotor         flexible joint 50 / 46 -> 49 / 50, rotor
 oscillator)                                               oscillator 44 / 38 -> 44 / 38: not
                                                           switched (one system, one test net)
