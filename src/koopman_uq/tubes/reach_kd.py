@@ -521,12 +521,15 @@ and the extension's leaves cut in bands (at 25% of the   horizontal arm 30 / 17 
 range from the box: partition.BANDS; a leaf beyond       truths go beyond the box), rotor
 taking the margin of its model leaf's leaves inside      oscillator 43 / 38 -> 44 / 38, the other
 only): the flexible joint had fallen 50 -> 46 (1 s)      20 of 22 the same (kept). The flexible
-                                                          joint's 4 (and Moore-Greitzer's) are
-                                                          not the extension's: its leaves inside
-                                                          changed with the partition, and
-                                                          pool="auto" now picks 0 (mean validated
-                                                          box 7.3e-4 but the largest 0.43; 0.5
-                                                          before, the largest 0.009)
+                                                          joint's 4 are not the extension's: its
+                                                          leaves inside changed with the
+                                                          partition, and pool="auto" now picks 0
+                                                          (mean validated box 7.3e-4 but the
+                                                          largest 0.43; 0.5 before, the largest
+                                                          0.009). Moore-Greitzer's 4: two failed
+                                                          checks in leaves inside, two reach sets
+                                                          leaving the root on a side no held-out
+                                                          state reaches (the row after next)
 pool 0.5 instead of "auto" (flexible joint, rotor         flexible joint 50 / 46 -> 49 / 50, rotor
 oscillator)                                               oscillator 44 / 38 -> 44 / 38: not
                                                           switched (one system, one test net)
