@@ -25,7 +25,7 @@ with the partition: the flexible joint's pool="auto" now picks 0, whose largest 
 0.43), Lorenz-96 and the rotor oscillator -1. Under `simulate`'s wave: horizontal arm 29 -> 32,
 chemostat +1, Moore-Greitzer 49 -> 47, rotor oscillator 46 -> 44. Rerun too: the hanging arm 0 and 0
 (median 0.29 / 0.24 s), the upright cart-pole 0 and 0 (median 0.08 s), the ship 50 and 50; the chaotic
-two not rerun.
+two: the arm under gravity 0 and 0 (median 0.18 s), the acrobot 3 and 2.
 
 Session 15 ( every folder recertified by `certify` with half as many slow square
 waves as the mix joining the tube data the reach-kd leaf models are fit on, `simulated_tube_data`;
