@@ -29,6 +29,20 @@ def test_split_by_trajectory_is_a_seeded_partition():
     np.testing.assert_array_equal(parts[1].x, again[1].x)
 
 
+def test_joined_sets_follow_one_another_and_keep_x_true_only_where_both_have_it():
+    a, b = _data(nt=4, seed=1), _data(nt=3, seed=2)
+    ab = a.joined(b)
+    np.testing.assert_array_equal(ab.x, np.concatenate([a.x, b.x]))
+    np.testing.assert_array_equal(ab.u, np.concatenate([a.u, b.u]))
+    assert ab.x_true is None and ab.dt == a.dt and ab.state_names == a.state_names
+    clean_a, clean_b = a._replace(x_true=a.x + 1), b._replace(x_true=b.x + 1)
+    np.testing.assert_array_equal(clean_a.joined(clean_b).x_true, np.concatenate([a.x, b.x]) + 1)
+    assert clean_a.joined(b).x_true is None
+    for other in (_data(nt=3, T=4), _data(nt=3, n=3), b._replace(dt=0.02)):
+        with pytest.raises(DimensionError, match="cannot join"):
+            a.joined(other)
+
+
 def test_npz_round_trip(tmp_path):
     d = _data()
     d.save(tmp_path / "d.npz")

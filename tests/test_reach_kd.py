@@ -373,6 +373,13 @@ def test_a_leaf_beyond_the_training_box_has_a_margin_of_its_own():
     group = np.zeros(int(part.model_of.max()) + 1)
     np.maximum.at(group, part.model_of[~beyond], tube.leaf_margin_[~beyond])  # its leaves inside
     assert np.all(tube.leaf_margin_[beyond] >= group[part.model_of[beyond]])
+    # and not the other leaves beyond of its model leaf: their margins are their own (were they
+    # raised to each other's, all of a model leaf's leaves beyond would have one margin)
+    high = np.full(len(group), -np.inf)
+    np.maximum.at(high, part.model_of[beyond], tube.leaf_margin_[beyond])
+    low = np.full(len(group), np.inf)
+    np.minimum.at(low, part.model_of[beyond], tube.leaf_margin_[beyond])
+    assert np.any(high > low)
     # one held-out pair beyond, its input far outside the data: the leaf model misses it by far
     held_leaf = part.locate(cal.x[:, :-1].reshape(-1, 3)).reshape(cal.n_trajectories, -1)
     i, k = np.argwhere(np.isin(held_leaf, np.flatnonzero(beyond)))[0]

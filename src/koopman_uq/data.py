@@ -192,6 +192,18 @@ class TrajectorySet:
         return self._replace(x=self.x[idx], u=self.u[idx],
                              x_true=None if self.x_true is None else self.x_true[idx])
 
+    def joined(self, other: TrajectorySet) -> TrajectorySet:
+        """These trajectories followed by those of ``other`` (the same dt, dimensions and length), with
+        this set's names, noise and provenance; ``x_true`` where both have it."""
+        if (other.dt, other.n_states, other.n_inputs, other.n_steps) != (self.dt, self.n_states,
+                                                                        self.n_inputs, self.n_steps):
+            raise DimensionError(f"cannot join trajectories of dt={other.dt:g}, n={other.n_states}, "
+                                 f"m={other.n_inputs}, T={other.n_steps} to dt={self.dt:g}, "
+                                 f"n={self.n_states}, m={self.n_inputs}, T={self.n_steps}")
+        both = self.x_true is not None and other.x_true is not None
+        return self._replace(x=np.concatenate([self.x, other.x]), u=np.concatenate([self.u, other.u]),
+                             x_true=np.concatenate([self.x_true, other.x_true]) if both else None)
+
     def _replace(self, **changes) -> TrajectorySet:
         """A copy with some fields changed (the rest, noise and provenance included, carried over)."""
         fields = {"x": self.x, "u": self.u, "dt": self.dt, "state_names": self.state_names,

@@ -200,8 +200,7 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     # every other one of the mix: half square waves, half i.i.d. (the mix's first half are the waves)
     own, theirs = cal.data.subset(np.arange(half)), mix.data.subset(np.arange(0, 2 * half, 2))
     slow = _slow_waves(system, cal.data.n_trajectories, n_steps, seed + 4, dt, process_noise)
-    margins = own._replace(x=np.concatenate([own.x, theirs.x]), u=np.concatenate([own.u, theirs.u]),
-                           x_true=None)
+    margins = own.joined(theirs)
     families = [cal.data, mix.data]
     described = [{"family": 1, "draw": "the data's signal (above)",
                   "n_trajectories": cal.data.n_trajectories},
@@ -250,8 +249,7 @@ def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
     if n_slow == 0:
         return mix
     slow = _slow_waves(system, n_slow, n_steps, seed + 5, dt, process_noise)
-    data = mix.data._replace(x=np.concatenate([mix.data.x, slow.x]), u=np.concatenate([mix.data.u, slow.u]),
-                            x_true=None)
+    data = mix.data.joined(slow)
     record = dict(mix.record, n_trajectories=data.n_trajectories, n_slow=n_slow, slow_seed=seed + 5,
                   inputs=f"{mix.record['inputs']} ({int(n_trajectories)}); {_SLOW_SIGNALS} ({n_slow})")
     return CalibrationData(data, record)

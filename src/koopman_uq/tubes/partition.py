@@ -167,7 +167,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     n = x_train.shape[1]
     held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
     root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
-    train_lo, train_above = root_lo.copy(), np.nextafter(root_hi, np.inf)
+    train_lo, train_above, span = root_lo.copy(), np.nextafter(root_hi, np.inf), root_hi - root_lo
     if float(root_extension) > 0:
         want_lo, want_hi = root_lo.copy(), root_hi.copy()
         if held.shape[0]:
@@ -175,13 +175,12 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         if cover is not None:
             c_lo, c_hi = (np.asarray(b, dtype=float).reshape(n) for b in cover)
             want_lo, want_hi = np.minimum(want_lo, c_lo), np.maximum(want_hi, c_hi)
-        reach = float(root_extension) * (root_hi - root_lo)
+        reach = float(root_extension) * span
         root_lo = np.maximum(want_lo, root_lo - reach)
         root_hi = np.minimum(want_hi, root_hi + reach)
     # the tree inside the training box independent of the extension (module docstring; before, a 50%
     # extension changed the rotor oscillator's inner leaves, their fits and margins: 46 -> 33 of 50
     # tests; see reach-kd's table)
-    span = x_train.max(axis=0) - train_lo
     extent = np.where(span > 0, span, 1.0)
     held = held[np.all((held >= root_lo) & (held <= root_hi), axis=1)]
     in_train = np.all((held >= train_lo) & (held < train_above), axis=1)
