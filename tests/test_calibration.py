@@ -279,7 +279,7 @@ def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path)
     assert held["conformal-step"]["n_trajectories"] == 41 and held["conformal-step"]["role"] == "calibrated"
     assert held["reach-kd"]["role"] == "margins validated" and held["reach-kd"]["n_trajectories"] == 40
     tube = cert.methods["reach-kd"]
-    assert "excursion pairs" in tube.margin_source_ and tube.root_extension_ == 0.5
+    assert "excursion pairs" in tube.margin_source_ and tube.root_extension_ == 1.0
     checks = [tube.check_assumption(None, slow.x[i], slow.u[i]) for i in range(0, slow.n_trajectories, 2)]
     assert sum(c.n_violations for c in checks) == 0  # every excursion pair inside the root is held
 

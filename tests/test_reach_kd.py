@@ -391,6 +391,37 @@ def test_a_leaf_beyond_the_training_box_has_a_margin_of_its_own():
     assert changed[held_leaf[i, k]] and not changed[~beyond].any()
 
 
+def test_the_leaves_beyond_take_the_base_of_their_band():
+    """Beyond the training box a leaf takes at least the base of the leaves beyond in its band
+    (partition.BANDS), and of the nearer bands: the held-out pairs far beyond, where the models
+    extrapolate worst, do not set the base near the box, and a farther band never gets less."""
+    from koopman_uq.tubes.partition import BANDS
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    # held-out slow waves: held-out pairs far beyond the box
+    held = cal.joined(heldout_trajectories(100, 60, 7, SYSTEM, 0.02, period_range=(1.2, 2.4),
+                                           square_share=1.0))
+    tube = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0, root_extension=1.0).fit(
+        None, train, held)
+    part, x = tube.partition_, train.pairs().x
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    gap = np.maximum(np.max((lo - part.hi) / (hi - lo), axis=1), np.max((part.lo - hi) / (hi - lo), axis=1))
+    band = np.searchsorted(np.array(BANDS), gap + 1e-12, side="right")
+    beyond = part.beyond_of
+    assert np.array_equal(band[~beyond], np.zeros((~beyond).sum())) and len(set(band[beyond])) >= 2
+    need, count = tube._leaf_needs(held.pairs())
+    seen = count > 0
+
+    def base(kind):  # the base as the docstring says it (few judged leaves here: those seen)
+        return max(tube.min_margin, tube.safety * np.quantile(need[seen & kind, 0], 0.9))
+
+    bases = [base(beyond & (band == b)) for b in sorted(set(band[beyond]))]
+    assert bases[-1] > base(beyond)  # the far band needs more than all the leaves beyond together
+    for b, floor in enumerate(np.maximum.accumulate(bases)):
+        assert tube.leaf_margin_[beyond & (band == b)].min() >= floor * (1 - 1e-12)
+
+
 def test_a_thinned_leaf_fit_still_boxes_every_training_residual(monkeypatch):
     """With at most a few pairs per feature in a leaf model's fit, the model changes, but its
     residual box is still taken over every training pair of the leaf: none lies outside it."""
@@ -489,8 +520,8 @@ def test_excursion_pairs_raise_only_the_margins_of_the_leaves_they_visit():
         KDReachTube(excursion_data=slow._replace(dt=0.01), **opts).fit(None, train, cal)
 
 
-def test_the_root_reaches_toward_the_excursions_within_half_the_range():
-    """root_extension "auto": 0.5 of the training range with excursion data, toward their states
+def test_the_root_reaches_toward_the_excursions_within_the_range():
+    """root_extension "auto": 1.0 x the training range with excursion data, toward their states
     (and the held-out ones) as far as they go; 0.1 without; a restored tube keeps the resolved value.
     (The data record no x0 box here: the root covers it too where they do.)"""
     train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
@@ -500,7 +531,7 @@ def test_the_root_reaches_toward_the_excursions_within_half_the_range():
     lo, hi = x.min(axis=0), x.max(axis=0)
     held = cal.pairs().x
     states = np.concatenate([slow.x.reshape(-1, 3), held])
-    for data, share in ((slow, 0.5), (None, 0.1)):
+    for data, share in ((slow, 1.0), (None, 0.1)):
         tube = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0, excursion_data=data).fit(
             None, train, cal)
         reach = states if data is not None else held

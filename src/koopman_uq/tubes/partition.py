@@ -32,10 +32,9 @@ import numpy as np
 from koopman_uq.exceptions import ConfigError, DataError
 
 # the root extension beyond the training box is cut at these fractions of the training range from it,
-# so that the pairs far beyond it do not set the margins near it (with the root at 50%, on 22 systems:
-# the horizontal arm, whose truths go beyond the box, 47 -> 52 of 100 tests, 20 others the same; see
-# reach-kd's table)
-BANDS = (0.25,)
+# so that the pairs far beyond it set neither the margins nor the base near it (reach-kd takes a base
+# per band; with the root at 100%, on 25 systems: see reach-kd's table)
+BANDS = (0.05, 0.25, 0.5)
 
 
 @dataclass(frozen=True)

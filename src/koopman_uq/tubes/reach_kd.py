@@ -47,10 +47,12 @@ its neighbours' (``smooth``: the quantile of the neighbours taken), times ``safe
 base: ``safety`` x the 90th percentile of the own needs of the leaves with ``reliable`` held-out
 pairs or more. The leaves beyond the training states' box (the root extension, cut off from the
 outer model leaves) are a population of their own: they neither smooth nor set the margins inside;
-each gets at least the largest margin of its model leaf's other leaves and the base of the leaves
-beyond. Excursions (``excursion_data``: `certify` passes slow square waves, which drive the system
-where the data seldom go) raise every leaf they visit to ``safety`` x what their pairs there need;
-they set neither the base nor the neighbours' margins. ``pool="auto"`` fits the leaf models both on
+each gets at least the largest margin of its model leaf's leaves inside and the base of the leaves
+beyond in its band and the nearer bands (`koopman_uq.tubes.partition.BANDS`: a model extrapolates
+worse the further it goes, and the pairs far beyond would set the base near the box). Excursions
+(``excursion_data``: `certify` passes slow square waves, which drive the system where the data
+seldom go) raise every leaf they visit to ``safety`` x what their pairs there need; they set neither
+the base nor the neighbours' margins. ``pool="auto"`` fits the leaf models both on
 their own leaves and grown by half a leaf (a model leaf's part inside the training box), and keeps
 the one whose validated boxes, averaged over the held-out pairs, are smaller.
 
@@ -568,7 +570,7 @@ from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
 from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_fit
 from koopman_uq.tubes.base import SOUND, AbstractModelFreeTube, TubeRadius
-from koopman_uq.tubes.partition import KDPartition, kd_partition
+from koopman_uq.tubes.partition import BANDS, KDPartition, kd_partition
 from koopman_uq.tubes.reach import features
 
 logger = logging.getLogger(__name__)
@@ -714,7 +716,7 @@ class KDReachTube(AbstractModelFreeTube):
         and the parts beyond the training box are leaves of their own with margins validated on the
         held-out pairs there, so a reach set near the data's edge is not ended at once, nor widened
         inside by what the model misses beyond it (0: the training box; without held-out data it is
-        the training box too). "auto": 0.5 with ``excursion_data`` (whose states it then reaches
+        the training box too). "auto": 1.0 with ``excursion_data`` (whose states it then reaches
         toward too), else 0.1 (the reproduction's setting, measured there; see the module docstring's
         table). A model leaf's fit region is its part inside the training box, grown by ``pool``.
     excursion_data : TrajectorySet or None
@@ -850,12 +852,12 @@ class KDReachTube(AbstractModelFreeTube):
         self._prepare()
 
     def _root_extension(self) -> float:
-        """``root_extension`` as resolved: "auto" is 0.5 with ``excursion_data``, else 0.1."""
+        """``root_extension`` as resolved: "auto" is 1.0 with ``excursion_data``, else 0.1."""
         value = self.root_extension
         if isinstance(value, str):
             if value != "auto":
                 raise ConfigError(f"root_extension must be a fraction >= 0 or 'auto', got {value!r}")
-            return 0.5 if self.excursion_data is not None else 0.1
+            return 1.0 if self.excursion_data is not None else 0.1
         return float(value)
 
     def _excursion_pairs(self, train):
@@ -1064,11 +1066,28 @@ class KDReachTube(AbstractModelFreeTube):
             model_of = self.partition_.model_of
             group = np.zeros((int(model_of.max()) + 1, margin.shape[1]))
             np.maximum.at(group, model_of[~beyond], margin[~beyond])
-            margin[beyond] = np.maximum(np.maximum(margin[beyond], group[model_of[beyond]]),
-                                        base_of(beyond))
+            margin[beyond] = np.maximum(margin[beyond], group[model_of[beyond]])
+            # the base per band, and at least the nearer bands' (the further, the worse a model
+            # extrapolates; a band no held-out pair reaches takes the nearer ones')
+            band, outward = self._band_of(), np.zeros(margin.shape[1])
+            for b in np.unique(band[beyond]):
+                kind = beyond & (band == b)
+                outward = np.maximum(outward, base_of(kind))
+                margin[kind] = np.maximum(margin[kind], outward)
         if not self.axis_margins_:
             margin = margin[:, 0]
         return float(base.min()), margin, float(need.max()), int(count.sum())
+
+    def _band_of(self) -> np.ndarray:
+        """Per leaf, the band of the root extension it lies in (`koopman_uq.tubes.partition.BANDS`:
+        0 touches the training box, b lies at least ``BANDS[b - 1]`` x the training range beyond it);
+        0 for the leaves inside."""
+        part = self.partition_
+        inner = ~part.beyond_of
+        t_lo, t_hi = part.lo[inner].min(axis=0), part.hi[inner].max(axis=0)  # they tile the training box
+        span = np.maximum(t_hi - t_lo, 1e-300)
+        gap = np.maximum(np.max((t_lo - part.hi) / span, axis=1), np.max((part.lo - t_hi) / span, axis=1))
+        return np.searchsorted(np.asarray(BANDS), gap * (1 + 1e-9), side="right")
 
     def _leaf_needs(self, pairs, by_leaf=None):
         """Per leaf the smallest margin that holds the residuals of ``pairs`` in it, ``(L, n)`` with
