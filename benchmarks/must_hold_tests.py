@@ -14,6 +14,20 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-21, session 17: every folder recertified by `certify` with the leaves beyond the
+training box taking the base of their band (5%, 25%, 50% of its range from it) and the root reaching
+100% toward the excursions, 25 / 25 / 20 tests under `simulate`'s / the 1 s / a 2 s-period wave
+(``--period 2.0``), load 2-5. The 25 non-chaotic systems: 615 / 587 / 414 of 625 / 625 / 500. The 22
+of them that fail any, recertified by the code before (the same data, models and tests): 532 / 511 /
+333 -> 540 / 512 / 349; the rotary pendulum under the 2 s wave 7 -> 20 of 20 (its failed checks were
+all the truth leaving the 50% root), ball and beam 18 -> 20, the rotor oscillator 21 / 19 / 12 -> 25 /
+21 / 13, the horizontal arm 14 / 8 / 5 -> 18 / 9 / 5; the drone 1 s 24 -> 23, 2 s 15 -> 16, the
+unicycle 1 s 25 -> 24, Lotka-Volterra 2 s 18 -> 17; 15 the same. The ship 25 / 25 / 15, the hanging
+arm 0 / 0 / 0. What the 2 s wave still fails (86 of 500): 44 failed checks (before this change most
+lay in leaves beyond the box: residuals just past a margin validated on held-out pairs elsewhere); 23
+radii above D/4 before 1 s (the horizontal arm 14, the rotor oscillator 6); 19 calibrated shares
+below 0.95 (Bergman and Lorenz-96 5 each; not diagnosed).
+
 Measured 2026-12-21, session 16: every folder recertified by `certify` with the partition inside
 the training box independent of the root extension and the root reaching 50% toward the excursions
 (25% before; reach-kd's table), 50 tests each, load 2-3.8 (up to four streams). The 25 non-chaotic

@@ -33,7 +33,7 @@ from koopman_uq.exceptions import ConfigError, DataError
 
 # the root extension beyond the training box is cut at these fractions of the training range from it,
 # so that the pairs far beyond it set neither the margins nor the base near it (reach-kd takes a base
-# per band; with the root at 100%, on 25 systems: see reach-kd's table)
+# per band; with the root at 100%, through certify on 27 systems: see reach-kd's table)
 BANDS = (0.05, 0.25, 0.5)
 
 

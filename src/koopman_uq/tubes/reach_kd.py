@@ -540,6 +540,28 @@ side, where no held-out state goes too (in memory)       Moore-Greitzer 46 -> 47
                                                           leaves the root on a side the truth never
                                                           nears; not kept (a test each, leaves no
                                                           held-out pair validates)
+the base per band beyond the box (partition.BANDS: 5%,    through certify (unseen_flow.py), the
+25% and 50% of the range from it; a band at least the     same data, models and tests, 25 / 25 / 20
+nearer bands' base; one base over every leaf beyond       tests under simulate's / 1 s / 2 s wave
+before) and the root at 100% toward the excursions        (must_hold_tests.py), on the 22 systems
+(50% before)                                              that fail any: 532 / 511 / 333 ->
+                                                          540 / 512 / 349; rotary pendulum 2 s 7 ->
+                                                          20 (its failed checks all the truth
+                                                          leaving the 50% root), ball and beam 2 s
+                                                          18 -> 20, rotor oscillator 21 / 19 / 12
+                                                          -> 25 / 21 / 13, horizontal arm 14 / 8 /
+                                                          5 -> 18 / 9 / 5 (its radius passes D/4
+                                                          first), drone 1 s -1 / 2 s +1, unicycle
+                                                          1 s -1, Lotka 2 s -1, 15 others the same
+                                                          (four more fail none now, the hanging arm
+                                                          all, as before). reproduce: 8 of 8 models
+                                                          7.00 s, 0 of 35000 check violations, as
+                                                          before; certify of the horizontal arm 68
+                                                          -> 78 s (quiet). Kept. The 2 s wave's
+                                                          failures left: 44 failed checks (before,
+                                                          mostly in leaves beyond, residuals just
+                                                          past their validated margin), 23 radii
+                                                          above D/4, 19 calibrated shares (of 500)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
