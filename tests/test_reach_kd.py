@@ -409,6 +409,7 @@ def test_the_leaves_beyond_take_the_base_of_their_band():
     gap = np.maximum(np.max((lo - part.hi) / (hi - lo), axis=1), np.max((part.lo - hi) / (hi - lo), axis=1))
     band = np.searchsorted(np.array(BANDS), gap + 1e-12, side="right")
     beyond = part.beyond_of
+    assert np.array_equal(part.band_of, band)
     assert np.array_equal(band[~beyond], np.zeros((~beyond).sum())) and len(set(band[beyond])) >= 2
     need, count = tube._leaf_needs(held.pairs())
     seen = count > 0

@@ -66,6 +66,16 @@ class KDPartition:
         return np.zeros(self.n_leaves, dtype=bool) if self.beyond is None else self.beyond
 
     @property
+    def band_of(self) -> np.ndarray:
+        """``(L,)`` the band of the root extension every leaf lies in: 0 inside the training states'
+        box or touching it, b at least ``BANDS[b - 1]`` x the training range beyond it."""
+        inner = ~self.beyond_of
+        lo, hi = self.lo[inner].min(axis=0), self.hi[inner].max(axis=0)  # they tile the training box
+        span = np.maximum(hi - lo, 1e-300)
+        gap = np.maximum(np.max((lo - self.hi) / span, axis=1), np.max((self.lo - hi) / span, axis=1))
+        return np.searchsorted(np.asarray(BANDS), gap * (1 + 1e-9), side="right")
+
+    @property
     def n_leaves(self) -> int:
         return self.lo.shape[0]
 

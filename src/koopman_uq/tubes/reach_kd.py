@@ -592,7 +592,7 @@ from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
 from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_fit
 from koopman_uq.tubes.base import SOUND, AbstractModelFreeTube, TubeRadius
-from koopman_uq.tubes.partition import BANDS, KDPartition, kd_partition
+from koopman_uq.tubes.partition import KDPartition, kd_partition
 from koopman_uq.tubes.reach import features
 
 logger = logging.getLogger(__name__)
@@ -1091,7 +1091,7 @@ class KDReachTube(AbstractModelFreeTube):
             margin[beyond] = np.maximum(margin[beyond], group[model_of[beyond]])
             # the base per band, and at least the nearer bands' (the further, the worse a model
             # extrapolates; a band no held-out pair reaches takes the nearer ones')
-            band, outward = self._band_of(), np.zeros(margin.shape[1])
+            band, outward = self.partition_.band_of, np.zeros(margin.shape[1])
             for b in np.unique(band[beyond]):
                 kind = beyond & (band == b)
                 outward = np.maximum(outward, base_of(kind))
@@ -1099,17 +1099,6 @@ class KDReachTube(AbstractModelFreeTube):
         if not self.axis_margins_:
             margin = margin[:, 0]
         return float(base.min()), margin, float(need.max()), int(count.sum())
-
-    def _band_of(self) -> np.ndarray:
-        """Per leaf, the band of the root extension it lies in (`koopman_uq.tubes.partition.BANDS`:
-        0 touches the training box, b lies at least ``BANDS[b - 1]`` x the training range beyond it);
-        0 for the leaves inside."""
-        part = self.partition_
-        inner = ~part.beyond_of
-        t_lo, t_hi = part.lo[inner].min(axis=0), part.hi[inner].max(axis=0)  # they tile the training box
-        span = np.maximum(t_hi - t_lo, 1e-300)
-        gap = np.maximum(np.max((t_lo - part.hi) / span, axis=1), np.max((part.lo - t_hi) / span, axis=1))
-        return np.searchsorted(np.asarray(BANDS), gap * (1 + 1e-9), side="right")
 
     def _leaf_needs(self, pairs, by_leaf=None):
         """Per leaf the smallest margin that holds the residuals of ``pairs`` in it, ``(L, n)`` with
