@@ -413,8 +413,10 @@ def test_the_leaves_beyond_take_the_base_of_their_band():
     assert np.array_equal(band[~beyond], np.zeros((~beyond).sum())) and len(set(band[beyond])) >= 2
     need, count = tube._leaf_needs(held.pairs())
     seen = count > 0
+    # too few judged leaves in any band here, so the base is taken over the leaves seen
+    assert all(((count >= tube.reliable) & beyond & (band == b)).sum() < 10 for b in set(band[beyond]))
 
-    def base(kind):  # the base as the docstring says it (few judged leaves here: those seen)
+    def base(kind):  # the base as the docstring says it
         return max(tube.min_margin, tube.safety * np.quantile(need[seen & kind, 0], 0.9))
 
     bases = [base(beyond & (band == b)) for b in sorted(set(band[beyond]))]

@@ -1083,7 +1083,7 @@ class KDReachTube(AbstractModelFreeTube):
         # a leaf beyond extrapolates its model leaf's fit: at least the margin of that model leaf's
         # leaves inside the training box (what it had before the extension was cut off as leaves of
         # its own; not the other leaves beyond: the far bands would set the near ones), and the base
-        # of the leaves beyond
+        # of its band (below)
         if beyond.any():
             model_of = self.partition_.model_of
             group = np.zeros((int(model_of.max()) + 1, margin.shape[1]))
