@@ -4,7 +4,7 @@ from _tube_fixtures import linear_state_model
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError, DataError
-from koopman_uq.tubes.conformal import ConformalPathTube, ConformalStepTube, conformal_rank
+from koopman_uq.tubes.conformal import ConformalPathTube, ConformalStepTube, _leaky_sum, conformal_rank
 
 
 def _walks(rng, nt, T, drift):
@@ -287,3 +287,13 @@ def test_calibration_families_must_agree_in_dimension():
         ConformalStepTube().fit(model, None, (a, b))
     with pytest.raises(DataError, match="non-empty tuple"):
         ConformalPathTube().fit(model, None, ())
+
+
+@pytest.mark.parametrize("memory", [0.0, 0.5, 0.95])
+def test_the_distance_features_leaky_sum_is_the_one_pole_filter_to_the_bit(memory):
+    from scipy.signal import lfilter
+
+    d = np.random.default_rng(3).exponential(size=(40, 300))
+    want = np.concatenate([np.zeros((40, 1)), lfilter([1.0], [1.0, -memory], d, axis=-1)], axis=-1)
+    assert np.array_equal(_leaky_sum(d, memory), want)
+    assert np.array_equal(_leaky_sum(d[0], memory), want[0])  # one trajectory: (T,) -> (T+1,)

@@ -55,6 +55,19 @@ def test_box_queries_match_brute_force():
         assert np.array_equal(part.overlapping(lo[k], hi[k]), l2[k2 == k])
 
 
+def test_touching_leaves_match_brute_force_with_the_extension_and_refinement():
+    """Leaves meet along the cuts (closed boxes): the tree's descent finds exactly the pairs the
+    all-pairs test does, beyond the training box and among refined leaves too."""
+    x, held = _cloud(5)
+    part = kd_partition(x, held * 1.3, min_train=60, min_held=20, refine_held=30, root_extension=0.25)
+    assert part.beyond_of.any() and part.n_leaves > part.model_of.max() + 1
+    i, j = part.touching()
+    meet = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
+    i2, j2 = np.nonzero(meet)
+    assert np.array_equal(i, i2) and np.array_equal(j, j2)
+    assert np.all(meet[np.arange(part.n_leaves), np.arange(part.n_leaves)])
+
+
 def test_round_trip_and_bad_input():
     x, held = _cloud(4, n=2)
     part = kd_partition(x, held, 50, 10)

@@ -10,7 +10,7 @@ from koopman_uq.systems import FunctionSystem
 from koopman_uq.systems.base import simulate
 from koopman_uq.systems.datasets import random_dataset
 from koopman_uq.systems.signals import square_wave
-from koopman_uq.tubes.reach_kd import KDReachTube, _frame_bound, _quadratic_range
+from koopman_uq.tubes.reach_kd import KDReachTube, _frame_bound, _grouped_quantile, _quadratic_range
 
 
 def _f(t, x, u, params):
@@ -216,6 +216,19 @@ def _corners_and_uniform(rng, shape, n_samples):
     """``n_samples`` points of ``[-1, 1]^shape``: every third a corner (the extremes of the bounds)."""
     xi = rng.uniform(-1, 1, size=(n_samples, *shape))
     return np.where((np.arange(n_samples) % 3 == 0)[(...,) + (None,) * len(shape)], np.sign(xi), xi)
+
+
+@pytest.mark.parametrize("q", [0.0, 0.25, 0.5, 0.9, 1.0])
+def test_grouped_quantile_is_numpys_per_group_to_the_bit(q):
+    """The neighbour smoothing's quantile, all groups at once: per group what np.quantile gives (ties,
+    single values, a group of none -> 0)."""
+    rng = np.random.default_rng(int(q * 100))
+    group = rng.integers(0, 40, size=900)
+    group = group[group != 7]  # group 7 has no value
+    values = np.round(rng.exponential(size=group.size), 1)  # many ties
+    got = _grouped_quantile(group, values, q, 41)
+    want = np.array([np.quantile(values[group == g], q) if np.any(group == g) else 0.0 for g in range(41)])
+    assert np.array_equal(got, want) and got[7] == 0.0 and got[40] == 0.0
 
 
 def test_quadratic_range_holds_every_sampled_value():

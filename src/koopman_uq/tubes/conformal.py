@@ -77,7 +77,6 @@ import math
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
-from scipy.signal import lfilter
 from scipy.spatial import cKDTree
 
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
@@ -627,9 +626,7 @@ class ConformalPathTube(_ConformalBase):
 
     def _log_feature(self, d: np.ndarray) -> np.ndarray:
         """``phi_k = log(eps + sum_{j<k} memory^(k-1-j) d_j)``, d ``(B, T)`` -> ``(B, T+1)``."""
-        acc = lfilter([1.0], [1.0, -float(self.memory)], d, axis=-1)
-        acc = np.concatenate([np.zeros(d.shape[:-1] + (1,)), acc], axis=-1)
-        return np.log(np.maximum(acc, 0.0) + self.eps_)
+        return np.log(np.maximum(_leaky_sum(d, float(self.memory)), 0.0) + self.eps_)
 
     def _relative_scale(self, phi: np.ndarray) -> np.ndarray:
         """``p_k`` for phi ``(B, K)`` with K <= T_cal+1."""
@@ -826,3 +823,13 @@ def _log_slope(e: np.ndarray, phi_centred: np.ndarray) -> float:
     le = le - le.mean(axis=0)
     den = float(np.sum(phi_centred ** 2))
     return float(np.sum(phi_centred * le) / den) if den > 0 else 0.0
+
+
+def _leaky_sum(d: np.ndarray, memory: float) -> np.ndarray:
+    """``a_k = sum_{j<k} memory^(k-1-j) d_j`` along the last axis, d ``(..., T)`` -> ``(..., T+1)``
+    (``a_0 = 0``): scipy.signal.lfilter's one-pole filter to the bit, by its recursion
+    ``a_{k+1} = d_k + memory a_k``; importing scipy.signal for it took 0.6 s of a 4 s `predict`."""
+    acc = np.zeros(d.shape[:-1] + (d.shape[-1] + 1,))
+    for k in range(d.shape[-1]):
+        acc[..., k + 1] = d[..., k] + memory * acc[..., k]
+    return acc

@@ -136,6 +136,12 @@ class KDPartition:
         order = np.lexsort((ls, ks))
         return ks[order], ls[order]
 
+    def touching(self) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs ``(i, j)``, sorted by i, of the leaves whose closed boxes meet (every leaf meets
+        itself): `overlapping_many` of the leaves' own boxes, O(pairs x depth) where the dense
+        all-pairs test is O(L^2 n) time and memory."""
+        return self.overlapping_many(self.lo, self.hi)
+
     def arrays(self) -> dict[str, np.ndarray]:
         return {"lo": self.lo, "hi": self.hi, "split_dim": self.split_dim.astype(float),
                 "split_value": self.split_value, "left": self.left.astype(float),

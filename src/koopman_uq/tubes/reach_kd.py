@@ -562,6 +562,14 @@ before) and the root at 100% toward the excursions        (must_hold_tests.py), 
                                                           mostly in leaves beyond, residuals just
                                                           past their validated margin), 23 radii
                                                           above D/4, 19 calibrated shares (of 500)
+the neighbours' smoothing by the partition's tree         the same margins to the bit; certify of a
+(`KDPartition.touching`, one sort for all leaves)         4-state ball and beam 112 -> 76 s, peak
+instead of an (L, L, n) overlap test and a                memory 2.64 -> 1.62 GB (11 652 leaves;
+nanquantile per axis; the leaves' maps at each            benchmarks/margin_smoothing.py: 134x,
+step only for the leaves the pieces meet                  72x less memory); predict 3.7 -> 2.3 s
+                                                          (the horizontal arm; with conformal's
+                                                          filter without scipy.signal), the same
+                                                          radii
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -1056,12 +1064,11 @@ class KDReachTube(AbstractModelFreeTube):
         beyond = self.partition_.beyond_of
         q = float(self.smooth)
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
-            part = self.partition_
-            near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
-            near &= seen[None] & (beyond[:, None] | ~beyond[None])
-            for i in range(need.shape[1]):  # per axis: (L, L) at a time
-                around = np.nanquantile(np.where(near, need[None, :, i], np.nan), q, axis=1)
-                need[:, i] = np.maximum(need[:, i], np.nan_to_num(around))
+            i, j = self.partition_.touching()
+            keep = seen[j] & (beyond[i] | ~beyond[j])
+            i, j = i[keep], j[keep]
+            around = np.stack([_grouped_quantile(i, need[j, a], q, L) for a in range(need.shape[1])], axis=1)
+            need = np.maximum(need, around)
         safety, floor = float(self.safety), float(self.min_margin)
         judged = count >= int(self.reliable)
 
@@ -1152,9 +1159,12 @@ class KDReachTube(AbstractModelFreeTube):
             self.quad_u_ = np.stack([_quadratic_forms(coef[:, :, k], n) for k in range(m)], axis=-1)
         self._fp = None
 
-    def _quad_at(self, u_k: np.ndarray) -> np.ndarray | None:
-        """The leaves' quadratic forms ``(L, n, n, n)`` at the input ``u_k (m,)`` (None: affine models)."""
-        return self.quad_ if self.quad_u_ is None else self.quad_ + self.quad_u_ @ u_k
+    def _quad_at(self, u_k: np.ndarray, leaves: np.ndarray) -> np.ndarray | None:
+        """The quadratic forms ``(len(leaves), n, n, n)`` of the leaves ``leaves`` at the input ``u_k
+        (m,)`` (None: affine models)."""
+        if self.quad_ is None:
+            return None
+        return self.quad_[leaves] if self.quad_u_ is None else self.quad_[leaves] + self.quad_u_[leaves] @ u_k
 
     def _check(self):
         if not hasattr(self, "theta_"):
@@ -1244,17 +1254,20 @@ class KDReachTube(AbstractModelFreeTube):
         ki, li = pairs
         K = c.shape[0]
         starts = np.searchsorted(ki, np.arange(K))  # every piece lies in the root: it meets a leaf
-        M_all, v_all = _affine(self.theta_[:, :self._n_linear], u_k, n, self.n_inputs_, self.x_degree,
-                               self.u_degree)
         ref = part.locate(c)
         ref = np.where(ref >= 0, ref, li[starts])  # a centre outside the root by rounding
+        # the leaves' maps at u_k, only of the leaves met (a few of the L): M (., n, n), v (., n), H
+        met = np.unique(np.concatenate([li, ref]))
+        M_met, v_met = _affine(self.theta_[met, :self._n_linear], u_k, n, self.n_inputs_, self.x_degree,
+                               self.u_degree)
+        H_met = self._quad_at(u_k, met)  # (., n, n, n) or None
+        at_li, at_ref = np.searchsorted(met, li), np.searchsorted(met, ref)
         Q = self.frame_[ref]  # (K, n, n)
         QpT = np.swapaxes(Q, 1, 2)[ki]
-        H = self._quad_at(u_k)  # (L, n, n, n) or None
         # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t (expanded at the box's middle)
         # and over the zonotope (expanded at its centre), per pair; the tighter of the two is kept
-        dM, dv = M_all[li] - M_all[ref][ki], v_all[li] - v_all[ref][ki]
-        dH = None if H is None else H[li] - H[ref][ki]
+        dM, dv = M_met[at_li] - M_met[at_ref][ki], v_met[at_li] - v_met[at_ref][ki]
+        dH = None if H_met is None else H_met[at_li] - H_met[at_ref][ki]
         b_lo, b_hi = np.maximum(lo[ki], part.lo[li]), np.minimum(hi[ki], part.hi[li])
         r = np.abs(G).sum(axis=2)
         box_mid, box_half = _frame_bound(QpT, dM, dv, dH, (b_lo + b_hi) / 2, None, (b_hi - b_lo) / 2)
@@ -1268,9 +1281,10 @@ class KDReachTube(AbstractModelFreeTube):
         QT = np.swapaxes(Q, 1, 2)
         # f_ref on the piece: f_ref(c) + J_ref(c) G xi exactly, plus (quadratic models) the remainder
         # (G xi)^T H (G xi), bounded in the frame Q and added to the box
-        c_new, J = _value_jacobian(M_all[ref], v_all[ref], None if H is None else H[ref], c)
-        if H is not None:
-            Hq = _rotate(QT, H[ref])
+        H_ref = None if H_met is None else H_met[at_ref]
+        c_new, J = _value_jacobian(M_met[at_ref], v_met[at_ref], H_ref, c)
+        if H_ref is not None:
+            Hq = _rotate(QT, H_ref)
             S = np.matmul(np.matmul(np.swapaxes(G, 1, 2)[:, None], Hq), G[:, None])  # (K, n, p, p)
             q_lo, q_hi = _quadratic_range(S)
             qb_lo, qb_hi = _quadratic_range(Hq * r[:, None, :, None] * r[:, None, None, :])
@@ -1411,6 +1425,23 @@ def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_d
         v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
         o += m
     return M, v
+
+
+def _grouped_quantile(group: np.ndarray, values: np.ndarray, q: float, n_groups: int) -> np.ndarray:
+    """Per group ``g < n_groups`` the q-quantile of ``values[group == g]`` (0 where a group has none):
+    numpy's default ("linear") quantile, to the bit, of each group's values at once."""
+    order = np.lexsort((values, group))
+    v, count = values[order], np.bincount(group, minlength=n_groups)
+    start = np.cumsum(count) - count
+    out = np.zeros(n_groups)
+    has = count > 0
+    virtual = (count[has] - 1) * q
+    prev = np.floor(virtual).astype(np.int64)
+    a = v[start[has] + prev]
+    b = v[start[has] + np.minimum(prev + 1, count[has] - 1)]
+    t, diff = virtual - prev, b - a
+    out[has] = np.where(t >= 0.5, b - diff * (1 - t), a + diff * t)
+    return out
 
 
 def _quadratic_forms(theta_q: np.ndarray, n: int) -> np.ndarray:
