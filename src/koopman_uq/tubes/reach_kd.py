@@ -562,6 +562,19 @@ before) and the root at 100% toward the excursions        (must_hold_tests.py), 
                                                           mostly in leaves beyond, residuals just
                                                           past their validated margin), 23 radii
                                                           above D/4, 19 calibrated shares (of 500)
+each model leaf its own (pool, ridge): of the four        in memory, 25 tests under simulate's / a
+fits, the one whose validated boxes are smallest          1 s wave (sound part): horizontal arm 18 /
+on its leaves (inside the training box); or that          9 -> 23 / 13, but Lorenz-96 25 / 23 -> 22
+only where it is over 2x / 4x smaller than the            / 16, DC motor 25 / 25 -> 23 / 17, the
+global choice's                                           drone 25 -> 24, fresh check failures (200
+                                                          mix trajectories) reactor 0 -> 11, CSTR in
+                                                          kelvin 0 -> 8, Bergman 3 -> 10; 4x: the
+                                                          arm 22 / 11, Lorenz-96 23 / 20, reactor
+                                                          0 -> 8: choosing per leaf on the held-out
+                                                          pairs that validate it overfits them; not
+                                                          kept (the upright cart-pole 0 of 25
+                                                          either way: its leaf near upright spans 5
+                                                          rad of the angle at either pool)
 the neighbours' smoothing by the partition's tree         the same margins to the bit; certify of a
 (`KDPartition.touching`, one sort for all leaves)         4-state ball and beam 112 -> 76 s, peak
 instead of an (L, L, n) overlap test and a                memory 2.64 -> 1.62 GB (11 652 leaves;
