@@ -130,6 +130,37 @@ def test_state_round_trip_gives_the_same_radius(fitted):
     assert meta["pool_value"] in (0.0, 0.5)
 
 
+def test_a_model_leaf_takes_the_larger_pool_where_its_validated_boxes_are_smaller():
+    """pool "auto": the pool chosen for all (the smaller validated boxes on average) is raised per model
+    leaf to the larger pool where that fit's widened boxes are smaller on its leaves inside the
+    training box, never lowered: its model, residual box and margins, each as fitted and validated
+    with that pool fixed. Fails with one pool for every leaf (two model leaves switch here)."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, root_extension=0.1)
+    auto = KDReachTube(**opts).fit(None, train, cal)
+    assert (auto.pool_, auto.ridge_) == (0.0, 0.0)  # the premise: a larger pool to switch to
+    fixed = [KDReachTube(pool=q, ridge=0.0, **opts).fit(None, train, cal) for q in (0.0, 0.5)]
+    part = auto.partition_
+    assert all(np.array_equal(tube.partition_.lo, part.lo) for tube in fixed)  # the same leaves
+    model_of, inside = part.model_of, ~part.beyond_of
+
+    def size(tube):  # per model leaf: the mean 2-norm of the widened boxes of its leaves inside
+        per_leaf = np.linalg.norm(tube._widened(), axis=1)
+        return np.array([per_leaf[(model_of == c) & inside].mean() for c in range(model_of.max() + 1)])
+
+    small, large = size(fixed[0]), size(fixed[1])
+    switched = large < small
+    assert 0 < switched.sum() < switched.size
+    for c in range(model_of.max() + 1):
+        leaves, best = np.flatnonzero(model_of == c), fixed[int(switched[c])]
+        for key in ("theta_", "half_", "leaf_margin_", "frame_", "offset_"):
+            assert np.array_equal(getattr(auto, key)[leaves], getattr(best, key)[leaves]), (c, key)
+    np.testing.assert_allclose(size(auto), np.minimum(small, large), rtol=1e-12)
+    assert f"{switched.sum()} of {switched.size} model leaves at pool 0.5" in auto.margin_source_
+    assert auto.margin_ == min(t.margin_ for t in fixed)
+
+
 def test_margins_are_validated_on_the_held_out_pairs(fitted):
     tube, _, cal = fitted
     assert tube.margin_source_.startswith("auto")

@@ -54,7 +54,8 @@ worse the further it goes, and the pairs far beyond would set the base near the 
 seldom go) raise every leaf they visit to ``safety`` x what their pairs there need; they set neither
 the base nor the neighbours' margins. ``pool="auto"`` fits the leaf models both on
 their own leaves and grown by half a leaf (a model leaf's part inside the training box), and keeps
-the one whose validated boxes, averaged over the held-out pairs, are smaller.
+the one whose validated boxes, averaged over the held-out pairs, are smaller; where that is its own
+leaf, a model leaf whose validated boxes are smaller grown takes that fit (model, box and margins).
 
 Measured while building it (EDMD seed 0 on the paper's data unless said; 2 shared cores; horizon =
 radius <= 1 on the paper's test). "val" = the validation split held out (200 trajectories x 200
@@ -575,6 +576,18 @@ global choice's                                           drone 25 -> 24, fresh 
                                                           kept (the upright cart-pole 0 of 25
                                                           either way: its leaf near upright spans 5
                                                           rad of the angle at either pool)
+a model leaf at the larger pool (0.5) where its           in memory, the 13 of 26 systems whose pool
+validated boxes are smaller with it than with the         is 0 (the rest cannot change), 25 tests
+pool chosen for all (0), its model, residual box          under simulate's / a 1 s wave (sound
+and margins as fitted with that pool; never the           part): horizontal arm 18 / 9 -> 23 / 13,
+smaller pool (the row before)                             Moore-Greitzer 23 / 23 -> 23 / 24,
+                                                          flexible joint 25 / 23 -> 25 / 24, rotor
+                                                          oscillator 25 / 21 -> 25 / 22, nine the
+                                                          same (the hanging arm 0, median 0.29 ->
+                                                          0.34 s); fresh check failures on 200 mix
+                                                          trajectories the same (the arm 16 / 16,
+                                                          chemostat 51 / 51, coupled Duffing 13 /
+                                                          13). Kept
 the neighbours' smoothing by the partition's tree         the same margins to the bit; certify of a
 (`KDPartition.touching`, one sort for all leaves)         4-state ball and beam 112 -> 76 s, peak
 instead of an (L, L, n) overlap test and a                memory 2.64 -> 1.62 GB (11 652 leaves;
@@ -712,7 +725,8 @@ class KDReachTube(AbstractModelFreeTube):
         Quantile of the neighbours' needed margins a leaf's margin is raised to (0: none, 1: max).
     pool : float or "auto"
         Leaf models and residual boxes from the leaf grown by this fraction of its width on every
-        side; "auto": 0 or 0.5, whichever gives the smaller validated boxes on the held-out data.
+        side; "auto": 0 or 0.5, whichever gives the smaller validated boxes on the held-out data, and
+        where that is 0, 0.5 for the model leaves whose validated boxes are smaller with it.
     x_degree, u_degree : int
         Features of the leaf model (`koopman_uq.tubes.reach.features`).
     x_quadratic : bool
@@ -873,7 +887,7 @@ class KDReachTube(AbstractModelFreeTube):
         # the held-out pairs' leaves and features: the same for every (pool, ridge) tried
         held_by_leaf = None if held is None else self._by_leaf(held.x, held.u)
         excursions_by_leaf = None if excursions is None else self._by_leaf(excursions.x, excursions.u)
-        best = None
+        tried = []
         for q in pools:
             # the leaf pairs, normalised features and their map to the raw ones, once per pool
             for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges), strict=True):
@@ -885,14 +899,49 @@ class KDReachTube(AbstractModelFreeTube):
                 # the average size of the validated residual boxes the held-out pairs meet: what every
                 # step adds to the reach set
                 score = self._box_size(held) if held is not None else 0.0
-                if best is None or score < best[0]:
-                    best = (score, dict(self.__dict__))
-        self.__dict__.update(best[1])
-        if len(pools) * len(ridges) > 1:
+                tried.append((score, dict(self.__dict__)))
+        best = min(range(len(tried)), key=lambda i: tried[i][0])
+        self.__dict__.update(tried[best][1])
+        if len(tried) > 1:
             self.margin_source_ += (f"; pool {self.pool_:g} (of {list(pools)}), ridge {self.ridge_:g} (of "
                                     f"{list(ridges)}): the smaller validated residual boxes on the "
                                     "held-out pairs")
+            # per model leaf the larger pool where it validates smaller boxes (never the smaller pool:
+            # chosen per leaf on the held-out pairs that validate it, that lost elsewhere; the table)
+            wider = [state for _, state in tried
+                     if state["pool_"] > self.pool_ and state["ridge_"] == self.ridge_]
+            if held is not None and wider:
+                self._widen_pools(wider)
         self._prepare()
+
+    def _widen_pools(self, wider) -> None:
+        """A model leaf takes the fit of a larger pool (``wider``: fitted states with the chosen ridge)
+        where its validated boxes there are smaller on its leaves (their mean 2-norm, over its leaves
+        inside the training box where it has any): model, residual box and margins together."""
+        part = self.partition_
+        model_of, inside = part.model_of, ~part.beyond_of
+        Lm = int(model_of.max()) + 1
+        has_inside = np.bincount(model_of[inside], minlength=Lm) > 0
+        use = inside | ~has_inside[model_of]
+
+        def size(state):
+            m = state["leaf_margin_"]
+            per_leaf = np.linalg.norm(state["half_"] * (1.0 + 2.0 * m.reshape(m.shape[0], -1)), axis=1)
+            total = np.bincount(model_of[use], weights=per_leaf[use], minlength=Lm)
+            return total / np.maximum(np.bincount(model_of[use], minlength=Lm), 1)
+
+        states = [dict(self.__dict__), *wider]
+        sizes = np.array([size(state) for state in states])
+        own = np.argmin(sizes, axis=0)  # per model leaf; ties keep the chosen pool
+        choice = own[model_of]
+        for key in ("theta_", "offset_", "frame_", "half_", "leaf_margin_"):
+            stacked = np.stack([state[key] for state in states])
+            setattr(self, key, stacked[choice, np.arange(choice.size)])
+        self.needed_margin_ = float(max(states[i]["needed_margin_"] for i in np.unique(own)))
+        self.margin_ = float(min(states[i]["margin_"] for i in np.unique(own)))
+        moved = [f"{int((own == i).sum())} of {Lm} model leaves at pool {states[i]['pool_']:g}"
+                 for i in range(1, len(states))]
+        self.margin_source_ += f"; {', '.join(moved)} (their validated boxes smaller there)"
 
     def _root_extension(self) -> float:
         """``root_extension`` as resolved: "auto" is 1.0 with ``excursion_data``, else 0.1."""
