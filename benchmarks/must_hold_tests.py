@@ -14,6 +14,17 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-21, session 18: reach-kd with pool "auto" raised to 0.5 per model leaf where that
+validates smaller boxes than the pool 0 chosen for all (only the 13 of 26 systems whose pool is 0 can
+change). The four that changed in memory, recertified by `certify` on the same data, 25 / 25 / 20
+tests under `simulate`'s / the 1 s / the 2 s wave, load 2-4: the horizontal arm 18 / 9 / 5 -> 23 / 13 /
+7, the rotor oscillator 25 / 21 / 13 -> 25 / 22 / 14, Moore-Greitzer 23 / 23 / 18 -> 23 / 24 / 18, the
+flexible joint 25 / 23 / 18 -> 25 / 24 / 18 (91 / 76 / 54 -> 96 / 83 / 57); the fresh checks of
+unseen_flow.py the same (0 / 0, 0 / 0, 7 / 1, 0 / 2 failed steps). The other nine with pool 0 kept
+their counts under the first two waves in memory, and the other 13 systems cannot change: with the
+session-17 figures, the 25 non-chaotic systems now pass 620 / 594 of 625 / 625 (the 2 s wave not
+rerun on the nine).
+
 Measured 2026-12-21, session 17: every folder recertified by `certify` with the leaves beyond the
 training box taking the base of their band (5%, 25%, 50% of its range from it) and the root reaching
 100% toward the excursions, 25 / 25 / 20 tests under `simulate`'s / the 1 s / a 2 s-period wave

@@ -587,7 +587,12 @@ smaller pool (the row before)                             Moore-Greitzer 23 / 23
                                                           0.34 s); fresh check failures on 200 mix
                                                           trajectories the same (the arm 16 / 16,
                                                           chemostat 51 / 51, coupled Duffing 13 /
-                                                          13). Kept
+                                                          13). Through certify, 25 / 25 / 20 tests
+                                                          under simulate's / 1 s / 2 s wave: the arm
+                                                          18 / 9 / 5 -> 23 / 13 / 7, the four that
+                                                          changed 91 / 76 / 54 -> 96 / 83 / 57,
+                                                          unseen_flow.py's fresh checks the same.
+                                                          Kept
 the neighbours' smoothing by the partition's tree         the same margins to the bit; certify of a
 (`KDPartition.touching`, one sort for all leaves)         4-state ball and beam 112 -> 76 s, peak
 instead of an (L, L, n) overlap test and a                memory 2.64 -> 1.62 GB (11 652 leaves;
