@@ -592,7 +592,10 @@ smaller pool (the row before)                             Moore-Greitzer 23 / 23
                                                           18 / 9 / 5 -> 23 / 13 / 7, the four that
                                                           changed 91 / 76 / 54 -> 96 / 83 / 57,
                                                           unseen_flow.py's fresh checks the same.
-                                                          Kept
+                                                          Kept. reproduce: 8 of 8 models 7.00 s,
+                                                          0 of 35 000 check violations, as before
+                                                          (least horizon over the 5 tests: EDMD
+                                                          4.40 -> 4.43 s, AE n1=60 4.43 -> 4.61 s)
 the neighbours' smoothing by the partition's tree         the same margins to the bit; certify of a
 (`KDPartition.touching`, one sort for all leaves)         4-state ball and beam 112 -> 76 s, peak
 instead of an (L, L, n) overlap test and a                memory 2.64 -> 1.62 GB (11 652 leaves;
