@@ -21,9 +21,9 @@ tests under `simulate`'s / the 1 s / the 2 s wave, load 2-4: the horizontal arm 
 7, the rotor oscillator 25 / 21 / 13 -> 25 / 22 / 14, Moore-Greitzer 23 / 23 / 18 -> 23 / 24 / 18, the
 flexible joint 25 / 23 / 18 -> 25 / 24 / 18 (91 / 76 / 54 -> 96 / 83 / 57); the fresh checks of
 unseen_flow.py the same (0 / 0, 0 / 0, 7 / 1, 0 / 2 failed steps). The other nine with pool 0 kept
-their counts under the first two waves in memory, and the other 13 systems cannot change: with the
-session-17 figures, the 25 non-chaotic systems now pass 620 / 594 of 625 / 625 (the 2 s wave not
-rerun on the nine).
+their counts under the first two waves in memory and, recertified, under the 2 s wave (their fresh
+checks the same, the hanging arm's 14 / 2 -> 9 / 2); the other 13 systems cannot change. With the
+session-17 figures, the 25 non-chaotic systems now pass 620 / 594 / 417 of 625 / 625 / 500.
 
 Measured 2026-12-21, session 17: every folder recertified by `certify` with the leaves beyond the
 training box taking the base of their band (5%, 25%, 50% of its range from it) and the root reaching
