@@ -1,6 +1,6 @@
 """The reach-kd margins' neighbour smoothing: the leaves touching each leaf and the q-quantile of their
-needs, by the partition's tree (`KDPartition.touching`, then one sort for every leaf at once:
-`koopman_uq.tubes.reach_kd._grouped_quantile`) against the plain all-pairs way it replaced (an
+needs, by the partition's tree (`KDPartition.touching`, then one sort for every leaf at once: the code
+reach-kd runs, `koopman_uq.tubes.reach_kd._smoothed`) against the plain all-pairs way it replaced (an
 ``(L, L, n)`` overlap test and ``np.nanquantile`` over an ``(L, L)`` matrix per axis).
 
 The partition: `kd_partition` of the states of a 4-state system's data as large as `certify` fits
@@ -34,7 +34,7 @@ import tracemalloc
 import numpy as np
 
 from koopman_uq.tubes.partition import kd_partition
-from koopman_uq.tubes.reach_kd import _grouped_quantile
+from koopman_uq.tubes.reach_kd import _smoothed
 
 
 def plain(part, need, seen, q):
@@ -47,17 +47,6 @@ def plain(part, need, seen, q):
         around = np.nanquantile(np.where(near, need[None, :, i], np.nan), q, axis=1)
         out[:, i] = np.maximum(need[:, i], np.nan_to_num(around))
     return out
-
-
-def by_tree(part, need, seen, q):
-    """The smoothing as reach-kd does it now."""
-    beyond = part.beyond_of
-    i, j = part.touching()
-    keep = seen[j] & (beyond[i] | ~beyond[j])
-    i, j = i[keep], j[keep]
-    around = np.stack([_grouped_quantile(i, need[j, a], q, part.n_leaves) for a in range(need.shape[1])],
-                      axis=1)
-    return np.maximum(need, around)
 
 
 def measure(fn, *args, repeats):
@@ -97,7 +86,7 @@ def main() -> None:
     need = rng.exponential(size=(part.n_leaves, data.n_states)) * (rng.random((part.n_leaves, 1)) < 0.7)
     seen = rng.random(part.n_leaves) < 0.8
     t_plain, m_plain, a = measure(plain, part, need, seen, args.quantile, repeats=args.repeats)
-    t_tree, m_tree, b = measure(by_tree, part, need, seen, args.quantile, repeats=args.repeats)
+    t_tree, m_tree, b = measure(_smoothed, part, need, seen, args.quantile, repeats=args.repeats)
     print(f"{'way':10s} {'median s':>9s} {'peak MB':>9s}")
     print(f"{'all pairs':10s} {t_plain:9.3f} {m_plain:9.0f}")
     print(f"{'tree':10s} {t_tree:9.3f} {m_tree:9.0f}")

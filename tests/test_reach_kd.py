@@ -10,7 +10,13 @@ from koopman_uq.systems import FunctionSystem
 from koopman_uq.systems.base import simulate
 from koopman_uq.systems.datasets import random_dataset
 from koopman_uq.systems.signals import square_wave
-from koopman_uq.tubes.reach_kd import KDReachTube, _frame_bound, _grouped_quantile, _quadratic_range
+from koopman_uq.tubes.reach_kd import (
+    KDReachTube,
+    _frame_bound,
+    _grouped_quantile,
+    _quadratic_range,
+    _smoothed,
+)
 
 
 def _f(t, x, u, params):
@@ -260,6 +266,28 @@ def test_grouped_quantile_is_numpys_per_group_to_the_bit(q):
     got = _grouped_quantile(group, values, q, 41)
     want = np.array([np.quantile(values[group == g], q) if np.any(group == g) else 0.0 for g in range(41)])
     assert np.array_equal(got, want) and got[7] == 0.0 and got[40] == 0.0
+
+
+def test_the_neighbour_smoothing_is_the_all_pairs_quantile():
+    """`_smoothed` (the margins' smoothing) against the plain computation: every pair of leaves whose
+    closed boxes meet, NaN where a neighbour is not counted (no held-out pair; inside the box, one
+    beyond), np.nanquantile per leaf and axis."""
+    from koopman_uq.tubes.partition import kd_partition
+
+    rng = np.random.default_rng(8)
+    x = rng.normal(scale=0.4, size=(5000, 3))
+    part = kd_partition(x, 1.4 * rng.normal(scale=0.4, size=(2000, 3)), min_train=50, min_held=10,
+                        refine_held=20, root_extension=0.5)
+    L, beyond = part.n_leaves, part.beyond_of
+    assert beyond.any()
+    need = rng.exponential(size=(L, 3)) * (rng.random((L, 1)) < 0.7)
+    seen = rng.random(L) < 0.8
+    near = np.all((part.lo[:, None] <= part.hi[None]) & (part.hi[:, None] >= part.lo[None]), axis=2)
+    near &= seen[None] & (beyond[:, None] | ~beyond[None])
+    for q in (0.5, 0.9):
+        want = np.stack([np.maximum(need[:, a], np.nan_to_num(np.nanquantile(
+            np.where(near, need[None, :, a], np.nan), q, axis=1))) for a in range(3)], axis=1)
+        assert np.array_equal(_smoothed(part, need, seen, q), want)
 
 
 def test_quadratic_range_holds_every_sampled_value():

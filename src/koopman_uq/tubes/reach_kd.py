@@ -933,8 +933,7 @@ class KDReachTube(AbstractModelFreeTube):
         use = inside | ~has_inside[model_of]
 
         def size(state):
-            m = state["leaf_margin_"]
-            per_leaf = np.linalg.norm(state["half_"] * (1.0 + 2.0 * m.reshape(m.shape[0], -1)), axis=1)
+            per_leaf = np.linalg.norm(_widen(state["half_"], state["leaf_margin_"]), axis=1)
             total = np.bincount(model_of[use], weights=per_leaf[use], minlength=Lm)
             return total / np.maximum(np.bincount(model_of[use], minlength=Lm), 1)
 
@@ -1117,8 +1116,7 @@ class KDReachTube(AbstractModelFreeTube):
     def _widened(self) -> np.ndarray:
         """The leaves' widened residual half-widths ``(L, n)``: ``a_c (1 + 2 m_c)``, per axis of their
         frames where the margins are."""
-        m = self.leaf_margin_
-        return self.half_ * (1.0 + 2.0 * m.reshape(m.shape[0], -1))
+        return _widen(self.half_, self.leaf_margin_)
 
     def _auto_margin(self, held, by_leaf=None):
         """Per leaf ``safety`` x the smallest margin that holds its held-out residuals, at least
@@ -1134,11 +1132,7 @@ class KDReachTube(AbstractModelFreeTube):
         beyond = self.partition_.beyond_of
         q = float(self.smooth)
         if q > 0:  # a leaf needs at least the q-quantile of what its neighbours need (alike tails)
-            i, j = self.partition_.touching()
-            keep = seen[j] & (beyond[i] | ~beyond[j])
-            i, j = i[keep], j[keep]
-            around = np.stack([_grouped_quantile(i, need[j, a], q, L) for a in range(need.shape[1])], axis=1)
-            need = np.maximum(need, around)
+            need = _smoothed(self.partition_, need, seen, q)
         safety, floor = float(self.safety), float(self.min_margin)
         judged = count >= int(self.reliable)
 
@@ -1495,6 +1489,24 @@ def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_d
         v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
         o += m
     return M, v
+
+
+def _widen(half: np.ndarray, margin: np.ndarray) -> np.ndarray:
+    """Residual half-widths ``half (L, n)`` widened by the margins ``(L,)`` or ``(L, n)``: ``a_c (1 + 2
+    m_c)``, per axis where the margins are."""
+    return half * (1.0 + 2.0 * margin.reshape(margin.shape[0], -1))
+
+
+def _smoothed(partition, need: np.ndarray, seen: np.ndarray, q: float) -> np.ndarray:
+    """The leaves' needed margins ``need (L, k)`` raised to the q-quantile of those of the leaves with
+    held-out pairs (``seen``) that touch them; a leaf beyond the training box is raised by any such
+    neighbour, a leaf inside only by those inside."""
+    beyond = partition.beyond_of
+    i, j = partition.touching()
+    keep = seen[j] & (beyond[i] | ~beyond[j])
+    i, j = i[keep], j[keep]
+    around = [_grouped_quantile(i, need[j, a], q, partition.n_leaves) for a in range(need.shape[1])]
+    return np.maximum(need, np.stack(around, axis=1))
 
 
 def _grouped_quantile(group: np.ndarray, values: np.ndarray, q: float, n_groups: int) -> np.ndarray:
