@@ -66,6 +66,23 @@ its truths stay in the box: 58 of 200 leave it within 1 s, none by 10%). On 14 o
 below it; the cart-pole's median error at 1 s is 4.6 (D/4 = 7.3).
 Violations 0 / 1 and 0 / 0, certify 154 and 121 s.
 
+Five more were added on 2026-12-21 (session 19), written before any run, and run once, as they are,
+with the code of that morning (load 1-1.3): a gantry crane (cart and hanging load, 4 states), the Van de
+Vusse reactor in its physical units (Klatt and Engell's parameters: mol/L, deg C, inputs 1/h and kJ/h,
+4 states), the Hindmarsh-Rose neuron (3), two masses with smooth Coulomb friction (4) and an SEIR
+epidemic with vaccination (4). The neuron, the masses and the epidemic kept r <= D/4 for 2.0 s on
+all 5 tests, finite from step 0 with the truth inside, inside `radius_calibrated` at every step;
+fresh check violations 7 / 1, 0 / 0, 7 / 1; certify 70, 86 and 140 s. The crane: 4 of 5 (test 1
+0.64 s), violations 1 / 1, certify 81 s. **The Van de Vusse reactor: 0 of 5 (0.23-0.86 s)**,
+violations 0 / 0, certify 91 s: its reach sets leave the root through large leaves at the data's
+sparse edge (one spans half the temperature range, T 119-135 deg C), whose residual boxes are 35x
+their neighbours' (the Arrhenius rate over a leaf fit grown by the pool); every test inside
+`radius_calibrated`. In must_hold_tests.py, 25 / 25 / 25 tests under `simulate`'s / the 1 s / the
+2 s wave: crane 23 / 2 / 0, Van de Vusse 1 / 0 / 8, neuron 23 / 21 / 17, masses 24 / 25 / 24,
+epidemic 24 / 23 / 23: 95 / 71 / 72 of 125, where the 27 systems the tube was developed on pass 99%
+/ 95% / 83% (the crane's and the reactor's failures are radii above D/4; the pendulum under the
+slower waves swings beyond the data's box).
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
@@ -307,6 +324,56 @@ def cartpole_up(t, x, u, params):
     acc = (force + 0.1 * 0.5 * w**2 * s - 0.1 * 9.81 * s * c) / den
     alpha = (-force * c - 0.1 * 0.5 * w**2 * s * c + 1.1 * 9.81 * s) / (0.5 * den) - 0.05 * w
     return np.stack([v, acc, w, alpha], axis=-1)
+
+
+def crane(t, x, u, params):
+    """Gantry crane: cart position and speed, rope angle (0 hanging) and rate; cart 1 kg, load 0.5
+    kg, rope 0.8 m, force 5 x u, cart friction 0.2, rope damping 0.02."""
+    v, th, w = x[..., 1], x[..., 2], x[..., 3]
+    M, m, l, g = 1.0, 0.5, 0.8, 9.81
+    s, c = np.sin(th), np.cos(th)
+    f1 = 5 * u[..., 0] - 0.2 * v + m * l * w**2 * s
+    f2 = -m * g * l * s - 0.02 * w
+    det = m * l**2 * (M + m * s**2)
+    acc = (m * l**2 * f1 - m * l * c * f2) / det
+    alpha = ((M + m) * f2 - m * l * c * f1) / det
+    return np.stack([v, acc, w, alpha], axis=-1)
+
+
+def vandevusse(t, x, u, params):
+    """Van de Vusse reactor (Klatt and Engell's parameters): cA, cB (mol/L), reactor and jacket
+    temperature (deg C); inputs F/V (1/h) and jacket heat Q (kJ/h); time in units of 0.2 h."""
+    cA, cB, T, Tk = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    F, Q = u[..., 0], u[..., 1]
+    k1 = 1.287e12 * np.exp(-9758.3 / (T + 273.15))
+    k3 = 9.043e9 * np.exp(-8560.0 / (T + 273.15))
+    heat = k1 * cA * 4.2 + k1 * cB * -11.0 + k3 * cA**2 * -41.85
+    dT = F * (104.9 - T) + 866.88 * (Tk - T) / (0.9342 * 3.01 * 10.0) - heat / (0.9342 * 3.01)
+    dTk = (Q + 866.88 * (T - Tk)) / (5.0 * 2.0)
+    return 0.2 * np.stack([F * (5.1 - cA) - k1 * cA - k3 * cA**2, -F * cB + k1 * cA - k1 * cB, dT, dTk],
+                          axis=-1)
+
+
+def hindmarsh(t, x, u, params):
+    """Hindmarsh-Rose neuron (a=1, b=3, c=1, d=5, r=0.006, s=4, xR=-1.6), input current; time x 3."""
+    v, y, z = x[..., 0], x[..., 1], x[..., 2]
+    return 3 * np.stack([y - v**3 + 3 * v**2 - z + u[..., 0], 1 - 5 * v**2 - y,
+                         0.006 * (4 * (v + 1.6) - z)], axis=-1)
+
+
+def friction2(t, x, u, params):
+    """Two masses (1 and 0.5 kg) on a spring (4 N/m, damping 0.1), smooth Coulomb friction 0.3 tanh(v/0.1)
+    on the first, force 2 x u on the first."""
+    p1, p2, v1, v2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    spring = 4 * (p2 - p1) + 0.1 * (v2 - v1)
+    return np.stack([v1, v2, spring - 0.3 * np.tanh(v1 / 0.1) + 2 * u[..., 0], -spring / 0.5], axis=-1)
+
+
+def seir(t, x, u, params):
+    """SEIR epidemic with vaccination rate u (beta 3, sigma 2, gamma 1)."""
+    S, E, I = x[..., 0], x[..., 1], x[..., 2]
+    inf, vac = 3 * S * I, u[..., 0] * S
+    return np.stack([-inf - vac, inf - 2 * E, 2 * E - I, I + vac], axis=-1)
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -330,7 +397,13 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        # added on 2026-12-21 (session 15, later) and run once, as they are
        "arm_hanging": ("-0.5:0.5,-0.5:0.5,-1:1,-1:1", "-1:1,-1:1"),
        "ship": ("0.2:1,-0.3:0.3,-0.3:0.3", "0:1,-1:1"),
-       "cartpole_up": ("-0.5:0.5,-0.5:0.5,-0.3:0.3,-0.5:0.5", "-1:1")}
+       "cartpole_up": ("-0.5:0.5,-0.5:0.5,-0.3:0.3,-0.5:0.5", "-1:1"),
+       # added on 2026-12-21 (session 19), written before any run, and run once, as they are
+       "crane": ("-1:1,-0.5:0.5,-0.5:0.5,-1:1", "-1:1"),
+       "vandevusse": ("1:3,0.5:1.1,110:135,105:130", "5:35,-8500:0"),
+       "hindmarsh": ("-1.5:1.5,-8:0,1:2", "0:2"),
+       "friction2": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
+       "seir": ("0.6:0.95,0:0.1,0.01:0.2,0:0.2", "0:0.5")}
 MODULE = "kuq_unseen_systems"
 
 

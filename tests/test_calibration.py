@@ -101,6 +101,10 @@ def test_simulated_calibration_draws_tube_data_of_the_data_length_and_measured_d
                            n_tube_trajectories=0)
     assert none.tube_data is None and "tube_data" not in none.record
     assert calibration_for(None, data, (0.7, 0.2, 0.1), 0, 25).tube_data is None
+    # with the tube data, the system's own step (reach-kd's leaf samples); none without
+    x, u = data.x[:, 0], data.u[:, 0]
+    np.testing.assert_array_equal(sim.true_step(x, u, np.random.default_rng(0)), data.x[:, 1])
+    assert none.true_step is None and calibration_for(None, data, (0.7, 0.2, 0.1), 0, 25).true_step is None
     with pytest.raises(ConfigError, match="tube trajectories"):
         calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 25, n_tube_trajectories=-1)
 

@@ -7,9 +7,10 @@ from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFit
 from koopman_uq.models.base import Rollout
 from koopman_uq.sets import Box
 from koopman_uq.systems import FunctionSystem
-from koopman_uq.systems.base import simulate
+from koopman_uq.systems.base import OneStep, rk4_step, simulate
 from koopman_uq.systems.datasets import random_dataset
 from koopman_uq.systems.signals import square_wave
+from koopman_uq.tubes.partition import kd_partition
 from koopman_uq.tubes.reach_kd import (
     KDReachTube,
     _frame_bound,
@@ -29,20 +30,22 @@ SYSTEM = FunctionSystem(_f, ("a", "b", "c"), ("u",), x0_box=(np.full(3, -1.0), n
                         input_box=(np.array([-1.0]), np.array([1.0])))
 
 
-FORMS = {"quadratic in x and u": (True, True), "quadratic in x": (True, False), "affine": (False, False)}
+FORMS = {"quadratic in x and u": (True, True, False), "quadratic in x": (True, False, False),
+         "affine": (False, False, False), "with leaf samples": (True, True, True)}
 
 
 # the leaf models' forms; the first with its model leaves refined on the held-out states and margins
-# per axis
+# per axis; the last fit on pairs of the system's step drawn in the leaves too
 @pytest.fixture(scope="module", params=list(FORMS.values()), ids=list(FORMS))
 def fitted(request):
     train = random_dataset(SYSTEM, seed=0, n_trajectories=300, n_steps=60, dt=0.02)
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=150, n_steps=60, dt=0.02)
-    x_quadratic, xu_quadratic = request.param
+    x_quadratic, xu_quadratic, sampled = request.param
     tube = KDReachTube(min_train=40, min_held=15, rebox_every=15, order=2, x_quadratic=x_quadratic,
                        xu_quadratic=xu_quadratic, refine_held=50 if xu_quadratic else 0,
-                       axis_margins=xu_quadratic)
+                       axis_margins=xu_quadratic, true_step=OneStep(SYSTEM, 0.02) if sampled else None)
     tube.fit(None, train, cal)
+    assert (tube.n_leaf_samples_ > 0) == sampled
     if xu_quadratic:
         assert tube.partition_.n_leaves > int(tube.partition_.model_of.max()) + 1  # refined
     return tube, train, cal
@@ -233,7 +236,7 @@ def test_a_fit_on_the_same_data_is_reused_for_another_model(fitted):
     tube, train, cal = fitted
     options = dict(min_train=40, min_held=15, rebox_every=15, x_quadratic=tube.x_quadratic,
                    xu_quadratic=tube.xu_quadratic, refine_held=tube.refine_held,
-                   axis_margins=tube.axis_margins)
+                   axis_margins=tube.axis_margins, true_step=tube.true_step)
     again = KDReachTube(order=2, **options).fit("another model", train, cal)
     assert np.array_equal(again.theta_, tube.theta_) and again.theta_ is not tube.theta_
     assert again.fit_time_s_ < tube.fit_time_s_
@@ -342,7 +345,7 @@ def test_ridge_leaf_model_is_the_normalised_fit_in_raw_features():
     u = rng.uniform(-1, 1, (200, 1))
     x_next = x + 0.01 * np.stack([np.sin(x[:, 0]) + u[:, 0], x[:, 2] ** 2, -x[:, 0] * u[:, 0]], axis=1)
     x_next += 1e-6 * rng.normal(size=x_next.shape)
-    for x_quadratic, xu_quadratic in FORMS.values():
+    for x_quadratic, xu_quadratic, _ in FORMS.values():
         tube = KDReachTube(x_quadratic=x_quadratic, xu_quadratic=xu_quadratic)
         F = tube._phi(x, u)
         lsq, theta = tube._ridge_fit(x, u, x_next, F, lo, hi, (0.0, 1e-6))
@@ -410,6 +413,70 @@ def test_tube_data_pairs_inside_the_training_box_join_the_fit_and_switch_the_aut
     # "auto" keeps the input-dependent forms to models of at most 50 features (their cost)
     assert tube._resolved("xu_quadratic", 4, 2) and not tube._resolved("xu_quadratic", 6, 2)
     assert not KDReachTube()._resolved("xu_quadratic", 2, 1)
+
+
+def test_leaf_samples_fill_every_leaf_of_a_first_partition_with_the_true_step():
+    """true_step: ``leaf_samples`` x min_train pairs in every leaf of the partition of the training pairs
+    alone, states uniform in the leaf, inputs uniform in the input box, successors the system's own
+    RK4 step; the training pairs stay in front, unchanged."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=60, n_steps=30, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=60, n_steps=30, dt=0.02)
+    step = OneStep(SYSTEM, 0.02)
+    tube = KDReachTube(min_held=15, true_step=step, leaf_samples=0.5)
+    p, held = train.pairs(), cal.pairs()
+    out = tube._with_leaf_samples(p, held.x, 40)
+    first = kd_partition(p.x, held.x, 40, 15)
+    assert first.n_leaves > 4 and tube.n_leaf_samples_ == first.n_leaves * 20 == len(out) - len(p)
+    np.testing.assert_array_equal(out.x[:len(p)], p.x)
+    np.testing.assert_array_equal(out.x_next[:len(p)], p.x_next)
+    x, u, x_next = out.x[len(p):], out.u[len(p):], out.x_next[len(p):]
+    assert np.array_equal(np.bincount(first.locate(x), minlength=first.n_leaves),
+                          np.full(first.n_leaves, 20))
+    assert np.all((u >= -1) & (u <= 1)) and u.std() > 0.5  # uniform in [-1, 1], not at one value
+    np.testing.assert_array_equal(x_next, rk4_step(SYSTEM, 0.0, x, u, 0.02))
+    assert len(np.unique(out.trajectory)) == len(np.unique(p.trajectory)) + len(x)  # their own origins
+
+
+def test_the_leaf_samples_join_the_boxes_and_the_fit_is_a_function_of_its_inputs():
+    """A fit with true_step boxes every sampled residual of its leaf (they are training pairs), is the
+    same when fitted again, is round-tripped with its count, and is the plain fit at leaf_samples 0."""
+    from koopman_uq.tubes._common import FITTED_STATES
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=100, n_steps=40, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=40, dt=0.02)
+    # min_train 40 exactly (no per-feature floor); margin 0: no held-out pairs in the first partition
+    opts = dict(min_train=40, train_per_feature=0.0, min_held=15, pool=0.0, ridge=0.0, margin=0.0)
+    step = OneStep(SYSTEM, 0.02)
+    tube = KDReachTube(true_step=step, **opts).fit(None, train, cal)
+    assert tube.n_leaf_samples_ > 0
+    sampled = tube._with_leaf_samples(train.pairs(), None, 40)  # the samples the fit drew, again
+    rows = slice(len(train.pairs()), None)
+    leaf, y = tube._scaled_residuals(sampled.x[rows], sampled.u[rows], sampled.x_next[rows], tube.half_)
+    assert np.all(leaf >= 0) and np.abs(y).max() <= 1 + 1e-9
+    FITTED_STATES.clear()
+    again = KDReachTube(true_step=OneStep(SYSTEM, 0.02), **opts).fit(None, train, cal)
+    np.testing.assert_array_equal(again.theta_, tube.theta_)
+    np.testing.assert_array_equal(again.half_, tube.half_)
+    restored = KDReachTube.from_state(*tube.state())
+    assert restored.n_leaf_samples_ == tube.n_leaf_samples_ and restored.leaf_samples == 1.0
+    none = KDReachTube(true_step=step, leaf_samples=0, **opts).fit(None, train, cal)
+    plain = KDReachTube(**opts).fit(None, train, cal)
+    assert none.n_leaf_samples_ == 0
+    np.testing.assert_array_equal(none.theta_, plain.theta_)
+    assert tube.partition_.n_leaves > plain.partition_.n_leaves  # the samples let the leaves split
+
+
+def test_one_step_is_simulates_step_with_its_process_noise():
+    rng = np.random.default_rng(0)
+    x, u = rng.uniform(-1, 1, size=(50, 3)), rng.uniform(-1, 1, size=(50, 1))
+    exact = simulate(SYSTEM, x, u[:, None, :], 0.02).x[:, 1]
+    np.testing.assert_array_equal(OneStep(SYSTEM, 0.02)(x, u, rng), exact)
+    noisy = OneStep(SYSTEM, 0.02, process_noise=[0.01, 0.0, 0.02])(x, u, rng)
+    assert np.all(np.abs(noisy - exact) <= np.array([0.01, 0.0, 0.02]) + 1e-15)
+    assert np.abs(noisy - exact)[:, 0].max() > 0.005
+    assert repr(OneStep(SYSTEM, 0.02)) != repr(OneStep(SYSTEM, 0.01))  # the fit cache tells them apart
+    with pytest.raises(DimensionError):
+        OneStep(SYSTEM, 0.02)(x[:, :2], u, rng)
 
 
 def test_axis_margins_are_at_most_the_leaf_margins_and_validated():

@@ -45,6 +45,7 @@ import numpy as np
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.exceptions import ConfigError
+from koopman_uq.systems.base import OneStep
 from koopman_uq.systems.datasets import DATA_SIGNALS
 
 logger = logging.getLogger(__name__)
@@ -94,6 +95,7 @@ class CalibrationData:
     families: tuple[TrajectorySet, ...] | None = None  # calibrate the calibrated tubes (None: ``data``)
     tube_data: TrajectorySet | None = None  # joins the reach-kd tube's leaf fits (None: the data only)
     excursions: TrajectorySet | None = None  # raise the reach-kd margins where they go (None: none)
+    true_step: OneStep | None = None  # the system's step: reach-kd's leaf samples (None: none)
 
     @property
     def calibrated_on(self):
@@ -276,7 +278,8 @@ def _with_tube_data(cal: CalibrationData, system, data: TrajectorySet, seed: int
     tube = simulated_tube_data(system, data.n_steps, seed, int(n_trajectories), data.dt, process_noise)
     record = dict(cal.record, tube_data={k: tube.record[k] for k in (
         "inputs", "seed", "n_trajectories", "n_steps", "n_slow", "slow_seed") if k in tube.record})
-    return replace(cal, record=record, tube_data=tube.data)
+    return replace(cal, record=record, tube_data=tube.data,
+                   true_step=OneStep(system, data.dt, process_noise))
 
 
 def calibration_for(system_record: Mapping | None, data: TrajectorySet, fractions, split_seed: int,

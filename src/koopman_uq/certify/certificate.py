@@ -247,7 +247,7 @@ def _from_json(doc: dict, arrays: dict) -> Certificate:
 # what the certificate computes (or is told by its own arguments) and passes to the methods that take
 # it by name: never a user's method option, or a certified constant could be replaced by any number
 SHARED_QUANTITIES = ("lipschitz", "r_max", "residual_set", "invariant", "max_steps", "kind",
-                     "lipschitz_solver", "noise", "confidence", "tube_data", "excursion_data")
+                     "lipschitz_solver", "noise", "confidence", "tube_data", "excursion_data", "true_step")
 
 
 def _instantiate(cls: type, context: dict, options: Mapping | None = None) -> AbstractTubeMethod:
@@ -286,7 +286,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             s_max: int = 1000, default_method: str | None = None,
             calibration_record: dict | None = None, noise=None,
             confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None,
-            method_options: Mapping | None = None, tube_data=None, excursion_data=None) -> Certificate:
+            method_options: Mapping | None = None, tube_data=None, excursion_data=None,
+            true_step=None) -> Certificate:
     """Certify a fitted model (see the module docstring).
 
     Parameters
@@ -319,6 +320,9 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     excursion_data : held-out TrajectorySet of the true system under inputs that take it where the data
         seldom go, raising the margins of the tubes that take it in the leaves it visits (reach-kd;
         `koopman_uq.certify.calibration.CalibrationData.excursions`), or None.
+    true_step : the true system's step from any state (`koopman_uq.systems.base.OneStep`) for the tubes
+        that sample their fit pairs with it (reach-kd's leaf samples;
+        `koopman_uq.certify.calibration.CalibrationData.true_step`), or None.
     """
     model.check_fitted()
     if noise is not None:
@@ -375,7 +379,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     context = {"lipschitz": None if lip is None else float(lip["value"]), "r_max": r_max,
                "residual_set": W, "invariant": inv, "max_steps": int(max_steps), "kind": kind,
                "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence,
-               "tube_data": tube_data, "excursion_data": excursion_data}
+               "tube_data": tube_data, "excursion_data": excursion_data, "true_step": true_step}
     assert set(context) == set(SHARED_QUANTITIES), "SHARED_QUANTITIES must name the context"
     fitted, errors, info = {}, {}, {}
     with shared_predictions():  # the conformal tubes predict the calibration data once
@@ -400,6 +404,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
                     info[name]["held_out"] = held
                 if getattr(method, "n_tube_pairs_", 0):
                     info[name]["tube_pairs"] = int(method.n_tube_pairs_)  # simulated pairs in its fit
+                if getattr(method, "n_leaf_samples_", 0):
+                    info[name]["leaf_samples"] = int(method.n_leaf_samples_)  # pairs drawn in its leaves
                 if name in method_options:
                     info[name]["options"] = method_options[name]
             timings[f"method_{name}_s"] = time.perf_counter() - t0

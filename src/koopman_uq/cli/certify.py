@@ -128,7 +128,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
                        progress=callback, calibration_record=cal.record, noise=noise,
                        confidence=confidence, margin_calibration=cal.margins,
                        method_options=method_options, tube_data=cal.tube_data,
-                       excursion_data=cal.excursions)
+                       excursion_data=cal.excursions, true_step=cal.true_step)
     failed = [n for n in method_options if n in cert.method_errors]
     if failed:  # what the user asked for did not work: say so, and keep the previous certificate
         raise ConfigError(f"tube method {failed[0]!r} failed with the given options: "
@@ -184,6 +184,9 @@ def summary(cert, path) -> str:
         if "tube_pairs" in info:
             lines.append(f"  {name:<22} : leaf models also fit on {info['tube_pairs']} pairs of the "
                          "tube data")
+        if "leaf_samples" in info:
+            lines.append(f"  {name:<22} : and on {info['leaf_samples']} pairs of the system's step from "
+                         "states drawn uniformly in its leaves")
         if "options" in info:
             given = ", ".join(f"{k}={v!r}" for k, v in info["options"].items())
             lines.append(f"  {name:<22} : options {given}")

@@ -253,3 +253,34 @@ def noise_vector(value, n: int, name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)) or np.any(arr < 0):
         raise ConfigError(f"{name} must be finite and >= 0 in every state, got {arr.tolist()}")
     return arr
+
+
+class OneStep:
+    """The true system's sampled step ``x_{k+1} = F(x_k, u_k)`` from any states: one RK4 step of
+    ``dt`` with the input held, plus process noise uniform in ``[-W, W]`` as `simulate` adds it.
+    reach-kd fits its leaf models on such pairs drawn anywhere in a leaf (``true_step``); ``input_box``
+    is where their inputs are drawn."""
+
+    def __init__(self, system: ControlSystem, dt: float, process_noise=None):
+        self.system, self.dt = system, float(dt)
+        self.process_noise = None if process_noise is None else noise_vector(
+            process_noise, system.n_states, "process_noise")
+
+    @property
+    def input_box(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.system.input_box
+
+    def __call__(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``x_next (B, n)`` from ``x (B, n)``, ``u (B, m)``; non-finite rows where the step diverges."""
+        x, u = _check_state_input(self.system, np.asarray(x, dtype=float), np.asarray(u, dtype=float))
+        with np.errstate(over="ignore", invalid="ignore"):
+            x_next = _rk4(self.system.f, self.system.params, 0.0, x, u, self.dt)
+        if self.process_noise is not None:
+            x_next += rng.uniform(-self.process_noise, self.process_noise, size=x_next.shape)
+        return x_next
+
+    def __repr__(self) -> str:  # part of the fit cache's key (`koopman_uq.tubes._common.fit_key`)
+        w = None if self.process_noise is None else self.process_noise.tolist()
+        box = [b.tolist() for b in self.input_box]
+        return (f"OneStep({self.system.name!r}, {self.system!r}, dt={self.dt!r}, input_box={box!r}, "
+                f"process_noise={w!r})")

@@ -9,7 +9,12 @@ held-out pairs, so the number of leaves follows the data (about ``pairs / min_tr
 too; ``x_quadratic=False`` drops the products: affine), is fit on the training pairs (with those of
 ``tube_data``, simulated under square waves and i.i.d. inputs, inside the training box) in the leaf
 grown by ``pool`` x its width on every side (the step ``x+ - x``, by ridge regression on features
-normalised to that region: `KDReachTube._ridge_fit`). With ``refine_held`` the leaves of that tree
+normalised to that region: `KDReachTube._ridge_fit`). With ``true_step`` (the system's step from any
+state; `certify` passes it where it simulates) every leaf of a first partition of those pairs also
+gets ``leaf_samples`` x ``min_train`` pairs from states uniform in it and inputs uniform in the input
+box, and the partition, the models and their residual boxes are made on all of them: where the
+trajectories are sparse the leaves are large and their pairs fill a corner of them, so a model fit
+there extrapolates over the rest. With ``refine_held`` the leaves of that tree
 (model leaves) are split further on the held-out states: below, "leaf" is such a finer leaf, and its
 model and residual box are its model leaf's. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
@@ -645,6 +650,8 @@ _RIDGES = (0.0, 1e-6)  # likewise ridge="auto" (least squares is the tighter fit
 # tube_data's pairs join the fit thinned to at most this many per training pair (the measured setting:
 # the arm's 750 000 simulated pairs in its box, every other one of them, with 140 000 training pairs)
 _TUBE_PAIRS_PER_TRAIN = 5
+# the stream of `KDReachTube._with_leaf_samples` (the fit is a function of its inputs)
+_SAMPLE_SEED = 12345
 # xu_quadratic="auto" stays off above this many leaf-model features: the fit's cost grows with their
 # square (4 states, 2 inputs: 47, fit 87 s with tube data; 6 states, 2 inputs: 86, fit 860 s before
 # the fit was made 2.2x faster)
@@ -790,6 +797,14 @@ class KDReachTube(AbstractModelFreeTube):
         waves). The root reaches toward their states (within ``root_extension``), and every leaf's
         margin is raised to hold their pairs in it, times ``safety``; they set neither the base nor
         the neighbours' margins (None: no such trajectories).
+    true_step : `koopman_uq.systems.base.OneStep` or None
+        The true system's step from any state (`certify` passes it where it simulates). With it, every
+        leaf of a first partition of the training pairs gets ``leaf_samples`` x ``min_train`` pairs from
+        states uniform in the leaf and inputs uniform in ``true_step.input_box``; they join the training
+        pairs for the partition, the leaf models and their residual boxes (never the margins). None:
+        none.
+    leaf_samples : float
+        See ``true_step`` (0: none).
     """
 
     name = "reach-kd"
@@ -805,7 +820,7 @@ class KDReachTube(AbstractModelFreeTube):
                  ridge: float | str = "auto", train_per_feature: float = 7.0,
                  xu_quadratic: bool | str = "auto", refine_held: int = 0, tube_data=None,
                  axis_margins: bool | str = "auto", root_extension: float | str = "auto",
-                 excursion_data=None):
+                 excursion_data=None, true_step=None, leaf_samples: float = 1.0):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -830,6 +845,8 @@ class KDReachTube(AbstractModelFreeTube):
         self.axis_margins = axis_margins
         self.root_extension = root_extension
         self.excursion_data = excursion_data
+        self.true_step = true_step
+        self.leaf_samples = leaf_samples
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -840,9 +857,9 @@ class KDReachTube(AbstractModelFreeTube):
         and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
         cached_fit(self, train, calibration, self._fit)
-        logger.info("reach-kd tube: %d leaves, %d simulated pairs joined, margin %.4g (%s), %.2f s",
-                    self.partition_.n_leaves, self.n_tube_pairs_, self.margin_, self.margin_source_,
-                    self.fit_time_s_)
+        logger.info("reach-kd tube: %d leaves, %d simulated pairs and %d leaf samples joined, margin %.4g "
+                    "(%s), %.2f s", self.partition_.n_leaves, self.n_tube_pairs_, self.n_leaf_samples_,
+                    self.margin_, self.margin_source_, self.fit_time_s_)
         return self
 
     def _resolved(self, option: str, n: int | None = None, m: int | None = None) -> bool:
@@ -868,6 +885,7 @@ class KDReachTube(AbstractModelFreeTube):
         if calibration is not None and calibration.n_states != n:
             raise DimensionError(f"calibration has {calibration.n_states} states, train {n}")
         p, held = self._fit_and_margin_pairs(train, calibration)
+        self.n_leaf_samples_ = 0
         flat = np.flatnonzero(p.x.max(axis=0) == p.x.min(axis=0))
         if flat.size:  # the root box has no width there: every reach set would leave it at step 1
             names = [train.state_names[i] if i < len(train.state_names) else f"x{i}" for i in flat]
@@ -880,6 +898,9 @@ class KDReachTube(AbstractModelFreeTube):
         n_feat = F.shape[1]
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
+        if self.true_step is not None and float(self.leaf_samples) > 0:
+            p = self._with_leaf_samples(p, held.x if use_held else None, min_train)
+            F = self._phi(p.x, p.u)
         excursions = self._excursion_pairs(train) if use_held else None
         extension = self._root_extension()
         self.root_extension_ = extension if use_held else 0.0  # as applied: none without held-out data
@@ -949,6 +970,28 @@ class KDReachTube(AbstractModelFreeTube):
         moved = [f"{int((own == i).sum())} of {Lm} model leaves at pool {states[i]['pool_']:g}"
                  for i in range(1, len(states))]
         self.margin_source_ += f"; {', '.join(moved)} (their validated boxes smaller there)"
+
+    def _with_leaf_samples(self, p, held_x, min_train: int):
+        """``p`` and ``leaf_samples`` x ``min_train`` pairs of ``true_step`` in every leaf of the partition
+        of ``p`` alone (no root extension): states uniform in the leaf, inputs uniform in the input box.
+        Why: a leaf's model must hold in all of it, and where the trajectories are sparse (the leaves
+        are large there) their pairs fill a corner of it; a leaf with pairs all over it gets a residual
+        box that covers it and splits where the dynamics need it (measured: the table)."""
+        first = kd_partition(p.x, held_x, min_train, int(self.min_held))
+        k = int(round(float(self.leaf_samples) * min_train))
+        rng = np.random.default_rng(_SAMPLE_SEED)
+        n, L = p.x.shape[1], first.n_leaves
+        x = rng.uniform(first.lo[:, None, :], first.hi[:, None, :], size=(L, k, n)).reshape(-1, n)
+        u_lo, u_hi = (np.asarray(b, dtype=float) for b in self.true_step.input_box)
+        u = rng.uniform(u_lo, u_hi, size=(x.shape[0], u_lo.size))
+        x_next = self.true_step(x, u, rng)
+        ok = np.all(np.isfinite(x_next), axis=1)  # a step that diverges tells the fit nothing
+        self.n_leaf_samples_ = int(ok.sum())
+        start = int(p.trajectory.max()) + 1
+        return type(p)(x=np.concatenate([p.x, x[ok]]), u=np.concatenate([p.u, u[ok]]),
+                       x_next=np.concatenate([p.x_next, x_next[ok]]),
+                       step=np.concatenate([p.step, np.zeros(self.n_leaf_samples_, dtype=p.step.dtype)]),
+                       trajectory=np.concatenate([p.trajectory, start + np.arange(self.n_leaf_samples_)]))
 
     def _root_extension(self) -> float:
         """``root_extension`` as resolved: "auto" is 1.0 with ``excursion_data``, else 0.1."""
@@ -1435,7 +1478,7 @@ class KDReachTube(AbstractModelFreeTube):
         meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
                 "xu_quadratic": self.xu_quadratic_, "axis_margins": self.axis_margins_,
                 "root_extension": self.root_extension_,
-                "n_tube_pairs": self.n_tube_pairs_,
+                "n_tube_pairs": self.n_tube_pairs_, "n_leaf_samples": self.n_leaf_samples_,
                 "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
                 "ridge_value": float(self.ridge_),
@@ -1450,12 +1493,13 @@ class KDReachTube(AbstractModelFreeTube):
     @classmethod
     def from_state(cls, meta, arrays):
         # options added later: their defaults, except the model's form (older tubes are affine in x), the
-        # margins (one per leaf) and the root (the training box)
+        # margins (one per leaf), the root (the training box) and the leaf samples (none)
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
-                     **{k: meta[k] for k in _OPTIONS if k in meta}})
+                     "leaf_samples": 0.0, **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
         obj.root_extension_ = obj._root_extension()
         obj.n_tube_pairs_ = int(meta.get("n_tube_pairs", 0))
+        obj.n_leaf_samples_ = int(meta.get("n_leaf_samples", 0))
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
@@ -1472,7 +1516,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "axis_margins", "root_extension")
+            "axis_margins", "root_extension", "leaf_samples")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
