@@ -74,7 +74,8 @@ def run(name: str, args) -> list[dict]:
         cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, args.cal_steps, source="simulated",
                               n_trajectories=args.cal_trajectories,
                               n_tube_trajectories=args.tube_trajectories)
-        extra = dict(margin_calibration=cal.margins, tube_data=cal.tube_data, excursion_data=cal.excursions)
+        extra = dict(margin_calibration=cal.margins, tube_data=cal.tube_data, excursion_data=cal.excursions,
+                     true_step=cal.true_step)
     else:  # as `reproduce` fits it: fresh trajectories under the square-wave / i.i.d. mix alone
         cal, extra = simulated_calibration(system, args.cal_steps, n_trajectories=args.cal_trajectories), {}
     t_setup = time.perf_counter() - t0

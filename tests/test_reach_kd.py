@@ -417,8 +417,8 @@ def test_tube_data_pairs_inside_the_training_box_join_the_fit_and_switch_the_aut
 
 def test_leaf_samples_fill_every_leaf_of_a_first_partition_with_the_true_step():
     """true_step: ``leaf_samples`` x min_train pairs in every leaf of the partition of the training pairs
-    alone, states uniform in the leaf, inputs uniform in the input box, successors the system's own
-    RK4 step; the training pairs stay in front, unchanged."""
+    alone, states uniform in the leaf, inputs uniform in the input box or (half) at its corners,
+    successors the system's own RK4 step; the training pairs stay in front, unchanged."""
     train = random_dataset(SYSTEM, seed=0, n_trajectories=60, n_steps=30, dt=0.02)
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=60, n_steps=30, dt=0.02)
     step = OneStep(SYSTEM, 0.02)
@@ -432,7 +432,10 @@ def test_leaf_samples_fill_every_leaf_of_a_first_partition_with_the_true_step():
     x, u, x_next = out.x[len(p):], out.u[len(p):], out.x_next[len(p):]
     assert np.array_equal(np.bincount(first.locate(x), minlength=first.n_leaves),
                           np.full(first.n_leaves, 20))
-    assert np.all((u >= -1) & (u <= 1)) and u.std() > 0.5  # uniform in [-1, 1], not at one value
+    assert np.all((u >= -1) & (u <= 1))
+    at_corner = np.abs(u[:, 0]) == 1  # half at the input box's corners, the rest uniform inside it
+    assert abs(at_corner.mean() - 0.5) < 0.1 and abs((u[at_corner, 0] > 0).mean() - 0.5) < 0.15
+    assert np.abs(u[~at_corner, 0]).max() < 1 and u[~at_corner, 0].std() > 0.5
     np.testing.assert_array_equal(x_next, rk4_step(SYSTEM, 0.0, x, u, 0.02))
     assert len(np.unique(out.trajectory)) == len(np.unique(p.trajectory)) + len(x)  # their own origins
 
@@ -462,6 +465,8 @@ def test_the_leaf_samples_join_the_boxes_and_the_fit_is_a_function_of_its_inputs
     none = KDReachTube(true_step=step, leaf_samples=0, **opts).fit(None, train, cal)
     plain = KDReachTube(**opts).fit(None, train, cal)
     assert none.n_leaf_samples_ == 0
+    with pytest.raises(ConfigError, match="leaf_samples"):
+        KDReachTube(true_step=step, leaf_samples=-1, **opts).fit(None, train, cal)
     np.testing.assert_array_equal(none.theta_, plain.theta_)
     assert tube.partition_.n_leaves > plain.partition_.n_leaves  # the samples let the leaves split
 

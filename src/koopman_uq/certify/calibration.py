@@ -18,7 +18,9 @@ the model was not fitted on. `certify` and `reproduce` get them from one place:
   join the reach-kd tube's leaf models (`koopman_uq.tubes.reach_kd`): the tube bounds the residual on
   any input the user applies, and fitted on i.i.d.-input data alone its leaf models miss where square
   waves go (a two-link arm: 40% of the held-out square-wave pairs outside their leaf's training
-  residual box, against 1% of the i.i.d. ones).
+  residual box, against 1% of the i.i.d. ones). With the tube data comes the system's own step
+  (``true_step``, `koopman_uq.systems.base.OneStep`), from which reach-kd draws pairs anywhere in its
+  leaves.
 
 Why the data's signal: a calibrated tube covers at its level only trajectories exchangeable with its
 calibration trajectories. Drawn like the data (x0 uniform in the same box, inputs by the same signal,

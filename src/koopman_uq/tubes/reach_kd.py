@@ -12,9 +12,9 @@ grown by ``pool`` x its width on every side (the step ``x+ - x``, by ridge regre
 normalised to that region: `KDReachTube._ridge_fit`). With ``true_step`` (the system's step from any
 state; `certify` passes it where it simulates) every leaf of a first partition of those pairs also
 gets ``leaf_samples`` x ``min_train`` pairs from states uniform in it and inputs uniform in the input
-box, and the partition, the models and their residual boxes are made on all of them: where the
-trajectories are sparse the leaves are large and their pairs fill a corner of them, so a model fit
-there extrapolates over the rest. With ``refine_held`` the leaves of that tree
+box (half at its corners), and the partition, the models and their residual boxes are made on all of
+them: where the trajectories are sparse the leaves are large and their pairs fill a corner of them,
+so a model fit there extrapolates over the rest. With ``refine_held`` the leaves of that tree
 (model leaves) are split further on the held-out states: below, "leaf" is such a finer leaf, and its
 model and residual box are its model leaf's. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
@@ -652,6 +652,7 @@ _RIDGES = (0.0, 1e-6)  # likewise ridge="auto" (least squares is the tighter fit
 _TUBE_PAIRS_PER_TRAIN = 5
 # the stream of `KDReachTube._with_leaf_samples` (the fit is a function of its inputs)
 _SAMPLE_SEED = 12345
+_CORNER_SHARE = 0.5  # of the leaf samples' inputs, at a corner of the input box
 # xu_quadratic="auto" stays off above this many leaf-model features: the fit's cost grows with their
 # square (4 states, 2 inputs: 47, fit 87 s with tube data; 6 states, 2 inputs: 86, fit 860 s before
 # the fit was made 2.2x faster)
@@ -800,7 +801,8 @@ class KDReachTube(AbstractModelFreeTube):
     true_step : `koopman_uq.systems.base.OneStep` or None
         The true system's step from any state (`certify` passes it where it simulates). With it, every
         leaf of a first partition of the training pairs gets ``leaf_samples`` x ``min_train`` pairs from
-        states uniform in the leaf and inputs uniform in ``true_step.input_box``; they join the training
+        states uniform in the leaf and inputs uniform in ``true_step.input_box`` (half of them at its
+        corners, where square waves hold them); they join the training
         pairs for the partition, the leaf models and their residual boxes (never the margins). None:
         none.
     leaf_samples : float
@@ -898,6 +900,9 @@ class KDReachTube(AbstractModelFreeTube):
         n_feat = F.shape[1]
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
+        if not float(self.leaf_samples) >= 0:
+            raise ConfigError(f"leaf_samples must be >= 0 (pairs per leaf, x min_train), got "
+                              f"{self.leaf_samples}")
         if self.true_step is not None and float(self.leaf_samples) > 0:
             p = self._with_leaf_samples(p, held.x if use_held else None, min_train)
             F = self._phi(p.x, p.u)
@@ -973,7 +978,8 @@ class KDReachTube(AbstractModelFreeTube):
 
     def _with_leaf_samples(self, p, held_x, min_train: int):
         """``p`` and ``leaf_samples`` x ``min_train`` pairs of ``true_step`` in every leaf of the partition
-        of ``p`` alone (no root extension): states uniform in the leaf, inputs uniform in the input box.
+        of ``p`` alone (no root extension): states uniform in the leaf, inputs uniform in the input box
+        or, for half of them, at one of its corners (drawn uniformly).
         Why: a leaf's model must hold in all of it, and where the trajectories are sparse (the leaves
         are large there) their pairs fill a corner of it; a leaf with pairs all over it gets a residual
         box that covers it and splits where the dynamics need it (measured: the table)."""
@@ -984,6 +990,10 @@ class KDReachTube(AbstractModelFreeTube):
         x = rng.uniform(first.lo[:, None, :], first.hi[:, None, :], size=(L, k, n)).reshape(-1, n)
         u_lo, u_hi = (np.asarray(b, dtype=float) for b in self.true_step.input_box)
         u = rng.uniform(u_lo, u_hi, size=(x.shape[0], u_lo.size))
+        # half of them at the input box's corners, where a square wave holds the input and a model
+        # polynomial in u errs most (all uniform: the rotary pendulum's 2 s-wave checks failed, 4 of 10)
+        corner = rng.random(x.shape[0]) < _CORNER_SHARE
+        u[corner] = np.where(rng.random((int(corner.sum()), u_lo.size)) < 0.5, u_lo, u_hi)
         x_next = self.true_step(x, u, rng)
         ok = np.all(np.isfinite(x_next), axis=1)  # a step that diverges tells the fit nothing
         self.n_leaf_samples_ = int(ok.sum())
