@@ -14,6 +14,19 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-21, session 19: five systems the tube had never seen (unseen_flow.py's last five),
+run once before any change, 25 / 25 / 25 tests under `simulate`'s / the 1 s / the 2 s wave: crane 23 /
+2 / 0, Van de Vusse reactor 1 / 0 / 8, Hindmarsh-Rose neuron 23 / 21 / 17, masses with friction 24 /
+25 / 24, SEIR 24 / 23 / 23 (95 / 71 / 72 of 125, against 99% / 95% / 83% on the systems the tube was
+developed on). Then reach-kd's leaf samples (pairs of the system's step from states uniform in every
+leaf; reach-kd's table), recertified by `certify` on the same data: the Van de Vusse reactor 1 / 0 /
+8 -> 23 / 22 / 22, the crane 23 / 2 / 0 -> 25 / 4 / 2; the rotary pendulum 25 / 25 / 25 (the 2 s
+wave 20 of 20 before, of 20 tests), Moore-Greitzer 24 / 24 / 21 (23 / 24 / 18 of 25 / 25 / 20),
+Lorenz-96 22 / 24 / 12 (25 / 23 / 9 of 25 / 25 / 20), the bicycle 25 / 21 / 20 (the 2 s wave 17 of
+20); unseen_flow.py's fresh checks (failed steps on mix / square trajectories) for the rotary
+pendulum 0 / 0, Moore-Greitzer 6 / 6 (7 / 1 before), Lorenz-96 12 / 11 (2 / 0 when it was added), the
+bicycle 0 / 0. The other systems were not recertified (reach-kd's table has them in memory).
+
 Measured 2026-12-21, session 18: reach-kd with pool "auto" raised to 0.5 per model leaf where that
 validates smaller boxes than the pool 0 chosen for all (only the 13 of 26 systems whose pool is 0 can
 change). The four that changed in memory, recertified by `certify` on the same data, 25 / 25 / 20

@@ -609,6 +609,44 @@ step only for the leaves the pieces meet                  72x less memory); pred
                                                           (the horizontal arm; with conformal's
                                                           filter without scipy.signal), the same
                                                           radii
+pairs of the system's own step (`certify`'s simulator,    in memory, 10 tests under simulate's / a
+`true_step`) from states uniform in every leaf of a       1 s / a 2 s wave (sound part): on 12
+first partition of the training pairs, min_train per      systems 319 -> 321 of 360 (horizontal arm
+leaf, half of their inputs at the input box's corners     8 / 4 / 3 -> 7 / 7 / 5, its fresh check
+(where square waves hold them), the rest uniform in it;   failures 16 -> 0; Bergman, flexible joint
+the partition, leaf models and residual boxes made on     +2; quadruple tank, rotor oscillator +1;
+them too (the margins still on the held-out pairs alone)  Moore-Greitzer 10 / 10 / 10 -> 9 / 9 / 9,
+                                                          ball and beam -2, drone -2, unicycle -1;
+                                                          rotary pendulum, chemostat, Roessler the
+                                                          same). With every input uniform instead
+                                                          (18 more systems, not rerun with the
+                                                          corners): the epidemic +5, crane +5 (of
+                                                          45), tank in cm, neuron, masses with
+                                                          friction +2, Lorenz-96, bicycle -1, 11
+                                                          the same; but the rotary pendulum 30 ->
+                                                          25 (failed checks after the 2 s wave's
+                                                          switch) and Roessler -2, which the
+                                                          corners undo. Only in leaves over 4x the
+                                                          median volume: less gain (Van de Vusse 7
+                                                          / 0 / 10 of 10), more loss (Moore-
+                                                          Greitzer 8 / 8 / 7). Through certify, 25
+                                                          tests each: the Van de Vusse reactor
+                                                          (new; its leaves at the data's sparse
+                                                          edge span half the temperature range,
+                                                          their boxes 35x their neighbours') 1 / 0
+                                                          / 8 -> 23 / 22 / 22, the crane 23 / 2 / 0
+                                                          -> 25 / 4 / 2, the rotary pendulum 25 /
+                                                          25 / 25 (2 s wave 20 of 20 before),
+                                                          Lorenz-96 25 / 23 / 9 (of 20) -> 22 / 24
+                                                          / 12, its fresh check failures 2 / 0 ->
+                                                          12 / 11. Kept. Cost: the fit 1.5-2x
+                                                          (20-56 s -> 38-110 s at load 1-2), leaves
+                                                          1.4-1.9x, certify of the 4-state, 2-input
+                                                          hanging arm 162 -> 231 s (load 1.3;
+                                                          reach-kd 140 s of it). Half as many
+                                                          samples: 165 s, but the reactor 3 / 0 / 4
+                                                          of 10 (8 / 7 / 7 with min_train): the
+                                                          gain needs a leaf to split
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
