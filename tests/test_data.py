@@ -76,3 +76,14 @@ def test_corrupt_or_missing_file(tmp_path):
     np.savez(tmp_path / "partial.npz", x=np.zeros((2, 3, 2)))
     with pytest.raises(DataError, match="lacks"):
         TrajectorySet.load(tmp_path / "partial.npz")
+
+
+def test_joined_pairs_keep_both_in_order_and_number_the_second_trajectories_after_the_first():
+    rng = np.random.default_rng(0)
+    a = TrajectorySet(rng.normal(size=(3, 5, 2)), rng.normal(size=(3, 4, 1)), 0.1).pairs()
+    b = TrajectorySet(rng.normal(size=(2, 3, 2)), rng.normal(size=(2, 2, 1)), 0.1).pairs()
+    j = a.joined(b)
+    assert len(j) == len(a) + len(b) == 16
+    for k in ("x", "u", "x_next", "step"):
+        np.testing.assert_array_equal(getattr(j, k), np.concatenate([getattr(a, k), getattr(b, k)]))
+    np.testing.assert_array_equal(j.trajectory, np.concatenate([a.trajectory, b.trajectory + 3]))

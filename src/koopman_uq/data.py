@@ -38,6 +38,13 @@ class Pairs:
     def __len__(self) -> int:
         return self.x.shape[0]
 
+    def joined(self, other: Pairs) -> Pairs:
+        """These pairs, then ``other``'s, whose trajectories are numbered after these."""
+        start = int(self.trajectory.max()) + 1 if len(self) else 0
+        return Pairs(**{k: np.concatenate([getattr(self, k), getattr(other, k)])
+                        for k in ("x", "u", "x_next", "step")},
+                     trajectory=np.concatenate([self.trajectory, other.trajectory + start]))
+
 
 @dataclass(frozen=True)
 class TrajectorySet:

@@ -1035,11 +1035,9 @@ class KDReachTube(AbstractModelFreeTube):
         x_next = self.true_step(x, u, rng)
         ok = np.all(np.isfinite(x_next), axis=1)  # a step that diverges tells the fit nothing
         self.n_leaf_samples_ = int(ok.sum())
-        start = int(p.trajectory.max()) + 1
-        return type(p)(x=np.concatenate([p.x, x[ok]]), u=np.concatenate([p.u, u[ok]]),
-                       x_next=np.concatenate([p.x_next, x_next[ok]]),
-                       step=np.concatenate([p.step, np.zeros(self.n_leaf_samples_, dtype=p.step.dtype)]),
-                       trajectory=np.concatenate([p.trajectory, start + np.arange(self.n_leaf_samples_)]))
+        steps = np.zeros(self.n_leaf_samples_, dtype=p.step.dtype)  # each its own one-step trajectory
+        return p.joined(type(p)(x=x[ok], u=u[ok], x_next=x_next[ok], step=steps,
+                                trajectory=np.arange(self.n_leaf_samples_)))
 
     def _root_extension(self) -> float:
         """``root_extension`` as resolved: "auto" is 1.0 with ``excursion_data``, else 0.1."""
@@ -1086,10 +1084,8 @@ class KDReachTube(AbstractModelFreeTube):
         # thinned evenly to a bounded share of the data: the fit's cost follows the user's data
         keep = keep[::max(1, int(np.ceil(keep.size / (_TUBE_PAIRS_PER_TRAIN * len(p.x)))))]
         self.n_tube_pairs_ = int(keep.size)
-        joined = type(p)(**{k: np.concatenate([getattr(p, k), getattr(e, k)[keep]])
-                            for k in ("x", "u", "x_next", "step")},
-                         trajectory=np.concatenate([p.trajectory, e.trajectory[keep] + train.n_trajectories]))
-        return joined, held
+        kept = type(e)(**{k: getattr(e, k)[keep] for k in ("x", "u", "x_next", "trajectory", "step")})
+        return p.joined(kept), held
 
     def _leaf_models(self, p, F, pool: float, ridges=(0.0,)) -> list[tuple]:
         """Per ridge in ``ridges``, per leaf: the model ``theta (L, n_feat, n)`` and its residual box
