@@ -438,6 +438,15 @@ def test_leaf_samples_fill_every_leaf_of_a_first_partition_with_the_true_step():
     assert np.abs(u[~at_corner, 0]).max() < 1 and u[~at_corner, 0].std() > 0.5
     np.testing.assert_array_equal(x_next, rk4_step(SYSTEM, 0.0, x, u, 0.02))
     assert len(np.unique(out.trajectory)) == len(np.unique(p.trajectory)) + len(x)  # their own origins
+    # a step that diverges (here: NaN where a > 0.5) is dropped, not fitted on
+    def blows_up(t, x, u, params):
+        return np.where(x[..., :1] > 0.5, np.nan, _f(t, x, u, params))
+
+    broken = FunctionSystem(blows_up, ("a", "b", "c"), ("u",), input_box=SYSTEM.input_box)
+    dropped = KDReachTube(min_held=15, true_step=OneStep(broken, 0.02), leaf_samples=0.5)
+    kept = dropped._with_leaf_samples(p, held.x, 40)
+    assert 0 < dropped.n_leaf_samples_ < first.n_leaves * 20 == len(x)
+    assert np.isfinite(kept.x_next).all() and np.all(kept.x[len(p):, 0] <= 0.5)
 
 
 def test_the_leaf_samples_join_the_boxes_and_the_fit_is_a_function_of_its_inputs():

@@ -272,9 +272,8 @@ class OneStep:
 
     def __call__(self, x: np.ndarray, u: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """``x_next (B, n)`` from ``x (B, n)``, ``u (B, m)``; non-finite rows where the step diverges."""
-        x, u = _check_state_input(self.system, np.asarray(x, dtype=float), np.asarray(u, dtype=float))
         with np.errstate(over="ignore", invalid="ignore"):
-            x_next = _rk4(self.system.f, self.system.params, 0.0, x, u, self.dt)
+            x_next = rk4_step(self.system, 0.0, x, u, self.dt)
         if self.process_noise is not None:
             x_next += rng.uniform(-self.process_noise, self.process_noise, size=x_next.shape)
         return x_next

@@ -919,6 +919,9 @@ class KDReachTube(AbstractModelFreeTube):
     def _fit(self, train, calibration) -> None:
         if int(self.rebox_every) < 1:
             raise ConfigError(f"rebox_every must be >= 1 step, got {self.rebox_every}")
+        if not float(self.leaf_samples) >= 0:
+            raise ConfigError(f"leaf_samples must be >= 0 (pairs per leaf, x min_train), got "
+                              f"{self.leaf_samples}")
         n, m = train.n_states, train.n_inputs
         self.xu_quadratic_ = self._resolved("xu_quadratic", n, m)
         self.axis_margins_ = self._resolved("axis_margins")
@@ -934,16 +937,12 @@ class KDReachTube(AbstractModelFreeTube):
                             f"state ({values}): the partition has no width there, so no reach set can stay "
                             "inside it; drop such states from the data")
         self.n_states_, self.n_inputs_, self.dt_ = n, m, float(train.dt)
-        F = self._phi(p.x, p.u)
-        n_feat = F.shape[1]
+        n_feat = self._phi(p.x[:0], p.u[:0]).shape[1]
         min_train = max(int(self.min_train), int(round(float(self.train_per_feature) * n_feat)), n + 2)
         use_held = held is not None and self.margin == "auto"
-        if not float(self.leaf_samples) >= 0:
-            raise ConfigError(f"leaf_samples must be >= 0 (pairs per leaf, x min_train), got "
-                              f"{self.leaf_samples}")
         if self.true_step is not None and float(self.leaf_samples) > 0:
             p = self._with_leaf_samples(p, held.x if use_held else None, min_train)
-            F = self._phi(p.x, p.u)
+        F = self._phi(p.x, p.u)  # once, on all the fit pairs (the largest array of the fit)
         excursions = self._excursion_pairs(train) if use_held else None
         extension = self._root_extension()
         self.root_extension_ = extension if use_held else 0.0  # as applied: none without held-out data
