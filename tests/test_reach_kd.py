@@ -597,6 +597,29 @@ def test_a_thinned_leaf_fit_still_boxes_every_training_residual(monkeypatch):
     assert np.all(leaf >= 0) and np.abs(y).max() <= 1 + 1e-9
 
 
+def test_the_fit_runs_on_one_blas_thread_and_gives_the_threads_back(monkeypatch):
+    """Thousands of small leaf fits: a second BLAS thread only spin-waits (the hanging arm's certify
+    8 min with the default, 2 min with one; benchmarks/blas_threads.py). The limit ends with the fit."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from koopman_uq.tubes._common import FITTED_STATES
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen = []
+    fit = KDReachTube._fit
+    monkeypatch.setattr(KDReachTube, "_fit", lambda self, *a: (seen.append(blas_threads()), fit(self, *a)))
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=100, n_steps=30, dt=0.02)
+    FITTED_STATES.clear()
+    with threadpool_limits(limits=2, user_api="blas"):  # (OpenBLAS caps it at the cores it has)
+        before = blas_threads()
+        KDReachTube(min_train=40, pool=0.0, ridge=0.0, margin=0.0).fit(None, train)
+        after = blas_threads()
+    FITTED_STATES.clear()
+    assert seen == [{1}] and after == before
+
+
 def test_a_linear_system_is_not_violated_by_rounding_alone():
     """RK4 of a linear system is linear in (x, u): every leaf model fits it exactly, and its residual
     box would be rounding-sized (1e-16) with fresh residuals outside it by rounding alone. The boxes'

@@ -672,6 +672,7 @@ import numpy as np
 import scipy.linalg
 
 from koopman_uq.bounds.lifting import check_box
+from koopman_uq.engine import limited_threads
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
@@ -896,7 +897,10 @@ class KDReachTube(AbstractModelFreeTube):
         The tube describes the true system, not ``model`` (which is ignored): a fit on the same data
         and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
-        cached_fit(self, train, calibration, self._fit)
+        # one BLAS thread: thousands of leaf fits on small matrices, where a second thread spin-waits
+        # (the 4-state, 2-input hanging arm's fit 417 s with the default two threads, 140 s with one)
+        with limited_threads(1):
+            cached_fit(self, train, calibration, self._fit)
         logger.info("reach-kd tube: %d leaves, %d simulated pairs and %d leaf samples joined, margin %.4g "
                     "(%s), %.2f s", self.partition_.n_leaves, self.n_tube_pairs_, self.n_leaf_samples_,
                     self.margin_, self.margin_source_, self.fit_time_s_)
