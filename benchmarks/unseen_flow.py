@@ -374,6 +374,55 @@ def seir(t, x, u, params):
     S, E, I = x[..., 0], x[..., 1], x[..., 2]
     inf, vac = 3 * S * I, u[..., 0] * S
     return np.stack([-inf - vac, inf - 2 * E, 2 * E - I, I + vac], axis=-1)
+
+def quartercar(t, x, u, params):
+    """Quarter car with a hardening suspension spring: suspension deflection (m), body speed, tyre
+    deflection, wheel speed; body 1, wheel 0.15 (per 250 kg), spring 10 d + 20 d^3, damper 1, tyre 100,
+    active force 2 x u between body and wheel, flat road."""
+    d, vs, zu, vu = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    force = 10 * d + 20 * d**3 + 1.0 * (vs - vu) - 2 * u[..., 0]
+    return np.stack([vs - vu, -force, vu, (force - 100 * zu) / 0.15], axis=-1)
+
+
+def smib(t, x, u, params):
+    """Synchronous machine on an infinite bus, flux-decay model: rotor angle (rad), speed deviation,
+    transient EMF; inertia 0.1, damping 0.05, mechanical power 0.8, reactance 0.5, field time constant
+    1, field voltage 1.2 + u."""
+    delta, w, e = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([w, (0.8 - e * np.sin(delta) / 0.5 - 0.05 * w) / 0.1, -e + 1.2 + u[..., 0]], axis=-1)
+
+
+def rigidbody(t, x, u, params):
+    """A rigid body's angular rates (Euler's equations, inertia diag(1, 2, 3), damping 0.05), three
+    torques."""
+    w1, w2, w3 = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([(-1 * w2 * w3 - 0.05 * w1 + u[..., 0]) / 1, (2 * w1 * w3 - 0.05 * w2 + u[..., 1]) / 2,
+                     (-1 * w1 * w2 - 0.05 * w3 + u[..., 2]) / 3], axis=-1)
+
+
+def threetank(t, x, u, params):
+    """Three tanks: two pumped ones (inflows u1, u2) draining into the middle one by Torricelli's law
+    (0.5 sign(h - h3) sqrt|h - h3|), which drains by 0.6 sqrt(h3); levels in m."""
+    h1, h2, h3 = x[..., 0], x[..., 1], x[..., 2]
+    q13 = 0.5 * np.sign(h1 - h3) * np.sqrt(np.abs(h1 - h3))
+    q23 = 0.5 * np.sign(h2 - h3) * np.sqrt(np.abs(h2 - h3))
+    return np.stack([u[..., 0] - q13, u[..., 1] - q23, q13 + q23 - 0.6 * np.sqrt(np.maximum(h3, 0))],
+                    axis=-1)
+
+
+def uav(t, x, u, params):
+    """A small aircraft's longitudinal flight: airspeed (m/s), flight-path angle, pitch angle (rad), pitch
+    rate; 2 kg, wing 0.5 m^2, chord 0.25 m, CL = 0.3 + 5 alpha, CD = 0.03 + 0.05 CL^2, Cm = -0.5 alpha
+    - elevator - 10 q c / (2 V); inputs thrust (N) and elevator (rad)."""
+    V, gam, th, q = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    thrust, elev = u[..., 0], u[..., 1]
+    alpha, qbar = th - gam, 0.5 * 1.2 * V**2 * 0.5
+    cl = 0.3 + 5 * alpha
+    lift, drag = qbar * cl, qbar * (0.03 + 0.05 * cl**2)
+    moment = qbar * 0.25 * (-0.5 * alpha - elev - 10 * q * 0.25 / (2 * V))
+    return np.stack([(thrust * np.cos(alpha) - drag) / 2 - 9.81 * np.sin(gam),
+                     (lift + thrust * np.sin(alpha)) / (2 * V) - 9.81 * np.cos(gam) / V, q, moment / 0.1],
+                    axis=-1)
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -403,7 +452,13 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "vandevusse": ("1:3,0.5:1.1,110:135,105:130", "5:35,-8500:0"),
        "hindmarsh": ("-1.5:1.5,-8:0,1:2", "0:2"),
        "friction2": ("-1:1,-1:1,-1:1,-1:1", "-1:1"),
-       "seir": ("0.6:0.95,0:0.1,0.01:0.2,0:0.2", "0:0.5")}
+       "seir": ("0.6:0.95,0:0.1,0.01:0.2,0:0.2", "0:0.5"),
+       # added on 2026-12-21 (session 20), written before any run, and run once, as they are
+       "quartercar": ("-0.2:0.2,-1:1,-0.02:0.02,-1:1", "-1:1"),
+       "smib": ("0.1:0.7,-3:3,1:1.4", "-0.3:0.3"),
+       "rigidbody": ("-1:1,-1:1,-1:1", "-1:1,-1:1,-1:1"),
+       "threetank": ("0.2:1,0.2:1,0.1:0.6", "0:0.5,0:0.5"),
+       "uav": ("13:17,-0.15:0.15,-0.1:0.2,-0.5:0.5", "0:6,-0.2:0.2")}
 MODULE = "kuq_unseen_systems"
 
 
