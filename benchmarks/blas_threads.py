@@ -1,34 +1,41 @@
-"""reach-kd's fit as `certify` makes it, with the BLAS library's default threads against one thread.
+"""`certify` with the BLAS library's default threads against one thread, alone and beside a busy process.
 
-reach-kd fits thousands of leaf models on small matrices (at most 100 x n_feat rows, 47 features for
-4 states and 2 inputs). With OpenBLAS's default of one thread per core, every small product and
-factorisation wakes a second thread that spin-waits for the first (engine.threads_for: one thread below
-256 columns). `KDReachTube.fit` now runs with one BLAS thread (`engine.limited_threads`); this script
-fits the same tube both ways in one process, alone and beside one busy process (``python -c 'while 1:
-pass'``), checks the two fits are identical, and prints wall and CPU time (medians of ``--repeats``),
-their ratio and the process's peak memory.
+`certify` works on small matrices: the model's (EDMD: 100 + n lifted states), and reach-kd's thousands of
+leaf fits (at most 100 x n_feat rows, 47 features for 4 states and 2 inputs). With OpenBLAS's default of
+one thread per core, every small product wakes a second thread that spin-waits for the first, and beside
+another busy process each such wait costs a time slice (`engine.threads_for`: one thread below 256
+columns). `certify` now runs with `engine.limited_threads(threads_for(n_lifted))`, and reach-kd's fit
+with one thread wherever it is called. This script certifies one EDMD model as `certify` does (its
+simulated calibration and tube data) in three variants, in one process: without either limit (the code
+before), with reach-kd's alone, and with both (now); alone and beside ``python -c 'while 1: pass'``. It
+checks that every variant's certificate arrays are identical, and prints wall and CPU time (medians of
+``--repeats``), the slowest parts' times, the ratios to the code before and the peak memory.
 
     .venv/bin/python benchmarks/blas_threads.py [--system cartpole] [--trajectories 1000] [--repeats 1]
 
 Do not set OMP_NUM_THREADS or OPENBLAS_NUM_THREADS: the baseline is the library's default.
 
-Measured 2026-12-21, session 20 (2 cores, otherwise idle): through the CLI, `certify` of the 4-state,
+Measured 2026-12-21, session 20, 2 cores otherwise idle: through the CLI, `certify` of the 4-state,
 2-input hanging arm (unseen_flow.py's arm_hanging, 200 000 pairs) took 8 min 8 s (187% CPU; reach-kd
-417 s of it) before, 2 min 7 s (127% CPU; reach-kd 80 s) after, the certificate identical in all 36
-arrays. This script on the built-in cart-pole (4 states, 1 input; 10 147 leaves; 1 repeat, load 0.6
-at the start):
+417 s of it) with the default threads, 2 min 7 s (127% CPU; reach-kd 80 s) with reach-kd's fit on one
+thread, the certificate identical in all 36 arrays; beside one busy process, 4 min 2 s (80% CPU:
+conformal-step 36 s, hull 18 s, the invariant set 10 s, against 7, 5 and 0.1 s alone). reach-kd's fit
+alone on the built-in cart-pole (4 states, 1 input, 10 147 leaves), default / one thread: 126.4 / 56.4 s
+alone (2.24x), 186.4 / 44.8 s beside a busy process (4.16x). This script (cart-pole, 1 repeat each, load
+0.96 at the start; the certificates identical in all 36 arrays, peak memory 2187 MB):
 
-| beside | BLAS threads | wall s | CPU s |
-|---|---|---|---|
-| nothing | default (2) | 126.4 | 232.4 |
-| nothing | 1 | 56.4 | 57.0 |
-| ratio default / 1 | | 2.24 | |
-| a busy process | default (2) | 186.4 | 268.3 |
-| a busy process | 1 | 44.8 | 44.8 |
-| ratio default / 1 | | 4.16 | |
+| beside | one BLAS thread in | wall s | CPU s | reach-kd | conf.-path | conf.-step | hull | / before |
+|---|---|---|---|---|---|---|---|---|
+| nothing | before | 132.7 | 246.3 | 105.8 | 11.7 | 7.6 | 4.7 | 1.00 |
+| nothing | reach-kd's fit | 79.1 | 100.9 | 53.1 | 13.6 | 7.4 | 4.0 | 0.60 |
+| nothing | now | 87.4 | 99.9 | 55.0 | 15.4 | 8.1 | 7.4 | 0.66 |
+| a busy process | before | 354.8 | 486.6 | 265.7 | 34.3 | 28.0 | 21.0 | 1.00 |
+| a busy process | reach-kd's fit | 154.3 | 173.0 | 76.5 | 23.2 | 20.3 | 25.7 | 0.43 |
+| a busy process | now | 107.8 | 114.6 | 60.7 | 27.2 | 10.4 | 7.8 | 0.30 |
 
-The fits identical; peak memory 2144 MB. (One thread beside the busy process was faster than alone: the
-machine is a shared virtual one; one repeat each.)
+Alone, one thread for the rest of `certify` costs about 8 s (the conformal tubes' large rollouts and
+the hull lose their second thread; one run each, within the machine's noise); beside a busy process it
+saves 47 s. Kept: the machine is shared, and `engine.threads_for` gives tasks the same rule.
 """
 
 from __future__ import annotations
@@ -40,11 +47,15 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-ARRAYS = ("theta_", "offset_", "frame_", "half_", "leaf_margin_")
+VARIANTS = {"before": ("certificate", "reach_kd"), "reach-kd's fit": ("certificate",), "now": ()}
+PARTS = ("method_reach-kd_s", "method_conformal-path_s", "method_conformal-step_s", "method_hull_s",
+         "invariant_set_s")
 
 
 def prepare(system_name: str, n_trajectories: int):
@@ -63,26 +74,31 @@ def prepare(system_name: str, n_trajectories: int):
     return model, train, validation, cal, steps
 
 
-def fit_once(prepared, one_thread: bool):
-    """Fit reach-kd by `certify`; the baseline runs without the fit's thread limit."""
-    from koopman_uq.certify.certificate import certify
+def certify_once(prepared, unlimited):
+    """`certify` with the thread limits of the modules in ``unlimited`` removed."""
+    from koopman_uq.certify import certificate
     from koopman_uq.tubes import _common, reach_kd
 
     model, train, validation, cal, steps = prepared
     _common.FITTED_STATES.clear()  # a fit, not the cached one
-    limit = reach_kd.limited_threads
-    if not one_thread:
-        reach_kd.limited_threads = lambda threads: contextlib.nullcontext()
+    modules = {"certificate": certificate, "reach_kd": reach_kd}
+    saved = {name: modules[name].limited_threads for name in unlimited}
+    for name in unlimited:
+        modules[name].limited_threads = lambda threads: contextlib.nullcontext()
     try:
         t0, c0 = time.perf_counter(), time.process_time()
-        cert = certify(model, train, validation=validation, calibration=cal.calibrated_on,
-                       methods=["reach-kd"], max_steps=steps, margin_calibration=cal.margins,
-                       tube_data=cal.tube_data, excursion_data=cal.excursions, true_step=cal.true_step)
+        cert = certificate.certify(model, train, validation=validation, calibration=cal.calibrated_on,
+                                   max_steps=steps, margin_calibration=cal.margins, tube_data=cal.tube_data,
+                                   excursion_data=cal.excursions, true_step=cal.true_step)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
-        reach_kd.limited_threads = limit
-    tube = cert.methods["reach-kd"]
-    return wall, cpu, [np.array(getattr(tube, a)) for a in ARRAYS], tube.partition_.n_leaves
+        for name, limit in saved.items():
+            modules[name].limited_threads = limit
+    with tempfile.TemporaryDirectory() as folder:  # its arrays as `certify` saves them
+        cert.save(Path(folder))
+        with np.load(Path(folder) / "certificate.npz") as saved_arrays:
+            arrays = {k: saved_arrays[k] for k in saved_arrays.files}
+    return wall, cpu, cert.timings, arrays
 
 
 @contextlib.contextmanager
@@ -112,28 +128,33 @@ def main() -> None:
 
     blas = [(i["internal_api"], i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
     prepared = prepare(args.system, args.trajectories)
-    print(f"{args.system}, {args.trajectories} x 200 steps; BLAS {blas}; cores "
+    print(f"{args.system}, {args.trajectories} x 200 steps, EDMD; BLAS {blas}; cores "
           f"{len(os.sched_getaffinity(0))}; load at start {os.getloadavg()}")
-    print("| beside | BLAS threads | wall s | CPU s | leaves |\n|---|---|---|---|---|")
+    print("| beside | one BLAS thread in | wall s | CPU s | " + " | ".join(p[:-2] for p in PARTS)
+          + " | wall / before |\n|---" * 1 + "|---" * (len(PARTS) + 4) + "|")
     reference = None
     for busy in (False,) if args.no_busy else (False, True):
-        walls = {}
-        for one_thread in (False, True):
+        before = None
+        for variant, unlimited in VARIANTS.items():
             runs = []
             for _ in range(args.repeats):
                 with busy_process(busy):
-                    wall, cpu, arrays, leaves = fit_once(prepared, one_thread)
+                    wall, cpu, timings, arrays = certify_once(prepared, unlimited)
                 reference = arrays if reference is None else reference
-                if not all(np.array_equal(a, b) for a, b in zip(arrays, reference, strict=True)):
-                    raise SystemExit("the fits differ: the thread limit changed the tube")
-                runs.append((wall, cpu))
-            walls[one_thread] = statistics.median(w for w, _ in runs)
-            print(f"| {'a busy process' if busy else 'nothing'} | {'1' if one_thread else 'default'} | "
-                  f"{walls[one_thread]:.1f} | {statistics.median(c for _, c in runs):.1f} | {leaves} |",
+                same = reference.keys() == arrays.keys() and all(
+                    np.array_equal(arrays[k], reference[k], equal_nan=True) for k in arrays)
+                if not same:
+                    raise SystemExit(f"{variant}: the certificate differs: the thread limit changed it")
+                runs.append((wall, cpu, timings))
+            wall = statistics.median(r[0] for r in runs)
+            before = wall if before is None else before
+            parts = " | ".join(f"{statistics.median(r[2].get(p, 0.0) for r in runs):.1f}" for p in PARTS)
+            print(f"| {'a busy process' if busy else 'nothing'} | {variant} | {wall:.1f} | "
+                  f"{statistics.median(r[1] for r in runs):.1f} | {parts} | {wall / before:.2f} |",
                   flush=True)
-        print(f"| ratio default / 1 | | {walls[False] / walls[True]:.2f} | | |")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"the fits identical; peak memory {peak:.0f} MB; load at end {os.getloadavg()}")
+    print(f"the certificates identical ({len(reference)} arrays); peak memory {peak:.0f} MB; load at end "
+          f"{os.getloadavg()}")
 
 
 if __name__ == "__main__":

@@ -94,6 +94,32 @@ def test_unstable_model_certifies_with_a_recorded_failure(setup):
     assert cert.default_method == "paper-box"
 
 
+def test_certify_of_a_small_model_runs_on_one_blas_thread_and_gives_the_threads_back(setup, monkeypatch):
+    """A model narrower than engine.SMALL_WIDTH: one BLAS thread in all of certify (a second only
+    spin-waits beside a busy process; benchmarks/blas_threads.py), the caller's threads afterwards."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import koopman_uq.certify.certificate as certificate
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen = []
+    mrpi = certificate.outer_mrpi
+
+    def recorded(*args, **kwargs):
+        seen.append(blas_threads())
+        return mrpi(*args, **kwargs)
+
+    monkeypatch.setattr(certificate, "outer_mrpi", recorded)
+    model, train, val = setup
+    with threadpool_limits(limits=2, user_api="blas"):  # (OpenBLAS caps it at the cores it has)
+        before = blas_threads()
+        certify(model, train, validation=val, methods=["paper-box"], max_steps=20)
+        after = blas_threads()
+    assert seen == [{1}] and after == before
+
+
 def test_bad_requests_and_corrupt_files(setup, tmp_path):
     model, train, val = setup
     with pytest.raises(ConfigError, match="unknown tube method"):

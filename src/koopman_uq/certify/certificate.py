@@ -25,6 +25,7 @@ import numpy as np
 from koopman_uq.bounds.setd import decoder_lipschitz, reconstruction_errors
 from koopman_uq.certify.invariant import InvariantSet, outer_mrpi
 from koopman_uq.certify.residuals import ResidualSet, residual_set
+from koopman_uq.engine import limited_threads, threads_for
 from koopman_uq.exceptions import ConfigError, KoopmanUQError, ModelFileError
 from koopman_uq.io import atomic_write, write_json
 from koopman_uq.tubes.base import (
@@ -325,6 +326,19 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
         `koopman_uq.certify.calibration.CalibrationData.true_step`), or None.
     """
     model.check_fitted()
+    # the model's matrices are small (engine.threads_for): one BLAS/torch thread, where a second only
+    # spin-waits beside any other busy process (benchmarks/blas_threads.py)
+    with limited_threads(threads_for(int(model.n_lifted_))):
+        return _certified(model, train, validation, calibration, methods, lipschitz_solver, max_steps,
+                          progress, kind, eps, s_max, default_method, calibration_record, noise,
+                          confidence, margin_calibration, method_options, tube_data, excursion_data,
+                          true_step)
+
+
+def _certified(model, train, validation, calibration, methods, lipschitz_solver, max_steps, progress, kind,
+               eps, s_max, default_method, calibration_record, noise, confidence, margin_calibration,
+               method_options, tube_data, excursion_data, true_step) -> Certificate:
+    """`certify`'s work (its parameters are documented there)."""
     if noise is not None:
         noise = noise.check_states(int(model.n_states_))
     names = list(TUBE_METHODS) if methods is None else list(methods)
