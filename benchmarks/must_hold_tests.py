@@ -14,6 +14,17 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-21, session 20: five more systems the tube had never seen (unseen_flow.py's last
+five, written before any run), run once, 25 / 25 / 25 tests under `simulate`'s / the 1 s / the 2 s
+wave: quarter car 25 / 25 / 23, synchronous machine 25 / 23 / 18, rigid body under three torques 25 /
+25 / 14, three tanks 25 / 25 / 24, a small aircraft in physical units 8 / 0 / 0 (108 / 98 / 79 of
+125; session 19's five, before its change, 95 / 71 / 72). What fails: the aircraft's radius above D/4
+at 0.39-0.94 s under `simulate`'s wave (its truth beyond the training box from 0.05-0.15 s on, the
+held elevator driving the pitch rate 13% of its range past the data), and under the 1 s and 2 s waves
+all of its tests (failed checks at steps 79-96 of the 2 s wave); under the 2 s wave 15 failed checks
+(steps 46-98, after the wave's holds of 1 s) and 11 calibrated shares below 0.95 (the rigid body 6 of
+them, 0.56-0.94; the machine 3).
+
 Measured 2026-12-21, session 19: five systems the tube had never seen (unseen_flow.py's last five),
 run once before any change, 25 / 25 / 25 tests under `simulate`'s / the 1 s / the 2 s wave: crane 23 /
 2 / 0, Van de Vusse reactor 1 / 0 / 8, Hindmarsh-Rose neuron 23 / 21 / 17, masses with friction 24 /

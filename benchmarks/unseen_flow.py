@@ -83,6 +83,23 @@ epidemic 24 / 23 / 23: 95 / 71 / 72 of 125, where the 27 systems the tube was de
 / 95% / 83% (the crane's and the reactor's failures are radii above D/4; the pendulum under the
 slower waves swings beyond the data's box).
 
+Five more were added on 2026-12-21 (session 20), written before any run, and run once, as they are,
+with `certify` on one BLAS thread (the code of that evening; run without OMP_NUM_THREADS, as a user
+would, load 1-1.4): a quarter car with a hardening spring (4 states), a synchronous machine on an
+infinite bus (3), a rigid body's rates under three torques (3 states, 3 inputs), three tanks with
+Torricelli outflows (3 states, 2 inputs) and a small aircraft's longitudinal flight in physical units
+(airspeed in m/s, angles, pitch rate; thrust in N and elevator; 4 states, 2 inputs). The quarter car,
+the machine and the rigid body: r <= D/4 for 2.0 s on all 5 tests, inside everywhere, inside
+`radius_calibrated` at every step, fresh check violations 0 / 0; certify 120, 67 and 131 s. The
+tanks: 4 of 5 (test 1 0.86 s), violations 7 / 10 (on 5 / 5 trajectories), certify 107 s, predict up to
+5.6 s (10.3 s for that test beside another run: its reach sets meet many leaves). **The aircraft: 3
+of 5 (0.34 and 0.58 s)**, violations 2 / 0, certify 164 s: under the held elevator the truth leaves the
+training box within 0.05-0.15 s (the pitch rate up to 1.95 where the data reach 1.55) and stays beyond
+it for 130-150 of the 200 steps; the reach set grows through the outer leaves' margins while the EDMD
+prediction's error stays 0.13-0.35 (D/4 = 2.44). In must_hold_tests.py (25 / 25 / 25 tests under
+`simulate`'s / the 1 s / the 2 s wave): quarter car 25 / 25 / 23, machine 25 / 23 / 18, rigid body 25
+/ 25 / 14, tanks 25 / 25 / 24, aircraft 8 / 0 / 0: 108 / 98 / 79 of 125.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 

@@ -289,7 +289,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             confidence: float | None = DEFAULT_CONFIDENCE, margin_calibration=None,
             method_options: Mapping | None = None, tube_data=None, excursion_data=None,
             true_step=None) -> Certificate:
-    """Certify a fitted model (see the module docstring).
+    """Certify a fitted model (see the module docstring). Runs with one BLAS/torch thread while the
+    model is narrower than `koopman_uq.engine.SMALL_WIDTH` lifted states (`engine.threads_for`).
 
     Parameters
     ----------
