@@ -134,10 +134,9 @@ def main() -> None:
           + " | wall / before |\n|---" * 1 + "|---" * (len(PARTS) + 4) + "|")
     reference = None
     for busy in (False,) if args.no_busy else (False, True):
-        before = None
-        for variant, unlimited in VARIANTS.items():
-            runs = []
-            for _ in range(args.repeats):
+        runs = {variant: [] for variant in VARIANTS}
+        for _ in range(args.repeats):  # the variants in turn: a drift of the machine's speed hits all
+            for variant, unlimited in VARIANTS.items():
                 with busy_process(busy):
                     wall, cpu, timings, arrays = certify_once(prepared, unlimited)
                 reference = arrays if reference is None else reference
@@ -145,13 +144,13 @@ def main() -> None:
                     np.array_equal(arrays[k], reference[k], equal_nan=True) for k in arrays)
                 if not same:
                     raise SystemExit(f"{variant}: the certificate differs: the thread limit changed it")
-                runs.append((wall, cpu, timings))
-            wall = statistics.median(r[0] for r in runs)
-            before = wall if before is None else before
-            parts = " | ".join(f"{statistics.median(r[2].get(p, 0.0) for r in runs):.1f}" for p in PARTS)
+                runs[variant].append((wall, cpu, timings))
+        before = statistics.median(r[0] for r in runs["before"])
+        for variant, rs in runs.items():
+            wall = statistics.median(r[0] for r in rs)
+            parts = " | ".join(f"{statistics.median(r[2].get(p, 0.0) for r in rs):.1f}" for p in PARTS)
             print(f"| {'a busy process' if busy else 'nothing'} | {variant} | {wall:.1f} | "
-                  f"{statistics.median(r[1] for r in runs):.1f} | {parts} | {wall / before:.2f} |",
-                  flush=True)
+                  f"{statistics.median(r[1] for r in rs):.1f} | {parts} | {wall / before:.2f} |", flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"the certificates identical ({len(reference)} arrays); peak memory {peak:.0f} MB; load at end "
           f"{os.getloadavg()}")

@@ -82,3 +82,10 @@ def random_decoder(N, hidden, n_out=2, seed=0, out_scale=3.0):
     ws.append(rng.normal(size=(n_out, prev)) * out_scale / np.sqrt(prev))
     bs.append(rng.normal(size=n_out))
     return DecoderNetwork(tuple(ws), tuple(bs))
+
+
+def blas_threads() -> set[int]:
+    """The thread counts of the BLAS libraries loaded (threadpoolctl)."""
+    from threadpoolctl import threadpool_info
+
+    return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}

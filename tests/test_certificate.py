@@ -2,7 +2,7 @@ import json
 
 import numpy as np
 import pytest
-from _tube_fixtures import data_from_residuals, linear_state_model
+from _tube_fixtures import blas_threads, data_from_residuals, linear_state_model
 
 from koopman_uq.certify.certificate import (
     CERTIFICATE_JSON,
@@ -97,12 +97,9 @@ def test_unstable_model_certifies_with_a_recorded_failure(setup):
 def test_certify_of_a_small_model_runs_on_one_blas_thread_and_gives_the_threads_back(setup, monkeypatch):
     """A model narrower than engine.SMALL_WIDTH: one BLAS thread in all of certify (a second only
     spin-waits beside a busy process; benchmarks/blas_threads.py), the caller's threads afterwards."""
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
     import koopman_uq.certify.certificate as certificate
-
-    def blas_threads():
-        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
 
     seen = []
     mrpi = certificate.outer_mrpi

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from _tube_fixtures import blas_threads
 
 from koopman_uq.data import TrajectorySet
 from koopman_uq.evaluation import heldout_trajectories
@@ -600,12 +601,9 @@ def test_a_thinned_leaf_fit_still_boxes_every_training_residual(monkeypatch):
 def test_the_fit_runs_on_one_blas_thread_and_gives_the_threads_back(monkeypatch):
     """Thousands of small leaf fits: a second BLAS thread only spin-waits (the hanging arm's certify
     8 min with the default, 2 min with one; benchmarks/blas_threads.py). The limit ends with the fit."""
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
     from koopman_uq.tubes._common import FITTED_STATES
-
-    def blas_threads():
-        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
 
     seen = []
     fit = KDReachTube._fit

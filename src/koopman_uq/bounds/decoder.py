@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from koopman_uq.bounds.lipschitz import single_thread_blas
+from koopman_uq.engine import limited_threads
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError
 from koopman_uq.models.base import DecoderNetwork
 
@@ -635,7 +635,7 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
 
     Returns a DeviationBound with arrays of length T.
     """
-    with single_thread_blas():  # many small products: threads only contend (see bounds.lipschitz)
+    with limited_threads(1):  # many small products: threads only contend (see bounds.lipschitz)
         return _deviation_bound(decoder, z_hat, error_set, lipschitz, n_directions, n_samples, random_state)
 
 

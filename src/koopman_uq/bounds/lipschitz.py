@@ -30,7 +30,6 @@ cone, which is why it needs minutes at dim 120 (benchmarks/lipsdp.py).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
 import warnings
@@ -38,6 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from koopman_uq.engine import limited_threads
 from koopman_uq.exceptions import CertificationError, ConfigError, DimensionError
 from koopman_uq.models.base import DecoderNetwork
 
@@ -55,14 +55,6 @@ __all__ = [
 _U = 2.0**-53  # unit round-off of float64
 
 
-def single_thread_blas():
-    """Context limiting BLAS to one thread: these matrices are small (dim <= a few hundred), and
-    multi-threaded OpenBLAS on a loaded machine spin-waits (measured 10-40x slower)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: without it, the BLAS default applies
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
 SOLVERS = ("auto", "clarabel", "scs", "barrier")
 AUTO_CLARABEL_MAX_ROWS = 100
 
@@ -609,7 +601,9 @@ def lipschitz_certificate(decoder: DecoderNetwork, solver: str = "auto", n_sampl
     "exact", rounded up by the SVD's error bound). Raises CertificationError when no certified
     value can be produced, or when a sampled lower bound exceeds the certified value.
     """
-    with single_thread_blas():
+    # small matrices (dim <= a few hundred): multi-threaded OpenBLAS on a loaded machine spin-waits
+    # (measured 10-40x slower)
+    with limited_threads(1):
         return _lipschitz_certificate(decoder, solver, n_samples, random_state, on_failure,
                                       solver_options or {})
 

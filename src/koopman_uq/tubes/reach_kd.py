@@ -898,7 +898,7 @@ class KDReachTube(AbstractModelFreeTube):
         and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
         # one BLAS thread: thousands of leaf fits on small matrices, where a second thread spin-waits
-        # (the 4-state, 2-input hanging arm's fit 417 s with the default two threads, 140 s with one)
+        # (the 4-state, 2-input hanging arm's fit in `certify`: 417 s with the default two, 80 s with one)
         with limited_threads(1):
             cached_fit(self, train, calibration, self._fit)
         logger.info("reach-kd tube: %d leaves, %d simulated pairs and %d leaf samples joined, margin %.4g "
