@@ -33,6 +33,10 @@ alone (2.24x), 186.4 / 44.8 s beside a busy process (4.16x). This script (cart-p
 | a busy process | reach-kd's fit | 154.3 | 173.0 | 76.5 | 23.2 | 20.3 | 25.7 | 0.43 |
 | a busy process | now | 107.8 | 114.6 | 60.7 | 27.2 | 10.4 | 7.8 | 0.30 |
 
+Again later, alone, 3 repeats with the variants in turn (medians; the machine slower then, load 1.2-1.8,
+a 17 s test run beside one of them): before 206.0 s (CPU 373.5; reach-kd 156.9), reach-kd's fit
+122.4 s (0.59), now 131.2 s (0.64; reach-kd 87.9, conformal-path 20.6, conformal-step 12.7, hull 10.3).
+
 Alone, one thread for the rest of `certify` costs about 8 s (the conformal tubes' large rollouts and
 the hull lose their second thread; one run each, within the machine's noise); beside a busy process it
 saves 47 s. Kept: the machine is shared, and `engine.threads_for` gives tasks the same rule.
