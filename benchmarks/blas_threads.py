@@ -134,8 +134,8 @@ def main() -> None:
     prepared = prepare(args.system, args.trajectories)
     print(f"{args.system}, {args.trajectories} x 200 steps, EDMD; BLAS {blas}; cores "
           f"{len(os.sched_getaffinity(0))}; load at start {os.getloadavg()}")
-    print("| beside | one BLAS thread in | wall s | CPU s | " + " | ".join(p[:-2] for p in PARTS)
-          + " | wall / before |\n|---" * 1 + "|---" * (len(PARTS) + 4) + "|")
+    columns = ["beside", "one BLAS thread in", "wall s", "CPU s", *(p[:-2] for p in PARTS), "wall / before"]
+    print("| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|")
     reference = None
     for busy in (False,) if args.no_busy else (False, True):
         runs = {variant: [] for variant in VARIANTS}

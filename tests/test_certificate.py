@@ -94,7 +94,7 @@ def test_unstable_model_certifies_with_a_recorded_failure(setup):
     assert cert.default_method == "paper-box"
 
 
-def test_certify_of_a_small_model_runs_on_one_blas_thread_and_gives_the_threads_back(setup, monkeypatch):
+def test_certify_runs_a_small_model_on_one_blas_thread_and_a_wide_one_on_the_callers(setup, monkeypatch):
     """A model narrower than engine.SMALL_WIDTH: one BLAS thread in all of certify (a second only
     spin-waits beside a busy process; benchmarks/blas_threads.py), the caller's threads afterwards."""
     from threadpoolctl import threadpool_limits
@@ -115,6 +115,15 @@ def test_certify_of_a_small_model_runs_on_one_blas_thread_and_gives_the_threads_
         certify(model, train, validation=val, methods=["paper-box"], max_steps=20)
         after = blas_threads()
     assert seen == [{1}] and after == before
+    seen.clear()  # a wide model (engine.threads_for gives every core): the caller's single thread stays
+    monkeypatch.setattr(certificate, "threads_for", lambda width: 2)
+    with threadpool_limits(limits=1, user_api="blas"):
+        certify(model, train, validation=val, methods=["paper-box"], max_steps=20)
+    assert seen == [{1}]
+    seen.clear()
+    with threadpool_limits(limits=2, user_api="blas"):
+        certify(model, train, validation=val, methods=["paper-box"], max_steps=20)
+    assert seen == [before]
 
 
 def test_bad_requests_and_corrupt_files(setup, tmp_path):

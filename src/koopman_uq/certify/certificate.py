@@ -10,6 +10,7 @@ method that fails is recorded with its error. ``Certificate.save`` writes ``cert
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import inspect
 import json
@@ -290,7 +291,8 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
             method_options: Mapping | None = None, tube_data=None, excursion_data=None,
             true_step=None) -> Certificate:
     """Certify a fitted model (see the module docstring). Runs with one BLAS/torch thread while the
-    model is narrower than `koopman_uq.engine.SMALL_WIDTH` lifted states (`engine.threads_for`).
+    model is narrower than `koopman_uq.engine.SMALL_WIDTH` lifted states (`engine.threads_for`), with
+    the caller's threads otherwise.
 
     Parameters
     ----------
@@ -328,8 +330,10 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     """
     model.check_fitted()
     # the model's matrices are small (engine.threads_for): one BLAS/torch thread, where a second only
-    # spin-waits beside any other busy process (benchmarks/blas_threads.py)
-    with limited_threads(threads_for(int(model.n_lifted_))):
+    # spin-waits beside any other busy process (benchmarks/blas_threads.py); a wide model keeps the
+    # caller's threads (never more than a caller, e.g. a single-threaded worker, allows)
+    small = threads_for(int(model.n_lifted_)) == 1
+    with limited_threads(1) if small else contextlib.nullcontext():
         return _certified(model, train, validation, calibration, methods, lipschitz_solver, max_steps,
                           progress, kind, eps, s_max, default_method, calibration_record, noise,
                           confidence, margin_calibration, method_options, tube_data, excursion_data,
