@@ -186,3 +186,35 @@ def test_root_covers_a_given_box_within_the_extension_only():
     np.testing.assert_allclose(np.prod(part.hi - part.lo, axis=1).sum(), np.prod(part.root_hi - part.root_lo))
     plain = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.0, cover=(lo - 1, hi + 1))
     np.testing.assert_array_equal(plain.root_lo, lo)  # no extension: the training box
+
+
+def test_a_cut_leaf_gives_its_upper_half_to_a_new_leaf_and_the_rest_stays():
+    """`KDPartition.split`: every cut leaf keeps its lower half and index, its upper half is a new leaf
+    with its model leaf and side of the training box; the leaves still tile the root, every point
+    outside the cut leaves keeps its leaf, and the cut partition round-trips."""
+    x, held = _cloud(3)
+    part = kd_partition(x, held, min_train=100, min_held=20, root_extension=0.5)
+    rng = np.random.default_rng(1)
+    cut = rng.choice(part.n_leaves, size=20, replace=False)
+    d = rng.integers(0, 3, cut.size)
+    s = part.lo[cut, d] + rng.uniform(0.2, 0.8, cut.size) * (part.hi[cut, d] - part.lo[cut, d])
+    new, halves = part.split(cut, d, s)
+    assert np.array_equal(halves, part.n_leaves + np.arange(cut.size))
+    assert np.array_equal(new.model_of[halves], part.model_of[cut])
+    assert np.array_equal(new.beyond_of[halves], part.beyond_of[cut])
+    np.testing.assert_array_equal(new.hi[cut, d], s)
+    np.testing.assert_array_equal(new.lo[halves, d], s)
+    pts = rng.uniform(part.root_lo, part.root_hi, size=(50_000, 3))
+    was, now = part.locate(pts), new.locate(pts)
+    assert np.all(now >= 0) and np.all((pts >= new.lo[now]) & (pts <= new.hi[now]))
+    # a point of a cut leaf moves to its new half where it lies at or above the cut; no other moves
+    of = {int(c): i for i, c in enumerate(cut)}
+    i = np.array([of.get(int(w), -1) for w in was])
+    above = (i >= 0) & (pts[np.arange(pts.shape[0]), d[i]] >= s[i])
+    np.testing.assert_array_equal(now, np.where(above, halves[i], was))
+    vol = np.prod(new.hi - new.lo, axis=1)
+    assert vol.sum() == pytest.approx(np.prod(part.root_hi - part.root_lo), rel=1e-9)
+    back = KDPartition.from_arrays(new.arrays())
+    assert np.array_equal(back.locate(pts), now) and np.array_equal(back.beyond_of, new.beyond_of)
+    with pytest.raises(ConfigError, match="strictly inside"):
+        part.split(cut[:1], d[:1], part.hi[cut[:1], d[:1]])

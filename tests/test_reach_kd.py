@@ -743,3 +743,80 @@ def test_a_leaf_model_is_fit_on_its_part_inside_the_training_box(monkeypatch):
         m_lo, m_hi = part.lo[own].min(axis=0), part.hi[own].max(axis=0)
         np.testing.assert_allclose(lo, m_lo - 0.5 * (m_hi - m_lo))
         np.testing.assert_allclose(hi, m_hi + 0.5 * (m_hi - m_lo))
+
+
+def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
+    """With true_step, every leaf beyond the training box (the root extension) gets a model of its own,
+    fit on pairs of the system's step drawn in it: its validated box is far smaller than that of its
+    model leaf's model extrapolated there and holds fresh pairs drawn there at least as well; the wide
+    ones are cut; the leaves inside, their models, boxes and margins are those of the fit without; the
+    margins beyond still hold the held-out pairs there; a restored tube keeps the count."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0, excursion_data=_excursions(),
+                true_step=OneStep(SYSTEM, 0.02))
+    own = KDReachTube(**opts).fit(None, train, cal)
+    shared = KDReachTube(beyond_models=False, **opts).fit(None, train, cal)
+    L, beyond = shared.partition_.n_leaves, shared.partition_.beyond_of
+    part = own.partition_
+    assert beyond.sum() > 50 and shared.n_beyond_samples_ == 0 and not shared.own_model_.any()
+    assert part.n_leaves > L and part.beyond_of[L:].all()  # the cut halves lie beyond too
+    assert np.array_equal(own.own_model_, part.beyond_of) and own.n_beyond_samples_ > 0
+    inside = np.flatnonzero(~beyond)
+    for key in ("theta_", "offset_", "frame_", "half_", "leaf_margin_"):
+        np.testing.assert_array_equal(getattr(own, key)[inside], getattr(shared, key)[inside])
+    np.testing.assert_array_equal(part.lo[inside], shared.partition_.lo[inside])
+    # fresh pairs of the true step, 40 uniform in every leaf beyond (of the cut partition)
+    rng = np.random.default_rng(5)
+    out = np.flatnonzero(part.beyond_of)
+    x = rng.uniform(part.lo[out][:, None], part.hi[out][:, None], size=(out.size, 40, 3)).reshape(-1, 3)
+    u = rng.uniform(-1, 1, size=(x.shape[0], 1))
+    x_next = rk4_step(SYSTEM, 0.0, x, u, 0.02)
+    outside, size = {}, {}
+    for name, tube in (("own", own), ("shared", shared)):
+        leaf, y = tube._scaled_residuals(x, u, x_next, tube.widened_)
+        assert np.all(leaf >= 0) and tube.partition_.beyond_of[leaf].all()
+        outside[name] = float(np.mean(np.abs(y).max(axis=1) > 1))
+        size[name] = float(np.median(np.linalg.norm(tube.widened_[tube.partition_.beyond_of], axis=1)))
+    assert size["own"] < size["shared"] / 5 and outside["own"] <= max(outside["shared"], 1e-3)
+    held = cal.pairs()
+    leaf, y = own._scaled_residuals(held.x, held.u, held.x_next, own.widened_)
+    there = (leaf >= 0) & part.beyond_of[np.maximum(leaf, 0)]
+    assert there.sum() > 20 and np.abs(y[there]).max() <= 1 + 1e-12
+    assert "models of their own" in own.margin_source_
+    restored = KDReachTube.from_state(*own.state())
+    assert restored.n_beyond_samples_ == own.n_beyond_samples_ and restored.beyond_models_
+    # "auto": on while the leaf model is small (its fits beyond cost the square of its features)
+    assert own.beyond_models_ and KDReachTube()._beyond_resolved(31)
+    assert not KDReachTube()._beyond_resolved(47) and KDReachTube(beyond_models=True)._beyond_resolved(47)
+    with pytest.raises(ConfigError, match="beyond_models"):
+        KDReachTube(beyond_models="often", **opts).fit(None, train, cal)
+
+
+@pytest.mark.parametrize("ridge", [0.0, 1e-6])
+def test_a_block_of_leaf_fits_is_each_leafs_own_fit(ridge):
+    """`_block_fit` (the leaves beyond, fit at once) gives each leaf the model and residual box that
+    `_ridge_fit` and `_residual_box` give it alone, ignoring the rows it is told to."""
+    from koopman_uq.tubes.reach_kd import _residual_box
+
+    rng = np.random.default_rng(3)
+    tube = KDReachTube(x_quadratic=True)
+    tube.xu_quadratic_ = True
+    lo = rng.uniform(-2, 1, (6, 3))
+    hi = lo + rng.uniform(0.05, 1.0, (6, 3))
+    x = rng.uniform(lo[:, None], hi[:, None], (6, 120, 3))
+    u = rng.uniform(-1, 1, (6, 120, 1))
+    x_next = rk4_step(SYSTEM, 0.0, x.reshape(-1, 3), u.reshape(-1, 1), 0.02).reshape(6, 120, 3)
+    use = rng.random((6, 120)) > 0.1
+    x_next_bad = np.where(use[:, :, None], x_next, 1e6)  # rows not used must not matter
+    F = tube._phi(x.reshape(-1, 3), u.reshape(-1, 1)).reshape(6, 120, -1)
+    theta, offset, frame, half = tube._block_fit(x, u, x_next_bad, F, use, lo, hi, ridge)
+    for b in range(6):
+        r = use[b]
+        th = tube._ridge_fit(x[b, r], u[b, r], x_next[b, r], F[b, r], lo[b], hi[b], (ridge,))[0]
+        np.testing.assert_allclose(F[b, r] @ theta[b], F[b, r] @ th, atol=1e-9)
+        size = np.abs(x_next[b, r]).max() + (np.abs(F[b, r]).max(axis=0) @ np.abs(th)).max()
+        o, q, h = _residual_box(x_next[b, r] - F[b, r] @ th, size)
+        np.testing.assert_allclose(half[b], h, rtol=1e-5, atol=1e-12)
+        np.testing.assert_allclose(offset[b], o, atol=1e-9)
+        np.testing.assert_allclose(np.abs(frame[b].T @ q), np.eye(3), atol=1e-6)  # up to signs

@@ -425,6 +425,8 @@ def _certified(model, train, validation, calibration, methods, lipschitz_solver,
                     info[name]["tube_pairs"] = int(method.n_tube_pairs_)  # simulated pairs in its fit
                 if getattr(method, "n_leaf_samples_", 0):
                     info[name]["leaf_samples"] = int(method.n_leaf_samples_)  # pairs drawn in its leaves
+                if getattr(method, "n_beyond_samples_", 0):
+                    info[name]["beyond_samples"] = int(method.n_beyond_samples_)  # and in those beyond
                 if name in method_options:
                     info[name]["options"] = method_options[name]
             timings[f"method_{name}_s"] = time.perf_counter() - t0

@@ -18,9 +18,11 @@ With ``root_extension`` the root reaches beyond the training states' box toward 
 the outer model leaves grow with it, and the parts of them beyond the training box are cut off as
 leaves of their own (one per coordinate on which the leaf reaches beyond: k + 1 leaves, not 2^k; each
 cut further in bands, `BANDS`, and refined on its held-out states), sharing the model leaf's model:
-what the model does beyond its data does not decide the margin inside. The tree inside the training
-box is the same whatever the extension: the widths are relative to the training states' range, and
-only the held-out states inside the training box count toward ``min_held`` there.
+what the model does beyond its data does not decide the margin inside (reach-kd gives them models of
+their own where it can draw pairs of the system's step, and cuts the wide ones further:
+`KDPartition.split`). The tree inside the training box is the same whatever the extension: the
+widths are relative to the training states' range, and only the held-out states inside the training
+box count toward ``min_held`` there.
 """
 
 from __future__ import annotations
@@ -141,6 +143,42 @@ class KDPartition:
         itself): `overlapping_many` of the leaves' own boxes, O(pairs x depth) where the dense
         all-pairs test is O(L^2 n) time and memory."""
         return self.overlapping_many(self.lo, self.hi)
+
+    def split(self, leaves: np.ndarray, dims: np.ndarray,
+              values: np.ndarray) -> tuple[KDPartition, np.ndarray]:
+        """The partition with every leaf ``leaves[i]`` cut at ``values[i]`` along ``dims[i]`` (strictly
+        inside it): its lower half keeps its index, the upper half is a new leaf (the second array, in
+        order) with the same model leaf and side of the training box; the rest is unchanged."""
+        leaves, dims = np.asarray(leaves, dtype=np.int64), np.asarray(dims, dtype=np.int64)
+        values = np.asarray(values, dtype=float)
+        L, N = self.n_leaves, self.split_dim.size
+        if L == 1 and N == 0:
+            raise ConfigError("a partition that is a single leaf has no node to hang a cut on")
+        if np.any((values <= self.lo[leaves, dims]) | (values >= self.hi[leaves, dims])):
+            raise ConfigError("every cut must lie strictly inside its leaf")
+        left, right = self.left.copy(), self.right.copy()
+        # the reference to every cut leaf (-1 - j) in its parent node becomes the new node
+        ref = np.full(L, -1, dtype=np.int64)
+        is_left = np.zeros(L, dtype=bool)
+        for side, child in ((True, left), (False, right)):
+            at = np.flatnonzero(child < 0)
+            ref[-1 - child[at]] = at
+            is_left[-1 - child[at]] = side
+        nodes = N + np.arange(leaves.size)
+        new = L + np.arange(leaves.size)
+        parent = ref[leaves]
+        left[parent[is_left[leaves]]] = nodes[is_left[leaves]]
+        right[parent[~is_left[leaves]]] = nodes[~is_left[leaves]]
+        lo, hi = self.lo.copy(), self.hi.copy()
+        new_lo, new_hi = lo[leaves].copy(), hi[leaves].copy()
+        hi[leaves, dims] = values
+        new_lo[np.arange(leaves.size), dims] = values
+        return KDPartition(lo=np.concatenate([lo, new_lo]), hi=np.concatenate([hi, new_hi]),
+                           split_dim=np.concatenate([self.split_dim, dims]),
+                           split_value=np.concatenate([self.split_value, values]),
+                           left=np.concatenate([left, -1 - leaves]), right=np.concatenate([right, -1 - new]),
+                           model=np.concatenate([self.model_of, self.model_of[leaves]]),
+                           beyond=np.concatenate([self.beyond_of, self.beyond_of[leaves]])), new
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"lo": self.lo, "hi": self.hi, "split_dim": self.split_dim.astype(float),

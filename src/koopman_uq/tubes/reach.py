@@ -44,6 +44,7 @@ its grown neighbourhood removes them but costs the horizon.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import logging
@@ -114,12 +115,22 @@ def features(x: np.ndarray, u: np.ndarray, x_degree: int = 1, u_degree: int = 2,
         cols.append(u**j)
     cols.append(np.ones((P, 1)))
     if x_quadratic:
-        i, j = np.triu_indices(x.shape[1])
+        i, j = _upper_pairs(n)
         xx = x[:, i] * x[:, j]
         cols.append(xx)
         if xu_quadratic:
             cols.append((xx[:, :, None] * u[:, None, :]).reshape(P, xx.shape[1] * m))
     return np.concatenate(cols, axis=1)
+
+
+@functools.cache
+def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``numpy.triu_indices(n)``, once per n (`features` is called per leaf, tens of thousands of times
+    in a fit)."""
+    i, j = np.triu_indices(n)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 def _prune(P: np.ndarray) -> np.ndarray:

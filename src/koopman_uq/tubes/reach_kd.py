@@ -14,7 +14,11 @@ state; `certify` passes it where it simulates) every leaf of a first partition o
 gets ``leaf_samples`` x ``min_train`` pairs from states uniform in it and inputs uniform in the input
 box (half at its corners), and the partition, the models and their residual boxes are made on all of
 them: where the trajectories are sparse the leaves are large and their pairs fill a corner of them,
-so a model fit there extrapolates over the rest. With ``refine_held`` the leaves of that tree
+so a model fit there extrapolates over the rest. With it too, every leaf beyond the training box
+(the root extension, below) gets a model of its own (least squares on as many pairs of the step from
+states uniform in it, and its residual box on them), where it would otherwise extrapolate its model
+leaf's; one whose box is over twice the median of theirs is halved across its widest side and each
+half fit anew, up to three times (`KDReachTube._beyond_fits`). With ``refine_held`` the leaves of that tree
 (model leaves) are split further on the held-out states: below, "leaf" is such a finer leaf, and its
 model and residual box are its model leaf's. Their residuals ``r = x+ - f_c(x, u)`` are enclosed in an
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
@@ -52,9 +56,11 @@ its neighbours' (``smooth``: the quantile of the neighbours taken), times ``safe
 base: ``safety`` x the 90th percentile of the own needs of the leaves with ``reliable`` held-out
 pairs or more. The leaves beyond the training states' box (the root extension, cut off from the
 outer model leaves) are a population of their own: they neither smooth nor set the margins inside;
-each gets at least the largest margin of its model leaf's leaves inside and the base of the leaves
-beyond in its band and the nearer bands (`koopman_uq.tubes.partition.BANDS`: a model extrapolates
-worse the further it goes, and the pairs far beyond would set the base near the box). Excursions
+each gets at least the largest margin of its model leaf's leaves inside (where it extrapolates that
+leaf's model) and the base of the leaves beyond in its band and the nearer bands
+(`koopman_uq.tubes.partition.BANDS`: a model extrapolates worse the further it goes, and the pairs
+far beyond would set the base near the box); a leaf with its own model also gets ``safety`` x what as
+many fresh pairs of the step drawn in it need. Excursions
 (``excursion_data``: `certify` passes slow square waves, which drive the system where the data
 seldom go) raise every leaf they visit to ``safety`` x what their pairs there need; they set neither
 the base nor the neighbours' margins. ``pool="auto"`` fits the leaf models both on
@@ -647,6 +653,31 @@ them too (the margins still on the held-out pairs alone)  Moore-Greitzer 10 / 10
                                                           samples: 165 s, but the reactor 3 / 0 / 4
                                                           of 10 (8 / 7 / 7 with min_train): the
                                                           gain needs a leaf to split
+every leaf beyond the training box its own model          in memory, 10 tests under simulate's / a
+(least squares on min_train pairs of the system's         1 s / a 2 s wave (sound part), 21 systems:
+step uniform in it, its box on them; margins at least     185 / 162 / 142 -> 199 / 192 / 175 of 210,
+safety x what as many fresh pairs need), a leaf whose     none worse; the aircraft 6 / 0 / 0 -> 10 /
+box is over 2x the median of theirs halved across its     10 / 2 (its 2 s-wave truths leave the root,
+widest side, up to 3 rounds (`beyond_models`): a          100% of the range beyond), the crane 10 /
+model leaf's model extrapolated there misses its own      2 / 0 -> 10 / 10 / 10, the horizontal arm
+box (a third of the aircraft's leaves beyond: 10-40x      7 / 7 / 5 -> 10 / 10 / 10, the hanging arm
+larger residuals than a fit there); and one leaf          0 / 0 / 0 -> 6 / 2 / 5, TORA 10 / 9 / 5 ->
+beyond can span the training range                        10 / 10 / 9, quadruple tank 2 s 5 -> 9;
+                                                          fresh check failures (200 mix trajectories)
+                                                          111 -> 61 (unicycle 23 -> 0, TORA 20 -> 3).
+                                                          Without the fresh pairs' margins (a 3-state
+                                                          test system): fresh pairs beyond outside
+                                                          their widened box 0.15% (the model leaf's
+                                                          model: 0.08%), with them 0.035%, boxes 21x
+                                                          smaller. Cost: leaves 1-2.3x; certify of
+                                                          the 4-state, 2-input hanging arm 2 min 7 s
+                                                          -> 6 min 10 s (reach-kd 80 -> 253 s, the
+                                                          leaves fit in blocks: `_block_fit`, 3 ms a
+                                                          leaf), so "auto" keeps it to leaf models of
+                                                          at most 31 features (4 states, 1 input:
+                                                          the quarter car's certify 3 min 47 s). The
+                                                          21 systems ran with a fit per leaf; the
+                                                          blocks' fits are the same (the tests)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -692,6 +723,14 @@ _TUBE_PAIRS_PER_TRAIN = 5
 # the stream of `KDReachTube._with_leaf_samples` (the fit is a function of its inputs)
 _SAMPLE_SEED = 12345
 _CORNER_SHARE = 0.5  # of the leaf samples' inputs, at a corner of the input box
+_SAMPLE_ROWS = 200_000  # the leaves beyond are sampled in blocks of at most this many pairs
+# a leaf beyond whose own model's residual box is over this many times the median of theirs is cut in
+# two, at most this many rounds (`KDReachTube._beyond_fits`)
+_SPLIT_RATIO = 2.0
+_SPLIT_ROUNDS = 3
+# beyond_models="auto" is on up to this many leaf-model features (4 states, 1 input: 31; 4 states, 2
+# inputs: 47, where certify of the hanging arm took 6 min 10 s with them against 2 min 7 s without)
+_MAX_BEYOND_FEATURES = 31
 # xu_quadratic="auto" stays off above this many leaf-model features: the fit's cost grows with their
 # square (4 states, 2 inputs: 47, fit 87 s with tube data; 6 states, 2 inputs: 86, fit 860 s before
 # the fit was made 2.2x faster)
@@ -844,8 +883,16 @@ class KDReachTube(AbstractModelFreeTube):
         corners, where square waves hold them); they join the training
         pairs for the partition, the leaf models and their residual boxes (never the margins). None:
         none.
+        With it too (and ``beyond_models``), every leaf beyond the training states' box (the root
+        extension) gets a model of its own, fit on as many pairs of ``true_step`` from states uniform in
+        it, with the residual box of them all, in place of its model leaf's model extrapolated there
+        (its margin still validated on the held-out pairs).
     leaf_samples : float
         See ``true_step`` (0: none).
+    beyond_models : bool or "auto"
+        See ``true_step``. "auto": while the leaf model keeps at most 31 features (4 states and 1
+        input: 31; 4 states and 2 inputs: 47, whose fits beyond took `certify` of a hanging two-link
+        arm from 2 min 7 s to 6 min 10 s, over the 5 minutes it may take).
     """
 
     name = "reach-kd"
@@ -861,7 +908,8 @@ class KDReachTube(AbstractModelFreeTube):
                  ridge: float | str = "auto", train_per_feature: float = 7.0,
                  xu_quadratic: bool | str = "auto", refine_held: int = 0, tube_data=None,
                  axis_margins: bool | str = "auto", root_extension: float | str = "auto",
-                 excursion_data=None, true_step=None, leaf_samples: float = 1.0):
+                 excursion_data=None, true_step=None, leaf_samples: float = 1.0,
+                 beyond_models: bool | str = "auto"):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -888,6 +936,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.excursion_data = excursion_data
         self.true_step = true_step
         self.leaf_samples = leaf_samples
+        self.beyond_models = beyond_models
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -959,18 +1008,31 @@ class KDReachTube(AbstractModelFreeTube):
         ridges = _RIDGES if self.ridge == "auto" else (float(self.ridge),)
         if not all(r >= 0 for r in ridges):
             raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
+        # the leaves beyond the training box with models of their own (the same for every pool)
+        own, beyond_models = np.zeros(0, dtype=np.int64), None
+        self.n_beyond_samples_ = 0
+        self.beyond_models_ = self._beyond_resolved(n_feat)
+        if self.true_step is not None and float(self.leaf_samples) > 0 and self.beyond_models_:
+            own, beyond_models = self._beyond_fits(min_train, n_feat, ridges)
+        self.own_model_ = np.zeros(self.partition_.n_leaves, dtype=bool)
+        self.own_model_[own] = True
         # the held-out pairs' leaves and features: the same for every (pool, ridge) tried
         held_by_leaf = None if held is None else self._by_leaf(held.x, held.u)
         excursions_by_leaf = None if excursions is None else self._by_leaf(excursions.x, excursions.u)
         tried = []
         for q in pools:
             # the leaf pairs, normalised features and their map to the raw ones, once per pool
-            for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges), strict=True):
+            for i, (rg, models) in enumerate(zip(ridges, self._leaf_models(p, F, q, ridges), strict=True)):
                 self.pool_, self.ridge_ = q, rg
+                if own.size:
+                    for a, b in zip(models, beyond_models[i][:4], strict=True):
+                        a[own] = b
                 self.theta_, self.offset_, self.frame_, self.half_ = models
                 self._set_margins(held, held_by_leaf)
                 if excursions is not None:
                     self._raise_to_excursions(excursions, excursions_by_leaf)
+                if own.size:  # and every leaf with its own model to what its fresh samples need
+                    self._raise_own(own, beyond_models[i][4])
                 # the average size of the validated residual boxes the held-out pairs meet: what every
                 # step adds to the reach set
                 score = self._box_size(held) if held is not None else 0.0
@@ -987,7 +1049,28 @@ class KDReachTube(AbstractModelFreeTube):
                      if state["pool_"] > self.pool_ and state["ridge_"] == self.ridge_]
             if held is not None and wider:
                 self._widen_pools(wider)
+        if own.size:
+            self.margin_source_ += (f"; {own.size} leaves beyond the training box with models of their "
+                                    f"own ({self.n_beyond_samples_} pairs of the system's step)")
         self._prepare()
+
+    def _beyond_resolved(self, n_feat: int) -> bool:
+        """``beyond_models`` as resolved: "auto" is on while the leaf model has at most
+        `_MAX_BEYOND_FEATURES` features (their fits' cost grows with the square)."""
+        value = self.beyond_models
+        if isinstance(value, str):
+            if value != "auto":
+                raise ConfigError(f"beyond_models must be true, false or 'auto', got {value!r}")
+            return n_feat <= _MAX_BEYOND_FEATURES
+        return bool(value)
+
+    def _raise_own(self, own: np.ndarray, need: np.ndarray) -> None:
+        """The margins of the leaves ``own`` (with models of their own) at least ``safety`` x ``need``
+        ``(len(own), n)``, what the fresh samples drawn in them need per axis of their frames."""
+        need = need if self.axis_margins_ else need.max(axis=1)
+        margin = self.leaf_margin_.copy()
+        margin[own] = np.maximum(margin[own], float(self.safety) * need)
+        self.leaf_margin_ = margin
 
     def _widen_pools(self, wider) -> None:
         """A model leaf takes the fit of a larger pool (``wider``: fitted states with the chosen ridge)
@@ -1026,21 +1109,196 @@ class KDReachTube(AbstractModelFreeTube):
         box that covers it and splits where the dynamics need it (measured: the table)."""
         first = kd_partition(p.x, held_x, min_train, int(self.min_held))
         k = int(round(float(self.leaf_samples) * min_train))
-        rng = np.random.default_rng(_SAMPLE_SEED)
-        n, L = p.x.shape[1], first.n_leaves
-        x = rng.uniform(first.lo[:, None, :], first.hi[:, None, :], size=(L, k, n)).reshape(-1, n)
+        x, u, x_next = self._samples(first.lo, first.hi, k, np.random.default_rng(_SAMPLE_SEED))
+        ok = np.all(np.isfinite(x_next), axis=1)  # a step that diverges tells the fit nothing
+        self.n_leaf_samples_ = int(ok.sum())
+        steps = np.zeros(self.n_leaf_samples_, dtype=p.step.dtype)  # each its own one-step trajectory
+        return p.joined(type(p)(x=x[ok], u=u[ok], x_next=x_next[ok], step=steps,
+                                trajectory=np.arange(self.n_leaf_samples_)))
+
+    def _samples(self, lo: np.ndarray, hi: np.ndarray, k: int, rng):
+        """``k`` pairs of ``true_step`` in each box ``[lo, hi] (B, n)``, box by box: states uniform in
+        it, inputs uniform in the input box or, for half of them, at one of its corners (drawn
+        uniformly); ``x, u, x_next`` with ``B k`` rows (non-finite rows where the step diverges)."""
+        n = lo.shape[1]
+        x = rng.uniform(lo[:, None, :], hi[:, None, :], size=(lo.shape[0], k, n)).reshape(-1, n)
         u_lo, u_hi = (np.asarray(b, dtype=float) for b in self.true_step.input_box)
         u = rng.uniform(u_lo, u_hi, size=(x.shape[0], u_lo.size))
         # half of them at the input box's corners, where a square wave holds the input and a model
         # polynomial in u errs most (all uniform: the rotary pendulum's 2 s-wave checks failed, 4 of 10)
         corner = rng.random(x.shape[0]) < _CORNER_SHARE
         u[corner] = np.where(rng.random((int(corner.sum()), u_lo.size)) < 0.5, u_lo, u_hi)
-        x_next = self.true_step(x, u, rng)
-        ok = np.all(np.isfinite(x_next), axis=1)  # a step that diverges tells the fit nothing
-        self.n_leaf_samples_ = int(ok.sum())
-        steps = np.zeros(self.n_leaf_samples_, dtype=p.step.dtype)  # each its own one-step trajectory
-        return p.joined(type(p)(x=x[ok], u=u[ok], x_next=x_next[ok], step=steps,
-                                trajectory=np.arange(self.n_leaf_samples_)))
+        return x, u, self.true_step(x, u, rng)
+
+    def _beyond_fits(self, min_train: int, n_feat: int, ridges) -> tuple[np.ndarray, list[tuple]]:
+        """Every leaf beyond the training states' box its own model, fit on ``leaf_samples`` x
+        ``min_train`` pairs of ``true_step`` from states uniform in it (`_samples`; least squares where
+        the ridge is "auto": they fill the leaf), with the residual box of them all; as many fresh
+        pairs give the margins it needs (per axis of its frame; `_raise_own` takes ``safety`` x that).
+        A leaf whose box is over `_SPLIT_RATIO` x the median of theirs is cut in two at its middle
+        across its widest side (relative to the training range) and each half fit anew, up to
+        `_SPLIT_ROUNDS` times. Sets the partition so cut; returns the leaves with their own models
+        (index array) and, the same for every ridge in ``ridges``, ``(theta, offset, frame, half,
+        need)`` of them.
+        Why: a model leaf's model fit inside the box extrapolates there, and its residuals beyond (a
+        third of the aircraft's leaves beyond held them outside the margins validated there) far
+        exceed those of a model fit where the leaf is (10-40x); the leaves beyond are cut in bands
+        only, and one can span the training range (see the table). A leaf whose samples mostly
+        diverge keeps its model leaf's model."""
+        k = int(round(float(self.leaf_samples) * min_train))
+        rng = np.random.default_rng(_SAMPLE_SEED + 1)
+        part = self.partition_
+        span = part.hi[~part.beyond_of].max(axis=0) - part.lo[~part.beyond_of].min(axis=0)
+        fits, todo, target = {}, np.flatnonzero(part.beyond_of), None
+        for rounds in range(_SPLIT_ROUNDS + 1):
+            new = self._own_fits(part, todo, k, rng, ridges)
+            fits.update(new)
+            size = {c: float(np.linalg.norm(f[0][3])) for c, f in new.items()}
+            if target is None and size:
+                target = _SPLIT_RATIO * float(np.median(list(size.values())))
+            wide = np.array([c for c, v in size.items() if v > target], dtype=np.int64)
+            if rounds == _SPLIT_ROUNDS or not wide.size:
+                break
+            d = np.argmax((part.hi[wide] - part.lo[wide]) / np.where(span > 0, span, 1.0), axis=1)
+            part, halves = part.split(wide, d, (part.lo[wide, d] + part.hi[wide, d]) / 2)
+            todo = np.concatenate([wide, halves])
+            logger.info("reach-kd: %d of %d leaves beyond the training box cut in two (round %d)",
+                        wide.size, int(part.beyond_of.sum()) - wide.size, rounds + 1)
+        self.partition_ = part
+        self.n_beyond_samples_ = int(sum(f[-1] for f in fits.values()))
+        own = np.array(sorted(fits), dtype=np.int64)
+        n = span.size
+        shapes = ((0, n_feat, n), (0, n), (0, n, n), (0, n), (0, n))
+        return own, [tuple(np.array([fits[c][i][j] for c in own]) if own.size else np.zeros(shapes[j])
+                           for j in range(5)) for i in range(len(ridges))]
+
+    def _own_fits(self, part, leaves: np.ndarray, k: int, rng, ridges) -> dict:
+        """Per leaf of ``leaves`` (those whose finite samples fill its features twice, and with a fresh
+        one): per ridge its model, residual box and the margins its fresh samples need ``(theta,
+        offset, frame, half, need)`` (one fit for all: least squares where the ridge is "auto", its
+        pairs fill the leaf), and lastly the number of its pairs. The leaves of a block are fit at
+        once, as `_ridge_fit` and `_residual_box` fit one (thousands of them: per leaf, the calls cost
+        more than the arithmetic)."""
+        out = {}
+        chunk = max(1, _SAMPLE_ROWS // max(2 * k, 1))  # leaves drawn at once: the samples' memory bounded
+        ridge = min(ridges)
+        for start in range(0, leaves.size, chunk):
+            block = leaves[start:start + chunk]
+            B, n = block.size, part.lo.shape[1]
+            x, u, x_next = self._samples(part.lo[block], part.hi[block], 2 * k, rng)
+            finite = np.all(np.isfinite(x_next), axis=1).reshape(B, 2 * k)
+            x_next = np.where(finite.reshape(-1, 1), x_next, 0.0).reshape(B, 2 * k, n)
+            F = self._phi(x, u).reshape(B, 2 * k, -1)  # once per block
+            x, u = x.reshape(B, 2 * k, n), u.reshape(B, 2 * k, -1)
+            use, fresh = finite[:, :k], finite[:, k:]
+            ok = (use.sum(axis=1) >= 2 * F.shape[2]) & fresh.any(axis=1)
+            if not ok.any():
+                continue
+            fits = self._block_fit(x[ok, :k], u[ok, :k], x_next[ok, :k], F[ok, :k], use[ok],
+                                   part.lo[block[ok]], part.hi[block[ok]], ridge)
+            theta, offset, frame, half = fits
+            # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2, per axis of the frame
+            r = x_next[ok, k:] - np.matmul(F[ok, k:], theta) - offset[:, None, :]
+            y = np.where(fresh[ok][:, :, None], np.abs(np.matmul(r, frame)) / half[:, None, :], 0.0)
+            need = np.maximum((y.max(axis=1) - 1) / 2, 0.0)
+            count = use[ok].sum(axis=1) + fresh[ok].sum(axis=1)
+            for j, c in enumerate(block[ok]):
+                fitted = (theta[j], offset[j], frame[j], half[j], need[j])
+                out[int(c)] = [fitted] * len(ridges) + [int(count[j])]
+        return out
+
+    def _block_fit(self, x, u, x_next, F, use, lo, hi, ridge: float):
+        """`_ridge_fit` and `_residual_box` of many leaves at once: pairs ``x (B, P, n)``, ``u (B, P,
+        m)``, ``x_next (B, P, n)`` with features ``F (B, P, f)``, the rows ``use (B, P)`` only (the
+        others are ignored), fit regions ``[lo, hi] (B, n)``; returns ``theta (B, f, n)``, ``offset
+        (B, n)``, ``frame (B, n, n)``, ``half (B, n)``."""
+        B, P, n = x.shape
+        f = F.shape[2]
+        w = use[:, :, None].astype(float)
+        mid, scale = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
+        T = self._normaliser(mid, scale, u.shape[2])  # Fn = F T: the features normalised to the region
+        if T is None:  # not spanned by the raw ones in closed form: `_ridge_fit`'s map on generic points
+            g = np.random.default_rng(0)
+            xi = g.uniform(-1, 1, (3 * f, n))
+            us = g.uniform(-1, 1, (3 * f, u.shape[2]))[None] * (np.abs(u * w).max(axis=1) + 1)[:, None, :]
+            xs = mid[:, None, :] + scale[:, None, :] * xi[None]
+            A = self._phi(xs.reshape(-1, n), us.reshape(-1, u.shape[2])).reshape(B, 3 * f, f)
+            Z = self._phi(np.broadcast_to(xi, (B, 3 * f, n)).reshape(-1, n), us.reshape(-1, u.shape[2]))
+            T = np.matmul(np.linalg.pinv(A), Z.reshape(B, 3 * f, f))
+        Fn = np.matmul(F, T) * w
+        target = (x_next - x) * w
+        if ridge > 0:
+            energy = np.einsum("bij,bij->b", Fn, Fn) / f
+            G = np.matmul(np.swapaxes(Fn, 1, 2), Fn) + (ridge * energy)[:, None, None] * np.eye(f)
+            theta_n = np.linalg.solve(G, np.matmul(np.swapaxes(Fn, 1, 2), target))
+        else:  # least squares: the normal equations of the columns scaled to unit norm (the samples fill
+            # the region, so they are well conditioned), a rounding-sized ridge against exact collinearity
+            c = np.maximum(np.sqrt(np.einsum("bpf,bpf->bf", Fn, Fn)), 1e-300)
+            Fs = Fn / c[:, None, :]
+            G = np.matmul(np.swapaxes(Fs, 1, 2), Fs) + 1e-12 * np.eye(f)
+            theta_n = np.linalg.solve(G, np.matmul(np.swapaxes(Fs, 1, 2), target)) / c[:, :, None]
+        theta = np.matmul(T, theta_n)
+        theta[:, :n] += np.eye(n)  # the raw features begin with x
+        r = x_next - np.matmul(F, theta)
+        size = np.abs(x_next * w).max(axis=(1, 2)) + np.max(
+            np.matmul(np.abs(F * w).max(axis=1)[:, None, :], np.abs(theta))[:, 0], axis=1)
+        # `_residual_box`, per leaf over its rows: the principal axes of the residuals, the box in them
+        mean = (r * w).sum(axis=1) / w.sum(axis=1)
+        _, _, Vt = np.linalg.svd((r - mean[:, None, :]) * w, full_matrices=False)
+        frame = np.swapaxes(Vt, 1, 2)
+        y = np.matmul(r, frame)
+        y_lo = np.where(use[:, :, None], y, np.inf).min(axis=1)
+        y_hi = np.where(use[:, :, None], y, -np.inf).max(axis=1)
+        floor = np.maximum(np.maximum(_REL_FLOOR * (y_hi - y_lo).max(axis=1) / 2, _ROUND_FLOOR * size),
+                           1e-300)
+        half = np.maximum((y_hi - y_lo) / 2, floor[:, None])
+        offset = np.matmul(frame, ((y_lo + y_hi) / 2)[:, :, None])[:, :, 0]
+        return theta, offset, frame, half
+
+    def _normaliser(self, mid: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray | None:
+        """``T (B, f, f)`` with ``phi(x, u) T = phi((x - mid) / scale, u)`` for regions ``mid, scale (B,
+        n)``, in closed form (`koopman_uq.tubes.reach.features`' columns; ``z_i = (x_i - mid_i) / s_i``
+        expanded), or None where the raw features do not span the normalised ones (``x_degree >
+        u_degree``: ``z_i u^j`` needs ``u^j``)."""
+        n, dx, du = mid.shape[1], int(self.x_degree), int(self.u_degree)
+        if m and dx > du:
+            return None
+        xq = bool(self.x_quadratic)
+        xuq = xq and bool(self.xu_quadratic_)
+        pairs = np.triu_indices(n)
+        col_xu = [n + (j - 1) * n * m for j in range(1, dx + 1)]  # x (x) u^j: column i m + k within
+        col_u = [n * (1 + m * dx) + (j - 1) * m for j in range(1, du + 1)]  # u^j: column k within
+        one = n * (1 + m * dx) + m * du
+        col_xx = one + 1
+        col_xxu = col_xx + len(pairs[0])
+        f = col_xxu + (len(pairs[0]) * m if xuq else 0) if xq else one + 1
+        B = mid.shape[0]
+        T = np.zeros((B, f, f))
+        inv, shift = 1.0 / scale, -mid / scale
+        i = np.arange(n)
+        T[:, i, i], T[:, one, i] = inv, shift  # z_i = x_i / s_i - mid_i / s_i
+        for j in range(1, dx + 1):
+            for k in range(m):
+                g = col_xu[j - 1] + i * m + k
+                T[:, g, g], T[:, col_u[j - 1] + k, g] = inv, shift
+        rest = np.arange(n * (1 + m * dx), one + 1)
+        T[:, rest, rest] = 1.0  # u^j and the constant
+        if xq:
+            a, b = pairs
+            q = inv[:, a] * inv[:, b]
+            for p in range(a.size):  # z_a z_b = (x_a x_b - mid_b x_a - mid_a x_b + mid_a mid_b) / (s_a s_b)
+                g = col_xx + p
+                T[:, g, g] = q[:, p]
+                T[:, a[p], g] += -mid[:, b[p]] * q[:, p]
+                T[:, b[p], g] += -mid[:, a[p]] * q[:, p]
+                T[:, one, g] += mid[:, a[p]] * mid[:, b[p]] * q[:, p]
+                for k in range(m if xuq else 0):  # the same times u_k: x u_k and u_k for x and 1
+                    g = col_xxu + p * m + k
+                    T[:, g, g] = q[:, p]
+                    T[:, col_xu[0] + a[p] * m + k, g] += -mid[:, b[p]] * q[:, p]
+                    T[:, col_xu[0] + b[p] * m + k, g] += -mid[:, a[p]] * q[:, p]
+                    T[:, col_u[0] + k, g] += mid[:, a[p]] * mid[:, b[p]] * q[:, p]
+        return T
 
     def _root_extension(self) -> float:
         """``root_extension`` as resolved: "auto" is 1.0 with ``excursion_data``, else 0.1."""
@@ -1111,10 +1369,14 @@ class KDReachTube(AbstractModelFreeTube):
                for _ in ridges]
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(L + 1))
+        # only the leaves that hold pairs can add any (none beyond the training box: half the leaves)
+        full = np.flatnonzero(np.diff(bounds) > 0)
+        f_lo, f_hi = part.lo[full], part.hi[full]
         for c in range(Lm):
             grow = pool * (m_hi[c] - m_lo[c])
             g_lo, g_hi = m_lo[c] - grow, m_hi[c] + grow
-            cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in part.overlapping(g_lo, g_hi)])
+            met = full[np.all((f_lo <= g_hi) & (f_hi >= g_lo), axis=1)]
+            cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in met])
             xc = p.x[cand]
             idx = cand[np.all((xc >= g_lo) & (xc <= g_hi), axis=1)]
             Fi, x_next = F[idx], p.x_next[idx]  # gathered once: the largest arrays of the fit
@@ -1128,14 +1390,8 @@ class KDReachTube(AbstractModelFreeTube):
             x_max = float(np.abs(x_next).max(initial=0.0))
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
-                r = x_next - Fi @ th
                 size = x_max + float((f_max @ np.abs(th)).max(initial=0.0))
-                frame[c] = _principal_axes(r)
-                y = r @ frame[c]
-                lo, hi = y.min(axis=0), y.max(axis=0)
-                offset[c] = frame[c] @ ((lo + hi) / 2)
-                half[c] = np.maximum((hi - lo) / 2, max(_REL_FLOOR * float((hi - lo).max()) / 2,
-                                                        _ROUND_FLOOR * size, 1e-300))
+                offset[c], frame[c], half[c] = _residual_box(x_next - Fi @ th, size)
         return [tuple(a[model_of] for a in models) for models in out]  # per leaf: its model leaf's
 
     def _ridge_fit(self, x, u, x_next, F, lo, hi, ridges=(0.0,)) -> list[np.ndarray]:
@@ -1249,7 +1505,8 @@ class KDReachTube(AbstractModelFreeTube):
             model_of = self.partition_.model_of
             group = np.zeros((int(model_of.max()) + 1, margin.shape[1]))
             np.maximum.at(group, model_of[~beyond], margin[~beyond])
-            margin[beyond] = np.maximum(margin[beyond], group[model_of[beyond]])
+            shared = beyond & ~self.own_model_  # a leaf with its own model does not extrapolate one
+            margin[shared] = np.maximum(margin[shared], group[model_of[shared]])
             # the base per band, and at least the nearer bands' (the further, the worse a model
             # extrapolates; a band no held-out pair reaches takes the nearer ones')
             band, outward = self.partition_.band_of, np.zeros(margin.shape[1])
@@ -1524,9 +1781,11 @@ class KDReachTube(AbstractModelFreeTube):
         # the "auto" options as they were resolved: a restored tube has no tube_data to resolve them by
         meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
                 "xu_quadratic": self.xu_quadratic_, "axis_margins": self.axis_margins_,
+                "beyond_models": self.beyond_models_,
                 "root_extension": self.root_extension_,
                 "n_tube_pairs": self.n_tube_pairs_, "n_leaf_samples": self.n_leaf_samples_,
-                "n_states": self.n_states_, "n_inputs": self.n_inputs_, "dt": self.dt_,
+                "n_beyond_samples": self.n_beyond_samples_, "n_states": self.n_states_,
+                "n_inputs": self.n_inputs_, "dt": self.dt_,
                 "n_leaves": int(self.partition_.n_leaves), "pool_value": float(self.pool_),
                 "ridge_value": float(self.ridge_),
                 "margin_value": self.margin_, "margin_source": self.margin_source_,
@@ -1542,11 +1801,14 @@ class KDReachTube(AbstractModelFreeTube):
         # options added later: their defaults, except the model's form (older tubes are affine in x), the
         # margins (one per leaf), the root (the training box) and the leaf samples (none)
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
-                     "leaf_samples": 0.0, **{k: meta[k] for k in _OPTIONS if k in meta}})
+                     "leaf_samples": 0.0, "beyond_models": False,
+                     **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
         obj.root_extension_ = obj._root_extension()
         obj.n_tube_pairs_ = int(meta.get("n_tube_pairs", 0))
         obj.n_leaf_samples_ = int(meta.get("n_leaf_samples", 0))
+        obj.n_beyond_samples_ = int(meta.get("n_beyond_samples", 0))
+        obj.beyond_models_ = bool(obj.beyond_models)
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
@@ -1563,7 +1825,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "axis_margins", "root_extension", "leaf_samples")
+            "axis_margins", "root_extension", "leaf_samples", "beyond_models")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
@@ -1672,6 +1934,18 @@ def _frame_bound(QT, M, v, H, z, E, h):
         mid = mid + (q_lo + q_hi) / 2
         half = half + (q_hi - q_lo) / 2
     return mid, half
+
+
+def _residual_box(r: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The oriented box of residuals ``r (P, n)``: offset ``(n,)``, frame ``(n, n)`` (their principal
+    axes) and half-widths ``(n,)``, at least `_REL_FLOOR` of the largest and `_ROUND_FLOOR` x ``size``
+    (the size of the residual's terms)."""
+    frame = _principal_axes(r)
+    y = r @ frame
+    lo, hi = y.min(axis=0), y.max(axis=0)
+    half = np.maximum((hi - lo) / 2, max(_REL_FLOOR * float((hi - lo).max()) / 2, _ROUND_FLOOR * size,
+                                         1e-300))
+    return frame @ ((lo + hi) / 2), frame, half
 
 
 def _principal_axes(r: np.ndarray) -> np.ndarray:
