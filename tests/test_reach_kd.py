@@ -820,3 +820,25 @@ def test_a_block_of_leaf_fits_is_each_leafs_own_fit(ridge):
         np.testing.assert_allclose(half[b], h, rtol=1e-5, atol=1e-12)
         np.testing.assert_allclose(offset[b], o, atol=1e-9)
         np.testing.assert_allclose(np.abs(frame[b].T @ q), np.eye(3), atol=1e-6)  # up to signs
+
+
+@pytest.mark.parametrize("n, m, x_degree, u_degree, xu", [(3, 1, 1, 2, True), (4, 2, 1, 2, True),
+                                                        (2, 1, 1, 2, False), (3, 0, 1, 2, True),
+                                                        (2, 2, 2, 2, True)])
+def test_the_closed_form_normaliser_maps_the_raw_features_to_the_normalised_ones(n, m, x_degree,
+                                                                                 u_degree, xu):
+    """`_normaliser`: phi(x, u) T = phi((x - mid) / scale, u) for every leaf form, and None where the
+    raw features cannot span the normalised ones."""
+    rng = np.random.default_rng(0)
+    tube = KDReachTube(x_degree=x_degree, u_degree=u_degree)
+    tube.xu_quadratic_ = xu
+    mid, scale = rng.normal(size=(5, n)) * 10, rng.uniform(0.01, 2, (5, n))
+    T = tube._normaliser(mid, scale, m)
+    x = mid[:, None] + scale[:, None] * rng.uniform(-1, 1, (5, 50, n))
+    u = rng.uniform(-3, 3, (5 * 50, m))
+    F = tube._phi(x.reshape(-1, n), u).reshape(5, 50, -1)
+    Z = tube._phi(((x - mid[:, None]) / scale[:, None]).reshape(-1, n), u).reshape(5, 50, -1)
+    np.testing.assert_allclose(F @ T, Z, atol=1e-11 * np.abs(Z).max())
+    wider = KDReachTube(x_degree=2, u_degree=1)
+    wider.xu_quadratic_ = False
+    assert wider._normaliser(mid, scale, 1) is None  # z_i u^2 needs u^2

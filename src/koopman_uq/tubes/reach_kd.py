@@ -710,7 +710,7 @@ from koopman_uq.sets.zonotope import reduce_generators
 from koopman_uq.tubes._common import AssumptionCheck, PropagationCache, cached_fit
 from koopman_uq.tubes.base import SOUND, AbstractModelFreeTube, TubeRadius
 from koopman_uq.tubes.partition import KDPartition, kd_partition
-from koopman_uq.tubes.reach import features
+from koopman_uq.tubes.reach import _upper_pairs, features
 
 logger = logging.getLogger(__name__)
 
@@ -1258,14 +1258,14 @@ class KDReachTube(AbstractModelFreeTube):
     def _normaliser(self, mid: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray | None:
         """``T (B, f, f)`` with ``phi(x, u) T = phi((x - mid) / scale, u)`` for regions ``mid, scale (B,
         n)``, in closed form (`koopman_uq.tubes.reach.features`' columns; ``z_i = (x_i - mid_i) / s_i``
-        expanded), or None where the raw features do not span the normalised ones (``x_degree >
-        u_degree``: ``z_i u^j`` needs ``u^j``)."""
+        expanded), or None where the raw features do not span the normalised ones (``z_i u^j`` needs
+        ``u^j``; ``z_a z_b u_k`` needs ``x_a u_k`` and ``u_k``)."""
         n, dx, du = mid.shape[1], int(self.x_degree), int(self.u_degree)
-        if m and dx > du:
-            return None
         xq = bool(self.x_quadratic)
         xuq = xq and bool(self.xu_quadratic_)
-        pairs = np.triu_indices(n)
+        if m and (dx > du or xuq and min(dx, du) < 1):
+            return None
+        pairs = _upper_pairs(n)
         col_xu = [n + (j - 1) * n * m for j in range(1, dx + 1)]  # x (x) u^j: column i m + k within
         col_u = [n * (1 + m * dx) + (j - 1) * m for j in range(1, du + 1)]  # u^j: column k within
         one = n * (1 + m * dx) + m * du
