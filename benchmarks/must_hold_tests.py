@@ -14,6 +14,14 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-22, session 21: reach-kd's leaves beyond the training box with models of their own
+(``beyond_models``, "auto": on up to 31 leaf-model features), recertified by `certify` on the same
+data, 25 / 25 / 25 tests: the gantry crane 25 / 4 / 2 (session 19) -> 25 / 24 / 25 (its certify 1 min
+27 s), the quarter car 25 / 25 / 23 -> 25 / 25 / 25 (3 min 47 s alone), the synchronous machine 25 /
+23 / 18 -> 25 / 25 / 20 (under the 2 s wave 2 failed checks at steps 93-95 and 3 calibrated shares
+0.905-0.93). In memory, 10 tests per wave on 21 systems (reach-kd's table): 185 / 162 / 142 -> 199 /
+192 / 175 of 210.
+
 Measured 2026-12-21, session 20: five more systems the tube had never seen (unseen_flow.py's last
 five, written before any run), run once, 25 / 25 / 25 tests under `simulate`'s / the 1 s / the 2 s
 wave: quarter car 25 / 25 / 23, synchronous machine 25 / 23 / 18, rigid body under three torques 25 /
