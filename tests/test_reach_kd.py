@@ -786,9 +786,18 @@ def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
     assert "models of their own" in own.margin_source_
     restored = KDReachTube.from_state(*own.state())
     assert restored.n_beyond_samples_ == own.n_beyond_samples_ and restored.beyond_models_
+    np.testing.assert_array_equal(restored.own_model_, own.own_model_)
+    meta, arrays = own.state()
+    older = KDReachTube.from_state(meta, {k: v for k, v in arrays.items() if k != "own_model"})
+    assert not older.own_model_.any() and older.own_model_.size == part.n_leaves  # saved before them
     # "auto": on while the leaf model is small (its fits beyond cost the square of its features)
-    assert own.beyond_models_ and KDReachTube()._beyond_resolved(31)
-    assert not KDReachTube()._beyond_resolved(47) and KDReachTube(beyond_models=True)._beyond_resolved(47)
+    assert own.beyond_models_ and KDReachTube()._resolved("beyond_models", n_feat=31)
+    assert not KDReachTube()._resolved("beyond_models", n_feat=47)
+    assert KDReachTube(beyond_models=True)._resolved("beyond_models", n_feat=47)
+    # as applied: without the system's step there is nothing to fit them on
+    assert not shared.beyond_models_
+    bare = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0).fit(None, train, cal)
+    assert not bare.beyond_models_ and not bare.own_model_.any()
     with pytest.raises(ConfigError, match="beyond_models"):
         KDReachTube(beyond_models="often", **opts).fit(None, train, cal)
 

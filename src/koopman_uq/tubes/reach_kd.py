@@ -955,13 +955,18 @@ class KDReachTube(AbstractModelFreeTube):
                     self.margin_, self.margin_source_, self.fit_time_s_)
         return self
 
-    def _resolved(self, option: str, n: int | None = None, m: int | None = None) -> bool:
+    def _resolved(self, option: str, n: int | None = None, m: int | None = None,
+                  n_feat: int | None = None) -> bool:
         """An option that may be "auto": on where ``tube_data`` is given; ``xu_quadratic`` only while
-        the leaf model keeps at most `_MAX_AUTO_FEATURES` features for ``n`` states, ``m`` inputs."""
+        the leaf model keeps at most `_MAX_AUTO_FEATURES` features for ``n`` states, ``m`` inputs;
+        ``beyond_models`` while the leaf model's ``n_feat`` features are at most
+        `_MAX_BEYOND_FEATURES` (their fits' cost grows with the square; no tube data needed)."""
         value = getattr(self, option)
         if isinstance(value, str):
             if value != "auto":
                 raise ConfigError(f"{option} must be true, false or 'auto', got {value!r}")
+            if option == "beyond_models":
+                return n_feat is not None and n_feat <= _MAX_BEYOND_FEATURES
             if option != "xu_quadratic" or n is None:
                 return self.tube_data is not None
             size = features(np.zeros((0, n)), np.zeros((0, m)), self.x_degree, self.u_degree,
@@ -1008,12 +1013,14 @@ class KDReachTube(AbstractModelFreeTube):
         ridges = _RIDGES if self.ridge == "auto" else (float(self.ridge),)
         if not all(r >= 0 for r in ridges):
             raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
-        # the leaves beyond the training box with models of their own (the same for every pool)
-        own, beyond_models = np.zeros(0, dtype=np.int64), None
+        # the leaves beyond the training box with models of their own (the same for every pool and
+        # ridge); as applied: only with the system's step to draw their pairs from
+        own, beyond = np.zeros(0, dtype=np.int64), None
         self.n_beyond_samples_ = 0
-        self.beyond_models_ = self._beyond_resolved(n_feat)
-        if self.true_step is not None and float(self.leaf_samples) > 0 and self.beyond_models_:
-            own, beyond_models = self._beyond_fits(min_train, n_feat, ridges)
+        self.beyond_models_ = (self.true_step is not None and float(self.leaf_samples) > 0
+                               and self._resolved("beyond_models", n_feat=n_feat))
+        if self.beyond_models_:
+            own, beyond = self._beyond_fits(min_train, n_feat, min(ridges))
         self.own_model_ = np.zeros(self.partition_.n_leaves, dtype=bool)
         self.own_model_[own] = True
         # the held-out pairs' leaves and features: the same for every (pool, ridge) tried
@@ -1022,17 +1029,17 @@ class KDReachTube(AbstractModelFreeTube):
         tried = []
         for q in pools:
             # the leaf pairs, normalised features and their map to the raw ones, once per pool
-            for i, (rg, models) in enumerate(zip(ridges, self._leaf_models(p, F, q, ridges), strict=True)):
+            for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges), strict=True):
                 self.pool_, self.ridge_ = q, rg
                 if own.size:
-                    for a, b in zip(models, beyond_models[i][:4], strict=True):
+                    for a, b in zip(models, beyond[:4], strict=True):
                         a[own] = b
                 self.theta_, self.offset_, self.frame_, self.half_ = models
                 self._set_margins(held, held_by_leaf)
                 if excursions is not None:
                     self._raise_to_excursions(excursions, excursions_by_leaf)
                 if own.size:  # and every leaf with its own model to what its fresh samples need
-                    self._raise_own(own, beyond_models[i][4])
+                    self._raise_own(own, beyond[4])
                 # the average size of the validated residual boxes the held-out pairs meet: what every
                 # step adds to the reach set
                 score = self._box_size(held) if held is not None else 0.0
@@ -1053,16 +1060,6 @@ class KDReachTube(AbstractModelFreeTube):
             self.margin_source_ += (f"; {own.size} leaves beyond the training box with models of their "
                                     f"own ({self.n_beyond_samples_} pairs of the system's step)")
         self._prepare()
-
-    def _beyond_resolved(self, n_feat: int) -> bool:
-        """``beyond_models`` as resolved: "auto" is on while the leaf model has at most
-        `_MAX_BEYOND_FEATURES` features (their fits' cost grows with the square)."""
-        value = self.beyond_models
-        if isinstance(value, str):
-            if value != "auto":
-                raise ConfigError(f"beyond_models must be true, false or 'auto', got {value!r}")
-            return n_feat <= _MAX_BEYOND_FEATURES
-        return bool(value)
 
     def _raise_own(self, own: np.ndarray, need: np.ndarray) -> None:
         """The margins of the leaves ``own`` (with models of their own) at least ``safety`` x ``need``
@@ -1130,16 +1127,16 @@ class KDReachTube(AbstractModelFreeTube):
         u[corner] = np.where(rng.random((int(corner.sum()), u_lo.size)) < 0.5, u_lo, u_hi)
         return x, u, self.true_step(x, u, rng)
 
-    def _beyond_fits(self, min_train: int, n_feat: int, ridges) -> tuple[np.ndarray, list[tuple]]:
+    def _beyond_fits(self, min_train: int, n_feat: int, ridge: float) -> tuple[np.ndarray, tuple]:
         """Every leaf beyond the training states' box its own model, fit on ``leaf_samples`` x
-        ``min_train`` pairs of ``true_step`` from states uniform in it (`_samples`; least squares where
-        the ridge is "auto": they fill the leaf), with the residual box of them all; as many fresh
-        pairs give the margins it needs (per axis of its frame; `_raise_own` takes ``safety`` x that).
+        ``min_train`` pairs of ``true_step`` from states uniform in it (`_samples`) with ``ridge`` (the
+        smallest tried: least squares where it is "auto", they fill the leaf), with the residual box of
+        them all; as many fresh pairs give the margins it needs (per axis of its frame; `_raise_own`
+        takes ``safety`` x that).
         A leaf whose box is over `_SPLIT_RATIO` x the median of theirs is cut in two at its middle
         across its widest side (relative to the training range) and each half fit anew, up to
         `_SPLIT_ROUNDS` times. Sets the partition so cut; returns the leaves with their own models
-        (index array) and, the same for every ridge in ``ridges``, ``(theta, offset, frame, half,
-        need)`` of them.
+        (index array) and ``(theta, offset, frame, half, need)`` of them.
         Why: a model leaf's model fit inside the box extrapolates there, and its residuals beyond (a
         third of the aircraft's leaves beyond held them outside the margins validated there) far
         exceed those of a model fit where the leaf is (10-40x); the leaves beyond are cut in bands
@@ -1151,9 +1148,9 @@ class KDReachTube(AbstractModelFreeTube):
         span = part.hi[~part.beyond_of].max(axis=0) - part.lo[~part.beyond_of].min(axis=0)
         fits, todo, target = {}, np.flatnonzero(part.beyond_of), None
         for rounds in range(_SPLIT_ROUNDS + 1):
-            new = self._own_fits(part, todo, k, rng, ridges)
+            new = self._own_fits(part, todo, k, rng, ridge)
             fits.update(new)
-            size = {c: float(np.linalg.norm(f[0][3])) for c, f in new.items()}
+            size = {c: float(np.linalg.norm(f[3])) for c, f in new.items()}
             if target is None and size:
                 target = _SPLIT_RATIO * float(np.median(list(size.values())))
             wide = np.array([c for c, v in size.items() if v > target], dtype=np.int64)
@@ -1169,19 +1166,17 @@ class KDReachTube(AbstractModelFreeTube):
         own = np.array(sorted(fits), dtype=np.int64)
         n = span.size
         shapes = ((0, n_feat, n), (0, n), (0, n, n), (0, n), (0, n))
-        return own, [tuple(np.array([fits[c][i][j] for c in own]) if own.size else np.zeros(shapes[j])
-                           for j in range(5)) for i in range(len(ridges))]
+        return own, tuple(np.array([fits[c][j] for c in own]) if own.size else np.zeros(shapes[j])
+                          for j in range(5))
 
-    def _own_fits(self, part, leaves: np.ndarray, k: int, rng, ridges) -> dict:
+    def _own_fits(self, part, leaves: np.ndarray, k: int, rng, ridge: float) -> dict:
         """Per leaf of ``leaves`` (those whose finite samples fill its features twice, and with a fresh
-        one): per ridge its model, residual box and the margins its fresh samples need ``(theta,
-        offset, frame, half, need)`` (one fit for all: least squares where the ridge is "auto", its
-        pairs fill the leaf), and lastly the number of its pairs. The leaves of a block are fit at
-        once, as `_ridge_fit` and `_residual_box` fit one (thousands of them: per leaf, the calls cost
-        more than the arithmetic)."""
+        one): its model, residual box, the margins its fresh samples need and the number of its pairs
+        ``(theta, offset, frame, half, need, count)``. The leaves of a block are fit at once, as
+        `_ridge_fit` and `_residual_box` fit one (thousands of them: per leaf, the calls cost more than
+        the arithmetic)."""
         out = {}
         chunk = max(1, _SAMPLE_ROWS // max(2 * k, 1))  # leaves drawn at once: the samples' memory bounded
-        ridge = min(ridges)
         for start in range(0, leaves.size, chunk):
             block = leaves[start:start + chunk]
             B, n = block.size, part.lo.shape[1]
@@ -1203,8 +1198,7 @@ class KDReachTube(AbstractModelFreeTube):
             need = np.maximum((y.max(axis=1) - 1) / 2, 0.0)
             count = use[ok].sum(axis=1) + fresh[ok].sum(axis=1)
             for j, c in enumerate(block[ok]):
-                fitted = (theta[j], offset[j], frame[j], half[j], need[j])
-                out[int(c)] = [fitted] * len(ridges) + [int(count[j])]
+                out[int(c)] = (theta[j], offset[j], frame[j], half[j], need[j], int(count[j]))
         return out
 
     def _block_fit(self, x, u, x_next, F, use, lo, hi, ridge: float):
@@ -1792,7 +1786,7 @@ class KDReachTube(AbstractModelFreeTube):
                 "needed_margin": self.needed_margin_, "fit_time_s": self.fit_time_s_,
                 "assumption": self.assumption}
         arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
-                  "leaf_margin": self.leaf_margin_}
+                  "leaf_margin": self.leaf_margin_, "own_model": self.own_model_.astype(float)}
         arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
         return meta, arrays
 
@@ -1818,6 +1812,10 @@ class KDReachTube(AbstractModelFreeTube):
             setattr(obj, f"{k}_", np.asarray(arrays[k], dtype=float))
         obj.partition_ = KDPartition.from_arrays(
             {k[len("partition_"):]: v for k, v in arrays.items() if k.startswith("partition_")})
+        # which leaves have models of their own (none in tubes saved before `beyond_models`)
+        own = arrays.get("own_model")
+        obj.own_model_ = (np.zeros(obj.partition_.n_leaves, dtype=bool) if own is None
+                          else np.asarray(own) > 0)
         obj._prepare()
         return obj
 
