@@ -57,7 +57,9 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = {"before": ("certificate", "reach_kd"), "reach-kd's fit": ("certificate",), "now": ()}
+# per variant: the modules whose BLAS limit is removed, and whether reach-kd fits its leaves on one thread
+VARIANTS = {"before": (("certificate", "reach_kd"), True), "reach-kd's fit": (("certificate",), True),
+            "both (session 20)": ((), True), "now": ((), False)}
 PARTS = ("method_reach-kd_s", "method_conformal-path_s", "method_conformal-step_s", "method_hull_s",
          "invariant_set_s")
 
@@ -78,8 +80,9 @@ def prepare(system_name: str, n_trajectories: int):
     return model, train, validation, cal, steps
 
 
-def certify_once(prepared, unlimited):
-    """`certify` with the thread limits of the modules in ``unlimited`` removed."""
+def certify_once(prepared, unlimited, serial_leaves):
+    """`certify` with the thread limits of the modules in ``unlimited`` removed, and reach-kd's leaves
+    fit on one thread where ``serial_leaves`` (else on the caller's, `engine.caller_threads`)."""
     from koopman_uq.certify import certificate
     from koopman_uq.tubes import _common, reach_kd
 
@@ -88,7 +91,10 @@ def certify_once(prepared, unlimited):
     modules = {"certificate": certificate, "reach_kd": reach_kd}
     saved = {name: modules[name].limited_threads for name in unlimited}
     for name in unlimited:
-        modules[name].limited_threads = lambda threads: contextlib.nullcontext()
+        modules[name].limited_threads = lambda *args, **kwargs: contextlib.nullcontext()
+    callers = reach_kd.caller_threads
+    if serial_leaves:
+        reach_kd.caller_threads = lambda: 1
     try:
         t0, c0 = time.perf_counter(), time.process_time()
         cert = certificate.certify(model, train, validation=validation, calibration=cal.calibrated_on,
@@ -98,6 +104,7 @@ def certify_once(prepared, unlimited):
     finally:
         for name, limit in saved.items():
             modules[name].limited_threads = limit
+        reach_kd.caller_threads = callers
     with tempfile.TemporaryDirectory() as folder:  # its arrays as `certify` saves them
         cert.save(Path(folder))
         with np.load(Path(folder) / "certificate.npz") as saved_arrays:
@@ -140,14 +147,14 @@ def main() -> None:
     for busy in (False,) if args.no_busy else (False, True):
         runs = {variant: [] for variant in VARIANTS}
         for _ in range(args.repeats):  # the variants in turn: a drift of the machine's speed hits all
-            for variant, unlimited in VARIANTS.items():
+            for variant, (unlimited, serial_leaves) in VARIANTS.items():
                 with busy_process(busy):
-                    wall, cpu, timings, arrays = certify_once(prepared, unlimited)
+                    wall, cpu, timings, arrays = certify_once(prepared, unlimited, serial_leaves)
                 reference = arrays if reference is None else reference
                 same = reference.keys() == arrays.keys() and all(
                     np.array_equal(arrays[k], reference[k], equal_nan=True) for k in arrays)
                 if not same:
-                    raise SystemExit(f"{variant}: the certificate differs: the thread limit changed it")
+                    raise SystemExit(f"{variant}: the certificate differs: the threads changed it")
                 runs[variant].append((wall, cpu, timings))
         before = statistics.median(r[0] for r in runs["before"])
         for variant, rs in runs.items():

@@ -156,3 +156,24 @@ def test_reach_evaluation_on_two_workers_equals_the_serial_one():
         row_s.pop("time_s"), row_p.pop("time_s")
         assert row_s == row_p
     assert np.isfinite(serial["rows"][0]["coverage_min"])
+
+
+def test_caller_threads_follow_task_limits_but_not_blas_only_ones():
+    outside = engine.caller_threads()
+    assert 1 <= outside <= engine.available_cores()
+    with engine.limited_threads(1, blas_only=True):  # against BLAS's barriers: the budget stays
+        assert engine.caller_threads() == outside and all(n == 1 for n in _threads())
+        with engine.limited_threads(1):  # a task's: one
+            assert engine.caller_threads() == 1
+            with engine.limited_threads(8):  # never more than the enclosing task allows
+                assert engine.caller_threads() == 1
+        assert engine.caller_threads() == outside
+    with engine.session(workers=1) as eng:  # a sweep's task runs on its threads
+        assert eng.submit(engine.caller_threads).result() == 1
+
+
+def test_map_threads_keeps_the_order_and_raises_the_items_error():
+    for threads in (1, 3):
+        assert engine.map_threads(_square, range(20), threads) == [i * i for i in range(20)]
+        with pytest.raises(ValueError, match="bad item"):
+            engine.map_threads(_fail, range(3), threads)

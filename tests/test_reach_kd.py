@@ -734,6 +734,7 @@ def test_a_leaf_model_is_fit_on_its_part_inside_the_training_box(monkeypatch):
     monkeypatch.setattr(reach_kd.KDReachTube, "_ridge_fit",
                         lambda self, x, u, x_next, F, lo, hi, ridges=(0.0,): regions.append((lo, hi)) or
                         fit(self, x, u, x_next, F, lo, hi, ridges))
+    monkeypatch.setattr(reach_kd, "caller_threads", lambda: 1)  # the model leaves in order
     tube = KDReachTube(min_train=40, min_held=15, pool=0.5, ridge=0.0, root_extension=0.25).fit(
         None, train, cal)
     part = tube.partition_
@@ -743,6 +744,29 @@ def test_a_leaf_model_is_fit_on_its_part_inside_the_training_box(monkeypatch):
         m_lo, m_hi = part.lo[own].min(axis=0), part.hi[own].max(axis=0)
         np.testing.assert_allclose(lo, m_lo - 0.5 * (m_hi - m_lo))
         np.testing.assert_allclose(hi, m_hi + 0.5 * (m_hi - m_lo))
+
+
+def test_the_fit_is_the_same_on_any_number_of_threads(monkeypatch):
+    """The leaf models inside (both pools) and the models beyond (their own draws per block) are fit on
+    the caller's threads: one thread and three give the same tube, array for array."""
+    from koopman_uq.tubes import reach_kd
+    from koopman_uq.tubes._common import FITTED_STATES
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, excursion_data=_excursions(), true_step=OneStep(SYSTEM, 0.02))
+    monkeypatch.setattr(reach_kd, "_SAMPLE_ROWS", 2000)  # several blocks of leaves beyond
+    states = []
+    for threads in (1, 3):
+        monkeypatch.setattr(reach_kd, "caller_threads", lambda t=threads: t)
+        FITTED_STATES.clear()  # a fit, not the cached one
+        tube = KDReachTube(**opts).fit(None, train, cal)
+        assert tube._threads == threads and tube.own_model_.sum() > 50
+        states.append(tube.state()[1])
+    FITTED_STATES.clear()
+    assert states[0].keys() == states[1].keys()
+    for key in states[0]:
+        np.testing.assert_array_equal(states[0][key], states[1][key], err_msg=key)
 
 
 def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
@@ -790,10 +814,10 @@ def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
     meta, arrays = own.state()
     older = KDReachTube.from_state(meta, {k: v for k, v in arrays.items() if k != "own_model"})
     assert not older.own_model_.any() and older.own_model_.size == part.n_leaves  # saved before them
-    # "auto": on while the leaf model is small (its fits beyond cost the square of its features)
-    assert own.beyond_models_ and KDReachTube()._resolved("beyond_models", n_feat=31)
-    assert not KDReachTube()._resolved("beyond_models", n_feat=47)
-    assert KDReachTube(beyond_models=True)._resolved("beyond_models", n_feat=47)
+    # "auto": on up to 4 states (the leaves beyond grow with the dimension)
+    assert own.beyond_models_ and KDReachTube()._resolved("beyond_models", 4)
+    assert not KDReachTube()._resolved("beyond_models", 5)
+    assert KDReachTube(beyond_models=True)._resolved("beyond_models", 6)
     # as applied: without the system's step there is nothing to fit them on
     assert not shared.beyond_models_
     bare = KDReachTube(min_train=40, min_held=15, pool=0.0, ridge=0.0).fit(None, train, cal)

@@ -24,7 +24,9 @@ trajectories without knowing where it runs.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import contextvars
 import logging
 import os
 import re
@@ -51,15 +53,50 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _started_with() -> int | None:
+    """The threads the process was started with (``OMP_NUM_THREADS`` and the like; a Dask worker's
+    nanny sets them), None where none is set."""
+    counts = [int(v) for v in (os.environ.get(k, "") for k in _THREAD_ENV) if v.strip().isdigit()]
+    return min(counts) if counts else None
+
+
+_STARTED_WITH = _started_with()  # read at import: `limited_threads` sets these variables in its body
+_TASK_THREADS: contextvars.ContextVar[int | None] = contextvars.ContextVar("koopman_uq_task_threads",
+                                                                          default=None)
+
+
+def caller_threads() -> int:
+    """The threads the caller lets work in this process run on at once: those of the innermost
+    `limited_threads` (e.g. a sweep's task: 1), else those the process was started with
+    (``OMP_NUM_THREADS=1``: 1), at most the cores available. A limit set for BLAS's own sake
+    (``blas_only``) does not count."""
+    budget = _TASK_THREADS.get()
+    if budget is None:
+        budget = _STARTED_WITH or available_cores()
+    return max(1, min(int(budget), available_cores()))
+
+
+def map_threads(fn: Callable, items, threads: int) -> list:
+    """``[fn(item) for item in items]``, in order, on up to ``threads`` threads (``fn``'s numpy work
+    releases the GIL; 1: in this thread)."""
+    if int(threads) <= 1:
+        return [fn(item) for item in items]
+    with concurrent.futures.ThreadPoolExecutor(int(threads)) as pool:
+        return list(pool.map(fn, items))
+
+
 @contextlib.contextmanager
-def limited_threads(threads: int = 1):
-    """Run the body with at most ``threads`` BLAS, OpenMP and torch threads (restored afterwards).
+def limited_threads(threads: int = 1, blas_only: bool = False):
+    """Run the body with at most ``threads`` BLAS, OpenMP and torch threads (restored afterwards),
+    and with ``threads`` as `caller_threads` (unless ``blas_only``: a limit against BLAS's barriers on
+    small matrices, where work split across the caller's threads still gains).
 
     The environment variables cover libraries first imported inside the body (torch reads
     ``OMP_NUM_THREADS`` when it starts); threadpoolctl and ``torch.set_num_threads`` cover those
     already loaded.
     """
     threads = int(threads)
+    token = None if blas_only else _TASK_THREADS.set(min(threads, caller_threads()))
     old_env = {k: os.environ.get(k) for k in _THREAD_ENV}
     os.environ.update({k: str(threads) for k in _THREAD_ENV})
     torch = sys.modules.get("torch")
@@ -76,6 +113,8 @@ def limited_threads(threads: int = 1):
         with limiter:
             yield
     finally:
+        if token is not None:
+            _TASK_THREADS.reset(token)
         for k, v in old_env.items():
             if v is None:
                 os.environ.pop(k, None)

@@ -635,7 +635,7 @@ def deviation_bound(decoder: DecoderNetwork, z_hat: np.ndarray, error_set, *, li
 
     Returns a DeviationBound with arrays of length T.
     """
-    with limited_threads(1):  # many small products: threads only contend (see bounds.lipschitz)
+    with limited_threads(1, blas_only=True):  # many small products: threads only contend (bounds.lipschitz)
         return _deviation_bound(decoder, z_hat, error_set, lipschitz, n_directions, n_samples, random_state)
 
 

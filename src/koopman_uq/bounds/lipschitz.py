@@ -603,7 +603,7 @@ def lipschitz_certificate(decoder: DecoderNetwork, solver: str = "auto", n_sampl
     """
     # small matrices (dim <= a few hundred): multi-threaded OpenBLAS on a loaded machine spin-waits
     # (measured 10-40x slower)
-    with limited_threads(1):
+    with limited_threads(1, blas_only=True):
         return _lipschitz_certificate(decoder, solver, n_samples, random_state, on_failure,
                                       solver_options or {})
 

@@ -333,7 +333,7 @@ def certify(model, train, validation=None, calibration=None, methods=None, lipsc
     # spin-waits beside any other busy process (benchmarks/blas_threads.py); a wide model keeps the
     # caller's threads (never more than a caller, e.g. a single-threaded worker, allows)
     small = threads_for(int(model.n_lifted_)) == 1
-    with limited_threads(1) if small else contextlib.nullcontext():
+    with limited_threads(1, blas_only=True) if small else contextlib.nullcontext():
         return _certified(model, train, validation, calibration, methods, lipschitz_solver, max_steps,
                           progress, kind, eps, s_max, default_method, calibration_record, noise,
                           confidence, margin_calibration, method_options, tube_data, excursion_data,

@@ -79,6 +79,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
+from koopman_uq.engine import caller_threads
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 from koopman_uq.noise import MeasurementNoise
 from koopman_uq.tubes._common import check_level
@@ -619,8 +620,9 @@ class ConformalPathTube(_ConformalBase):
         q = np.concatenate([x_hat[:, :T], u], axis=-1)
         q = (q - self.reference_center_) / self.reference_scale_
         k = int(self.n_neighbors)
-        # every core (the same distances; 16 -> 11 s for 1.4 million queries on 2 shared cores)
-        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k, workers=-1)
+        # every core the caller allows (the same distances; 16 -> 11 s for 1.4 million queries on 2
+        # shared cores; a sweep's single-threaded task: one)
+        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k, workers=caller_threads())
         dist = dist.reshape(q.shape[0], T, k) if k > 1 else dist.reshape(q.shape[0], T, 1)
         return dist.mean(axis=-1)
 

@@ -703,7 +703,7 @@ import numpy as np
 import scipy.linalg
 
 from koopman_uq.bounds.lifting import check_box
-from koopman_uq.engine import limited_threads
+from koopman_uq.engine import caller_threads, limited_threads, map_threads
 from koopman_uq.exceptions import ConfigError, DataError, DimensionError, NotFittedError
 from koopman_uq.sets import Box
 from koopman_uq.sets.zonotope import reduce_generators
@@ -728,9 +728,11 @@ _SAMPLE_ROWS = 200_000  # the leaves beyond are sampled in blocks of at most thi
 # two, at most this many rounds (`KDReachTube._beyond_fits`)
 _SPLIT_RATIO = 2.0
 _SPLIT_ROUNDS = 3
-# beyond_models="auto" is on up to this many leaf-model features (4 states, 1 input: 31; 4 states, 2
-# inputs: 47, where certify of the hanging arm took 6 min 10 s with them against 2 min 7 s without)
-_MAX_BEYOND_FEATURES = 31
+# beyond_models="auto" is on up to this many states: the leaves beyond the training box grow with the
+# dimension (4 states: about 20 000 of them, the 4-state, 2-input hanging arm's fit 113 s in certify, 3
+# min 9 s in all, on 2 idle cores; 6 states: the quadrotor's 101 785, 2.7x its leaves, its fit 387 s);
+# with at most 4 states the leaf model keeps at most 50 features (`_MAX_AUTO_FEATURES`)
+_MAX_BEYOND_STATES = 4
 # xu_quadratic="auto" stays off above this many leaf-model features: the fit's cost grows with their
 # square (4 states, 2 inputs: 47, fit 87 s with tube data; 6 states, 2 inputs: 86, fit 860 s before
 # the fit was made 2.2x faster)
@@ -890,9 +892,10 @@ class KDReachTube(AbstractModelFreeTube):
     leaf_samples : float
         See ``true_step`` (0: none).
     beyond_models : bool or "auto"
-        See ``true_step``. "auto": while the leaf model keeps at most 31 features (4 states and 1
-        input: 31; 4 states and 2 inputs: 47, whose fits beyond took `certify` of a hanging two-link
-        arm from 2 min 7 s to 6 min 10 s, over the 5 minutes it may take).
+        See ``true_step``. "auto": on up to 4 states, whatever the inputs (the leaves beyond grow
+        with the dimension: about 20 000 of them for 4 states, where `certify` of a hanging two-link
+        arm, 2 inputs, takes 3 min 9 s with them on 2 idle cores; 101 785 for the 6-state quadrotor,
+        whose fit then takes 387 s, with 2.7x the leaves).
     """
 
     name = "reach-kd"
@@ -947,26 +950,28 @@ class KDReachTube(AbstractModelFreeTube):
         and options (e.g. for every model of a reproduction) is reused from a per-process cache.
         """
         # one BLAS thread: thousands of leaf fits on small matrices, where a second thread spin-waits
-        # (the 4-state, 2-input hanging arm's fit in `certify`: 417 s with the default two, 80 s with one)
-        with limited_threads(1):
+        # (the 4-state, 2-input hanging arm's fit in `certify`: 417 s with the default two, 80 s with one);
+        # instead, the leaves are fit on as many threads as the caller allows (numpy's work in them
+        # releases the GIL; a sweep worker's one thread: one)
+        self._threads = caller_threads()
+        with limited_threads(1, blas_only=True):
             cached_fit(self, train, calibration, self._fit)
         logger.info("reach-kd tube: %d leaves, %d simulated pairs and %d leaf samples joined, margin %.4g "
                     "(%s), %.2f s", self.partition_.n_leaves, self.n_tube_pairs_, self.n_leaf_samples_,
                     self.margin_, self.margin_source_, self.fit_time_s_)
         return self
 
-    def _resolved(self, option: str, n: int | None = None, m: int | None = None,
-                  n_feat: int | None = None) -> bool:
+    def _resolved(self, option: str, n: int | None = None, m: int | None = None) -> bool:
         """An option that may be "auto": on where ``tube_data`` is given; ``xu_quadratic`` only while
         the leaf model keeps at most `_MAX_AUTO_FEATURES` features for ``n`` states, ``m`` inputs;
-        ``beyond_models`` while the leaf model's ``n_feat`` features are at most
-        `_MAX_BEYOND_FEATURES` (their fits' cost grows with the square; no tube data needed)."""
+        ``beyond_models`` while ``n`` is at most `_MAX_BEYOND_STATES` (the leaves beyond the training
+        box grow with the dimension; no tube data needed)."""
         value = getattr(self, option)
         if isinstance(value, str):
             if value != "auto":
                 raise ConfigError(f"{option} must be true, false or 'auto', got {value!r}")
             if option == "beyond_models":
-                return n_feat is not None and n_feat <= _MAX_BEYOND_FEATURES
+                return n is not None and n <= _MAX_BEYOND_STATES
             if option != "xu_quadratic" or n is None:
                 return self.tube_data is not None
             size = features(np.zeros((0, n)), np.zeros((0, m)), self.x_degree, self.u_degree,
@@ -1018,7 +1023,7 @@ class KDReachTube(AbstractModelFreeTube):
         own, beyond = np.zeros(0, dtype=np.int64), None
         self.n_beyond_samples_ = 0
         self.beyond_models_ = (self.true_step is not None and float(self.leaf_samples) > 0
-                               and self._resolved("beyond_models", n_feat=n_feat))
+                               and self._resolved("beyond_models", n))
         if self.beyond_models_:
             own, beyond = self._beyond_fits(min_train, n_feat, min(ridges))
         self.own_model_ = np.zeros(self.partition_.n_leaves, dtype=bool)
@@ -1143,12 +1148,11 @@ class KDReachTube(AbstractModelFreeTube):
         only, and one can span the training range (see the table). A leaf whose samples mostly
         diverge keeps its model leaf's model."""
         k = int(round(float(self.leaf_samples) * min_train))
-        rng = np.random.default_rng(_SAMPLE_SEED + 1)
         part = self.partition_
         span = part.hi[~part.beyond_of].max(axis=0) - part.lo[~part.beyond_of].min(axis=0)
         fits, todo, target = {}, np.flatnonzero(part.beyond_of), None
         for rounds in range(_SPLIT_ROUNDS + 1):
-            new = self._own_fits(part, todo, k, rng, ridge)
+            new = self._own_fits(part, todo, k, (rounds,), ridge)
             fits.update(new)
             size = {c: float(np.linalg.norm(f[3])) for c, f in new.items()}
             if target is None and size:
@@ -1169,17 +1173,21 @@ class KDReachTube(AbstractModelFreeTube):
         return own, tuple(np.array([fits[c][j] for c in own]) if own.size else np.zeros(shapes[j])
                           for j in range(5))
 
-    def _own_fits(self, part, leaves: np.ndarray, k: int, rng, ridge: float) -> dict:
+    def _own_fits(self, part, leaves: np.ndarray, k: int, seed: tuple, ridge: float) -> dict:
         """Per leaf of ``leaves`` (those whose finite samples fill its features twice, and with a fresh
         one): its model, residual box, the margins its fresh samples need and the number of its pairs
         ``(theta, offset, frame, half, need, count)``. The leaves of a block are fit at once, as
         `_ridge_fit` and `_residual_box` fit one (thousands of them: per leaf, the calls cost more than
-        the arithmetic)."""
-        out = {}
+        the arithmetic); the blocks draw their samples from ``seed`` and their place, and run on the
+        caller's threads (``true_step`` is called from them)."""
         chunk = max(1, _SAMPLE_ROWS // max(2 * k, 1))  # leaves drawn at once: the samples' memory bounded
-        for start in range(0, leaves.size, chunk):
+
+        def fit_block(start: int) -> dict:
+            out = {}
             block = leaves[start:start + chunk]
             B, n = block.size, part.lo.shape[1]
+            # its own draws: the same fit on any number of threads
+            rng = np.random.default_rng((_SAMPLE_SEED + 1, *seed, start))
             x, u, x_next = self._samples(part.lo[block], part.hi[block], 2 * k, rng)
             finite = np.all(np.isfinite(x_next), axis=1).reshape(B, 2 * k)
             x_next = np.where(finite.reshape(-1, 1), x_next, 0.0).reshape(B, 2 * k, n)
@@ -1188,7 +1196,7 @@ class KDReachTube(AbstractModelFreeTube):
             use, fresh = finite[:, :k], finite[:, k:]
             ok = (use.sum(axis=1) >= 2 * F.shape[2]) & fresh.any(axis=1)
             if not ok.any():
-                continue
+                return out
             fits = self._block_fit(x[ok, :k], u[ok, :k], x_next[ok, :k], F[ok, :k], use[ok],
                                    part.lo[block[ok]], part.hi[block[ok]], ridge)
             theta, offset, frame, half = fits
@@ -1199,7 +1207,12 @@ class KDReachTube(AbstractModelFreeTube):
             count = use[ok].sum(axis=1) + fresh[ok].sum(axis=1)
             for j, c in enumerate(block[ok]):
                 out[int(c)] = (theta[j], offset[j], frame[j], half[j], need[j], int(count[j]))
-        return out
+            return out
+
+        fits = {}
+        for out in map_threads(fit_block, range(0, leaves.size, chunk), self._threads):
+            fits.update(out)
+        return fits
 
     def _block_fit(self, x, u, x_next, F, use, lo, hi, ridge: float):
         """`_ridge_fit` and `_residual_box` of many leaves at once: pairs ``x (B, P, n)``, ``u (B, P,
@@ -1366,13 +1379,20 @@ class KDReachTube(AbstractModelFreeTube):
         # only the leaves that hold pairs can add any (none beyond the training box: half the leaves)
         full = np.flatnonzero(np.diff(bounds) > 0)
         f_lo, f_hi = part.lo[full], part.hi[full]
-        for c in range(Lm):
+        def fit_model_leaf(c: int) -> None:  # its model and residual boxes, one per ridge
             grow = pool * (m_hi[c] - m_lo[c])
             g_lo, g_hi = m_lo[c] - grow, m_hi[c] + grow
-            met = full[np.all((f_lo <= g_hi) & (f_hi >= g_lo), axis=1)]
+            hit = np.flatnonzero(np.all((f_lo <= g_hi) & (f_hi >= g_lo), axis=1))
+            met = full[hit]
             cand = np.concatenate([order[bounds[t]:bounds[t + 1]] for t in met])
-            xc = p.x[cand]
-            idx = cand[np.all((xc >= g_lo) & (xc <= g_hi), axis=1)]
+            # the pairs of the leaves inside the grown box are in it: only those of the leaves across
+            # its faces are tested (in the same order: the fit's rows are every k-th of them)
+            within = np.all((f_lo[hit] >= g_lo) & (f_hi[hit] <= g_hi), axis=1)
+            keep = np.repeat(within, bounds[met + 1] - bounds[met])
+            edge = np.flatnonzero(~keep)
+            xc = p.x[cand[edge]]
+            keep[edge] = np.all((xc >= g_lo) & (xc <= g_hi), axis=1)
+            idx = cand[keep]
             Fi, x_next = F[idx], p.x_next[idx]  # gathered once: the largest arrays of the fit
             # the fit on at most _FIT_ROWS_PER_FEATURE x n_feat of them (evenly): it is determined long
             # before, and a grown leaf holds 2^n x its own pairs; the residual box still covers them all
@@ -1386,6 +1406,9 @@ class KDReachTube(AbstractModelFreeTube):
                 theta[c] = th
                 size = x_max + float((f_max @ np.abs(th)).max(initial=0.0))
                 offset[c], frame[c], half[c] = _residual_box(x_next - Fi @ th, size)
+
+        # each writes its own rows: the same fit on any number of threads
+        map_threads(fit_model_leaf, range(Lm), self._threads)
         return [tuple(a[model_of] for a in models) for models in out]  # per leaf: its model leaf's
 
     def _ridge_fit(self, x, u, x_next, F, lo, hi, ridges=(0.0,)) -> list[np.ndarray]:
