@@ -5,15 +5,33 @@ leaf fits (at most 100 x n_feat rows, 47 features for 4 states and 2 inputs). Wi
 one thread per core, every small product wakes a second thread that spin-waits for the first, and beside
 another busy process each such wait costs a time slice (`engine.threads_for`: one thread below 256
 columns). `certify` now runs with `engine.limited_threads(threads_for(n_lifted))`, and reach-kd's fit
-with one thread wherever it is called. This script certifies one EDMD model as `certify` does (its
-simulated calibration and tube data) in three variants, in one process: without either limit (the code
-before), with reach-kd's alone, and with both (now); alone and beside ``python -c 'while 1: pass'``. It
-checks that every variant's certificate arrays are identical, and prints wall and CPU time (medians of
+with one thread wherever it is called, its leaves fit on the caller's threads instead (session 22:
+`engine.caller_threads`, each leaf on its own). This script certifies one EDMD model as `certify` does
+(its simulated calibration and tube data) in four variants, in one process: without either limit and
+the leaves on one thread (the code before session 20), with reach-kd's limit alone, with both (session
+20), and with both and the leaves on the caller's threads (now); alone and beside ``python -c 'while 1:
+pass'``. It checks that the last two give identical certificate arrays, prints how far the first two
+differ from them (more BLAS threads round otherwise), and prints wall and CPU time (medians of
 ``--repeats``), the slowest parts' times, the ratios to the code before and the peak memory.
 
     .venv/bin/python benchmarks/blas_threads.py [--system cartpole] [--trajectories 1000] [--repeats 1]
 
 Do not set OMP_NUM_THREADS or OPENBLAS_NUM_THREADS: the baseline is the library's default.
+
+Measured 2026-12-25, session 22 (cart-pole, 1 repeat each, alone, load 1.3 at the start and 1.6 at
+the end; peak memory 2212 MB): the leaves on the caller's threads give the certificate of the leaves
+on one thread exactly (37 arrays); with more BLAS threads it differs by rounding (largest relative
+difference 4.9e-10 before, 1.3e-11 with reach-kd's limit alone: the rest of `certify` on two threads).
+
+| beside | variant | wall s | CPU s | reach-kd | conf.-path | conf.-step | hull | / before |
+|---|---|---|---|---|---|---|---|---|
+| nothing | before | 239.1 | 442.8 | 198.6 | 23.1 | 8.9 | 4.9 | 1.00 |
+| nothing | reach-kd's fit | 126.0 | 158.9 | 85.4 | 20.3 | 8.9 | 8.3 | 0.53 |
+| nothing | both (session 20) | 128.9 | 144.3 | 89.3 | 17.8 | 8.4 | 11.0 | 0.54 |
+| nothing | now | 101.7 | 150.3 | 62.1 | 21.0 | 8.5 | 8.1 | 0.43 |
+
+Now against session 20's code: 0.79x the wall time, reach-kd's fit 0.70x. Beside a busy process not
+rerun (a second thread for the leaves then shares a core; `engine.caller_threads` still gives it).
 
 Measured 2026-12-21, session 20, 2 cores otherwise idle: through the CLI, `certify` of the 4-state,
 2-input hanging arm (unseen_flow.py's arm_hanging, 200 000 pairs) took 8 min 8 s (187% CPU; reach-kd
@@ -141,20 +159,16 @@ def main() -> None:
     prepared = prepare(args.system, args.trajectories)
     print(f"{args.system}, {args.trajectories} x 200 steps, EDMD; BLAS {blas}; cores "
           f"{len(os.sched_getaffinity(0))}; load at start {os.getloadavg()}")
-    columns = ["beside", "one BLAS thread in", "wall s", "CPU s", *(p[:-2] for p in PARTS), "wall / before"]
+    columns = ["beside", "variant", "wall s", "CPU s", *(p[:-2] for p in PARTS), "wall / before"]
     print("| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|")
-    reference = None
+    certificates = {}
     for busy in (False,) if args.no_busy else (False, True):
         runs = {variant: [] for variant in VARIANTS}
         for _ in range(args.repeats):  # the variants in turn: a drift of the machine's speed hits all
             for variant, (unlimited, serial_leaves) in VARIANTS.items():
                 with busy_process(busy):
                     wall, cpu, timings, arrays = certify_once(prepared, unlimited, serial_leaves)
-                reference = arrays if reference is None else reference
-                same = reference.keys() == arrays.keys() and all(
-                    np.array_equal(arrays[k], reference[k], equal_nan=True) for k in arrays)
-                if not same:
-                    raise SystemExit(f"{variant}: the certificate differs: the threads changed it")
+                certificates.setdefault(variant, arrays)
                 runs[variant].append((wall, cpu, timings))
         before = statistics.median(r[0] for r in runs["before"])
         for variant, rs in runs.items():
@@ -163,8 +177,30 @@ def main() -> None:
             print(f"| {'a busy process' if busy else 'nothing'} | {variant} | {wall:.1f} | "
                   f"{statistics.median(r[1] for r in rs):.1f} | {parts} | {wall / before:.2f} |", flush=True)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"the certificates identical ({len(reference)} arrays); peak memory {peak:.0f} MB; load at end "
-          f"{os.getloadavg()}")
+    reference = certificates["both (session 20)"]
+    for variant, arrays in certificates.items():
+        if reference.keys() != arrays.keys():
+            raise SystemExit(f"{variant}: the certificate holds other arrays")
+        if variant == "now" and not all(np.array_equal(arrays[k], reference[k], equal_nan=True)
+                                        for k in arrays):  # leaves on the caller's threads: the same tube
+            raise SystemExit("now: the certificate differs from the one with the leaves fit on one thread")
+        worst = max(_relative_difference(arrays[k], reference[k]) for k in arrays)
+        print(f"{variant}: largest relative difference from 'both (session 20)' over the {len(arrays)} "
+              f"arrays: {worst:.3g}")
+    print(f"peak memory {peak:.0f} MB; load at end {os.getloadavg()}")
+
+
+def _relative_difference(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| / max |b| over the finite entries (0 where equal, inf where the non-finite differ)."""
+    if a.shape != b.shape or a.dtype.kind not in "fiub":
+        return 0.0 if np.array_equal(a, b) else np.inf
+    a, b = a.astype(float), b.astype(float)
+    if not np.array_equal(np.isfinite(a), np.isfinite(b)):
+        return np.inf
+    f = np.isfinite(b)
+    scale = float(np.abs(b[f]).max(initial=0.0))
+    diff = float(np.abs(a[f] - b[f]).max(initial=0.0))
+    return 0.0 if diff == 0 else diff / max(scale, 1e-300)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,21 @@ per system the tests passed, the time r <= D/4 (median, least) and why each fail
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-25, session 22: reach-kd's leaves fit on the caller's threads and ``beyond_models``
+"auto" on up to 4 states (it had left out every 3-state system with 2 or 3 inputs and every 4-state one
+with 2), the 8 systems it now turns on for, simulated, fitted and certified afresh (unseen_flow.py's
+data, seed 0), 25 / 25 / 25 tests, two streams at load 2-4: the hanging arm 20 / 2 / 17 (0 / 0 / 0 of
+25 / 25 / 20 in session 17), the small aircraft 25 / 25 / 3 (8 / 0 / 0; under the 2 s wave 22 truths
+leave the root at its cap, 100% of the range beyond the training box), the horizontal arm 25 / 25 / 23
+(23 / 13 / 7 of 25 / 25 / 20), the ship 25 / 25 / 22 (25 / 25 / 15 of 20), three tanks 25 / 25 / 24
+(the same), the bicycle 25 / 25 / 23, the unicycle 25 / 25 / 20, the rigid body 25 / 24 / 15. With
+``--option reach-kd.beyond_models=false`` on the same data and models: the unicycle 23 / 20 and the
+rigid body 25 / 14 under the 1 s / 2 s waves (its test lost under the 1 s wave: a leaf beyond whose box
+is 1.7e-7 wide, the truth 0.4% past its margin; the other failed checks under the 2 s wave are truths
+leaving the root where no held-out or excursion state went, 9-15% beyond the training box). certify
+took 153-512 s at that load; alone on 2 idle cores, the hanging arm 3 min 9 s and the quarter car 1 min
+58 s.
+
 Measured 2026-12-22, session 21: reach-kd's leaves beyond the training box with models of their own
 (``beyond_models``, "auto": on up to 31 leaf-model features), recertified by `certify` on the same
 data, 25 / 25 / 25 tests: the gantry crane 25 / 4 / 2 (session 19) -> 25 / 24 / 25 (its certify 1 min

@@ -678,6 +678,30 @@ beyond can span the training range                        10 / 10 / 9, quadruple
                                                           the quarter car's certify 3 min 47 s). The
                                                           21 systems ran with a fit per leaf; the
                                                           blocks' fits are the same (the tests)
+the leaves fit on the caller's threads (each on its own,  certify on 2 idle cores: the hanging arm
+the blocks beyond from their own seeds: the same tube on  (4 states, 2 inputs) with the models
+any number of threads), and beyond_models "auto" on up    beyond 4 min 1 s -> 3 min 9 s (reach-kd
+to 4 states (before: up to 31 features, which left out    161 -> 113 s), the quarter car 1 min 58 s
+every 3-state system with 2 or 3 inputs and every         (reach-kd 70 s). Through certify, 25 / 25
+4-state one with 2)                                       / 25 tests under simulate's / a 1 s / a 2
+                                                          s wave, on the 8 systems it now turns on
+                                                          for (their last figures, of 25 / 25 / 20
+                                                          before session 20): hanging arm 0 / 0 / 0
+                                                          -> 20 / 2 / 17, aircraft 8 / 0 / 0 -> 25
+                                                          / 25 / 3 (22 truths leave the root's 100%
+                                                          cap), horizontal arm 23 / 13 / 7 -> 25 /
+                                                          25 / 23, ship 25 / 25 / 15 -> 25 / 25 /
+                                                          22, three tanks 25 / 25 / 24 (the same),
+                                                          bicycle 25 / 25 / 23; the code before
+                                                          rerun under the 1 s and 2 s waves:
+                                                          unicycle 23 -> 25 and 20 -> 20, rigid
+                                                          body 25 -> 24 and 14 -> 15 (the test
+                                                          lost: a leaf beyond whose box is 1.7e-7
+                                                          wide, the truth 0.4% past its margin).
+                                                          Most failed checks left under the 2 s
+                                                          wave are truths leaving the root where no
+                                                          held-out or excursion state went (the
+                                                          rigid body 9-15% beyond the training box)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
