@@ -177,3 +177,12 @@ def test_map_threads_keeps_the_order_and_raises_the_items_error():
         assert engine.map_threads(_square, range(20), threads) == [i * i for i in range(20)]
         with pytest.raises(ValueError, match="bad item"):
             engine.map_threads(_fail, range(3), threads)
+
+
+def test_the_threads_a_process_was_started_with(monkeypatch):
+    for k in engine._THREAD_ENV:
+        monkeypatch.delenv(k, raising=False)
+    assert engine._started_with() is None  # then every core available
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # a Dask worker's nanny sets these
+    assert engine._started_with() == 1
