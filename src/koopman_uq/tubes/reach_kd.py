@@ -748,6 +748,8 @@ _TUBE_PAIRS_PER_TRAIN = 5
 _SAMPLE_SEED = 12345
 _CORNER_SHARE = 0.5  # of the leaf samples' inputs, at a corner of the input box
 _SAMPLE_ROWS = 200_000  # the leaves beyond are sampled in blocks of at most this many pairs
+# the corners (with the input box's) a leaf beyond adds to its fit's pairs, drawn where there are more
+_MAX_CORNERS = 128
 # a leaf beyond whose own model's residual box is over this many times the median of theirs is cut in
 # two, at most this many rounds (`KDReachTube._beyond_fits`)
 _SPLIT_RATIO = 2.0
@@ -911,8 +913,8 @@ class KDReachTube(AbstractModelFreeTube):
         none.
         With it too (and ``beyond_models``), every leaf beyond the training states' box (the root
         extension) gets a model of its own, fit on as many pairs of ``true_step`` from states uniform in
-        it, with the residual box of them all, in place of its model leaf's model extrapolated there
-        (its margin still validated on the held-out pairs).
+        it and on its corners with the input box's, with the residual box of them all, in place of its
+        model leaf's model extrapolated there (its margin still validated on the held-out pairs).
     leaf_samples : float
         See ``true_step`` (0: none).
     beyond_models : bool or "auto"
@@ -1158,10 +1160,10 @@ class KDReachTube(AbstractModelFreeTube):
 
     def _beyond_fits(self, min_train: int, n_feat: int, ridge: float) -> tuple[np.ndarray, tuple]:
         """Every leaf beyond the training states' box its own model, fit on ``leaf_samples`` x
-        ``min_train`` pairs of ``true_step`` from states uniform in it (`_samples`) with ``ridge`` (the
-        smallest tried: least squares where it is "auto", they fill the leaf), with the residual box of
-        them all; as many fresh pairs give the margins it needs (per axis of its frame; `_raise_own`
-        takes ``safety`` x that).
+        ``min_train`` pairs of ``true_step`` from states uniform in it (`_samples`) and on its corners
+        with the input box's (`_corner_pairs`), with ``ridge`` (the smallest tried: least squares where
+        it is "auto", they fill the leaf), with the residual box of them all; as many fresh pairs give
+        the margins it needs (per axis of its frame; `_raise_own` takes ``safety`` x that).
         A leaf whose box is over `_SPLIT_RATIO` x the median of theirs is cut in two at its middle
         across its widest side (relative to the training range) and each half fit anew, up to
         `_SPLIT_ROUNDS` times. Sets the partition so cut; returns the leaves with their own models
@@ -1212,20 +1214,31 @@ class KDReachTube(AbstractModelFreeTube):
             B, n = block.size, part.lo.shape[1]
             # its own draws: the same fit on any number of threads
             rng = np.random.default_rng((_SAMPLE_SEED + 1, *seed, start))
-            x, u, x_next = self._samples(part.lo[block], part.hi[block], 2 * k, rng)
-            finite = np.all(np.isfinite(x_next), axis=1).reshape(B, 2 * k)
-            x_next = np.where(finite.reshape(-1, 1), x_next, 0.0).reshape(B, 2 * k, n)
-            F = self._phi(x, u).reshape(B, 2 * k, -1)  # once per block
-            x, u = x.reshape(B, 2 * k, n), u.reshape(B, 2 * k, -1)
-            use, fresh = finite[:, :k], finite[:, k:]
+            lo, hi = part.lo[block], part.hi[block]
+            x, u, x_next = self._samples(lo, hi, 2 * k, rng)
+            m = u.shape[1]
+            xc, uc = _corner_pairs(lo, hi, *self.true_step.input_box, rng)
+            xnc = self.true_step(xc.reshape(-1, n), uc.reshape(-1, m), rng)
+            # the fit's pairs: k uniform in the leaf and its corners (with the input's corners), where a
+            # smooth residual is largest (without them: the rigid body's leaves beyond, 94% with a
+            # corner outside the widened box); the fresh ones: k more uniform
+            x = np.concatenate([x.reshape(B, 2 * k, n)[:, :k], xc, x.reshape(B, 2 * k, n)[:, k:]], axis=1)
+            u = np.concatenate([u.reshape(B, 2 * k, m)[:, :k], uc, u.reshape(B, 2 * k, m)[:, k:]], axis=1)
+            x_next = np.concatenate([x_next.reshape(B, 2 * k, n)[:, :k], xnc.reshape(B, -1, n),
+                                     x_next.reshape(B, 2 * k, n)[:, k:]], axis=1)
+            kf = k + xc.shape[1]  # the fit's pairs per leaf
+            finite = np.all(np.isfinite(x_next), axis=2)
+            x_next = np.where(finite[:, :, None], x_next, 0.0)
+            F = self._phi(x.reshape(-1, n), u.reshape(-1, m)).reshape(B, x.shape[1], -1)  # once per block
+            use, fresh = finite[:, :kf], finite[:, kf:]
             ok = (use.sum(axis=1) >= 2 * F.shape[2]) & fresh.any(axis=1)
             if not ok.any():
                 return out
-            fits = self._block_fit(x[ok, :k], u[ok, :k], x_next[ok, :k], F[ok, :k], use[ok],
-                                   part.lo[block[ok]], part.hi[block[ok]], ridge)
+            fits = self._block_fit(x[ok, :kf], u[ok, :kf], x_next[ok, :kf], F[ok, :kf], use[ok],
+                                   lo[ok], hi[ok], ridge)
             theta, offset, frame, half = fits
             # |y_i| <= (1 + 2 m) a_i  <=>  m >= (|y_i| / a_i - 1) / 2, per axis of the frame
-            r = x_next[ok, k:] - np.matmul(F[ok, k:], theta) - offset[:, None, :]
+            r = x_next[ok, kf:] - np.matmul(F[ok, kf:], theta) - offset[:, None, :]
             y = np.where(fresh[ok][:, :, None], np.abs(np.matmul(r, frame)) / half[:, None, :], 0.0)
             need = np.maximum((y.max(axis=1) - 1) / 2, 0.0)
             count = use[ok].sum(axis=1) + fresh[ok].sum(axis=1)
@@ -1887,6 +1900,20 @@ def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_d
         v += np.einsum("cib,i->cb", theta[:, o:o + m], u**j)
         o += m
     return M, v
+
+
+def _corner_pairs(lo: np.ndarray, hi: np.ndarray, u_lo, u_hi, rng) -> tuple[np.ndarray, np.ndarray]:
+    """The corners of the boxes ``[lo, hi] (B, n)`` with those of the input box ``[u_lo, u_hi]``: ``x (B,
+    C, n)``, ``u (B, C, m)``, all ``2^(n + m)`` of them, or `_MAX_CORNERS` drawn from them (the same for
+    every box) where there are more."""
+    n, u_lo, u_hi = lo.shape[1], np.asarray(u_lo, dtype=float), np.asarray(u_hi, dtype=float)
+    d = n + u_lo.size
+    codes = (np.arange(2**d) if 2**d <= _MAX_CORNERS
+             else np.sort(rng.choice(2**d, _MAX_CORNERS, replace=False)))
+    bits = (codes[:, None] >> np.arange(d)) & 1  # (C, n + m): 1 = the upper face
+    x = np.where(bits[None, :, :n] > 0, hi[:, None, :], lo[:, None, :])
+    u = np.broadcast_to(np.where(bits[:, n:] > 0, u_hi, u_lo), (lo.shape[0], codes.size, u_lo.size))
+    return x, np.array(u)
 
 
 def _widen(half: np.ndarray, margin: np.ndarray) -> np.ndarray:
