@@ -27,7 +27,10 @@ rigid body 25 / 14 under the 1 s / 2 s waves (its test lost under the 1 s wave: 
 is 1.7e-7 wide, the truth 0.4% past its margin; the other failed checks under the 2 s wave are truths
 leaving the root where no held-out or excursion state went, 9-15% beyond the training box). certify
 took 153-512 s at that load; alone on 2 idle cores, the hanging arm 3 min 9 s and the quarter car 1 min
-58 s.
+58 s. Then every leaf beyond fit on its corners with the input box's too (reach-kd's table), the same
+data, recertified (load 2): the rigid body 25 / 25 / 15, the aircraft 25 / 23 / 3 (two tests' radii
+cross D/4 at 0.97 s: about 8% larger at 1 s), the hanging arm 20 / 2 / 17, the unicycle 25 / 25 / 20,
+the bicycle 25 / 25 / 23, the crane 25 / 24 / 25 (as in session 21).
 
 Measured 2026-12-22, session 21: reach-kd's leaves beyond the training box with models of their own
 (``beyond_models``, "auto": on up to 31 leaf-model features), recertified by `certify` on the same

@@ -702,6 +702,21 @@ every 3-state system with 2 or 3 inputs and every         (reach-kd 70 s). Throu
                                                           wave are truths leaving the root where no
                                                           held-out or excursion state went (the
                                                           rigid body 9-15% beyond the training box)
+every leaf beyond also fit on its corners with the input  leaves beyond with a corner (x and u)
+box's (`_corner_pairs`: 2^(n+m), at most 128): a smooth   outside their widened box: rigid body
+residual peaks there, and uniform samples miss them       94.5% (max 2.15x) -> 0%, aircraft 73%
+                                                          (max 2.7x), hanging arm 52%, ship 5%
+                                                          before; the rigid body's median widened
+                                                          box 4.9e-7 -> 3.8e-7. Through certify, 25
+                                                          / 25 / 25 tests: rigid body 25 / 24 / 15
+                                                          -> 25 / 25 / 15, aircraft 25 / 25 / 3 ->
+                                                          25 / 23 / 3 (its radii about 8% larger at
+                                                          1 s: two tests cross D/4 at 0.97 s),
+                                                          hanging arm 20 / 2 / 17, unicycle 25 / 25
+                                                          / 20, bicycle 25 / 25 / 23 the same,
+                                                          crane 25 / 24 / 25 (session 21's). Kept:
+                                                          the boxes hold where the assumption says
+                                                          they do
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
