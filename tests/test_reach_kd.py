@@ -901,3 +901,6 @@ def test_corner_pairs_are_the_corners_of_the_leaf_and_input_boxes(monkeypatch):
     monkeypatch.setattr(reach_kd, "_MAX_CORNERS", 10)
     x, u = reach_kd._corner_pairs(lo, hi, u_lo, u_hi, np.random.default_rng(0))
     assert x.shape == (2, 10, 3) and len({tuple(r) for r in np.concatenate([x[0], u[0]], axis=1)}) == 10
+    lo70, hi70 = np.zeros((1, 70)), np.ones((1, 70))  # more corners than int64 codes
+    x, u = reach_kd._corner_pairs(lo70, hi70, np.zeros(1), np.ones(1), np.random.default_rng(0))
+    assert x.shape == (1, 10, 70) and np.all((x == 0) | (x == 1)) and np.all((u == 0) | (u == 1))

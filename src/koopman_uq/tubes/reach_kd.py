@@ -1923,11 +1923,14 @@ def _corner_pairs(lo: np.ndarray, hi: np.ndarray, u_lo, u_hi, rng) -> tuple[np.n
     every box) where there are more."""
     n, u_lo, u_hi = lo.shape[1], np.asarray(u_lo, dtype=float), np.asarray(u_hi, dtype=float)
     d = n + u_lo.size
-    codes = (np.arange(2**d) if 2**d <= _MAX_CORNERS
-             else np.sort(rng.choice(2**d, _MAX_CORNERS, replace=False)))
-    bits = (codes[:, None] >> np.arange(d)) & 1  # (C, n + m): 1 = the upper face
+    if d > 62:  # beyond int64's codes: drawn bit by bit (a corner may then come twice)
+        bits = rng.integers(0, 2, (_MAX_CORNERS, d))
+    else:
+        codes = (np.arange(2**d) if 2**d <= _MAX_CORNERS
+                 else np.sort(rng.choice(2**d, _MAX_CORNERS, replace=False)))
+        bits = (codes[:, None] >> np.arange(d)) & 1  # (C, n + m): 1 = the upper face
     x = np.where(bits[None, :, :n] > 0, hi[:, None, :], lo[:, None, :])
-    u = np.broadcast_to(np.where(bits[:, n:] > 0, u_hi, u_lo), (lo.shape[0], codes.size, u_lo.size))
+    u = np.broadcast_to(np.where(bits[:, n:] > 0, u_hi, u_lo), (lo.shape[0], bits.shape[0], u_lo.size))
     return x, np.array(u)
 
 
