@@ -808,10 +808,11 @@ def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
     there = (leaf >= 0) & part.beyond_of[np.maximum(leaf, 0)]
     assert there.sum() > 20 and np.abs(y[there]).max() <= 1 + 1e-12
     # their fits hold every corner of their leaf with the input box's (where a smooth residual peaks)
-    from koopman_uq.tubes.reach_kd import _corner_pairs
+    from koopman_uq.tubes.reach_kd import _corner_bits, _corner_pairs
 
     leaves = np.flatnonzero(own.own_model_)[:200]
-    xc, uc = _corner_pairs(part.lo[leaves], part.hi[leaves], *SYSTEM.input_box, np.random.default_rng(0))
+    xc, uc = _corner_pairs(part.lo[leaves], part.hi[leaves], *SYSTEM.input_box,
+                           _corner_bits(4, np.random.default_rng(0)))
     xn = opts["true_step"](xc.reshape(-1, 3), uc.reshape(-1, 1), None).reshape(xc.shape)
     for j, c in enumerate(leaves):
         r = xn[j] - own._phi(xc[j], uc[j]) @ own.theta_[c] - own.offset_[c]
@@ -893,14 +894,15 @@ def test_corner_pairs_are_the_corners_of_the_leaf_and_input_boxes(monkeypatch):
 
     lo, hi = np.array([[0.0, -1.0, 2.0], [1.0, 1.0, 1.0]]), np.array([[1.0, 0.0, 3.0], [2.0, 4.0, 5.0]])
     u_lo, u_hi = np.array([-1.0, 0.0]), np.array([1.0, 0.5])
-    x, u = reach_kd._corner_pairs(lo, hi, u_lo, u_hi, np.random.default_rng(0))
+    x, u = reach_kd._corner_pairs(lo, hi, u_lo, u_hi, reach_kd._corner_bits(5, np.random.default_rng(0)))
     assert x.shape == (2, 32, 3) and u.shape == (2, 32, 2)
     for b in range(2):
         assert np.all((x[b] == lo[b]) | (x[b] == hi[b])) and np.all((u[b] == u_lo) | (u[b] == u_hi))
         assert len({tuple(row) for row in np.concatenate([x[b], u[b]], axis=1)}) == 32
     monkeypatch.setattr(reach_kd, "_MAX_CORNERS", 10)
-    x, u = reach_kd._corner_pairs(lo, hi, u_lo, u_hi, np.random.default_rng(0))
+    x, u = reach_kd._corner_pairs(lo, hi, u_lo, u_hi, reach_kd._corner_bits(5, np.random.default_rng(0)))
     assert x.shape == (2, 10, 3) and len({tuple(r) for r in np.concatenate([x[0], u[0]], axis=1)}) == 10
     lo70, hi70 = np.zeros((1, 70)), np.ones((1, 70))  # more corners than int64 codes
-    x, u = reach_kd._corner_pairs(lo70, hi70, np.zeros(1), np.ones(1), np.random.default_rng(0))
+    x, u = reach_kd._corner_pairs(lo70, hi70, np.zeros(1), np.ones(1),
+                                  reach_kd._corner_bits(71, np.random.default_rng(0)))
     assert x.shape == (1, 10, 70) and np.all((x == 0) | (x == 1)) and np.all((u == 0) | (u == 1))

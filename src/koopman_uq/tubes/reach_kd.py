@@ -762,7 +762,8 @@ _TUBE_PAIRS_PER_TRAIN = 5
 # the stream of `KDReachTube._with_leaf_samples` (the fit is a function of its inputs)
 _SAMPLE_SEED = 12345
 _CORNER_SHARE = 0.5  # of the leaf samples' inputs, at a corner of the input box
-_SAMPLE_ROWS = 200_000  # the leaves beyond are sampled in blocks of at most this many pairs
+_SAMPLE_ROWS = 200_000  # the leaves beyond are sampled in blocks of at most this many uniform pairs
+# (their corners add at most _MAX_CORNERS a leaf: 64 to 658 for 4 states and 2 inputs)
 # the corners (with the input box's) a leaf beyond adds to its fit's pairs, drawn where there are more
 _MAX_CORNERS = 128
 # a leaf beyond whose own model's residual box is over this many times the median of theirs is cut in
@@ -1221,27 +1222,28 @@ class KDReachTube(AbstractModelFreeTube):
         `_ridge_fit` and `_residual_box` fit one (thousands of them: per leaf, the calls cost more than
         the arithmetic); the blocks draw their samples from ``seed`` and their place, and run on the
         caller's threads (``true_step`` is called from them)."""
+        n, u_box = part.lo.shape[1], self.true_step.input_box
+        m = np.asarray(u_box[0]).size
+        # the corners of every leaf (with the input box's) its fit adds, the same pattern for all
+        bits = _corner_bits(n + m, np.random.default_rng((_SAMPLE_SEED + 2, *seed)))
+        kf = k + bits.shape[0]  # the fit's pairs per leaf
         chunk = max(1, _SAMPLE_ROWS // max(2 * k, 1))  # leaves drawn at once: the samples' memory bounded
 
         def fit_block(start: int) -> dict:
             out = {}
             block = leaves[start:start + chunk]
-            B, n = block.size, part.lo.shape[1]
+            B = block.size
             # its own draws: the same fit on any number of threads
             rng = np.random.default_rng((_SAMPLE_SEED + 1, *seed, start))
             lo, hi = part.lo[block], part.hi[block]
-            x, u, x_next = self._samples(lo, hi, 2 * k, rng)
-            m = u.shape[1]
-            xc, uc = _corner_pairs(lo, hi, *self.true_step.input_box, rng)
-            xnc = self.true_step(xc.reshape(-1, n), uc.reshape(-1, m), rng)
+            x, u, x_next = (a.reshape(B, 2 * k, -1) for a in self._samples(lo, hi, 2 * k, rng))
+            xc, uc = _corner_pairs(lo, hi, *u_box, bits)
+            xnc = self.true_step(xc.reshape(-1, n), uc.reshape(-1, m), rng).reshape(B, -1, n)
             # the fit's pairs: k uniform in the leaf and its corners (with the input's corners), where a
             # smooth residual is largest (without them: the rigid body's leaves beyond, 94% with a
             # corner outside the widened box); the fresh ones: k more uniform
-            x = np.concatenate([x.reshape(B, 2 * k, n)[:, :k], xc, x.reshape(B, 2 * k, n)[:, k:]], axis=1)
-            u = np.concatenate([u.reshape(B, 2 * k, m)[:, :k], uc, u.reshape(B, 2 * k, m)[:, k:]], axis=1)
-            x_next = np.concatenate([x_next.reshape(B, 2 * k, n)[:, :k], xnc.reshape(B, -1, n),
-                                     x_next.reshape(B, 2 * k, n)[:, k:]], axis=1)
-            kf = k + xc.shape[1]  # the fit's pairs per leaf
+            x, u, x_next = (np.concatenate([a[:, :k], c, a[:, k:]], axis=1)
+                            for a, c in ((x, xc), (u, uc), (x_next, xnc)))
             finite = np.all(np.isfinite(x_next), axis=2)
             x_next = np.where(finite[:, :, None], x_next, 0.0)
             F = self._phi(x.reshape(-1, n), u.reshape(-1, m)).reshape(B, x.shape[1], -1)  # once per block
@@ -1917,18 +1919,22 @@ def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_d
     return M, v
 
 
-def _corner_pairs(lo: np.ndarray, hi: np.ndarray, u_lo, u_hi, rng) -> tuple[np.ndarray, np.ndarray]:
-    """The corners of the boxes ``[lo, hi] (B, n)`` with those of the input box ``[u_lo, u_hi]``: ``x (B,
-    C, n)``, ``u (B, C, m)``, all ``2^(n + m)`` of them, or `_MAX_CORNERS` drawn from them (the same for
-    every box) where there are more."""
+def _corner_bits(d: int, rng) -> np.ndarray:
+    """``(C, d)`` corners of a ``d``-dimensional box, 1 = its upper face: all ``2^d`` of them, or
+    `_MAX_CORNERS` distinct ones drawn from them where there are more (beyond int64's codes, bit by
+    bit: one may then come twice)."""
+    if d > 62:
+        return rng.integers(0, 2, (_MAX_CORNERS, d))
+    codes = (np.arange(2**d) if 2**d <= _MAX_CORNERS
+             else np.sort(rng.choice(2**d, _MAX_CORNERS, replace=False)))
+    return (codes[:, None] >> np.arange(d)) & 1
+
+
+def _corner_pairs(lo: np.ndarray, hi: np.ndarray, u_lo, u_hi,
+                  bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The corners ``bits (C, n + m)`` (`_corner_bits`) of the boxes ``[lo, hi] (B, n)`` with those of
+    the input box ``[u_lo, u_hi]``: ``x (B, C, n)``, ``u (B, C, m)``."""
     n, u_lo, u_hi = lo.shape[1], np.asarray(u_lo, dtype=float), np.asarray(u_hi, dtype=float)
-    d = n + u_lo.size
-    if d > 62:  # beyond int64's codes: drawn bit by bit (a corner may then come twice)
-        bits = rng.integers(0, 2, (_MAX_CORNERS, d))
-    else:
-        codes = (np.arange(2**d) if 2**d <= _MAX_CORNERS
-                 else np.sort(rng.choice(2**d, _MAX_CORNERS, replace=False)))
-        bits = (codes[:, None] >> np.arange(d)) & 1  # (C, n + m): 1 = the upper face
     x = np.where(bits[None, :, :n] > 0, hi[:, None, :], lo[:, None, :])
     u = np.broadcast_to(np.where(bits[:, n:] > 0, u_hi, u_lo), (lo.shape[0], bits.shape[0], u_lo.size))
     return x, np.array(u)
