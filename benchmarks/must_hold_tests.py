@@ -9,7 +9,9 @@ prediction_radii`: the sound radius withdrawn after the first failed check along
 passes when the sound radius is finite at step 0, holds the truth wherever it is finite, and stays at
 or below a quarter of the training box's diagonal (D/4) for at least 1.0 s, and when
 ``radius_calibrated`` exists at every step with the truth inside it at >= 95% of the steps. Prints
-per system the tests passed, the time r <= D/4 (median, least) and why each failing test fails.
+per system the tests passed, the time r <= D/4 (median, least), in how many tests the model's own
+error ||x_hat - x|| stays <= D/4 for 1 s (no sound radius around its prediction can be smaller: the
+rest cannot pass) and why each failing test fails.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
@@ -180,7 +182,7 @@ def run(folder: Path, n_tests: int, period: float | None = None) -> None:
     wave = (box_square_wave(200, data.dt, system.input_box, kind="korda") if period is None else
             box_square_wave(200, data.dt, system.input_box, kind="period", period=period))
     tests = simulate(system, x0, np.broadcast_to(wave, (n_tests,) + wave.shape).copy(), data.dt)
-    passed, below_for, why = 0, [], {}
+    passed, below_for, why, model_allows = 0, [], {}, 0
     for j in range(n_tests):
         x, u = tests.x[j], tests.u[j]
         rollout = model.predict(x[0], u)
@@ -194,6 +196,8 @@ def run(folder: Path, n_tests: int, period: float | None = None) -> None:
         calibrated = bool(np.isfinite(r_cal).all()) and share >= 0.95
         inside = bool(np.all(err[finite] <= r[finite]))
         below_for.append(min(lasted, 200 * data.dt))
+        # the model's own error bounds every sound radius around its prediction from below
+        model_allows += bool(np.all(err[:int(round(1.0 / data.dt))] <= quarter))  # as `lasted`
         if finite[0] and inside and lasted >= 1.0 - 1e-9 and calibrated:
             passed += 1
             continue
@@ -208,7 +212,8 @@ def run(folder: Path, n_tests: int, period: float | None = None) -> None:
             why[j] = f"calibrated share {share:.3f}"
     held = np.array(below_for)
     print(f"{folder.name}: {passed} of {n_tests} tests pass; r <= D/4 for median {np.median(held):.2f} s, "
-          f"least {held.min():.2f} s; {time.perf_counter() - t0:.0f} s", flush=True)
+          f"least {held.min():.2f} s; the model's own error <= D/4 for 1 s in {model_allows}; "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
     for j, reason in why.items():
         print(f"  test {j}: {reason}")
 
