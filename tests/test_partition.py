@@ -188,6 +188,31 @@ def test_root_covers_a_given_box_within_the_extension_only():
     np.testing.assert_array_equal(plain.root_lo, lo)  # no extension: the training box
 
 
+def test_root_reaches_the_slack_past_the_states_seen_within_the_extension():
+    """``slack``: the root reaches that fraction of the training range past the held-out states and
+    the cover on every side, a side without any included, and never past the extension; the leaves
+    inside the training box are the same."""
+    rng = np.random.default_rng(7)
+    x = rng.uniform(0, 1, size=(4000, 2))
+    held = np.column_stack([rng.uniform(0.2, 1.05, 3000), rng.uniform(0.0, 1.0, 3000)])
+    lo, hi, span = x.min(axis=0), x.max(axis=0), x.max(axis=0) - x.min(axis=0)
+    plain = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.5)
+    part = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.5, slack=0.1)
+    seen_lo, seen_hi = np.minimum(lo, held.min(axis=0)), np.maximum(hi, held.max(axis=0))
+    assert seen_hi[0] > hi[0] + 0.04 and seen_lo[0] == lo[0]  # held-out states beyond on one side only
+    np.testing.assert_allclose(part.root_hi, seen_hi + 0.1 * span)
+    np.testing.assert_allclose(part.root_lo, seen_lo - 0.1 * span)
+    np.testing.assert_array_equal(plain.root_lo, seen_lo)  # without slack: as far as they go
+    capped = kd_partition(x, held, min_train=200, min_held=20, root_extension=0.05, slack=0.1)
+    np.testing.assert_allclose(capped.root_hi, hi + 0.05 * span)
+    assert not part.beyond_of[part.locate(x)].any()
+    order = [np.lexsort(a.lo[~a.beyond_of].T) for a in (plain, part)]
+    np.testing.assert_array_equal(plain.lo[~plain.beyond_of][order[0]], part.lo[~part.beyond_of][order[1]])
+    np.testing.assert_allclose(np.prod(part.hi - part.lo, axis=1).sum(), np.prod(part.root_hi - part.root_lo))
+    with pytest.raises(ConfigError, match="slack must be >= 0"):
+        kd_partition(x, held, min_train=200, root_extension=0.1, slack=-0.1)
+
+
 def test_a_cut_leaf_gives_its_upper_half_to_a_new_leaf_and_the_rest_stays():
     """`KDPartition.split`: every cut leaf keeps its lower half and index, its upper half is a new leaf
     with its model leaf and side of the training box; the leaves still tile the root, every point

@@ -793,6 +793,30 @@ def test_the_fit_is_the_same_on_any_number_of_threads(monkeypatch):
         np.testing.assert_array_equal(states[0][key], states[1][key], err_msg=key)
 
 
+def test_the_root_reaches_a_slack_past_the_states_seen_where_the_leaves_beyond_have_models():
+    """root_slack "auto": with the models beyond the training box, the root reaches 10% of the
+    training range past the held-out, excursion and x0-box states (within root_extension's cap);
+    without them it reaches as far as those states; a restored tube keeps what was applied."""
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0, excursion_data=_excursions(),
+                true_step=OneStep(SYSTEM, 0.02))
+    slack = KDReachTube(**opts).fit(None, train, cal)
+    plain = KDReachTube(beyond_models=False, **opts).fit(None, train, cal)
+    assert slack.root_slack_ == 0.1 and plain.root_slack_ == 0.0
+    X = train.x.reshape(-1, 3)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    span, cap = hi - lo, slack.root_extension_
+    a, b = slack.partition_, plain.partition_
+    np.testing.assert_allclose(a.root_lo, np.maximum(b.root_lo - 0.1 * span, lo - cap * span))
+    np.testing.assert_allclose(a.root_hi, np.minimum(b.root_hi + 0.1 * span, hi + cap * span))
+    assert np.any(a.root_lo < b.root_lo) or np.any(a.root_hi > b.root_hi)
+    meta, arrays = slack.state()
+    assert KDReachTube.from_state(meta, arrays).root_slack_ == 0.1
+    with pytest.raises(ConfigError, match="root_slack must be"):
+        KDReachTube(root_slack=-1.0, **opts).fit(None, train, cal)
+
+
 def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
     """With true_step, every leaf beyond the training box (the root extension) gets a model of its own,
     fit on pairs of the system's step drawn in it: its validated box is far smaller than that of its
@@ -802,7 +826,7 @@ def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
     train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
     cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
     opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0, excursion_data=_excursions(),
-                true_step=OneStep(SYSTEM, 0.02))
+                true_step=OneStep(SYSTEM, 0.02), root_slack=0.0)  # the same root for both
     own = KDReachTube(**opts).fit(None, train, cal)
     shared = KDReachTube(beyond_models=False, **opts).fit(None, train, cal)
     L, beyond = shared.partition_.n_leaves, shared.partition_.beyond_of

@@ -197,7 +197,7 @@ class KDPartition:
 
 def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_train: int = 100,
                  min_held: int = 30, refine_held: int = 0, root_extension: float = 0.0,
-                 cover=None) -> KDPartition:
+                 cover=None, slack: float = 0.0) -> KDPartition:
     """Partition the bounding box of ``x_train (P, n)`` (see the module docstring).
 
     ``x_held (Q, n)`` are held-out states (None or empty: only ``min_train`` constrains the splits);
@@ -208,6 +208,8 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     beyond the training box become leaves of their own). ``cover`` ``(lo, hi)``: a box the root reaches
     to as well, within the same bound (the domain the data's initial states were drawn from: a test
     starts there, and a start just beyond the training states would leave the partition at once).
+    ``slack``: the root reaches this fraction of the training range further than those states and
+    that box on every side (within the same bound): a state a little past the furthest one seen.
     """
     x_train = np.asarray(x_train, dtype=float)
     if x_train.ndim != 2 or x_train.shape[0] < 1:
@@ -217,6 +219,8 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
     if not float(root_extension) >= 0:
         raise ConfigError(f"root_extension must be >= 0 (a fraction of the training range), got "
                           f"{root_extension}")
+    if not float(slack) >= 0:
+        raise ConfigError(f"slack must be >= 0 (a fraction of the training range), got {slack}")
     n = x_train.shape[1]
     held = np.empty((0, n)) if x_held is None else np.asarray(x_held, dtype=float)
     root_lo, root_hi = x_train.min(axis=0), x_train.max(axis=0)
@@ -228,6 +232,7 @@ def kd_partition(x_train: np.ndarray, x_held: np.ndarray | None = None, min_trai
         if cover is not None:
             c_lo, c_hi = (np.asarray(b, dtype=float).reshape(n) for b in cover)
             want_lo, want_hi = np.minimum(want_lo, c_lo), np.maximum(want_hi, c_hi)
+        want_lo, want_hi = want_lo - float(slack) * span, want_hi + float(slack) * span
         reach = float(root_extension) * span
         root_lo = np.maximum(want_lo, root_lo - reach)
         root_hi = np.minimum(want_hi, root_hi + reach)

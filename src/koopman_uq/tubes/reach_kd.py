@@ -720,6 +720,38 @@ residual peaks there, and uniform samples miss them       94.5% (max 2.15x) -> 0
                                                           crane 25 / 24 / 25 (session 21's). Kept:
                                                           the boxes hold where the assumption says
                                                           they do
+a piece's own quadratic remainder also bounded along the  the hanging arm, 3 tests under simulate's
+eigenvectors of its forms (`_quadratic_bounds`; interval  wave: the reach set's half-width at 1 s
+arithmetic alone before)                                  2.29 / 2.39 / 0.68 -> 1.75 / 1.47 / 0.53
+                                                          (without any remainder: 0.79 / 0.60 /
+                                                          0.32; margins 0: 0.30 / 0.24 / 0.13).
+                                                          With session 22's certificates, 25 / 25 /
+                                                          25 tests: the hanging arm 20 / 2 / 17 ->
+                                                          21 / 2 / 17 (the EDMD model's own error
+                                                          passes D/4 within 1 s in 2 / 21 / 3 of
+                                                          them: no sound radius about its
+                                                          prediction can pass those), aircraft,
+                                                          rigid body, ship, three tanks, bicycle
+                                                          the same. Kept. Along the eigenvectors on
+                                                          the differences to the other leaves met
+                                                          too: 1.61 / 1.40 / 0.51 at 4x the
+                                                          propagation's time, not kept
+the root 10% of the training range past the furthest      in memory, certify's data, 25 / 25 / 25
+held-out, excursion or x0-box state (root_slack "auto",   tests (sound part): ship 25 / 25 / 22 ->
+with the models beyond): the failed checks left under     25 / 25 / 25, rigid body 25 / 25 / 21 ->
+the 2 s wave on the 3-state systems were truths leaving   25 / 25 / 25, three tanks 25 / 25 / 24 ->
+the root 1-7% of the range past the states seen           25 / 25 / 25 (leaves +6-15%); aircraft 25
+                                                          / 23 / 3 the same (leaves +1%; its
+                                                          truths go 147% past the box, the root's
+                                                          cap 100%: at 200%, through certify, 25 /
+                                                          21 / 2, its radii past D/4 at 0.8-0.9 s,
+                                                          certify 353 s: not kept), hanging arm
+                                                          identical (its root at the cap); Van der
+                                                          Pol's README flow 7.0 s, 701 / 701 inside
+                                                          as before. Kept (a leaf there has a model
+                                                          fit and checked on the system's step; the
+                                                          earlier 10% past the training box,
+                                                          without such models, above: not kept)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -733,7 +765,10 @@ them. On the arm even a local model fit on the 600 pairs nearest the test leaves
 over 1 s before the dynamics stretch it 6x; D/4 = 9.4). On the acrobot that floor (0.002) would leave
 room; its held-out residuals need the leaf boxes widened 5x (6-7% of them outside their leaf's training
 box), and only without margins do its tests reach 1 s. On 6-24% of such tests the EDMD prediction
-itself leaves D/4 of the truth within 1 s, where no sound radius about it can stay below.
+itself leaves D/4 of the truth within 1 s, where no sound radius about it can stay below; on the
+hanging two-link arm under a 1 s square wave (its truths 50% of the range past the training box) in 21
+of 25 (at 0.54 s median, whatever the RBF centres, their number or the ridge), where its tube passes
+2 (2026-12-25).
 """
 
 from __future__ import annotations
@@ -773,6 +808,9 @@ _MAX_CORNERS = 128
 # two, at most this many rounds (`KDReachTube._beyond_fits`)
 _SPLIT_RATIO = 2.0
 _SPLIT_ROUNDS = 3
+# root_slack="auto" (with the models beyond): the root reaches this fraction of the training range past the
+# furthest held-out, excursion or x0-box state (within root_extension)
+_ROOT_SLACK = 0.1
 # beyond_models="auto" is on up to this many states: the leaves beyond the training box grow with the
 # dimension (4 states: about 20 000 of them, the 4-state, 2-input hanging arm's fit 113 s in certify, 3
 # min 9 s in all, on 2 idle cores; 6 states: the quadrotor's 101 785, 2.7x its leaves, its fit 387 s);
@@ -917,6 +955,13 @@ class KDReachTube(AbstractModelFreeTube):
         the training box too). "auto": 1.0 with ``excursion_data`` (whose states it then reaches
         toward too), else 0.1 (the reproduction's setting, measured there; see the module docstring's
         table). A model leaf's fit region is its part inside the training box, grown by ``pool``.
+    root_slack : float or "auto"
+        The root reaches this fraction of the training states' range further than the held-out,
+        excursion and x0-box states on every side, within ``root_extension``
+        (`koopman_uq.tubes.partition.kd_partition`'s ``slack``): a test's truth a little past the
+        furthest state seen is still in a leaf. "auto": 0.1 where the leaves beyond the training box
+        have models of their own (``beyond_models``: fit and checked on the system's step there, which
+        no held-out pair need reach), else 0 (measured: the module docstring's table).
     excursion_data : TrajectorySet or None
         Held-out trajectories of the true system under inputs that take it where the data seldom go
         (`certify` passes `koopman_uq.certify.calibration.CalibrationData.excursions`: slow square
@@ -957,7 +1002,7 @@ class KDReachTube(AbstractModelFreeTube):
                  xu_quadratic: bool | str = "auto", refine_held: int = 0, tube_data=None,
                  axis_margins: bool | str = "auto", root_extension: float | str = "auto",
                  excursion_data=None, true_step=None, leaf_samples: float = 1.0,
-                 beyond_models: bool | str = "auto"):
+                 beyond_models: bool | str = "auto", root_slack: float | str = "auto"):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -985,6 +1030,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.true_step = true_step
         self.leaf_samples = leaf_samples
         self.beyond_models = beyond_models
+        self.root_slack = root_slack
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -1054,21 +1100,22 @@ class KDReachTube(AbstractModelFreeTube):
         excursions = self._excursion_pairs(train) if use_held else None
         extension = self._root_extension()
         self.root_extension_ = extension if use_held else 0.0  # as applied: none without held-out data
+        # the leaves beyond the training box with models of their own (the same for every pool and
+        # ridge); as applied: only with the system's step to draw their pairs from
+        self.beyond_models_ = (self.true_step is not None and float(self.leaf_samples) > 0
+                               and self._resolved("beyond_models", n))
+        self.root_slack_ = self._root_slack() if use_held else 0.0
         self.partition_ = kd_partition(p.x, held.x if use_held else None, min_train, int(self.min_held),
                                        int(self.refine_held) if use_held else 0, self.root_extension_,
-                                       cover=_cover(_x0_box(train), excursions))
+                                       cover=_cover(_x0_box(train), excursions), slack=self.root_slack_)
         pools = _POOLS if self.pool == "auto" else (float(self.pool),)
         if not all(q >= 0 for q in pools):
             raise ConfigError(f"pool must be >= 0 or 'auto', got {self.pool!r}")
         ridges = _RIDGES if self.ridge == "auto" else (float(self.ridge),)
         if not all(r >= 0 for r in ridges):
             raise ConfigError(f"ridge must be >= 0 or 'auto', got {self.ridge!r}")
-        # the leaves beyond the training box with models of their own (the same for every pool and
-        # ridge); as applied: only with the system's step to draw their pairs from
         own, beyond = np.zeros(0, dtype=np.int64), None
         self.n_beyond_samples_ = 0
-        self.beyond_models_ = (self.true_step is not None and float(self.leaf_samples) > 0
-                               and self._resolved("beyond_models", n))
         if self.beyond_models_:
             own, beyond = self._beyond_fits(min_train, n_feat, min(ridges))
         self.own_model_ = np.zeros(self.partition_.n_leaves, dtype=bool)
@@ -1371,6 +1418,18 @@ class KDReachTube(AbstractModelFreeTube):
             if value != "auto":
                 raise ConfigError(f"root_extension must be a fraction >= 0 or 'auto', got {value!r}")
             return 1.0 if self.excursion_data is not None else 0.1
+        return float(value)
+
+    def _root_slack(self) -> float:
+        """``root_slack`` as resolved: "auto" is `_ROOT_SLACK` with the models beyond the training box
+        (``beyond_models_``), else 0."""
+        value = self.root_slack
+        if isinstance(value, str):
+            if value != "auto":
+                raise ConfigError(f"root_slack must be a fraction >= 0 or 'auto', got {value!r}")
+            return _ROOT_SLACK if self.beyond_models_ else 0.0
+        if isinstance(value, bool) or not float(value) >= 0:
+            raise ConfigError(f"root_slack must be a fraction >= 0 or 'auto', got {value!r}")
         return float(value)
 
     def _excursion_pairs(self, train):
@@ -1852,7 +1911,7 @@ class KDReachTube(AbstractModelFreeTube):
         meta = {"name": self.name, **{k: getattr(self, k) for k in _OPTIONS},
                 "xu_quadratic": self.xu_quadratic_, "axis_margins": self.axis_margins_,
                 "beyond_models": self.beyond_models_,
-                "root_extension": self.root_extension_,
+                "root_extension": self.root_extension_, "root_slack": self.root_slack_,
                 "n_tube_pairs": self.n_tube_pairs_, "n_leaf_samples": self.n_leaf_samples_,
                 "n_beyond_samples": self.n_beyond_samples_, "n_states": self.n_states_,
                 "n_inputs": self.n_inputs_, "dt": self.dt_,
@@ -1871,14 +1930,14 @@ class KDReachTube(AbstractModelFreeTube):
         # options added later: their defaults, except the model's form (older tubes are affine in x), the
         # margins (one per leaf), the root (the training box) and the leaf samples (none)
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
-                     "leaf_samples": 0.0, "beyond_models": False,
+                     "leaf_samples": 0.0, "beyond_models": False, "root_slack": 0.0,
                      **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
-        obj.root_extension_ = obj._root_extension()
+        obj.beyond_models_ = bool(obj.beyond_models)
+        obj.root_extension_, obj.root_slack_ = obj._root_extension(), obj._root_slack()
         obj.n_tube_pairs_ = int(meta.get("n_tube_pairs", 0))
         obj.n_leaf_samples_ = int(meta.get("n_leaf_samples", 0))
         obj.n_beyond_samples_ = int(meta.get("n_beyond_samples", 0))
-        obj.beyond_models_ = bool(obj.beyond_models)
         obj.n_states_, obj.n_inputs_ = int(meta["n_states"]), int(meta["n_inputs"])
         obj.dt_, obj.pool_ = float(meta["dt"]), float(meta["pool_value"])
         obj.ridge_ = float(meta.get("ridge_value", 0.0))  # least squares before the ridge
@@ -1899,7 +1958,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "axis_margins", "root_extension", "leaf_samples", "beyond_models")
+            "axis_margins", "root_extension", "leaf_samples", "beyond_models", "root_slack")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
