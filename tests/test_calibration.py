@@ -156,7 +156,7 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
     assert cal["families"][2]["seed"] == 7 and "square wave" in cal["families"][2]["inputs"]
     assert cal["families"][3]["seed"] == 9 and "0.8-2.4 s" in cal["families"][3]["inputs"]
     assert cal["margins"]["n_trajectories"] == 100  # the slow family is not among the margins' pairs
-    # every other slow wave raises reach-kd's margins where it goes (excursion_data)
+    # half the slow waves raise reach-kd's margins where they go (excursion_data)
     assert cal["margins"]["excursions"] == {"n_trajectories": 50, "n_steps": 80, "of_family": 4}
     assert "tube_data" not in cal  # only reach-kd fits on tube data, and it is not among the methods
     # the default calibration-conditional rank (confidence 0.9), named in the label
@@ -273,9 +273,9 @@ def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path)
     assert set(np.unique(cal.margins.u[20:30])) == {-1.0, 1.0}  # the mix's square waves
     assert np.unique(cal.data.u).size > 1000  # the calibration itself stays i.i.d. like the data
     train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
-    # the excursions: every other trajectory of the slow family
+    # the excursions: every other pair of the slow family (which alternates between its waves' kinds)
     slow = cal.families[-1]
-    np.testing.assert_array_equal(cal.excursions.x, slow.x[::2])
+    np.testing.assert_array_equal(cal.excursions.x, slow.x[[i for i in range(41) if i % 4 < 2]])
     cert = certify(EDMD(n_centers=10).fit(train), train, validation=val, calibration=cal.data,
                    methods=["reach-kd", "conformal-step"], max_steps=60, margin_calibration=cal.margins,
                    confidence=None, excursion_data=cal.excursions)

@@ -190,12 +190,16 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     49 with it; the rest failed the sound tube's check. Its price: the calibrated radius is the largest
     of the families' (Van der Pol's README flow: 0.42 -> 0.91 at 1 s).
 
-    Every other trajectory of it is ``excursions``: they raise the reach-kd margins of the leaves they
-    visit, and the partition's root reaches toward them (`koopman_uq.tubes.reach_kd`,
-    ``excursion_data``). Most of the failed checks left under the slow wave were its truths leaving
-    the data's box (the unicycle: all 22 of 200, 10-25% of the range beyond it within 1 s). Among the
-    margins' pairs instead (setting the base and the neighbours' margins too), half of this family cost
-    the horizontal two-link arm's tests under simulate's wave 24 of 50 instead of 34.
+    Half of it is ``excursions``, every other pair of its trajectories: with several inputs the waves
+    alternate between each input its own and all inputs together, as ``simulate --signal square``
+    drives them (every other one alone had been the former only; in memory the same tests passed on the
+    rigid body, the aircraft, the hanging arm and Van der Pol's README flow, 2026-12-25). They raise
+    the reach-kd margins of the leaves they visit, and the partition's root reaches toward them
+    (`koopman_uq.tubes.reach_kd`, ``excursion_data``). Most of the failed checks left under the slow
+    wave were its truths leaving the data's box (the unicycle: all 22 of 200, 10-25% of the range
+    beyond it within 1 s). Among the margins' pairs instead (setting the base and the neighbours'
+    margins too), half of this family cost the horizontal two-link arm's tests under simulate's wave 24
+    of 50 instead of 34.
     """
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
@@ -219,8 +223,10 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     described.append({"family": len(families), "draw": "slow square waves", "seed": seed + 4,
                       "inputs": _SLOW_SIGNALS,
                       "n_trajectories": slow.n_trajectories, "n_steps": slow.n_steps})
-    # every other slow wave: what the sound tube's leaves they visit need (`koopman_uq.tubes.reach_kd`)
-    excursions = slow.subset(np.arange(0, slow.n_trajectories, 2))
+    # half of the slow waves: what the sound tube's leaves they visit need (`koopman_uq.tubes.reach_kd`);
+    # every other pair of them, as the waves alternate between each input its own and all inputs together
+    # (`heldout_trajectories`): every other one alone would be the former only
+    excursions = slow.subset(np.flatnonzero(np.arange(slow.n_trajectories) // 2 % 2 == 0))
     record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
                                        "of_calibration": half, "of_mix": half, "mix": dict(mix.record),
                                        "excursions": {"n_trajectories": excursions.n_trajectories,
