@@ -16,6 +16,18 @@ rest cannot pass) and why each failing test fails.
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-25, session 23: the quadratic remainder bounded along the forms' eigenvectors too and
+the root 10% of the range past the furthest state seen (reach-kd's table: ``root_slack``), recertified
+by `certify` on session 22's data and models, 25 / 25 / 25 tests, two streams at load 2: the ship 25 /
+25 / 22 -> 25 / 25 / 25, three tanks 25 / 25 / 24 -> 25 / 25 / 25, the rigid body 25 / 25 / 15 -> 25
+/ 25 / 19 (the six left: calibrated shares 0.56-0.94, its sound part 25 of 25), the bicycle 25 / 25 /
+23 (its failed check gone: both left are calibrated shares), the unicycle 25 / 25 / 20 and the crane
+25 / 24 / 25 the same. The line "the model's own error <= D/4 for 1 s in N" is new: under the 2 s wave
+the unicycle's EDMD prediction allows 20 (it passes 20), and with session 22's certificates the hanging
+arm's 23 / 4 / 22 under the three waves (it passes 21 / 2 / 17): under the 1 s wave its truths go 50% of
+the range past the training box and the prediction leaves D/4 of them at 0.54 s median, whatever the
+RBF centres, their number (1-400) or the ridge.
+
 Measured 2026-12-25, session 22: reach-kd's leaves fit on the caller's threads and ``beyond_models``
 "auto" on up to 4 states (it had left out every 3-state system with 2 or 3 inputs and every 4-state one
 with 2), the 8 systems it now turns on for, simulated, fitted and certified afresh (unseen_flow.py's

@@ -748,10 +748,19 @@ the root 1-7% of the range past the states seen           25 / 25 / 25 (leaves +
                                                           certify 353 s: not kept), hanging arm
                                                           identical (its root at the cap); Van der
                                                           Pol's README flow 7.0 s, 701 / 701 inside
-                                                          as before. Kept (a leaf there has a model
-                                                          fit and checked on the system's step; the
-                                                          earlier 10% past the training box,
-                                                          without such models, above: not kept)
+                                                          as before. Through certify (with the row
+                                                          before), all of must_hold_tests.py: ship
+                                                          25 / 25 / 22 -> 25 / 25 / 25, three tanks
+                                                          -> 25 / 25 / 25, rigid body 25 / 25 / 15
+                                                          -> 25 / 25 / 19 (the rest calibrated
+                                                          shares), bicycle 25 / 25 / 23, unicycle
+                                                          25 / 25 / 20 (its prediction allows 20),
+                                                          crane 25 / 24 / 25 the same; certify 119-
+                                                          242 s at load 2. Kept (a leaf there has a
+                                                          model fit and checked on the system's
+                                                          step; the earlier 10% past the training
+                                                          box, without such models, above: not
+                                                          kept)
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
