@@ -47,8 +47,9 @@ are cut into leaves and re-boxed per leaf (a piece never grows much past its lea
 terms grow with the square of its size), and the generators beyond ``order * n`` are boxed
 (Girard's reduction): both only enlarge the set. The radius is the farthest corner of the pieces'
 bounding boxes from the prediction; once a box leaves the partition's root box (the training states'
-bounding box, extended toward the held-out and excursion states and over the data's recorded x0 box
-by at most ``root_extension`` x their range: no leaf reaches further) it is infinite.
+bounding box, extended toward the held-out and excursion states and over the data's recorded x0 box,
+``root_slack`` x their range past them, by at most ``root_extension`` x that range: no leaf reaches
+further) it is infinite.
 Floating-point rounding of the set arithmetic is not bounded (relative 1e-15; every residual box is
 at least 1e-12 of the size of its terms). Cost per step: O(pairs (piece, leaf met) x n^2 x order):
 no vertex lists, no grid, gentle in n.
