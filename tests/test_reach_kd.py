@@ -311,24 +311,24 @@ def test_quadratic_range_holds_every_sampled_value():
 
 
 def test_quadratic_bounds_hold_every_sampled_value_and_beat_interval_arithmetic():
-    """y^T H_a y for 10 000 y = E xi of a zonotope (and of a box) inside `_quadratic_bounds`, which is
-    never looser than interval arithmetic and exact where the form is a square along one direction."""
+    """y^T H_a y for 10 000 y = E xi of a zonotope inside `_quadratic_bounds`, which is never looser
+    than interval arithmetic and exact where the form is a square along one direction."""
     rng = np.random.default_rng(5)
     n, p = 3, 7
     A = rng.normal(size=(4, n, n, n))
     for H in (A + np.swapaxes(A, 2, 3), A @ np.swapaxes(A, 2, 3), -(A @ np.swapaxes(A, 2, 3))):
         E = 0.4 * rng.normal(size=(4, n, p))
         h = np.abs(E).sum(axis=2)
-        for E_arg, y in ((E, np.einsum("kij,sj->ksi", E, _corners_and_uniform(rng, (p,), 10_000))),
-                         (None, h[:, None] * _corners_and_uniform(rng, (n,), 10_000))):
-            lo, hi = _quadratic_bounds(H, E_arg, h)
-            val = np.einsum("ksi,koij,ksj->kso", y, H, y)
-            assert np.all(val >= lo[:, None] - 1e-12) and np.all(val <= hi[:, None] + 1e-12)
-            i_lo, i_hi = _quadratic_range(H * h[:, None, :, None] * h[:, None, None, :])
-            assert np.all(lo >= i_lo - 1e-12) and np.all(hi <= i_hi + 1e-12)
-    # (y_1 + y_2)^2 over the unit box: [0, 4] exactly; interval arithmetic gives [-2, 4]
+        y = np.einsum("kij,sj->ksi", E, _corners_and_uniform(rng, (p,), 10_000))
+        lo, hi = _quadratic_bounds(H, E, h)
+        val = np.einsum("ksi,koij,ksj->kso", y, H, y)
+        assert np.all(val >= lo[:, None] - 1e-12) and np.all(val <= hi[:, None] + 1e-12)
+        i_lo, i_hi = _quadratic_range(H * h[:, None, :, None] * h[:, None, None, :])
+        assert np.all(lo >= i_lo - 1e-12) and np.all(hi <= i_hi + 1e-12)
+    # (y_1 + y_2)^2 over the unit box (a zonotope of two unit generators): [0, 4] exactly; interval
+    # arithmetic gives [-2, 4]
     H = np.ones((1, 1, 2, 2))
-    lo, hi = _quadratic_bounds(H, None, np.ones((1, 2)))
+    lo, hi = _quadratic_bounds(H, np.eye(2)[None], np.ones((1, 2)))
     assert np.allclose([lo[0, 0], hi[0, 0]], [0.0, 4.0])
     assert np.allclose(_quadratic_range(H[0]), ([-2.0], [4.0]))
 

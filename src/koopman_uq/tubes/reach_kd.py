@@ -2084,25 +2084,21 @@ def _quadratic_range(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(diag, 0.0).sum(axis=-1) - off, np.maximum(diag, 0.0).sum(axis=-1) + off
 
 
-def _quadratic_bounds(H: np.ndarray, E: np.ndarray | None, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds ``(P, n_out)`` on ``y^T H_a y`` over ``y = E xi`` (``E (P, n, p)``, ``xi in [-1, 1]^p``;
-    None: the box ``|y| <= h``) inside the box ``|y| <= h (P, n)``, for symmetric ``H (P, n_out, n,
-    n)``: the tightest of three sound bounds, interval arithmetic (`_quadratic_range`) on the form over
-    the box and on ``E^T H E`` over the cube, and the bound along the eigenvectors of ``H_a``
-    (``y^T H_a y = sum_i l_i (v_i^T y)^2`` with ``|v_i^T y| <= ||v_i^T E||_1``, exactly the set's extent
-    along ``v_i``), which interval arithmetic overestimates on off-diagonal forms."""
+def _quadratic_bounds(H: np.ndarray, E: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``(P, n_out)`` on ``y^T H_a y`` over the zonotope ``y = E xi`` (``E (P, n, p)``, ``xi in
+    [-1, 1]^p``) inside the box ``|y| <= h (P, n)``, for symmetric ``H (P, n_out, n, n)``: the tightest
+    of three sound bounds, interval arithmetic (`_quadratic_range`) on the form over the box and on
+    ``E^T H E`` over the cube, and the bound along the eigenvectors of ``H_a`` (``y^T H_a y = sum_i l_i
+    (v_i^T y)^2`` with ``|v_i^T y| <= ||v_i^T E||_1``, exactly the set's extent along ``v_i``), which
+    interval arithmetic overestimates on off-diagonal forms."""
     lo, hi = _quadratic_range(H * h[:, None, :, None] * h[:, None, None, :])
-    if E is not None:
-        S = np.matmul(np.matmul(np.swapaxes(E, 1, 2)[:, None], H), E[:, None])  # (P, n_out, p, p)
-        s_lo, s_hi = _quadratic_range(S)
-        lo, hi = np.maximum(lo, s_lo), np.minimum(hi, s_hi)
+    S = np.matmul(np.matmul(np.swapaxes(E, 1, 2)[:, None], H), E[:, None])  # (P, n_out, p, p)
+    s_lo, s_hi = _quadratic_range(S)
     w, V = np.linalg.eigh(H)  # (P, n_out, n), columns of V (P, n_out, n, n) the eigenvectors
-    VT = np.swapaxes(V, -1, -2)
-    extent = (np.abs(VT) @ h[:, None, :, None])[..., 0] if E is None else \
-        np.abs(np.matmul(VT, E[:, None])).sum(axis=-1)  # (P, n_out, n)
+    extent = np.abs(np.matmul(np.swapaxes(V, -1, -2), E[:, None])).sum(axis=-1)  # (P, n_out, n)
     e2 = extent * extent
     e_lo, e_hi = (np.minimum(w, 0.0) * e2).sum(axis=-1), (np.maximum(w, 0.0) * e2).sum(axis=-1)
-    return np.maximum(lo, e_lo), np.minimum(hi, e_hi)
+    return np.maximum(np.maximum(lo, s_lo), e_lo), np.minimum(np.minimum(hi, s_hi), e_hi)
 
 
 def _frame_bound(QT, M, v, H, z, E, h):
