@@ -157,7 +157,7 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
     assert cal["families"][3]["seed"] == 9 and "0.8-2.4 s" in cal["families"][3]["inputs"]
     assert cal["margins"]["n_trajectories"] == 100  # the slow family is not among the margins' pairs
     # half the slow waves raise reach-kd's margins where they go (excursion_data)
-    assert cal["margins"]["excursions"] == {"n_trajectories": 50, "n_steps": 80, "of_family": 4}
+    assert cal["margins"]["excursions"] == {"n_trajectories": 50, "n_steps": 80, "of_families": [4]}
     assert "tube_data" not in cal  # only reach-kd fits on tube data, and it is not among the methods
     # the default calibration-conditional rank (confidence 0.9), named in the label
     path = cert["methods"]["conformal-path"]
@@ -301,3 +301,25 @@ def test_the_slow_family_is_square_waves_only_and_the_square_half_of_a_mix_alike
     np.testing.assert_array_equal(only.x, half.x[:6])
     with pytest.raises(ConfigError, match="square_share"):
         heldout_trajectories(n_trajectories=4, n_steps=5, square_share=1.5)
+
+
+def test_several_inputs_calibrate_on_two_slow_families_and_one_input_on_one():
+    """With several inputs the slow waves are two calibration families, each input its own wave and one
+    wave on all of them alike (the calibrated radius covers each at its level); the excursions come
+    from both kinds. With one input, one slow family."""
+    data = random_dataset(make_system("quadrotor"), seed=0, n_trajectories=20, n_steps=30)
+    cal = calibration_for(data.system, data, (0.7, 0.2, 0.1), 0, 300, n_trajectories=12,
+                          n_tube_trajectories=0)
+    own, alike = cal.families[-2:]
+    assert own.n_trajectories == alike.n_trajectories == 6
+    assert np.array_equal(alike.u[..., 0], alike.u[..., 1])
+    assert not any(np.array_equal(u[:, 0], u[:, 1]) for u in own.u)
+    draws = [f["draw"] for f in cal.record["families"]]
+    assert draws[-2:] == ["slow square waves, each input its own", "slow square waves, all inputs together"]
+    assert cal.record["margins"]["excursions"]["of_families"] == [len(draws) - 1, len(draws)]
+    together = [np.array_equal(u[:, 0], u[:, 1]) for u in cal.excursions.u]
+    assert any(together) and not all(together)
+    one = random_dataset(make_system("vanderpol"), seed=0, n_trajectories=20, n_steps=30)
+    cal1 = calibration_for(one.system, one, (0.7, 0.2, 0.1), 0, 30, n_trajectories=12, n_tube_trajectories=0)
+    assert cal1.families[-1].n_trajectories == 12
+    assert cal1.record["families"][-1]["draw"] == "slow square waves"

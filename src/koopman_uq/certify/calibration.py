@@ -182,7 +182,8 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     3-state reactor: 91% of the steps of one 2 s test) and 0.88 (a two-link arm) of the steps; on the
     mix too, 1.0 and 0.925-0.935.
 
-    A fourth family, slow square waves (periods uniform in `SLOW_PERIODS`, random phase; seed + 4),
+    A fourth family, slow square waves (periods uniform in `SLOW_PERIODS`, random phase; seed + 4; with
+    several inputs two families, fourth and fifth: each input its own wave, and one wave on all of them),
     calibrates the calibrated tubes: a wave held at a corner of the input box for 0.5 s (a 1 s period)
     is a small, harder part of the mix. Measured through `certify` (benchmarks/must_hold_tests.py, 50
     tests each, under a 1 s-period wave: ``--period 1.0``): unicycle, drone, quadruple tank and reactor
@@ -219,10 +220,22 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
         families.append(square.data)
         described.append({"family": 3, "draw": "simulate's test signal", **{
             k: square.record[k] for k in ("inputs", "seed", "n_trajectories", "n_steps")}})
-    families.append(slow)
-    described.append({"family": len(families), "draw": "slow square waves", "seed": seed + 4,
-                      "inputs": _SLOW_SIGNALS,
-                      "n_trajectories": slow.n_trajectories, "n_steps": slow.n_steps})
+    # with several inputs the slow waves alternate between each input its own and all of them together
+    # (`heldout_trajectories`): two families, so that the calibrated radius covers each at its level
+    # (one family pooled them: the rigid body's tests under a 2 s wave on all three torques at once,
+    # 17 of 25 -> 21 covered at >= 95% of their steps; its radius at 1 s 0.47 -> 0.54, the bicycle's
+    # 1.01 -> 1.00; in memory)
+    idx = np.arange(slow.n_trajectories)
+    kinds = ([(slow, "")] if system.n_inputs < 2 else
+             [(slow.subset(idx[idx % 2 == 0]), ", each input its own"),
+              (slow.subset(idx[idx % 2 == 1]), ", all inputs together")])
+    slow_families = []
+    for part, kind in kinds:
+        families.append(part)
+        slow_families.append(len(families))
+        described.append({"family": len(families), "draw": f"slow square waves{kind}", "seed": seed + 4,
+                          "inputs": _SLOW_SIGNALS,
+                          "n_trajectories": part.n_trajectories, "n_steps": part.n_steps})
     # half of the slow waves: what the sound tube's leaves they visit need (`koopman_uq.tubes.reach_kd`);
     # every other pair of them, as the waves alternate between each input its own and all inputs together
     # (`heldout_trajectories`): every other one alone would be the former only
@@ -231,7 +244,7 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
                                        "of_calibration": half, "of_mix": half, "mix": dict(mix.record),
                                        "excursions": {"n_trajectories": excursions.n_trajectories,
                                                       "n_steps": excursions.n_steps,
-                                                      "of_family": len(families)}},
+                                                      "of_families": slow_families}},
                   families=described)
     return CalibrationData(cal.data, record, margins, tuple(families), excursions=excursions)
 
@@ -267,7 +280,7 @@ def simulated_tube_data(system, n_steps: int, seed: int = CALIBRATION_SEED,
 
 def _slow_waves(system, n_trajectories: int, n_steps: int, seed: int, dt: float, process_noise):
     """Trajectories under slow square waves (`_SLOW_SIGNALS`) from x0 uniform in the system's box: the
-    calibration's fourth family and part of the tube data."""
+    calibration's slow family (or two) and part of the tube data."""
     from koopman_uq.evaluation import heldout_trajectories
 
     return heldout_trajectories(n_trajectories=n_trajectories, n_steps=n_steps, seed=seed, system=system,

@@ -175,7 +175,8 @@ def summary(cert, path) -> str:
         if excursions:
             lines.append(f"  excursions             : {excursions['n_trajectories']} x "
                          f"{excursions['n_steps']} steps of the slow square waves (family "
-                         f"{excursions['of_family']}) raise the margins where they go")
+                         f"{' and '.join(map(str, excursions['of_families']))}) raise the margins where "
+                         "they go")
     for name, info in cert.method_info.items():
         if "held_out" in info:
             h = info["held_out"]
