@@ -26,7 +26,10 @@ by `certify` on session 22's data and models, 25 / 25 / 25 tests, two streams at
 the unicycle's EDMD prediction allows 20 (it passes 20), and with session 22's certificates the hanging
 arm's 23 / 4 / 22 under the three waves (it passes 21 / 2 / 17): under the 1 s wave its truths go 50% of
 the range past the training box and the prediction leaves D/4 of them at 0.54 s median, whatever the
-RBF centres, their number (1-400) or the ridge.
+RBF centres, their number (1-400) or the ridge. Then, with several inputs, the slow square waves two
+calibration families (each input its own wave, one wave on all of them together; `certify`'s
+calibration), recertified: the rigid body 25 / 25 / 19 -> 25 / 25 / 23 (two calibrated shares left,
+0.67 and 0.81), the bicycle 25 / 25 / 23 (its two shares 0.76 / 0.57 -> 0.80 / 0.60).
 
 Measured 2026-12-25, session 22: reach-kd's leaves fit on the caller's threads and ``beyond_models``
 "auto" on up to 4 states (it had left out every 3-state system with 2 or 3 inputs and every 4-state one

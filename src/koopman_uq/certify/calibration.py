@@ -223,8 +223,8 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     # with several inputs the slow waves alternate between each input its own and all of them together
     # (`heldout_trajectories`): two families, so that the calibrated radius covers each at its level
     # (one family pooled them: the rigid body's tests under a 2 s wave on all three torques at once,
-    # 17 of 25 -> 21 covered at >= 95% of their steps; its radius at 1 s 0.47 -> 0.54, the bicycle's
-    # 1.01 -> 1.00; in memory)
+    # 17 of 25 -> 21 covered at >= 95% of their steps in memory, its radius at 1 s 0.47 -> 0.54, the
+    # bicycle's 1.01 -> 1.00; through certify the rigid body's must-hold tests 19 -> 23 of 25)
     idx = np.arange(slow.n_trajectories)
     kinds = ([(slow, "")] if system.n_inputs < 2 else
              [(slow.subset(idx[idx % 2 == 0]), ", each input its own"),
