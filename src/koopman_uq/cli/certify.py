@@ -174,7 +174,8 @@ def summary(cert, path) -> str:
         excursions = (cal.get("margins") or {}).get("excursions")
         if excursions:
             lines.append(f"  excursions             : {excursions['n_trajectories']} x "
-                         f"{excursions['n_steps']} steps of the slow square waves (family "
+                         f"{excursions['n_steps']} steps of the slow square waves ("
+                         f"{'family' if len(excursions['of_families']) == 1 else 'families'} "
                          f"{' and '.join(map(str, excursions['of_families']))}) raise the margins where "
                          "they go")
     for name, info in cert.method_info.items():
