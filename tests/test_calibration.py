@@ -143,6 +143,7 @@ def test_certify_cli_simulates_calibration_as_long_as_the_horizon(tmp_path):
                        "--calibration-seed", 5, "--max-steps", 80, "--no-progress")
     assert rc == 0, err
     assert "simulated (lorenz, seed 5): 100 x 80 steps" in out
+    assert "50 x 80 steps of the slow square waves (family 4) raise the margins" in out  # one input
     cert = _cert(d / "m")
     cal = cert["splits"]["calibration_data"]
     assert (cal["source"], cal["seed"], cal["n_trajectories"], cal["n_steps"]) == ("simulated", 5, 100, 80)
