@@ -274,9 +274,9 @@ def test_sound_margins_are_validated_on_the_data_like_draw_and_the_mix(tmp_path)
     assert set(np.unique(cal.margins.u[20:30])) == {-1.0, 1.0}  # the mix's square waves
     assert np.unique(cal.data.u).size > 1000  # the calibration itself stays i.i.d. like the data
     train, val, _ = data.split((0.7, 0.2, 0.1), seed=0)
-    # the excursions: every other pair of the slow family (which alternates between its waves' kinds)
+    # the excursions: every other trajectory of the slow family (one input: one kind of wave)
     slow = cal.families[-1]
-    np.testing.assert_array_equal(cal.excursions.x, slow.x[[i for i in range(41) if i % 4 < 2]])
+    np.testing.assert_array_equal(cal.excursions.x, slow.x[::2])
     cert = certify(EDMD(n_centers=10).fit(train), train, validation=val, calibration=cal.data,
                    methods=["reach-kd", "conformal-step"], max_steps=60, margin_calibration=cal.margins,
                    confidence=None, excursion_data=cal.excursions)

@@ -72,12 +72,12 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
     n_sq = int(nt * float(square_share))  # nt // 2 by default
     rng_sq = np.random.default_rng(s_sq)
     u = np.empty((nt, T, m))
+    # each input its own period and phase; with several inputs every other trajectory switches all of
+    # them together, between opposite corners of the box (as `simulate --signal square` does)
+    together = waves_together(n_sq, m)
     for i in range(n_sq):
-        # each input its own period and phase; with several inputs every other trajectory switches all
-        # of them together, between opposite corners of the box (as `simulate --signal square` does)
-        together = m > 1 and i % 2 == 1
         for j in range(m):
-            if j == 0 or not together:
+            if j == 0 or not together[i]:
                 period = rng_sq.uniform(lo_p, hi_p)
                 shift = int(rng_sq.integers(0, max(1, int(round(period / dt)))))
             box_j = (u_low[j:j + 1], u_high[j:j + 1])
@@ -90,6 +90,12 @@ def heldout_trajectories(n_trajectories: int = 50, n_steps: int = 700, seed: int
         return data
     return data._replace(system=system_record(system, dt, signal="heldout (square waves and random)",
                                               seed=int(seed), period_range=[float(lo_p), float(hi_p)]))
+
+
+def waves_together(n_square: int, n_inputs: int) -> np.ndarray:
+    """``(n_square,)`` which of `heldout_trajectories`' square waves (its first ``n_square``
+    trajectories) switch all inputs together: every second one, with several inputs."""
+    return (np.arange(int(n_square)) % 2 == 1) & (int(n_inputs) > 1)
 
 
 @dataclass(frozen=True)

@@ -191,9 +191,9 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     49 with it; the rest failed the sound tube's check. Its price: the calibrated radius is the largest
     of the families' (Van der Pol's README flow: 0.42 -> 0.91 at 1 s).
 
-    Half of it is ``excursions``, every other pair of its trajectories: with several inputs the waves
-    alternate between each input its own and all inputs together, as ``simulate --signal square``
-    drives them (every other one alone had been the former only; in memory the same tests passed on the
+    Half of it is ``excursions``, every other one of each kind: with several inputs the waves alternate
+    between each input its own and all inputs together, as ``simulate --signal square`` drives them
+    (every other one of them all had been the former only; in memory the same tests passed on the
     rigid body, the aircraft, the hanging arm and Van der Pol's README flow, 2026-12-25). They raise
     the reach-kd margins of the leaves they visit, and the partition's root reaches toward them
     (`koopman_uq.tubes.reach_kd`, ``excursion_data``). Most of the failed checks left under the slow
@@ -202,6 +202,8 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
     margins too), half of this family cost the horizontal two-link arm's tests under simulate's wave 24
     of 50 instead of 34.
     """
+    from koopman_uq.evaluation import waves_together
+
     half = max(1, cal.data.n_trajectories // 2)
     # as many as the data-like draw: the second calibration family must reach the same levels
     mix = simulated_calibration(system, n_steps, seed=seed + 1, n_trajectories=cal.data.n_trajectories,
@@ -221,25 +223,25 @@ def _with_input_families(cal: CalibrationData, system, n_steps: int, seed: int, 
         described.append({"family": 3, "draw": "simulate's test signal", **{
             k: square.record[k] for k in ("inputs", "seed", "n_trajectories", "n_steps")}})
     # with several inputs the slow waves alternate between each input its own and all of them together
-    # (`heldout_trajectories`): two families, so that the calibrated radius covers each at its level
-    # (one family pooled them: the rigid body's tests under a 2 s wave on all three torques at once,
-    # 17 of 25 -> 21 covered at >= 95% of their steps in memory, its radius at 1 s 0.47 -> 0.54, the
-    # bicycle's 1.01 -> 1.00; through certify the rigid body's must-hold tests 19 -> 23 of 25)
-    idx = np.arange(slow.n_trajectories)
-    kinds = ([(slow, "")] if system.n_inputs < 2 else
-             [(slow.subset(idx[idx % 2 == 0]), ", each input its own"),
-              (slow.subset(idx[idx % 2 == 1]), ", all inputs together")])
-    slow_families = []
-    for part, kind in kinds:
+    # (`waves_together`): two families, so that the calibrated radius covers each at its level (one
+    # family pooled them: the rigid body's tests under a 2 s wave on all three torques at once, 17 of 25
+    # -> 21 covered at >= 95% of their steps in memory, its radius at 1 s 0.47 -> 0.54, the bicycle's
+    # 1.01 -> 1.00; through certify the rigid body's must-hold tests 19 -> 23 of 25)
+    together = waves_together(slow.n_trajectories, system.n_inputs)
+    kinds = [(~together, ", each input its own"), (together, ", all inputs together")] if together.any() \
+        else [(~together, "")]
+    slow_families, excursion = [], np.zeros(slow.n_trajectories, dtype=bool)
+    for kind, what in kinds:
+        part = slow.subset(np.flatnonzero(kind))
         families.append(part)
         slow_families.append(len(families))
-        described.append({"family": len(families), "draw": f"slow square waves{kind}", "seed": seed + 4,
+        described.append({"family": len(families), "draw": f"slow square waves{what}", "seed": seed + 4,
                           "inputs": _SLOW_SIGNALS,
                           "n_trajectories": part.n_trajectories, "n_steps": part.n_steps})
-    # half of the slow waves: what the sound tube's leaves they visit need (`koopman_uq.tubes.reach_kd`);
-    # every other pair of them, as the waves alternate between each input its own and all inputs together
-    # (`heldout_trajectories`): every other one alone would be the former only
-    excursions = slow.subset(np.flatnonzero(np.arange(slow.n_trajectories) // 2 % 2 == 0))
+        # every other one of each kind: what the sound tube's leaves they visit need
+        # (`koopman_uq.tubes.reach_kd`); every other one of them all would be the first kind only
+        excursion[np.flatnonzero(kind)[::2]] = True
+    excursions = slow.subset(np.flatnonzero(excursion))
     record = dict(cal.record, margins={"n_trajectories": margins.n_trajectories, "n_steps": margins.n_steps,
                                        "of_calibration": half, "of_mix": half, "mix": dict(mix.record),
                                        "excursions": {"n_trajectories": excursions.n_trajectories,
