@@ -440,6 +440,54 @@ def uav(t, x, u, params):
     return np.stack([(thrust * np.cos(alpha) - drag) / 2 - 9.81 * np.sin(gam),
                      (lift + thrust * np.sin(alpha)) / (2 * V) - 9.81 * np.cos(gam) / V, q, moment / 0.1],
                     axis=-1)
+
+def hiv(t, x, u, params):
+    """Within-host HIV dynamics (scaled): healthy T cells, infected cells, virus; drug efficacy u in
+    [0, 0.8] blocks infection. Production 1, death 0.1, infection 0.5 (1 - u) T V, infected death 1,
+    virions 5 per infected cell, clearance 3."""
+    T, I, V = x[..., 0], x[..., 1], x[..., 2]
+    inf = 0.5 * (1 - u[..., 0]) * T * V
+    return np.stack([1 - 0.1 * T - inf, inf - I, 5 * I - 3 * V], axis=-1)
+
+
+def chua(t, x, u, params):
+    """Chua's circuit (scaled) with a smooth cubic diode g(a) = -0.5 a + 0.3 a^3, alpha 3, beta 5, a
+    damping 0.5 on the inductor and a source u on the first capacitor."""
+    a, b, c = x[..., 0], x[..., 1], x[..., 2]
+    g = -0.5 * a + 0.3 * a**3
+    return np.stack([3 * (b - a - g) + u[..., 0], a - b + c, -5 * b - 0.5 * c], axis=-1)
+
+
+def carlateral(t, x, u, params):
+    """A car's lateral dynamics at 10 m/s (dynamic bicycle model): lateral speed (m/s), yaw rate
+    (rad/s), heading (rad), lateral offset (m); front steering u (rad, scaled by 0.1); mass 1500 kg,
+    yaw inertia 2500 kg m^2, axle distances 1.2 / 1.4 m, tyre forces 8000 tanh(8 slip) N."""
+    vy, r, psi, y = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    vx, delta = 10.0, 0.1 * u[..., 0]
+    af = delta - (vy + 1.2 * r) / vx
+    ar = -(vy - 1.4 * r) / vx
+    Ff, Fr = 8000 * np.tanh(8 * af), 8000 * np.tanh(8 * ar)
+    return np.stack([(Ff * np.cos(delta) + Fr) / 1500 - vx * r, (1.2 * Ff * np.cos(delta) - 1.4 * Fr) / 2500,
+                     r, vy * np.cos(psi) + vx * np.sin(psi)], axis=-1)
+
+
+def pneumatic(t, x, u, params):
+    """A pneumatic cylinder: piston position and speed, chamber pressure difference p (scaled), valve
+    opening u in [-1, 1]; flow u sqrt(1 - p sign u) (supply / exhaust), a load spring 2 and damping 0.8."""
+    s, v, p = x[..., 0], x[..., 1], x[..., 2]
+    flow = u[..., 0] * np.sqrt(np.maximum(1 - p * np.sign(u[..., 0]), 0))
+    return np.stack([v, 3 * p - 2 * s - 0.8 * v, 4 * flow - 2 * v], axis=-1)
+
+
+def pendula(t, x, u, params):
+    """Two pendula (length 1, mass 1, damping 0.1) joined by a spring 2 between their bobs' angles,
+    each with its own torque: angles and rates, two inputs."""
+    a1, a2, w1, w2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    k = 2 * (np.sin(a2) - np.sin(a1)) * np.cos(a1)
+    k2 = 2 * (np.sin(a1) - np.sin(a2)) * np.cos(a2)
+    return np.stack([w1, w2, -9.81 * np.sin(a1) - 0.1 * w1 + k + u[..., 0],
+                     -9.81 * np.sin(a2) - 0.1 * w2 + k2 + u[..., 1]], axis=-1)
+
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -475,7 +523,12 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "smib": ("0.1:0.7,-3:3,1:1.4", "-0.3:0.3"),
        "rigidbody": ("-1:1,-1:1,-1:1", "-1:1,-1:1,-1:1"),
        "threetank": ("0.2:1,0.2:1,0.1:0.6", "0:0.5,0:0.5"),
-       "uav": ("13:17,-0.15:0.15,-0.1:0.2,-0.5:0.5", "0:6,-0.2:0.2")}
+       "uav": ("13:17,-0.15:0.15,-0.1:0.2,-0.5:0.5", "0:6,-0.2:0.2"),
+       # added on 2026-12-25 (session 24), written before any run, and run once, as they are
+       "hiv": ("5:10,0:0.5,0:1", "0:0.8"), "chua": ("-1:1,-0.5:0.5,-1:1", "-1:1"),
+       "carlateral": ("-0.5:0.5,-0.3:0.3,-0.2:0.2,-1:1", "-1:1"),
+       "pneumatic": ("-0.5:0.5,-1:1,-0.5:0.5", "-1:1"),
+       "pendula": ("-0.5:0.5,-0.5:0.5,-1:1,-1:1", "-2:2,-2:2")}
 MODULE = "kuq_unseen_systems"
 
 
