@@ -152,6 +152,15 @@ def test_distance_state_round_trip_and_old_state():
         np.testing.assert_array_equal(back.radius(model, new.x[i, 0], new.u[i], None, level=0.8).radius,
                                       r.radius)
         assert "disjoint" in r.assumption and "all steps <= 12" in r.assumption
+    # approximate neighbours: within (1 + query_eps) of the exact distances; a state without the key
+    # (written before it) restores with exact neighbours
+    assert meta["query_eps"] == 0.5
+    exact = ConformalPathTube(level=0.9, query_eps=0.0).fit(model, train, cal)
+    u = cal.u
+    d_exact, d_approx = exact._distances(cal.x, u), tube._distances(cal.x, u)
+    assert np.all(d_approx >= d_exact - 1e-12) and np.all(d_approx <= 1.5 * d_exact + 1e-12)
+    before = {k: v for k, v in meta.items() if k != "query_eps"}
+    assert ConformalPathTube.from_state(before, arrays).query_eps == 0.0
     # a certificate written before the distance scale (no "scale" key, floor folded into "scale")
     const = ConformalPathTube(level=0.9, scale="constant").fit(model, train, cal)
     m0, a0 = const.state()
@@ -182,7 +191,7 @@ def test_path_options_are_checked():
     model = linear_state_model(np.eye(2), np.zeros((2, 1)))
     cal = _walks(np.random.default_rng(9), 20, 5, 1.0)
     for bad in ({"scale": "speed"}, {"memory": 1.0}, {"n_neighbors": 0}, {"scale_fraction": 1.0},
-                {"max_reference": 2, "n_neighbors": 5}):
+                {"max_reference": 2, "n_neighbors": 5}, {"query_eps": -0.1}, {"query_eps": float("inf")}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ConformalPathTube(**bad).fit(model, None, cal)
 

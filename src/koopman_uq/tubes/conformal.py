@@ -189,15 +189,19 @@ def _conformal_rank(n: int, level: float, confidence: float | None) -> int:
     rank = int(math.ceil((n + 1) * level - 1e-12))
     if confidence is None:
         return rank
-    from scipy.stats import binom
+    # P(Binomial(n, level) >= k) = bdtrc(k - 1, n, level) falls with k and is 0 at k = n + 1: the
+    # smallest k with it <= 1 - c, by bisection; a tail equal to 1 - c up to rounding counts as above it
+    # (the larger rank). scipy.special, not scipy.stats: importing that took 2 s of a 10 s `predict`.
+    from scipy.special import bdtrc
 
-    c = confidence
-    k = int(binom.ppf(c, int(n), float(level))) + 1
-    while k > 1 and binom.sf(k - 2, int(n), float(level)) <= 1.0 - c:  # ppf's float slack
-        k -= 1
-    while binom.sf(k - 1, int(n), float(level)) > 1.0 - c:
-        k += 1
-    return max(rank, k)
+    def small_enough(k: int) -> bool:
+        return bdtrc(k - 1, int(n), float(level)) <= (1.0 - confidence) * (1 - 1e-12)
+
+    lo, hi = 0, int(n) + 1  # small_enough(hi); k >= 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        hi, lo = (mid, lo) if small_enough(mid) else (hi, mid)
+    return max(rank, hi)
 
 
 def check_confidence(confidence) -> float:
@@ -536,6 +540,14 @@ class ConformalPathTube(_ConformalBase):
         Neighbours averaged in the distance.
     max_reference : int
         At most this many reference pairs (drawn with ``random_state``).
+    query_eps : float >= 0
+        The neighbours are found approximately (`scipy.spatial.cKDTree.query`'s ``eps``): the j-th
+        returned distance is at most ``1 + query_eps`` times the exact j-th. The scale is then another
+        fixed function of the prediction and the inputs, the same at fit and at prediction, so the
+        guarantee is unchanged. Measured on the hanging two-link arm's 140 000 queries (6 coordinates,
+        5000 reference pairs, one thread): 2.31 s exact, 0.78 s at 0.5, the mean distance the same at
+        the median query, at most 24% larger; conformal-path was 45 of `certify`'s 169 s there.
+        Certificates written before it restore with 0 (exact).
     random_state : int
         Seed of the split, of the reference subsample and of the noise drawn onto the calibration x0.
     noise : MeasurementNoise, its dict, or None
@@ -550,8 +562,8 @@ class ConformalPathTube(_ConformalBase):
 
     def __init__(self, level: float = 0.95, scale: str = "distance", scale_fraction: float = 0.5,
                  scale_quantile: float = 0.9, smooth: int = 25, floor: float = 0.2, memory: float = 0.95,
-                 n_neighbors: int = 5, max_reference: int = 5000, random_state: int = 0, noise=None,
-                 confidence: float | None = None):
+                 n_neighbors: int = 5, max_reference: int = 5000, query_eps: float = 0.5,
+                 random_state: int = 0, noise=None, confidence: float | None = None):
         self.level = level
         self.scale = scale
         self.scale_fraction = scale_fraction
@@ -561,6 +573,7 @@ class ConformalPathTube(_ConformalBase):
         self.memory = memory
         self.n_neighbors = n_neighbors
         self.max_reference = max_reference
+        self.query_eps = query_eps
         self.random_state = random_state
         self.noise = noise
         self.confidence = confidence
@@ -587,6 +600,9 @@ class ConformalPathTube(_ConformalBase):
         if int(self.max_reference) != self.max_reference or self.max_reference < self.n_neighbors:
             raise ConfigError(f"max_reference must be an integer >= n_neighbors ({self.n_neighbors}), "
                               f"got {self.max_reference}")
+        if not (isinstance(self.query_eps, int | float) and 0.0 <= self.query_eps < math.inf):
+            raise ConfigError(f"query_eps must be a finite number >= 0 (0: exact neighbours), "
+                              f"got {self.query_eps!r}")
 
     # --- the distance feature -------------------------------------------------------------------
 
@@ -622,7 +638,8 @@ class ConformalPathTube(_ConformalBase):
         k = int(self.n_neighbors)
         # every core the caller allows (the same distances; 16 -> 11 s for 1.4 million queries on 2
         # shared cores; a sweep's single-threaded task: one)
-        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k, workers=caller_threads())
+        dist, _ = self._tree().query(q.reshape(-1, q.shape[-1]), k=k, eps=float(self.query_eps),
+                                     workers=caller_threads())
         dist = dist.reshape(q.shape[0], T, k) if k > 1 else dist.reshape(q.shape[0], T, 1)
         return dist.mean(axis=-1)
 
@@ -775,9 +792,10 @@ class ConformalPathTube(_ConformalBase):
                 "scale_fraction": self.scale_fraction, "scale_quantile": self.scale_quantile,
                 "smooth": int(self.smooth), "floor": self.floor, "memory": float(self.memory),
                 "n_neighbors": int(self.n_neighbors), "max_reference": int(self.max_reference),
-                "random_state": self.random_state, "n_calibration": self.n_calibration_,
-                "n_scale": self.n_scale_, "floor_value": float(self.floor_value_), "beta": float(self.beta_),
-                "eps": float(self.eps_), "confidence": self._confidence(), **self._noise_state()}
+                "query_eps": float(self.query_eps), "random_state": self.random_state,
+                "n_calibration": self.n_calibration_, "n_scale": self.n_scale_,
+                "floor_value": float(self.floor_value_), "beta": float(self.beta_), "eps": float(self.eps_),
+                "confidence": self._confidence(), **self._noise_state()}
         arrays = {"scale": self.scale_, "sorted_scores": self.sorted_scores_}
         if self.scale == "distance":
             meta["reference_source"] = self.reference_source_
@@ -791,7 +809,9 @@ class ConformalPathTube(_ConformalBase):
         obj = cls(level=meta["level"], scale=scale, scale_fraction=meta["scale_fraction"],
                   scale_quantile=meta["scale_quantile"], smooth=meta["smooth"], floor=meta["floor"],
                   memory=meta.get("memory", 0.95), n_neighbors=meta.get("n_neighbors", 5),
-                  max_reference=meta.get("max_reference", 5000), random_state=meta["random_state"],
+                  max_reference=meta.get("max_reference", 5000),
+                  query_eps=meta.get("query_eps", 0.0),  # before: exact neighbours
+                  random_state=meta["random_state"],
                   noise=meta.get("noise"), confidence=meta.get("confidence"))  # before: marginal
         obj._check_options()
         obj._restore_noise(meta)
