@@ -13,6 +13,7 @@ from koopman_uq.systems.datasets import random_dataset
 from koopman_uq.systems.signals import square_wave
 from koopman_uq.tubes.partition import kd_partition
 from koopman_uq.tubes.reach_kd import (
+    _ROOT_SLACK,
     KDReachTube,
     _frame_bound,
     _grouped_quantile,
@@ -794,7 +795,7 @@ def test_the_fit_is_the_same_on_any_number_of_threads(monkeypatch):
 
 
 def test_the_root_reaches_a_slack_past_the_states_seen_where_the_leaves_beyond_have_models():
-    """root_slack "auto": with the models beyond the training box, the root reaches 10% of the
+    """root_slack "auto": with the models beyond the training box, the root reaches _ROOT_SLACK of the
     training range past the held-out, excursion and x0-box states (within root_extension's cap);
     without them it reaches as far as those states; a restored tube keeps what was applied."""
     train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
@@ -803,16 +804,16 @@ def test_the_root_reaches_a_slack_past_the_states_seen_where_the_leaves_beyond_h
                 true_step=OneStep(SYSTEM, 0.02))
     slack = KDReachTube(**opts).fit(None, train, cal)
     plain = KDReachTube(beyond_models=False, **opts).fit(None, train, cal)
-    assert slack.root_slack_ == 0.1 and plain.root_slack_ == 0.0
+    assert slack.root_slack_ == _ROOT_SLACK == 0.25 and plain.root_slack_ == 0.0
     X = train.x.reshape(-1, 3)
     lo, hi = X.min(axis=0), X.max(axis=0)
     span, cap = hi - lo, slack.root_extension_
     a, b = slack.partition_, plain.partition_
-    np.testing.assert_allclose(a.root_lo, np.maximum(b.root_lo - 0.1 * span, lo - cap * span))
-    np.testing.assert_allclose(a.root_hi, np.minimum(b.root_hi + 0.1 * span, hi + cap * span))
+    np.testing.assert_allclose(a.root_lo, np.maximum(b.root_lo - _ROOT_SLACK * span, lo - cap * span))
+    np.testing.assert_allclose(a.root_hi, np.minimum(b.root_hi + _ROOT_SLACK * span, hi + cap * span))
     assert np.any(a.root_lo < b.root_lo) or np.any(a.root_hi > b.root_hi)
     meta, arrays = slack.state()
-    assert KDReachTube.from_state(meta, arrays).root_slack_ == 0.1
+    assert KDReachTube.from_state(meta, arrays).root_slack_ == _ROOT_SLACK
     with pytest.raises(ConfigError, match="root_slack must be"):
         KDReachTube(root_slack=-1.0, **opts).fit(None, train, cal)
 

@@ -762,6 +762,20 @@ the root 1-7% of the range past the states seen           25 / 25 / 25 (leaves +
                                                           step; the earlier 10% past the training
                                                           box, without such models, above: not
                                                           kept)
+the slack 10% -> 25% of the range (root_slack "auto"):    in memory, certify's data, 25 / 25 / 25
+on a car's lateral dynamics (4 states, unseen_flow.py)    tests (sound part): the car 25 / 3 / 19 ->
+failed 22 of 25 tests under the 1 s wave; in the three    25 / 18 / 23 (slack 0.5: 25 / 18 / 24); its
+examined its reach sets, 0.16-0.31 wide in the yaw        two left at 0.28-0.31 s under the 2 s wave
+rate around truths 3-6% of its range past the data,       end at the root's edge still (their sets
+ended at the root's edge at 0.33-0.89 s (D/4 2.6)         0.34 wide in the yaw rate, 57% of its
+                                                          range). Bicycle, ship, three tanks, rigid
+                                                          body 25 / 25 / 25, unicycle 25 / 25 / 20,
+                                                          crane 25 / 24 / 25, aircraft 25 / 23 / 3,
+                                                          hanging arm 21 / 2 / 17 the same (the last
+                                                          two's roots at the cap: leaves +4% / 0);
+                                                          leaves +11-21% on the 3-state systems.
+                                                          Through certify: the car 25 / 18 / 23;
+                                                          HIV SEE; its certify 171 s at load 2. Kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
@@ -819,8 +833,9 @@ _MAX_CORNERS = 128
 _SPLIT_RATIO = 2.0
 _SPLIT_ROUNDS = 3
 # root_slack="auto" (with the models beyond): the root reaches this fraction of the training range past the
-# furthest held-out, excursion or x0-box state (within root_extension)
-_ROOT_SLACK = 0.1
+# furthest held-out, excursion or x0-box state (within root_extension); 0.1 left reach sets around truths
+# near those states ending at the root (the module docstring's table)
+_ROOT_SLACK = 0.25
 # beyond_models="auto" is on up to this many states: the leaves beyond the training box grow with the
 # dimension (4 states: about 20 000 of them, the 4-state, 2-input hanging arm's fit 113 s in certify, 3
 # min 9 s in all, on 2 idle cores; 6 states: the quadrotor's 101 785, 2.7x its leaves, its fit 387 s);
@@ -969,9 +984,10 @@ class KDReachTube(AbstractModelFreeTube):
         The root reaches this fraction of the training states' range further than the held-out,
         excursion and x0-box states on every side, within ``root_extension``
         (`koopman_uq.tubes.partition.kd_partition`'s ``slack``): a test's truth a little past the
-        furthest state seen is still in a leaf. "auto": 0.1 where the leaves beyond the training box
-        have models of their own (``beyond_models``: fit and checked on the system's step there, which
-        no held-out pair need reach), else 0 (measured: the module docstring's table).
+        furthest state seen is still in a leaf, and so is a reach set around it. "auto": 0.25 where the
+        leaves beyond the training box have models of their own (``beyond_models``: fit and checked on
+        the system's step there, which no held-out pair need reach), else 0 (measured: the module
+        docstring's table).
     excursion_data : TrajectorySet or None
         Held-out trajectories of the true system under inputs that take it where the data seldom go
         (`certify` passes `koopman_uq.certify.calibration.CalibrationData.excursions`: slow square
