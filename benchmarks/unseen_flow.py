@@ -488,6 +488,50 @@ def pendula(t, x, u, params):
     return np.stack([w1, w2, -9.81 * np.sin(a1) - 0.1 * w1 + k + u[..., 0],
                      -9.81 * np.sin(a2) - 0.1 * w2 + k2 + u[..., 1]], axis=-1)
 
+
+def ballplate(t, x, u, params):
+    """A ball rolling on a tilting plate: positions and speeds (m, m/s) on two axes, the plate's two
+    tilt angles as inputs (rad); (5/7) g sin(tilt) drive, viscous 0.2 and speed-dependent rolling drag
+    0.3 |v| v coupling the axes."""
+    px, py, vx, vy = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    speed = np.sqrt(vx**2 + vy**2)
+    return np.stack([vx, vy, 5 / 7 * 9.81 * np.sin(u[..., 0]) - 0.2 * vx - 0.3 * speed * vx,
+                     5 / 7 * 9.81 * np.sin(u[..., 1]) - 0.2 * vy - 0.3 * speed * vy], axis=-1)
+
+
+def boost(t, x, u, params):
+    """An averaged boost converter behind an LC input filter (scaled): filter capacitor voltage, inductor
+    current, output voltage; duty cycle u in [0.2, 0.6]; source 1 through 0.5 ohm, load 2 ohm."""
+    vf, i, vo = x[..., 0], x[..., 1], x[..., 2]
+    d = u[..., 0]
+    return np.stack([4 * ((1 - vf) / 0.5 - i), 5 * (vf - (1 - d) * vo - 0.05 * i),
+                     3 * ((1 - d) * i - vo / 2)], axis=-1)
+
+
+def rooms(t, x, u, params):
+    """Two rooms heated by a radiator (deg C / 10): radiator water, room 1 (with the radiator), room 2;
+    the valve u in [0, 1] lets in water at 7 (70 deg C); radiator output 0.8 (T_w - T_1)^1.3, walls to 0.5
+    (5 deg C) and between the rooms."""
+    tw, t1, t2 = x[..., 0], x[..., 1], x[..., 2]
+    q = 0.8 * np.maximum(tw - t1, 0) ** 1.3
+    return np.stack([2 * u[..., 0] * (7 - tw) - q, q - 0.3 * (t1 - 0.5) - 0.4 * (t1 - t2),
+                     0.4 * (t1 - t2) - 0.3 * (t2 - 0.5)], axis=-1)
+
+
+def quadalt(t, x, u, params):
+    """A quadrotor's altitude and roll: height, climb rate, roll angle, roll rate; inputs the thrust
+    about hover (g + 3 u1, along the tilted body axis) and the roll torque 5 u2; drag 0.3 and 0.5."""
+    z, vz, phi, p = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.stack([vz, (9.81 + 3 * u[..., 0]) * np.cos(phi) - 9.81 - 0.3 * vz, p, 5 * u[..., 1] - 0.5 * p],
+                    axis=-1)
+
+
+def goodwin(t, x, u, params):
+    """Goodwin's gene-regulation loop: mRNA, protein, repressor; transcription 1 / (1 + x3^6) scaled by
+    the inducer 1 + u (u in [0, 1]); degradation 0.5 each, translation and its product 1."""
+    m, pr, r = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([(1 + u[..., 0]) / (1 + r**6) - 0.5 * m, m - 0.5 * pr, pr - 0.5 * r], axis=-1)
+
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -528,7 +572,11 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "hiv": ("5:10,0:0.5,0:1", "0:0.8"), "chua": ("-1:1,-0.5:0.5,-1:1", "-1:1"),
        "carlateral": ("-0.5:0.5,-0.3:0.3,-0.2:0.2,-1:1", "-1:1"),
        "pneumatic": ("-0.5:0.5,-1:1,-0.5:0.5", "-1:1"),
-       "pendula": ("-0.5:0.5,-0.5:0.5,-1:1,-1:1", "-2:2,-2:2")}
+       "pendula": ("-0.5:0.5,-0.5:0.5,-1:1,-1:1", "-2:2,-2:2"),
+       # added on 2026-12-25 (session 24, later), written before any run, and run once, as they are
+       "ballplate": ("-1:1,-1:1,-0.5:0.5,-0.5:0.5", "-0.2:0.2,-0.2:0.2"),
+       "boost": ("0.6:1,0.2:1,0.8:1.6", "0.2:0.6"), "rooms": ("1:6,1:2.5,1:2.5", "0:1"),
+       "quadalt": ("-1:1,-1:1,-0.3:0.3,-1:1", "-1:1,-1:1"), "goodwin": ("0:2,0:2,0:2", "0:1")}
 MODULE = "kuq_unseen_systems"
 
 
