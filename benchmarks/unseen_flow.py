@@ -100,6 +100,22 @@ prediction's error stays 0.13-0.35 (D/4 = 2.44). In must_hold_tests.py (25 / 25 
 `simulate`'s / the 1 s / the 2 s wave): quarter car 25 / 25 / 23, machine 25 / 23 / 18, rigid body 25
 / 25 / 14, tanks 25 / 25 / 24, aircraft 8 / 0 / 0: 108 / 98 / 79 of 125.
 
+Five more were added on 2026-12-25 (session 24), written before any run (a check that 20 i.i.d.-input
+trajectories stay finite, no change after it), and run once, as they are, with the code of that morning
+(two streams, load 2-4): HIV dynamics within a host (3 states), Chua's circuit with a smooth diode (3), a
+pneumatic cylinder whose valve flow is ``u sqrt(1 - p sign u)`` (3), a car's lateral dynamics with
+saturating tyres (4) and two pendula coupled by a spring under two torques (4). All 25 of their tests
+finite from step 0 with the truth inside and inside `radius_calibrated` at every step; r <= D/4 for 2.0 s
+on HIV, Chua and the pendula, 1.33-2.0 s on the car, 1.42-2.0 s on the cylinder; fresh check violations 0
+/ 0, 1 / 0, 0 / 0, 0 / 0 and 0 / 0; certify 116-233 s, predict up to 12.6 s at load 4 (the cylinder's
+slowest test: its reach sets 4.5-4.9 s in process at load 1.5-2.6). In must_hold_tests.py (25 / 25 / 25
+tests under `simulate`'s / the 1 s / the 2 s wave): HIV 25 / 25 / 25, Chua 25 / 25 / 24 (a calibrated
+share 0.90), the pendula 25 / 25 / 25, **the car 25 / 3 / 19** (its reach sets ended at the root's edge
+around truths a few percent past the data's yaw rate: reach-kd's ``root_slack``, then 25 / 18 / 23 through
+certify) and **the cylinder 24 / 1 / 0** (the reach sets grow through the leaves where the pressure nears
+1 and the flow's square root has no bounded slope; 24 / 2 / 0 with the larger slack; the model's own error
+allows 25 / 24 / 15).
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 

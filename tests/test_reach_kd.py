@@ -936,6 +936,25 @@ def test_the_closed_form_normaliser_maps_the_raw_features_to_the_normalised_ones
     assert wider._normaliser(mid, scale, 1) is None  # z_i u^2 needs u^2
 
 
+
+def test_a_model_leafs_fit_is_the_same_with_the_closed_form_normaliser(monkeypatch):
+    """`_ridge_fit` normalises a model leaf's features in closed form where `_normaliser` can, else on
+    generic points of its region: the same models either way (least squares and ridge)."""
+    rng = np.random.default_rng(3)
+    tube = KDReachTube()
+    tube.xu_quadratic_ = True
+    n, m = 3, 2
+    lo, hi = np.array([-1.0, 2.0, 0.0]), np.array([0.5, 3.0, 0.1])
+    x = rng.uniform(lo, hi, (400, n))
+    u = rng.uniform(-1, 1, (400, m))
+    x_next = x + 0.01 * np.sin(x * u[:, :1]) + 0.02 * x[:, ::-1] ** 2
+    F = tube._phi(x, u)
+    closed = tube._ridge_fit(x, u, x_next, F, lo, hi, ridges=(0.0, 1e-2))
+    monkeypatch.setattr(KDReachTube, "_normaliser", lambda self, mid, scale, m: None)
+    generic = tube._ridge_fit(x, u, x_next, F, lo, hi, ridges=(0.0, 1e-2))
+    for a, b in zip(closed, generic, strict=True):
+        np.testing.assert_allclose(F @ a, F @ b, rtol=0, atol=1e-9)
+
 def test_corner_pairs_are_the_corners_of_the_leaf_and_input_boxes(monkeypatch):
     """Every leaf beyond fits on its box's corners with the input box's: all 2^(n + m) of them, each
     once, or `_MAX_CORNERS` distinct ones where there are more."""

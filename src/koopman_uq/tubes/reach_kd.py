@@ -1564,12 +1564,17 @@ class KDReachTube(AbstractModelFreeTube):
         module docstring's table)."""
         n = x.shape[1]
         mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
-        # the normalised features are a linear map of the raw ones, Fn = F T (the same polynomials),
-        # found on generic points of the region and applied to the pairs (cheaper than their features)
-        rng = np.random.default_rng(0)
-        xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
-        us = rng.uniform(-1, 1, (xs.shape[0], u.shape[1])) * (np.abs(u).max(axis=0) + 1)
-        T = np.linalg.lstsq(self._phi(xs, us), self._phi((xs - mid) / half, us), rcond=None)[0]
+        # the normalised features are a linear map of the raw ones, Fn = F T (the same polynomials), in
+        # closed form (`_normaliser`; it was a third of the model leaves' fit time), else found on generic
+        # points of the region; applied to the pairs (cheaper than their features)
+        T = self._normaliser(mid[None], half[None], u.shape[1]) if hasattr(self, "xu_quadratic_") else None
+        if T is not None:
+            T = T[0]
+        else:
+            rng = np.random.default_rng(0)
+            xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
+            us = rng.uniform(-1, 1, (xs.shape[0], u.shape[1])) * (np.abs(u).max(axis=0) + 1)
+            T = np.linalg.lstsq(self._phi(xs, us), self._phi((xs - mid) / half, us), rcond=None)[0]
         Fn = F @ T
         energy = float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
         thetas = []
