@@ -116,6 +116,18 @@ certify) and **the cylinder 24 / 1 / 0** (the reach sets grow through the leaves
 1 and the flow's square root has no bounded slope; 24 / 2 / 0 with the larger slack; the model's own error
 allows 25 / 24 / 15).
 
+Five more were added later that day, written the same way, and run once, as they are, with `root_slack` at
+0.25 (two streams, load 2-3): a ball on a tilting plate (4 states, 2 inputs), an averaged boost converter
+behind an LC input filter (3), two rooms heated by a radiator (3), a quadrotor's altitude and roll (4
+states, 2 inputs; under i.i.d. inputs it rolls and falls, 6.5 m in 2 s) and Goodwin's gene loop (3). All
+25 of their tests kept r <= D/4 for 2.0 s, finite from step 0 with the truth inside, inside
+`radius_calibrated` at every step; fresh check violations 0 / 0, 7 / 9, 2 / 1, 0 / 0 and 0 / 0; certify
+123-327 s at that load (the 4-state ones 209 and 327 s), predict up to 5.5 s. In must_hold_tests.py: the
+plate, the converter and the rooms 25 / 25 / 25, the quadrotor 25 / 25 / 11 (its EDMD prediction allows 11
+under the 2 s wave), **Goodwin's loop 24 / 24 / 21**: calibrated shares, its test 19 (x0 near the box's
+corner, where the data are sparse) 0.46 / 0.41 / 0.28, the calibrated radius shrinking as the prediction
+enters the dense data while the error made near the corner stays.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 

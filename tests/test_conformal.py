@@ -166,14 +166,15 @@ def test_distance_state_round_trip_and_old_state():
     m0, a0 = const.state()
     old_meta = {k: m0[k] for k in ("name", "level", "scale_fraction", "scale_quantile", "smooth", "floor",
                                    "random_state", "n_calibration", "n_scale")}
-    old = ConformalPathTube.from_state(old_meta, {"scale": np.maximum(a0["scale"], m0["floor_value"]),
+    old = ConformalPathTube.from_state(old_meta, {"scale": np.maximum(a0["scale"], a0["floor"]),
                                                   "sorted_scores": a0["sorted_scores"]})
     np.testing.assert_array_equal(old.radius(model, new.x[0, 0], new.u[0], None).radius,
                                   const.radius(model, new.x[0, 0], new.u[0], None).radius)
 
 
 def test_constant_scale_is_the_earlier_tube():
-    """scale="constant": sigma = running max of the per-step 0.9-quantile, floored at 0.2 max."""
+    """scale="constant": sigma = running max of the per-step 0.9-quantile, floored at 0.2 x its largest
+    value up to the step."""
     model = linear_state_model(np.eye(2), np.zeros((2, 1)))
     cal = _walks(np.random.default_rng(8), 40, 30, 1.0)
     tube = ConformalPathTube(level=0.9, scale="constant", smooth=3).fit(model, None, cal)
@@ -181,11 +182,29 @@ def test_constant_scale_is_the_earlier_tube():
     order = np.random.default_rng(0).permutation(40)
     q90 = np.quantile(e[order[:20]], 0.9, axis=0)
     sig = np.array([q90[max(0, k - 3):k + 4].max() for k in range(31)])
-    sig = np.maximum(sig, 0.2 * sig.max())
+    sig = np.maximum(sig, 0.2 * np.maximum.accumulate(sig))
     scores = np.sort(np.max(e[order[20:]] / sig, axis=1))
     r = tube.radius(model, np.zeros(2), np.zeros((30, 1)), None).radius
     np.testing.assert_allclose(r, scores[conformal_rank(20, 0.9) - 1] * sig, rtol=1e-12)
 
+
+
+@pytest.mark.parametrize("scale", ["constant", "distance"])
+def test_the_floor_at_a_step_comes_from_the_steps_up_to_it(scale):
+    """Errors that explode late in the calibration horizon (a model diverging after the data's length)
+    do not set the radius early: the floor at step k is 0.2 x the largest median scale up to k."""
+    model = linear_state_model(np.eye(2), np.zeros((2, 1)))
+    cal = _walks(np.random.default_rng(4), 60, 40, 1.0)
+    x = cal.x.copy()
+    x[:, 30:] *= 1e4  # the prediction (x_k = x_0 = 0) a thousand times worse from step 30 on
+    late = TrajectorySet(x, cal.u, cal.dt)
+    tube = ConformalPathTube(level=0.9, scale=scale, smooth=2).fit(model, cal, late)
+    r = tube.radius(model, np.zeros(2), np.zeros((40, 1)), None).radius
+    early = np.linalg.norm(x[:, :20], axis=-1).max()
+    assert r[10] < early < 1e-2 * r[35]
+    assert np.all(np.diff(tube.floor_) >= 0) and tube.floor_[10] < 1e-2 * tube.floor_[-1]
+    meta, arrays = tube.state()
+    np.testing.assert_array_equal(ConformalPathTube.from_state(meta, arrays).floor_, tube.floor_)
 
 def test_path_options_are_checked():
     model = linear_state_model(np.eye(2), np.zeros((2, 1)))

@@ -510,7 +510,7 @@ class ConformalPathTube(_ConformalBase):
 
     Scales (``scale``):
 
-    - ``"distance"`` (default; locally weighted): ``s_k = max(c_k p_k, floor)`` with
+    - ``"distance"`` (default; locally weighted): ``s_k = max(c_k p_k, floor_k)`` with
       ``p_k = exp(beta (phi_k - m_k))``, ``phi_k = log(eps + sum_{j<k} memory^(k-1-j) d_j)`` and
       ``d_j`` the mean distance of ``(x_hat_j, u_j)`` to its ``n_neighbors`` nearest points of a
       reference set (the training pairs ``(x, u)``, at most ``max_reference`` of them drawn at random,
@@ -519,7 +519,15 @@ class ConformalPathTube(_ConformalBase):
       mean of ``phi_k`` over the scale part, ``beta`` the least-squares slope of ``log e_k`` on
       ``phi_k`` (per-step centred, steps >= 1) over the scale part, ``c_k`` the ``scale_quantile``
       of ``e_k / p_k`` over the scale part at step k, then its running maximum over ``k +- smooth``
-      steps; ``floor = floor * max_k median(c_k p_k)`` (median over the scale part).
+      steps; ``floor_k = floor * max_{j <= k} median(c_j p_j)`` (median over the scale part). It was
+      one floor from the whole horizon, ``max_k``: a model's error late in it (the calibration runs
+      7 s, the data 2 s) set the radius at every step. Measured in memory on `certify`'s calibration
+      of eight EDMD models (3-4 states and Van der Pol; 25 tests each under `simulate`'s / a 1 s / a
+      2 s square wave, 400 fresh i.i.d.-input / square-wave trajectories): HIV dynamics' radius at 0.2
+      s 1320 -> 1.0 (its errors about 0.1), the bicycle's 1.04 -> 0.29, the rigid body's 0.56 ->
+      0.17, coupled pendula's 0.18 -> 0.085, Van der Pol, Chua's circuit and the ship the same; tests
+      inside at >= 95% of their steps 199 / 199 / 191 -> 199 / 199 / 192 of 200, fresh paths covered
+      0.9875-1.0 either way.
     - ``"constant"`` (the earlier tube): ``p_k = 1``; the same ``c_k`` and floor.
 
     Parameters
@@ -705,8 +713,10 @@ class ConformalPathTube(_ConformalBase):
         if int(self.smooth) > 0:
             c = maximum_filter1d(c, 2 * int(self.smooth) + 1, mode="nearest")
         self.scale_ = c  # (T_cal+1,)
-        self.floor_value_ = max(float(self.floor) * float(np.max(np.median(c * p_a, axis=0))), 1e-12)
-        scores = [np.sort(np.max(e[b] / np.maximum(c * p[b], self.floor_value_), axis=1))
+        # per step, from the steps up to it (causal, as the scale: a prefix's score is at most the path's)
+        self.floor_ = np.maximum(float(self.floor) * np.maximum.accumulate(np.median(c * p_a, axis=0)),
+                                 1e-12)
+        scores = [np.sort(np.max(e[b] / np.maximum(c * p[b], self.floor_), axis=1))
                   for e, p, (_, b) in zip(errors, ps, splits, strict=True)]
         self.sorted_scores_ = np.concatenate(scores)  # per family sorted, the families stacked
         self.family_sizes_ = np.array([v.size for v in scores], dtype=np.int64)
@@ -736,7 +746,7 @@ class ConformalPathTube(_ConformalBase):
         T = int(u.shape[-2])
         K = min(T, self.scale_.size - 1) + 1
         if self.scale == "constant":
-            return np.maximum(self.scale_[:K], self.floor_value_)
+            return np.maximum(self.scale_[:K], self.floor_[:K])
         x_hat = np.asarray((model.predict(x0, u) if rollout is None else rollout).x, dtype=float)
         if x_hat.shape != (T + 1, self.reference_.shape[1] - u.shape[-1]):
             raise DimensionError(f"the prediction must be (T+1, n) = ({T + 1}, "
@@ -744,7 +754,7 @@ class ConformalPathTube(_ConformalBase):
         if not np.all(np.isfinite(x_hat)):
             raise DataError("the prediction is not finite; no calibrated radius along it")
         phi = self._log_feature(self._distances(x_hat[None, :K], u[None, :K - 1]))[0]
-        return np.maximum(self.scale_[:K] * self._relative_scale(phi), self.floor_value_)
+        return np.maximum(self.scale_[:K] * self._relative_scale(phi), self.floor_[:K])
 
     def _assumption(self, level: float, inflation: float, steps: str) -> str:
         scale = ("a per-step scale" if self.scale == "constant" else
@@ -794,9 +804,9 @@ class ConformalPathTube(_ConformalBase):
                 "n_neighbors": int(self.n_neighbors), "max_reference": int(self.max_reference),
                 "query_eps": float(self.query_eps), "random_state": self.random_state,
                 "n_calibration": self.n_calibration_, "n_scale": self.n_scale_,
-                "floor_value": float(self.floor_value_), "beta": float(self.beta_), "eps": float(self.eps_),
+                "beta": float(self.beta_), "eps": float(self.eps_),
                 "confidence": self._confidence(), **self._noise_state()}
-        arrays = {"scale": self.scale_, "sorted_scores": self.sorted_scores_}
+        arrays = {"scale": self.scale_, "floor": self.floor_, "sorted_scores": self.sorted_scores_}
         if self.scale == "distance":
             meta["reference_source"] = self.reference_source_
             arrays.update(feature_mean=self.feature_mean_, reference=self.reference_)
@@ -819,11 +829,13 @@ class ConformalPathTube(_ConformalBase):
         obj.sorted_scores_ = np.asarray(arrays["sorted_scores"], dtype=float)
         obj.n_calibration_ = int(meta["n_calibration"])
         obj.n_scale_ = int(meta["n_scale"])
-        obj.floor_value_ = float(meta.get("floor_value", 0.0))
+        # the floor per step; certificates written before it: one value for all steps
+        obj.floor_ = (np.asarray(arrays["floor"], dtype=float) if "floor" in arrays
+                      else np.full(obj.scale_.shape, float(meta.get("floor_value", 0.0))))
         obj.beta_ = float(meta.get("beta", 0.0))
         obj.eps_ = float(meta.get("eps", 1.0))
-        if obj.scale_.ndim != 1:
-            raise DimensionError("conformal-path scale must be a 1-D array")
+        if obj.scale_.ndim != 1 or obj.floor_.shape != obj.scale_.shape:
+            raise DimensionError("conformal-path scale must be a 1-D array and its floor like it")
         if scale == "distance":
             obj.feature_mean_ = np.asarray(arrays["feature_mean"], dtype=float)
             ref = np.asarray(arrays["reference"], dtype=float)
