@@ -16,6 +16,19 @@ rest cannot pass) and why each failing test fails.
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-25, session 24, on the ten systems unseen_flow.py added that day (written before any run;
+through `certify`, 25 / 25 / 25 tests, two streams at load 2-4). The first five, with the code of that
+morning: HIV dynamics and the coupled pendula 25 / 25 / 25, Chua's circuit 25 / 25 / 24 (a calibrated
+share 0.90), the car's lateral dynamics 25 / 3 / 19 and the pneumatic cylinder 24 / 1 / 0 (sound radii
+above D/4 within 1 s: the car's reach sets ending at the root's edge, the cylinder's growing where its
+valve flow has no bounded slope). With the root's slack at 25% (reach-kd's table), recertified: the car 25
+/ 18 / 23, the cylinder 24 / 2 / 0, the other three the same. The next five, with that slack: the plate,
+the converter and the rooms 25 / 25 / 25, the quadrotor's altitude and roll 25 / 25 / 11 (its prediction
+allows 11), Goodwin's loop 24 / 24 / 21 (calibrated shares: an x0 near the box's corner, where the data
+are sparse). With conformal-path's floor per step as well (its docstring), recertified: Goodwin's loop 24
+/ 24 / 22, HIV 25 / 25 / 24 (a calibrated share 0.81; its calibrated radius at 0.2 s 1320 -> 1.0), the
+bicycle 25 / 25 / 24 (23 before; a calibrated share 0.51), the rigid body 25 / 25 / 23 (the same).
+
 Measured 2026-12-25, session 23: the quadratic remainder bounded along the forms' eigenvectors too and
 the root 10% of the range past the furthest state seen (reach-kd's table: ``root_slack``), recertified
 by `certify` on session 22's data and models, 25 / 25 / 25 tests, two streams at load 2: the ship 25 /

@@ -774,8 +774,10 @@ ended at the root's edge at 0.33-0.89 s (D/4 2.6)         0.34 wide in the yaw r
                                                           hanging arm 21 / 2 / 17 the same (the last
                                                           two's roots at the cap: leaves +4% / 0);
                                                           leaves +11-21% on the 3-state systems.
-                                                          Through certify: the car 25 / 18 / 23;
-                                                          HIV SEE; its certify 171 s at load 2. Kept
+                                                          Through certify: the car 25 / 18 / 23 (its
+                                                          certify 171 s at load 2), HIV, the pendula
+                                                          25 / 25 / 25, Chua 25 / 25 / 24, the
+                                                          cylinder 24 / 2 / 0 (24 / 1 / 0). Kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
