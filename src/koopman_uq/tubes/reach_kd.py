@@ -1355,15 +1355,7 @@ class KDReachTube(AbstractModelFreeTube):
         f = F.shape[2]
         w = use[:, :, None].astype(float)
         mid, scale = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
-        T = self._normaliser(mid, scale, u.shape[2])  # Fn = F T: the features normalised to the region
-        if T is None:  # not spanned by the raw ones in closed form: `_ridge_fit`'s map on generic points
-            g = np.random.default_rng(0)
-            xi = g.uniform(-1, 1, (3 * f, n))
-            us = g.uniform(-1, 1, (3 * f, u.shape[2]))[None] * (np.abs(u * w).max(axis=1) + 1)[:, None, :]
-            xs = mid[:, None, :] + scale[:, None, :] * xi[None]
-            A = self._phi(xs.reshape(-1, n), us.reshape(-1, u.shape[2])).reshape(B, 3 * f, f)
-            Z = self._phi(np.broadcast_to(xi, (B, 3 * f, n)).reshape(-1, n), us.reshape(-1, u.shape[2]))
-            T = np.matmul(np.linalg.pinv(A), Z.reshape(B, 3 * f, f))
+        T = self._feature_map(mid, scale, np.abs(u * w).max(axis=1), f)  # Fn = F T: normalised features
         Fn = np.matmul(F, T) * w
         target = (x_next - x) * w
         if ridge > 0:
@@ -1394,6 +1386,23 @@ class KDReachTube(AbstractModelFreeTube):
         offset = np.matmul(frame, ((y_lo + y_hi) / 2)[:, :, None])[:, :, 0]
         return theta, offset, frame, half
 
+    def _feature_map(self, mid: np.ndarray, scale: np.ndarray, u_max: np.ndarray, f: int) -> np.ndarray:
+        """``T (B, f, f)`` with ``phi(x, u) T = phi((x - mid) / scale, u)`` for regions ``mid, scale (B,
+        n)``: `_normaliser`'s closed form, else least squares on generic points of each region (inputs
+        up to ``u_max (B, m)`` + 1 in size), where the raw features do not span the normalised ones in
+        closed form."""
+        T = self._normaliser(mid, scale, u_max.shape[1])
+        if T is not None:
+            return T
+        B, n, m = mid.shape[0], mid.shape[1], u_max.shape[1]
+        g = np.random.default_rng(0)
+        xi = g.uniform(-1, 1, (3 * f, n))
+        us = g.uniform(-1, 1, (3 * f, m))[None] * (u_max + 1)[:, None, :]
+        xs = mid[:, None, :] + scale[:, None, :] * xi[None]
+        A = self._phi(xs.reshape(-1, n), us.reshape(-1, m)).reshape(B, 3 * f, f)
+        Z = self._phi(np.broadcast_to(xi, (B, 3 * f, n)).reshape(-1, n), us.reshape(-1, m))
+        return np.matmul(np.linalg.pinv(A), Z.reshape(B, 3 * f, f))
+
     def _normaliser(self, mid: np.ndarray, scale: np.ndarray, m: int) -> np.ndarray | None:
         """``T (B, f, f)`` with ``phi(x, u) T = phi((x - mid) / scale, u)`` for regions ``mid, scale (B,
         n)``, in closed form (`koopman_uq.tubes.reach.features`' columns; ``z_i = (x_i - mid_i) / s_i``
@@ -1401,7 +1410,7 @@ class KDReachTube(AbstractModelFreeTube):
         ``u^j``; ``z_a z_b u_k`` needs ``x_a u_k`` and ``u_k``)."""
         n, dx, du = mid.shape[1], int(self.x_degree), int(self.u_degree)
         xq = bool(self.x_quadratic)
-        xuq = xq and bool(self.xu_quadratic_)
+        xuq = xq and bool(self._xu(n, m))
         if m and (dx > du or xuq and min(dx, du) < 1):
             return None
         pairs = _upper_pairs(n)
@@ -1566,17 +1575,10 @@ class KDReachTube(AbstractModelFreeTube):
         module docstring's table)."""
         n = x.shape[1]
         mid, half = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-300)
-        # the normalised features are a linear map of the raw ones, Fn = F T (the same polynomials), in
-        # closed form (`_normaliser`; it was a third of the model leaves' fit time), else found on generic
-        # points of the region; applied to the pairs (cheaper than their features)
-        T = self._normaliser(mid[None], half[None], u.shape[1]) if hasattr(self, "xu_quadratic_") else None
-        if T is not None:
-            T = T[0]
-        else:
-            rng = np.random.default_rng(0)
-            xs = mid + half * rng.uniform(-1, 1, (3 * F.shape[1], n))
-            us = rng.uniform(-1, 1, (xs.shape[0], u.shape[1])) * (np.abs(u).max(axis=0) + 1)
-            T = np.linalg.lstsq(self._phi(xs, us), self._phi((xs - mid) / half, us), rcond=None)[0]
+        # the normalised features are a linear map of the raw ones, Fn = F T (the same polynomials; in
+        # closed form where it can: least squares on generic points was a third of this fit's time),
+        # applied to the pairs (cheaper than their features)
+        T = self._feature_map(mid[None], half[None], np.abs(u).max(axis=0)[None], F.shape[1])[0]
         Fn = F @ T
         energy = float(np.einsum("ij,ij->", Fn, Fn)) / Fn.shape[1]
         thetas = []
@@ -1595,10 +1597,12 @@ class KDReachTube(AbstractModelFreeTube):
 
     def _phi(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The leaf models' features of pairs ``x (P, n)``, ``u (P, m)``."""
-        # resolved once by the fit; an unfitted tube (no tube data yet) resolves it here
-        xu = (self.xu_quadratic_ if hasattr(self, "xu_quadratic_")
-              else self._resolved("xu_quadratic", x.shape[1], u.shape[1]))
-        return features(x, u, self.x_degree, self.u_degree, self.x_quadratic, self.x_quadratic and xu)
+        return features(x, u, self.x_degree, self.u_degree, self.x_quadratic,
+                        self.x_quadratic and self._xu(x.shape[1], u.shape[1]))
+
+    def _xu(self, n: int, m: int) -> bool:
+        """``xu_quadratic`` as resolved: once by the fit; an unfitted tube (no tube data yet) here."""
+        return self.xu_quadratic_ if hasattr(self, "xu_quadratic_") else self._resolved("xu_quadratic", n, m)
 
     def _set_margins(self, held, by_leaf=None) -> None:
         L = self.partition_.n_leaves
