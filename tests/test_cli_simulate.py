@@ -25,6 +25,20 @@ def duffing_loop(t, x, u, params):
     a = params.get("a", 1.0)
     return np.array([x[1], -a * x[0] - x[0] ** 3 - 0.5 * x[1] + u[0], -x[2] + x[0] * x[1]])
 
+def duffing_floats(t, x, u, params):
+    """one state at a time, in Python floats (cannot take a batch in any form: looped)"""
+    a = params.get("a", 1.0)
+    x1, x2, x3 = (float(v) for v in x)
+    return [x2, -a * x1 - x1 ** 3 - 0.5 * x2 + float(u[0]), -x3 + x1 * x2]
+
+def constant_entry(t, x, u, params):
+    """one state at a time, a list with a constant derivative (broadcast over a batch)"""
+    return [x[1], -np.sin(x[0]) + u[0], 0.0]
+
+def rows_out(t, x, u, params):
+    """vectorised, but its coordinates as rows: (3, B) for x (B, 3)"""
+    return np.array([x[..., 1], -x[..., 0] + u[..., 0], -x[..., 2]])
+
 def three_args(t, x, u):
     return x
 
@@ -51,14 +65,17 @@ def user_module(tmp_path, monkeypatch):
 
 def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path):
     outs = []
-    for fn in ("duffing", "duffing_loop"):
+    for fn in ("duffing", "duffing_loop", "duffing_floats"):
         out = tmp_path / f"{fn}.npz"
         rc, stdout, err = run("simulate", "--system", f"{user_module}:{fn}", *BOXES, "--param", "a=2",
                               "--trajectories", 20, "--steps", 30, "--seed", 5, "--out", out)
         assert rc == 0, err
         assert "3 states, 1 inputs" in stdout
+        # only a function that takes no batch in any form is looped, and the user is told
+        assert ("called once per state" in err) == (fn == "duffing_floats"), err
         outs.append(TrajectorySet.load(out))
-    np.testing.assert_allclose(outs[0].x, outs[1].x, rtol=1e-12, atol=1e-14)
+    for other in outs[1:]:
+        np.testing.assert_allclose(outs[0].x, other.x, rtol=1e-12, atol=1e-14)
     d = outs[0]
     assert d.x.shape == (20, 31, 3) and np.all(np.abs(d.x[:, 0, 2]) <= 0.5)
     assert d.system["name"] == f"{user_module}:duffing" and d.system["params"] == {"a": 2.0}
@@ -66,6 +83,26 @@ def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path
     # the record rebuilds the simulator: the same seed gives the same data
     again = random_dataset(system_from_record(d.system), seed=5, n_trajectories=20, n_steps=30)
     np.testing.assert_array_equal(again.x, d.x)
+
+
+@pytest.mark.parametrize(("fn", "batching"), [("duffing", "vectorised"), ("duffing_loop", "by coordinates"),
+                                              ("constant_entry", "by coordinates"),
+                                              ("rows_out", "vectorised, its result transposed"),
+                                              ("duffing_floats", "looped")])
+def test_a_function_of_one_state_is_called_on_the_batch_at_once_where_it_can(user_module, fn, batching):
+    import importlib
+
+    from koopman_uq.systems import load_function_system
+
+    f = getattr(importlib.import_module(user_module), fn)
+    box = (np.array([-1.0, -1.0, -0.5]), np.array([1.0, 1.0, 0.5]))
+    system = load_function_system(f"{user_module}:{fn}", box, (np.array([-1.0]), np.array([1.0])))
+    assert system.batching == batching
+    rng = np.random.default_rng(3)
+    for B in (1, 3, 50):  # B = n too: the coordinates' form must not mistake the batch for the state
+        x, u = rng.uniform(-1, 1, (B, 3)), rng.uniform(-1, 1, (B, 1))
+        rows = np.array([np.asarray(f(0.0, xi, ui, {}), dtype=float) for xi, ui in zip(x, u, strict=True)])
+        np.testing.assert_allclose(system.f(0.0, x, u), rows, rtol=1e-13, atol=1e-15)
 
 
 def test_boxes_override_a_builtin_and_square_waves_use_the_input_box(tmp_path):

@@ -123,7 +123,13 @@ class FunctionSystem(ControlSystem):
     name : str, optional
         ``package.module:function`` when ``f`` was imported by name (`load_function_system`), so a
         data file can record where its system came from.
+
+    ``batching`` says how an imported function is evaluated on a batch (`load_function_system`):
+    "vectorised" (as it is), "vectorised, its result transposed", "by coordinates" (one call with the
+    coordinates as rows) or "looped" (one call per row: correct, tens of times slower).
     """
+
+    batching = "vectorised"
 
     def __init__(self, f: Callable, state_names, input_names, params: Mapping[str, Any] | None = None,
                  x0_box=None, input_box=None, name: str | None = None):

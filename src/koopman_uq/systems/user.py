@@ -1,8 +1,13 @@
 """A user's own system ``f(t, x, u, params)`` named as ``package.module:function``.
 
-`load_function_system` imports the function, checks it on one sample point of the domain (and on a
-small batch, wrapping it in a loop when it is not vectorised) and returns a `FunctionSystem`. The
-state and input dimensions come from the boxes of the domain.
+`load_function_system` imports the function, checks it on one sample point of the domain and on a
+small batch, and returns a `FunctionSystem`. The state and input dimensions come from the boxes of the
+domain. A function written for one state at a time (``x[0]``, ``np.sin(x[1])``, a list of entries: the
+style of ``scipy.integrate.solve_ivp``) is called on a whole batch at once with the coordinates as its
+rows (``x.T``, ``u.T``), where that gives the rows of one-by-one calls (a batch-aware one that returns
+its coordinates as rows, ``(n, B)``, is transposed back); else it is looped over, row by row. Why:
+`certify` steps a user's system some 3.5 million times (its calibration and the tube's samples);
+looped, at about 7 us a call, that is minutes of a 4-state certify's budget.
 """
 
 from __future__ import annotations
@@ -62,8 +67,9 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
         Passed to ``f`` as ``params``.
 
     The function is called once at the centre of the domain (``x (n,)``, ``u (m,)``: the output must
-    be ``(n,)`` and finite) and once on a batch ``(B, n)``: a function that does not return the same
-    rows as one-by-one calls is wrapped in a loop (correct, slower).
+    be ``(n,)`` and finite) and on a batch ``(B, n)``: a function that does not return the same rows as
+    one-by-one calls is transposed (`_transposed`) or called with the batch's coordinates as rows
+    (`_by_coordinates`) where that does, else wrapped in a loop (correct, slower).
     """
     x0_box = _box(x0_box, "--x0-box")
     input_box = _box(input_box, "--input-box")
@@ -84,11 +90,16 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
         raise DimensionError(f"--system {spec!r} returned shape {out.shape} for x of shape ({n},) (n from "
                              f"--x0-box) and u of shape ({m},) (m from --input-box); it must return ({n},): "
                              "give one l:h per state in --x0-box and per input in --input-box")
-    if not _vectorised(f, x0_box, input_box, params):
-        f = _looped(f)
-    return FunctionSystem(f, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
-                          [f"u{j + 1}" for j in range(m)] if input_names is None else input_names,
-                          params, x0_box=x0_box, input_box=input_box, name=str(spec))
+    forms = (("vectorised", f), ("vectorised, its result transposed", _transposed(f)),
+             ("by coordinates", _by_coordinates(f)))
+    # the first form that maps a batch as the function maps each of its rows
+    batching, g = next(((name, g) for name, g in forms
+                        if _vectorised(g, x0_box, input_box, params, rows_of=f)), ("looped", _looped(f)))
+    system = FunctionSystem(g, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
+                            [f"u{j + 1}" for j in range(m)] if input_names is None else input_names,
+                            params, x0_box=x0_box, input_box=input_box, name=str(spec))
+    system.batching = batching
+    return system
 
 
 def _box(box, option: str):
@@ -114,20 +125,49 @@ def _call(spec, f, x, u, params) -> np.ndarray:
     return out
 
 
-def _vectorised(f, x0_box, input_box, params) -> bool:
-    """Whether ``f`` maps a batch ``(B, n)`` row by row (checked on B = n + 2 points of the domain)."""
+def _vectorised(f, x0_box, input_box, params, rows_of=None) -> bool:
+    """Whether ``f`` maps a batch ``(B, n)`` row by row, as ``rows_of`` (default ``f``) maps each row
+    (checked on B = n + 2 points of the domain)."""
     n = x0_box[0].size
+    rows_of = f if rows_of is None else rows_of
     frac = np.linspace(0.1, 0.9, n + 2)[:, None]
     x = x0_box[0] + frac * (x0_box[1] - x0_box[0])
     u = input_box[0] + frac[::-1] * (input_box[1] - input_box[0])
     try:
         with np.errstate(all="ignore"):
             batch = np.asarray(f(0.0, x, u, params), dtype=float)
-            rows = np.array([np.asarray(f(0.0, xi, ui, params), dtype=float)
+            rows = np.array([np.asarray(rows_of(0.0, xi, ui, params), dtype=float)
                              for xi, ui in zip(x, u, strict=True)])
     except Exception:  # not vectorised (or not even row-wise): the loop is the safe choice
         return False
     return batch.shape == (x.shape[0], n) and np.allclose(batch, rows, rtol=1e-12, atol=1e-12)
+
+
+def _transposed(f):
+    """``f`` that takes a batch ``x (B, n)`` but returns its coordinates as rows ``(n, B)`` (e.g.
+    ``np.array([x[..., 1], -x[..., 0]])``), its result transposed back."""
+    def f_batch(t, x, u, params):
+        out = np.asarray(f(t, x, u, params), dtype=float)
+        return out.T if np.ndim(x) == 2 else out
+
+    f_batch.__name__ = getattr(f, "__name__", "f")
+    return f_batch
+
+
+def _by_coordinates(f):
+    """``f`` of one state, called once on a batch ``x (B, n)``, ``u (B, m)`` as ``f(t, x.T, u.T)``: each
+    ``x[i]`` is then the batch's coordinate i, and the ``(n, B)`` result (entries that do not depend on
+    the state, e.g. a constant 0.0, broadcast to B) is transposed back."""
+    def f_batch(t, x, u, params):
+        if np.ndim(x) == 1:
+            return np.asarray(f(t, x, u, params), dtype=float)
+        x, u = np.asarray(x), np.asarray(u)
+        out = f(t, x.T, u.T, params)
+        B = x.shape[0]
+        return np.stack([np.broadcast_to(np.asarray(e, dtype=float), (B,)) for e in out], axis=1)
+
+    f_batch.__name__ = getattr(f, "__name__", "f")
+    return f_batch
 
 
 def _looped(f):
