@@ -560,6 +560,47 @@ def goodwin(t, x, u, params):
     m, pr, r = x[..., 0], x[..., 1], x[..., 2]
     return np.stack([(1 + u[..., 0]) / (1 + r**6) - 0.5 * m, m - 0.5 * pr, pr - 0.5 * r], axis=-1)
 
+
+# Written as users write them, for one state at a time (scipy's solve_ivp style) or returning the
+# coordinates as rows: koopman-uq calls them on the whole batch (koopman_uq.systems.user).
+def reactionwheel(t, x, u, params):
+    """A pendulum (angle from hanging, rate) with a reaction wheel (its speed) at its tip; motor torque."""
+    th, w, W = x
+    return [w, -9.81 * np.sin(th) - 0.05 * w - 0.5 * u[0], 5.0 * u[0] - 0.1 * W]
+
+
+def windturbine(t, x, u, params):
+    """A wind turbine's two-mass drivetrain (scaled): rotor and generator speeds, shaft twist; the
+    generator torque as input; aerodynamic torque 1.5 - 0.5 wr^2 at a fixed wind."""
+    wr, wg, d = x[0], x[1], x[2]
+    shaft = 4.0 * d + 0.5 * (wr - wg)
+    return np.array([(1.5 - 0.5 * wr**2 - shaft) / 2.0, (shaft - u[0]) / 0.5, wr - wg])
+
+
+def cstr_level(t, x, u, params):
+    """A stirred tank with a free level: level h, concentration c, temperature T (scaled); inflow q
+    (fresh feed of concentration 1 at temperature 0) and cooling Q; outflow 0.5 h; the reaction rate
+    0.5 exp(2T / (1 + T)) c."""
+    h, c, T = x
+    q, Q = u
+    rate = 0.5 * np.exp(2 * T / (1 + T)) * c
+    return np.array([q - 0.5 * h, q * (1 - c) / h - rate, -q * T / h + 0.8 * rate - Q * T])
+
+
+def smib_avr(t, x, u, params):
+    """A synchronous machine on an infinite bus with flux decay and an exciter (scaled): rotor angle and
+    speed, internal voltage E, field voltage F; the voltage reference as input."""
+    d, w, E, F = x[0], x[1], x[2], x[3]
+    return np.array([w, 5 * (0.6 - E * np.sin(d)) - 0.5 * w, 0.5 * (F - E) - 0.2 * (1 - np.cos(d)),
+                     2 * (u[0] - E) - F])
+
+
+def platoon(t, x, u, params):
+    """Two cars: the gap, the leader's and the follower's speeds, the follower's engine force (lag 0.3 s);
+    accelerator inputs, quadratic drag; returns its coordinates as rows (n, B)."""
+    g, v1, v2, F = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    return np.array([v1 - v2, u[..., 0] - 0.05 * v1**2 - 0.1, F - 0.05 * v2**2 - 0.1, (u[..., 1] - F) / 0.3])
+
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -604,7 +645,12 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        # added on 2026-12-25 (session 24, later), written before any run, and run once, as they are
        "ballplate": ("-1:1,-1:1,-0.5:0.5,-0.5:0.5", "-0.2:0.2,-0.2:0.2"),
        "boost": ("0.6:1,0.2:1,0.8:1.6", "0.2:0.6"), "rooms": ("1:6,1:2.5,1:2.5", "0:1"),
-       "quadalt": ("-1:1,-1:1,-0.3:0.3,-1:1", "-1:1,-1:1"), "goodwin": ("0:2,0:2,0:2", "0:1")}
+       "quadalt": ("-1:1,-1:1,-0.3:0.3,-1:1", "-1:1,-1:1"), "goodwin": ("0:2,0:2,0:2", "0:1"),
+       # added on 2026-12-25 (session 25), written before any run in users' styles, and run once
+       "reactionwheel": ("-1:1,-1:1,-2:2", "-1:1"), "windturbine": ("0.5:1.5,0.5:1.5,-0.2:0.2", "0:1"),
+       "cstr_level": ("0.5:1.5,0:1,0:1", "0.2:0.8,0:1"),
+       "smib_avr": ("0.3:0.9,-1:1,0.8:1.2,0.8:1.2", "0.8:1.3"),
+       "platoon": ("0.5:1.5,0.5:1.5,0.5:1.5,0:0.5", "-0.5:0.5,-0.5:0.5")}
 MODULE = "kuq_unseen_systems"
 
 

@@ -818,6 +818,45 @@ def test_the_root_reaches_a_slack_past_the_states_seen_where_the_leaves_beyond_h
         KDReachTube(root_slack=-1.0, **opts).fit(None, train, cal)
 
 
+def test_leaf_corners_put_every_model_leafs_corners_in_its_residual_box():
+    """leaf_corners: with true_step, the residual box of every leaf inside holds the residuals of its
+    model leaf's model at that model leaf's corners with the input box's (where a smooth residual
+    peaks: fresh pairs fall outside the widened boxes no more often); the models are the same; without
+    it some corner lies outside; a restored tube keeps the option."""
+    import itertools
+
+    train = random_dataset(SYSTEM, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = random_dataset(SYSTEM, seed=1, n_trajectories=100, n_steps=60, dt=0.02)
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0, true_step=OneStep(SYSTEM, 0.02))
+    on = KDReachTube(leaf_corners=True, **opts).fit(None, train, cal)
+    off = KDReachTube(leaf_corners=False, **opts).fit(None, train, cal)
+    part = on.partition_
+    inside = np.flatnonzero(~part.beyond_of)
+    np.testing.assert_array_equal(on.theta_[inside], off.theta_[inside])
+    bits = np.array(list(itertools.product([0, 1], repeat=4)), dtype=bool)  # all 16 of (a, b, c, u)
+    outside = {"on": 0, "off": 0}
+    for c in inside[::7]:
+        same = inside[part.model_of[inside] == part.model_of[c]]  # its model leaf: those leaves' union
+        lo, hi = part.lo[same].min(axis=0), part.hi[same].max(axis=0)
+        x, u = np.where(bits[:, :3], hi, lo), np.where(bits[:, 3:], 1.0, -1.0)
+        x_next = rk4_step(SYSTEM, 0.0, x, u, 0.02)
+        for name, tube in (("on", on), ("off", off)):
+            r = x_next - tube._phi(x, u) @ tube.theta_[c] - tube.offset_[c]
+            outside[name] += int(np.any(np.abs(r @ tube.frame_[c]) > tube.half_[c] * (1 + 1e-9)))
+    assert outside["on"] == 0 and outside["off"] > 0
+    rng = np.random.default_rng(4)
+    lo, hi = part.lo[inside][:, None], part.hi[inside][:, None]
+    x = rng.uniform(lo, hi, size=(inside.size, 30, 3)).reshape(-1, 3)
+    u = rng.uniform(-1, 1, size=(x.shape[0], 1))
+    x_next = rk4_step(SYSTEM, 0.0, x, u, 0.02)
+    share = {}
+    for name, tube in (("on", on), ("off", off)):
+        leaf, y = tube._scaled_residuals(x, u, x_next, tube.widened_)
+        share[name] = float(np.mean(np.abs(y).max(axis=1) > 1))
+    assert share["on"] <= share["off"]
+    assert KDReachTube.from_state(*on.state()).leaf_corners is True
+
+
 def test_the_leaves_beyond_get_models_of_their_own_from_the_true_step():
     """With true_step, every leaf beyond the training box (the root extension) gets a model of its own,
     fit on pairs of the system's step drawn in it: its validated box is far smaller than that of its

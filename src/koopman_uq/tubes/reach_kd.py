@@ -24,7 +24,8 @@ model and residual box are its model leaf's. Their residuals ``r = x+ - f_c(x, u
 oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_i| <= (1 + 2 m_c)
 a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest, and
 1e-12 of the size of the residual's terms, above their rounding) and
-``m_c`` the leaf's margin.
+``m_c`` the leaf's margin. With ``true_step`` (``leaf_corners``) the box also holds the model's residuals
+at its model leaf's corners with the input box's, where a smooth residual peaks.
 
 Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
 in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
@@ -1014,6 +1015,13 @@ class KDReachTube(AbstractModelFreeTube):
         with the dimension: about 20 000 of them for 4 states, where `certify` of a hanging two-link
         arm, 2 inputs, takes 3 min 9 s with them on 2 idle cores; 101 785 for the 6-state quadrotor,
         whose fit then takes 387 s, with 2.7x the leaves).
+    leaf_corners : bool
+        With ``true_step``: the residual box of every model leaf (in the frame of its pairs'
+        residuals) also holds its model's residuals at the leaf's corners with the input box's
+        (`_corner_bits`: all ``2^(n+m)`` up to 128), where a smooth residual peaks and the pairs seldom
+        go; the margins are then validated on the held-out pairs as ever. Why: the leaves' pairs left
+        boxes 2-4.6x too thin there, and the margins validated on held-out pairs made up for it only
+        on average (measured: the module docstring's table). Tubes saved before it: False.
     """
 
     name = "reach-kd"
@@ -1030,7 +1038,8 @@ class KDReachTube(AbstractModelFreeTube):
                  xu_quadratic: bool | str = "auto", refine_held: int = 0, tube_data=None,
                  axis_margins: bool | str = "auto", root_extension: float | str = "auto",
                  excursion_data=None, true_step=None, leaf_samples: float = 1.0,
-                 beyond_models: bool | str = "auto", root_slack: float | str = "auto"):
+                 beyond_models: bool | str = "auto", root_slack: float | str = "auto",
+                 leaf_corners: bool = True):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -1059,6 +1068,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.leaf_samples = leaf_samples
         self.beyond_models = beyond_models
         self.root_slack = root_slack
+        self.leaf_corners = leaf_corners
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -1151,10 +1161,12 @@ class KDReachTube(AbstractModelFreeTube):
         # the held-out pairs' leaves and features: the same for every (pool, ridge) tried
         held_by_leaf = None if held is None else self._by_leaf(held.x, held.u)
         excursions_by_leaf = None if excursions is None else self._by_leaf(excursions.x, excursions.u)
+        corners = (self._model_leaf_corners() if self.true_step is not None and bool(self.leaf_corners)
+                   else None)
         tried = []
         for q in pools:
             # the leaf pairs, normalised features and their map to the raw ones, once per pool
-            for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges), strict=True):
+            for rg, models in zip(ridges, self._leaf_models(p, F, q, ridges, corners), strict=True):
                 self.pool_, self.ridge_ = q, rg
                 if own.size:
                     for a, b in zip(models, beyond[:4], strict=True):
@@ -1508,23 +1520,47 @@ class KDReachTube(AbstractModelFreeTube):
         kept = type(e)(**{k: getattr(e, k)[keep] for k in ("x", "u", "x_next", "trajectory", "step")})
         return p.joined(kept), held
 
-    def _leaf_models(self, p, F, pool: float, ridges=(0.0,)) -> list[tuple]:
+    def _model_leaf_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """A model leaf's box ``(Lm, n)`` twice: the union of its (refined) leaves inside the training
+        states' box (grown by the pool, the parts beyond would widen the fit region of the outer leaves
+        with the root extension: the horizontal arm at 25%, 17 of 30 tests >= 1 s; so, 36 of 50; see the
+        table)."""
+        part = self.partition_
+        n, Lm = part.lo.shape[1], int(part.model_of.max()) + 1
+        inside = ~part.beyond_of
+        m_lo, m_hi = np.full((Lm, n), np.inf), np.full((Lm, n), -np.inf)
+        np.minimum.at(m_lo, part.model_of[inside], part.lo[inside])
+        np.maximum.at(m_hi, part.model_of[inside], part.hi[inside])
+        return m_lo, m_hi
+
+    def _model_leaf_corners(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every model leaf's box's corners with the input box's (`_corner_bits`, the same pattern for
+        all): ``x (Lm, C, n)``, ``u (Lm, C, m)``, their steps of ``true_step`` ``(Lm, C, n)`` and which of
+        those are finite ``(Lm, C)`` (their features are built per leaf: at 6 states all at once would
+        take most of a GB)."""
+        m_lo, m_hi = self._model_leaf_boxes()
+        n, u_box = m_lo.shape[1], self.true_step.input_box
+        m = np.asarray(u_box[0]).size
+        rng = np.random.default_rng((_SAMPLE_SEED + 3,))
+        bits = _corner_bits(n + m, rng)
+        xc, uc = _corner_pairs(m_lo, m_hi, *u_box, bits)
+        x, u = xc.reshape(-1, n), uc.reshape(-1, m)
+        x_next = self.true_step(x, u, rng)
+        finite = np.all(np.isfinite(x_next), axis=1)
+        return xc, uc, x_next.reshape(xc.shape), finite.reshape(xc.shape[:2])
+
+    def _leaf_models(self, p, F, pool: float, ridges=(0.0,), corners=None) -> list[tuple]:
         """Per ridge in ``ridges``, per leaf: the model ``theta (L, n_feat, n)`` and its residual box
         (offsets ``(L, n)``, frames ``(L, n, n)``, half-widths ``(L, n)``), both from the training pairs
         in the leaf grown by ``pool`` x its width on every side (a model must hold in all of its leaf,
-        not only where its own pairs happen to lie)."""
+        not only where its own pairs happen to lie); the box also holds the residuals at the model
+        leaf's corners where ``corners`` (`_model_leaf_corners`) are given."""
         part = self.partition_
         n = p.x.shape[1]
         leaf = part.locate(p.x)
         model_of = part.model_of
         L, Lm = part.n_leaves, int(model_of.max()) + 1
-        # a model leaf's box: the union of its (refined) leaves inside the training states' box (grown by
-        # the pool, the parts beyond would widen the fit region of the outer leaves with the root
-        # extension: the horizontal arm at 25%, 17 of 30 tests >= 1 s; so, 36 of 50; see the table)
-        inside = ~part.beyond_of
-        m_lo, m_hi = np.full((Lm, n), np.inf), np.full((Lm, n), -np.inf)
-        np.minimum.at(m_lo, model_of[inside], part.lo[inside])
-        np.maximum.at(m_hi, model_of[inside], part.hi[inside])
+        m_lo, m_hi = self._model_leaf_boxes()
         out = [(np.zeros((Lm, F.shape[1], n)), np.zeros((Lm, n)), np.zeros((Lm, n, n)), np.zeros((Lm, n)))
                for _ in ridges]
         order = np.argsort(leaf, kind="stable")
@@ -1558,7 +1594,11 @@ class KDReachTube(AbstractModelFreeTube):
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
                 size = x_max + float((f_max @ np.abs(th)).max(initial=0.0))
-                offset[c], frame[c], half[c] = _residual_box(x_next - Fi @ th, size)
+                extra = None
+                if corners is not None:
+                    xc, uc, xnc, ok = (a[c] for a in corners)
+                    extra = xnc[ok] - self._phi(xc[ok], uc[ok]) @ th
+                offset[c], frame[c], half[c] = _residual_box(x_next - Fi @ th, size, extra)
 
         # each writes its own rows: the same fit on any number of threads
         map_threads(fit_model_leaf, range(Lm), self._threads)
@@ -1967,7 +2007,7 @@ class KDReachTube(AbstractModelFreeTube):
         # options added later: their defaults, except the model's form (older tubes are affine in x), the
         # margins (one per leaf), the root (the training box) and the leaf samples (none)
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
-                     "leaf_samples": 0.0, "beyond_models": False, "root_slack": 0.0,
+                     "leaf_samples": 0.0, "beyond_models": False, "root_slack": 0.0, "leaf_corners": False,
                      **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
         obj.beyond_models_ = bool(obj.beyond_models)
@@ -1995,7 +2035,7 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "axis_margins", "root_extension", "leaf_samples", "beyond_models", "root_slack")
+            "axis_margins", "root_extension", "leaf_samples", "beyond_models", "root_slack", "leaf_corners")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
@@ -2144,12 +2184,14 @@ def _frame_bound(QT, M, v, H, z, E, h):
     return mid, half
 
 
-def _residual_box(r: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The oriented box of residuals ``r (P, n)``: offset ``(n,)``, frame ``(n, n)`` (their principal
-    axes) and half-widths ``(n,)``, at least `_REL_FLOOR` of the largest and `_ROUND_FLOOR` x ``size``
-    (the size of the residual's terms)."""
+def _residual_box(r: np.ndarray, size: float, extra: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The oriented box of residuals ``r (P, n)`` and ``extra (E, n)``: offset ``(n,)``, frame ``(n, n)``
+    (the principal axes of ``r``: a few extreme ``extra`` would turn it toward themselves) and
+    half-widths ``(n,)``, at least `_REL_FLOOR` of the largest and `_ROUND_FLOOR` x ``size`` (the size of
+    the residual's terms)."""
     frame = _principal_axes(r)
-    y = r @ frame
+    y = r @ frame if extra is None else np.concatenate([r, extra]) @ frame
     lo, hi = y.min(axis=0), y.max(axis=0)
     half = np.maximum((hi - lo) / 2, max(_REL_FLOOR * float((hi - lo).max()) / 2, _ROUND_FLOOR * size,
                                          1e-300))
