@@ -779,6 +779,27 @@ ended at the root's edge at 0.33-0.89 s (D/4 2.6)         0.34 wide in the yaw r
                                                           certify 171 s at load 2), HIV, the pendula
                                                           25 / 25 / 25, Chua 25 / 25 / 24, the
                                                           cylinder 24 / 2 / 0 (24 / 1 / 0). Kept
+a model leaf's residual box also over its corners with    in memory, certify's data, 25 tests x 3
+the input box's (``leaf_corners``): a synchronous         waves (sound part) and the fresh checks of
+machine with an exciter (unseen_flow.py, session 25)      unseen_flow.py (200 mix + 100 square-wave
+failed 1 / 0 / 3 tests on failed checks, its truths'      trajectories): the machine 24 / 25 / 22 ->
+residuals 1.02-1.26x the widened boxes in leaves          25 / 25 / 25, violations 11 -> 0; boost
+inside the data at the base margin; fresh pairs drawn     converter 16 -> 0, three tanks 13 -> 0,
+in those leaves: their models' residuals at the corners   pendula 2 -> 0, Chua and wind turbine 1 ->
+2-4.6x the boxes fitted on their pairs (at most 3.1-4.2x  0, their counts the same; radii at 1 s
+for 20 000 uniform ones)                                  within 3% (the pendula +1-3%, the machine's
+                                                          2 s wave 0.021 -> 0.018: the margins fell,
+                                                          largest needed 2.27 -> 0.24); the same
+                                                          counts and radii on HIV, the bicycle, the
+                                                          car, the rigid body, the wind turbine (0
+                                                          violations either way on the first four);
+                                                          the crane 25 / 25 / 25 (through certify
+                                                          before: 25 / 24 / 25); the pneumatic
+                                                          cylinder 25 / 2 / 0 -> 23 / 1 / 0 (its
+                                                          square-root flow peaks at the corners: r
+                                                          at 1 s 0.35 -> 0.56). The frame of all the
+                                                          residuals (corners too) instead of its
+                                                          pairs': the same counts. Kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
