@@ -16,6 +16,15 @@ rest cannot pass) and why each failing test fails.
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-25, session 25, on the five systems unseen_flow.py added that day (written before any run,
+in users' styles; through `certify`, 25 / 25 / 25 tests, two streams at load 1-2), with the code of that
+morning: a pendulum with a reaction wheel and a stirred tank with a free level 25 / 25 / 25, a wind
+turbine's drivetrain 25 / 21 / 25 (calibrated shares 0.82-0.94), two cars in a platoon 25 / 25 / 22
+(calibrated shares 0.86-0.93), a synchronous machine with an exciter 24 / 25 / 22 (failed checks at steps
+52-91). With reach-kd's ``leaf_corners`` (its table), recertified: the machine 25 / 25 / 25; the pneumatic
+cylinder 24 / 2 / 0 -> 22 / 1 / 0 (two radii above D/4 at 0.80 and 0.95 s: its square-root valve flow's
+residuals peak at the leaves' corners; test 14's calibrated share 0.94 as before).
+
 Measured 2026-12-25, session 24, on the ten systems unseen_flow.py added that day (written before any run;
 through `certify`, 25 / 25 / 25 tests, two streams at load 2-4). The first five, with the code of that
 morning: HIV dynamics and the coupled pendula 25 / 25 / 25, Chua's circuit 25 / 25 / 24 (a calibrated

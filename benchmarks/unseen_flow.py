@@ -128,6 +128,23 @@ under the 2 s wave), **Goodwin's loop 24 / 24 / 21**: calibrated shares, its tes
 corner, where the data are sparse) 0.46 / 0.41 / 0.28, the calibrated radius shrinking as the prediction
 enters the dense data while the error made near the corner stays.
 
+Five more were added on 2026-12-25 (session 25), written before any run (the same check, no change
+after it) in the styles users write: for one state at a time as for scipy's ``solve_ivp`` (``th, w, W =
+x`` and a list; ``x[0]`` and ``np.array``; tuple unpacking of x and u) and batch-aware but returning the
+coordinates as rows; koopman-uq calls each on the whole batch (`koopman_uq.systems.user`: looped as
+before, the pendula written so took `certify` 1087 s, 135 s batched, the certificate the same). A
+pendulum with a reaction wheel (3 states), a wind turbine's two-mass drivetrain (3), a stirred tank with
+a free level (3 states, 2 inputs), a synchronous machine with flux decay and an exciter (4) and two cars
+in a platoon (4 states, 2 inputs), run once with the code of that morning (two streams, load 1-2): all 25
+of their tests kept r <= D/4 for 2.0 s, finite from step 0 with the truth inside, inside
+`radius_calibrated` at every step; fresh check violations 0 / 0, 1 / 0, 0 / 0, 5 / 6 and 0 / 0; certify
+87-136 s, predict up to 3.0 s. In must_hold_tests.py: the wheel and the tank 25 / 25 / 25, the turbine
+25 / 21 / 25 (calibrated shares 0.82-0.94 under the 1 s wave: late steps, where its errors of about 0.01
+outlast the calibrated radius), the platoon 25 / 25 / 22 (calibrated shares 0.86-0.93), **the machine
+24 / 25 / 22**: failed checks, its truths' residuals 1.02-1.26x the widened boxes of leaves inside the
+data, whose boxes fitted on their pairs were 2-4.6x too thin at their corners (reach-kd's
+``leaf_corners``, after which the machine passed 25 / 25 / 25 in memory).
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
