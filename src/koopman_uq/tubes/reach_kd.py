@@ -1542,10 +1542,10 @@ class KDReachTube(AbstractModelFreeTube):
         return p.joined(kept), held
 
     def _model_leaf_boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """A model leaf's box ``(Lm, n)`` twice: the union of its (refined) leaves inside the training
-        states' box (grown by the pool, the parts beyond would widen the fit region of the outer leaves
-        with the root extension: the horizontal arm at 25%, 17 of 30 tests >= 1 s; so, 36 of 50; see the
-        table)."""
+        """Every model leaf's box, its low and high corners ``(Lm, n)``: the union of its (refined) leaves
+        inside the training states' box (grown by the pool, the parts beyond would widen the fit region of
+        the outer leaves with the root extension: the horizontal arm at 25%, 17 of 30 tests >= 1 s; so,
+        36 of 50; see the table)."""
         part = self.partition_
         n, Lm = part.lo.shape[1], int(part.model_of.max()) + 1
         inside = ~part.beyond_of
