@@ -23,7 +23,9 @@ turbine's drivetrain 25 / 21 / 25 (calibrated shares 0.82-0.94), two cars in a p
 (calibrated shares 0.86-0.93), a synchronous machine with an exciter 24 / 25 / 22 (failed checks at steps
 52-91). With reach-kd's ``leaf_corners`` (its table), recertified: the machine 25 / 25 / 25; the pneumatic
 cylinder 24 / 2 / 0 -> 22 / 1 / 0 (two radii above D/4 at 0.80 and 0.95 s: its square-root valve flow's
-residuals peak at the leaves' corners; test 14's calibrated share 0.94 as before).
+residuals peak at the leaves' corners; test 14's calibrated share 0.94 as before). Then the SIR and SEIR
+epidemics (session 12's and 19's) simulated, fitted and certified afresh with it: 25 / 25 / 24 each (a
+calibrated share under the 2 s wave: 0.78, 0.94; SEIR was 24 / 23 / 23 in session 19).
 
 Measured 2026-12-25, session 24, on the ten systems unseen_flow.py added that day (written before any run;
 through `certify`, 25 / 25 / 25 tests, two streams at load 2-4). The first five, with the code of that
