@@ -143,7 +143,10 @@ of their tests kept r <= D/4 for 2.0 s, finite from step 0 with the truth inside
 outlast the calibrated radius), the platoon 25 / 25 / 22 (calibrated shares 0.86-0.93), **the machine
 24 / 25 / 22**: failed checks, its truths' residuals 1.02-1.26x the widened boxes of leaves inside the
 data, whose boxes fitted on their pairs were 2-4.6x too thin at their corners (reach-kd's
-``leaf_corners``, after which the machine passed 25 / 25 / 25 in memory).
+``leaf_corners``, after which the machine passed 25 / 25 / 25 in memory). With it, the SIR and SEIR
+epidemics simulated, fitted and certified afresh: r <= D/4 for 2.0 s on all 5 tests each, inside
+`radius_calibrated` at every step, fresh check violations 0 / 0 (SEIR in memory without it: 2 / 2),
+certify 87 and 167 s.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]

@@ -785,11 +785,12 @@ machine with an exciter (unseen_flow.py, session 25)      unseen_flow.py (200 mi
 failed 1 / 0 / 3 tests on failed checks, its truths'      trajectories): the machine 24 / 25 / 22 ->
 residuals 1.02-1.26x the widened boxes in leaves          25 / 25 / 25, violations 11 -> 0; boost
 inside the data at the base margin; fresh pairs drawn     converter 16 -> 0, three tanks 13 -> 0,
-in those leaves: their models' residuals at the corners   pendula 2 -> 0, Chua and wind turbine 1 ->
-2-4.6x the boxes fitted on their pairs (at most 3.1-4.2x  0, their counts the same; radii at 1 s
-for 20 000 uniform ones)                                  within 3% (the pendula +1-3%, the machine's
-                                                          2 s wave 0.021 -> 0.018: the margins fell,
-                                                          largest needed 2.27 -> 0.24); the same
+in those leaves: their models' residuals at the corners   pendula 2 -> 0, SEIR epidemic 4 -> 0, Chua
+2-4.6x the boxes fitted on their pairs (at most 3.1-4.2x  and wind turbine 1 -> 0, their counts the
+for 20 000 uniform ones)                                  same; radii at 1 s within 3% (the pendula
+                                                          +1-3%, the machine's 2 s wave 0.021 ->
+                                                          0.018: the margins fell, largest needed
+                                                          2.27 -> 0.24); the same
                                                           counts and radii on HIV, the bicycle, the
                                                           car, the rigid body, the wind turbine (0
                                                           violations either way on the first four);
