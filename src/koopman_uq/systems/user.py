@@ -150,8 +150,7 @@ def _transposed(f):
         out = np.asarray(f(t, x, u, params), dtype=float)
         return out.T if np.ndim(x) == 2 else out
 
-    f_batch.__name__ = getattr(f, "__name__", "f")
-    return f_batch
+    return _named_after(f_batch, f)
 
 
 def _by_coordinates(f):
@@ -166,8 +165,7 @@ def _by_coordinates(f):
         B = x.shape[0]
         return np.stack([np.broadcast_to(np.asarray(e, dtype=float), (B,)) for e in out], axis=1)
 
-    f_batch.__name__ = getattr(f, "__name__", "f")
-    return f_batch
+    return _named_after(f_batch, f)
 
 
 def _looped(f):
@@ -177,5 +175,11 @@ def _looped(f):
         return np.array([np.asarray(f(t, xi, ui, params), dtype=float)
                          for xi, ui in zip(x, u, strict=True)])
 
-    f_rows.__name__ = getattr(f, "__name__", "f")
-    return f_rows
+    return _named_after(f_rows, f)
+
+
+def _named_after(wrapper, f):
+    """``wrapper`` with ``f``'s name (only: ``functools.wraps`` would give it ``f``'s module and qualified
+    name too, and pickling by reference would then find ``f`` itself)."""
+    wrapper.__name__ = getattr(f, "__name__", "f")
+    return wrapper

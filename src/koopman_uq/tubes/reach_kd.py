@@ -1613,13 +1613,13 @@ class KDReachTube(AbstractModelFreeTube):
             # copy of F nor a second product (measured: the mass chain's fit 29-36 s either way)
             f_max = np.maximum(Fi.max(axis=0, initial=0.0), -Fi.min(axis=0, initial=0.0))
             x_max = float(np.abs(x_next).max(initial=0.0))
+            if corners is not None:  # the leaf's corners: their features once, for every ridge
+                xc, uc, xnc, ok = (a[c] for a in corners)
+                Fc, xnc = self._phi(xc[ok], uc[ok]), xnc[ok]
             for (theta, offset, frame, half), th in zip(out, fits, strict=True):
                 theta[c] = th
                 size = x_max + float((f_max @ np.abs(th)).max(initial=0.0))
-                extra = None
-                if corners is not None:
-                    xc, uc, xnc, ok = (a[c] for a in corners)
-                    extra = xnc[ok] - self._phi(xc[ok], uc[ok]) @ th
+                extra = None if corners is None else xnc - Fc @ th
                 offset[c], frame[c], half[c] = _residual_box(x_next - Fi @ th, size, extra)
 
         # each writes its own rows: the same fit on any number of threads
