@@ -800,7 +800,12 @@ for 20 000 uniform ones)                                  same; radii at 1 s wit
                                                           square-root flow peaks at the corners: r
                                                           at 1 s 0.35 -> 0.56). The frame of all the
                                                           residuals (corners too) instead of its
-                                                          pairs': the same counts. Kept
+                                                          pairs': the same counts. The 6-state
+                                                          quadrotor (CLI data): 25 / 25 / 24 -> 25 /
+                                                          25 / 25, r at 1 s 0.033 / 0.043 / 0.064 ->
+                                                          0.043 / 0.048 / 0.070, violations 40 -> 27
+                                                          steps, its fit 347 s either way (side by
+                                                          side). Kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
