@@ -103,7 +103,7 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
     noise = "".join(f", {k} {np.array2string(v, precision=3, separator=',')}" for k, v in data.noise.items())
     click.echo(f"wrote {out_path}: {data.n_trajectories} {noun} x {data.n_steps} steps of "
                f"{data.dt:g} s ({system}, {n} states, {m} inputs, input {signal}, seed {seed}{noise})")
-    if getattr(sys_, "batching", "vectorised") == "looped":  # certify steps it millions of times
+    if sys_.batching == "looped":  # certify steps it millions of times
         click.echo(f"koopman-uq: note: {system} takes no batch of states, so it is called once per state "
                    "(tens of times slower; certify may take minutes more): write it with numpy functions of "
                    "x[..., i] or x[i] (np.sin, not math.sin; np.where, not if)", err=True)

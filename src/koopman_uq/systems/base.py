@@ -30,8 +30,14 @@ class ControlSystem(abc.ABC):
     The domain its data are drawn from is part of the system: ``default_x0_box`` (initial states) and
     ``default_input_box`` (inputs), each a ``(low, high)`` pair of arrays ``(n,)`` / ``(m,)``
     (`with_domain` returns a copy with other boxes).
+
+    ``batching`` says how ``f`` is evaluated on a batch: "vectorised" (as it is: every built-in), or for
+    an imported function (`load_function_system`) "vectorised, its result transposed", "by
+    coordinates" (one call with the coordinates as rows) or "looped" (one call per row: correct, tens
+    of times slower).
     """
 
+    batching: str = "vectorised"
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
     name: str | None = None
@@ -123,13 +129,7 @@ class FunctionSystem(ControlSystem):
     name : str, optional
         ``package.module:function`` when ``f`` was imported by name (`load_function_system`), so a
         data file can record where its system came from.
-
-    ``batching`` says how an imported function is evaluated on a batch (`load_function_system`):
-    "vectorised" (as it is), "vectorised, its result transposed", "by coordinates" (one call with the
-    coordinates as rows) or "looped" (one call per row: correct, tens of times slower).
     """
-
-    batching = "vectorised"
 
     def __init__(self, f: Callable, state_names, input_names, params: Mapping[str, Any] | None = None,
                  x0_box=None, input_box=None, name: str | None = None):

@@ -90,11 +90,7 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
         raise DimensionError(f"--system {spec!r} returned shape {out.shape} for x of shape ({n},) (n from "
                              f"--x0-box) and u of shape ({m},) (m from --input-box); it must return ({n},): "
                              "give one l:h per state in --x0-box and per input in --input-box")
-    forms = (("vectorised", f), ("vectorised, its result transposed", _transposed(f)),
-             ("by coordinates", _by_coordinates(f)))
-    # the first form that maps a batch as the function maps each of its rows
-    batching, g = next(((name, g) for name, g in forms
-                        if _vectorised(g, x0_box, input_box, params, rows_of=f)), ("looped", _looped(f)))
+    batching, g = _batch_form(f, x0_box, input_box, params)
     system = FunctionSystem(g, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
                             [f"u{j + 1}" for j in range(m)] if input_names is None else input_names,
                             params, x0_box=x0_box, input_box=input_box, name=str(spec))
@@ -125,22 +121,29 @@ def _call(spec, f, x, u, params) -> np.ndarray:
     return out
 
 
-def _vectorised(f, x0_box, input_box, params, rows_of=None) -> bool:
-    """Whether ``f`` maps a batch ``(B, n)`` row by row, as ``rows_of`` (default ``f``) maps each row
-    (checked on B = n + 2 points of the domain)."""
+def _batch_form(f, x0_box, input_box, params):
+    """``(batching, g)``: the first of ``f`` as it is, `_transposed` and `_by_coordinates` that maps a
+    batch ``(B, n)`` as ``f`` maps each of its rows (checked on B = n + 2 points of the domain), else
+    `_looped`."""
     n = x0_box[0].size
-    rows_of = f if rows_of is None else rows_of
     frac = np.linspace(0.1, 0.9, n + 2)[:, None]
     x = x0_box[0] + frac * (x0_box[1] - x0_box[0])
     u = input_box[0] + frac[::-1] * (input_box[1] - input_box[0])
-    try:
-        with np.errstate(all="ignore"):
-            batch = np.asarray(f(0.0, x, u, params), dtype=float)
-            rows = np.array([np.asarray(rows_of(0.0, xi, ui, params), dtype=float)
+    with np.errstate(all="ignore"):
+        try:
+            rows = np.array([np.asarray(f(0.0, xi, ui, params), dtype=float)
                              for xi, ui in zip(x, u, strict=True)])
-    except Exception:  # not vectorised (or not even row-wise): the loop is the safe choice
-        return False
-    return batch.shape == (x.shape[0], n) and np.allclose(batch, rows, rtol=1e-12, atol=1e-12)
+        except Exception:  # not even row-wise on the domain: the loop is the safe choice
+            return "looped", _looped(f)
+        for batching, g in (("vectorised", f), ("vectorised, its result transposed", _transposed(f)),
+                            ("by coordinates", _by_coordinates(f))):
+            try:
+                batch = np.asarray(g(0.0, x, u, params), dtype=float)
+            except Exception:  # this form does not take a batch
+                continue
+            if batch.shape == (x.shape[0], n) and np.allclose(batch, rows, rtol=1e-12, atol=1e-12):
+                return batching, g
+    return "looped", _looped(f)
 
 
 def _transposed(f):
