@@ -39,6 +39,16 @@ def rows_out(t, x, u, params):
     """vectorised, but its coordinates as rows: (3, B) for x (B, 3)"""
     return np.array([x[..., 1], -x[..., 0] + u[..., 0], -x[..., 2]])
 
+def batch_only(t, x, u, params):
+    """for batches only: x (B, 3), u (B, 1) (x[:, 0] fails on a single state)"""
+    a = params.get("a", 1.0)
+    x1, x2, x3 = x[:, 0], x[:, 1], x[:, 2]
+    return np.stack([x2, -a * x1 - x1 ** 3 - 0.5 * x2 + u[:, 0], -x3 + x1 * x2], axis=1)
+
+def batch_only_rows(t, x, u, params):
+    """for batches only, its coordinates as rows: (3, B)"""
+    return np.array([x[:, 1], -x[:, 0] + u[:, 0], -x[:, 2]])
+
 def three_args(t, x, u):
     return x
 
@@ -65,7 +75,7 @@ def user_module(tmp_path, monkeypatch):
 
 def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path):
     outs = []
-    for fn in ("duffing", "duffing_loop", "duffing_floats"):
+    for fn in ("duffing", "duffing_loop", "duffing_floats", "batch_only"):
         out = tmp_path / f"{fn}.npz"
         rc, stdout, err = run("simulate", "--system", f"{user_module}:{fn}", *BOXES, "--param", "a=2",
                               "--trajectories", 20, "--steps", 30, "--seed", 5, "--out", out)
@@ -88,7 +98,11 @@ def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path
 @pytest.mark.parametrize(("fn", "batching"), [("duffing", "vectorised"), ("duffing_loop", "by coordinates"),
                                               ("constant_entry", "by coordinates"),
                                               ("rows_out", "vectorised, its result transposed"),
-                                              ("duffing_floats", "looped")])
+                                              ("duffing_floats", "looped"),
+                                              ("batch_only", "vectorised (batches only: one state as a "
+                                                             "batch of one)"),
+                                              ("batch_only_rows", "vectorised (batches only: one state as "
+                                                                  "a batch of one), its result transposed")])
 def test_a_function_of_one_state_is_called_on_the_batch_at_once_where_it_can(user_module, fn, batching):
     import importlib
 
@@ -101,8 +115,13 @@ def test_a_function_of_one_state_is_called_on_the_batch_at_once_where_it_can(use
     rng = np.random.default_rng(3)
     for B in (1, 3, 50):  # B = n too: the coordinates' form must not mistake the batch for the state
         x, u = rng.uniform(-1, 1, (B, 3)), rng.uniform(-1, 1, (B, 1))
-        rows = np.array([np.asarray(f(0.0, xi, ui, {}), dtype=float) for xi, ui in zip(x, u, strict=True)])
+        one = ((lambda xi, ui: f(0.0, xi[None], ui[None], {})) if fn.startswith("batch_only")
+               else (lambda xi, ui: f(0.0, xi, ui, {})))
+        rows = np.array([np.asarray(one(xi, ui), dtype=float).reshape(-1)
+                         for xi, ui in zip(x, u, strict=True)])
         np.testing.assert_allclose(system.f(0.0, x, u), rows, rtol=1e-13, atol=1e-15)
+        # and a single state (the closed loop steps one): the same row
+        np.testing.assert_allclose(system.f(0.0, x[0], u[0]), rows[0], rtol=1e-13, atol=1e-15)
 
 
 def test_boxes_override_a_builtin_and_square_waves_use_the_input_box(tmp_path):

@@ -1,7 +1,8 @@
 """A user's own system ``f(t, x, u, params)`` named as ``package.module:function``.
 
 `load_function_system` imports the function, checks it on one sample point of the domain and on a
-small batch, and returns a `FunctionSystem`. The state and input dimensions come from the boxes of the
+small batch, and returns a `FunctionSystem`. A function written for batches only (``x[:, 0]``) is
+called on a single state as a batch of one. The state and input dimensions come from the boxes of the
 domain. A function written for one state at a time (``x[0]``, ``np.sin(x[1])``, a list of entries: the
 style of ``scipy.integrate.solve_ivp``) is called on a whole batch at once with the coordinates as its
 rows (``x.T``, ``u.T``), where that gives the rows of one-by-one calls (a batch-aware one that returns
@@ -85,12 +86,23 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
         pass  # no signature to inspect (some builtins): the sample call below decides
     x_c = 0.5 * (x0_box[0] + x0_box[1])
     u_c = 0.5 * (input_box[0] + input_box[1])
-    out = _call(spec, f, x_c, u_c, params)
+    try:
+        out = _call(spec, f, x_c, u_c, params)
+    except ConfigError as single:  # perhaps written for batches only (``x[:, 0]``)
+        try:
+            out = _call(spec, _one_as_batch(f), x_c, u_c, params)
+        except ConfigError:
+            raise single from None
+        f, batches_only = _one_as_batch(f), True
+    else:
+        batches_only = False
     if out.shape != (n,):
         raise DimensionError(f"--system {spec!r} returned shape {out.shape} for x of shape ({n},) (n from "
                              f"--x0-box) and u of shape ({m},) (m from --input-box); it must return ({n},): "
                              "give one l:h per state in --x0-box and per input in --input-box")
     batching, g = _batch_form(f, x0_box, input_box, params)
+    if batches_only and batching != "looped":
+        batching = batching.replace("vectorised", "vectorised (batches only: one state as a batch of one)", 1)
     system = FunctionSystem(g, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
                             [f"u{j + 1}" for j in range(m)] if input_names is None else input_names,
                             params, x0_box=x0_box, input_box=input_box, name=str(spec))
@@ -169,6 +181,18 @@ def _by_coordinates(f):
         return np.stack([np.broadcast_to(np.asarray(e, dtype=float), (B,)) for e in out], axis=1)
 
     return _named_after(f_batch, f)
+
+
+def _one_as_batch(f):
+    """``f`` that takes only batches ``x (B, n)`` (written with ``x[:, 0]``), called on a single state
+    ``(n,)`` as a batch of one (its ``(1, n)`` rows or ``(n, 1)`` coordinates as rows flattened)."""
+    def f_one(t, x, u, params):
+        if np.ndim(x) != 1:
+            return f(t, x, u, params)
+        out = f(t, np.asarray(x)[None], np.asarray(u)[None], params)
+        return np.asarray(out, dtype=float).reshape(-1)
+
+    return _named_after(f_one, f)
 
 
 def _looped(f):
