@@ -83,6 +83,8 @@ def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path
         assert "3 states, 1 inputs" in stdout
         # only a function that takes no batch in any form is looped, and the user is told
         assert ("called once per state" in err) == (fn == "duffing_floats"), err
+        if fn == "duffing_floats":  # with why (the error of the coordinates' form, at its line) and the cost
+            assert "TypeError" in err and "at line " in err and " us a call" in err and " min at this" in err
         outs.append(TrajectorySet.load(out))
     for other in outs[1:]:
         np.testing.assert_allclose(outs[0].x, other.x, rtol=1e-12, atol=1e-14)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import click
 
 from koopman_uq.cli._common import parse_box, parse_levels, parse_params, parse_vector
@@ -79,6 +81,7 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
     n, m = sys_.n_states, sys_.n_inputs
     if signal is None:
         signal = "square" if x0_text is not None else "random"
+    start = time.perf_counter()
     if x0_text is None:
         trajectories = 1000 if trajectories is None else trajectories
         data = signal_dataset(sys_, signal, seed, trajectories, steps, dt, process_noise=process_noise)
@@ -96,6 +99,7 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
         rng_w = None if process_noise is None else noise_rng(seed, "process")
         data = simulate(sys_, x0, u, dt, process_noise=process_noise, rng=rng_w)
         data = data._replace(system=system_record(sys_, dt, signal=signal, seed=seed, x0=x0[0].tolist()))
+    per_call = (time.perf_counter() - start) / (4 * data.n_trajectories * data.n_steps)  # RK4: 4 a step
     if noise_std is not None or noise_bound is not None:
         data = add_measurement_noise(data, noise_rng(seed, "measurement"), noise_std, noise_bound)
     data.save(out_path)
@@ -103,7 +107,9 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
     noise = "".join(f", {k} {np.array2string(v, precision=3, separator=',')}" for k, v in data.noise.items())
     click.echo(f"wrote {out_path}: {data.n_trajectories} {noun} x {data.n_steps} steps of "
                f"{data.dt:g} s ({system}, {n} states, {m} inputs, input {signal}, seed {seed}{noise})")
-    if sys_.batching == "looped":  # certify steps it millions of times
-        click.echo(f"koopman-uq: note: {system} takes no batch of states, so it is called once per state "
-                   "(tens of times slower; certify may take minutes more): write it with numpy functions of "
-                   "x[..., i] or x[i] (np.sin, not math.sin; np.where, not if)", err=True)
+    if sys_.batching == "looped":  # certify evaluates it on ~1e8 states (4 states, 2 inputs; measured)
+        click.echo(f"koopman-uq: note: {system} takes no batch of states ({sys_.unbatched_because}), so it "
+                   f"is called once per state, {per_call * 1e6:.0f} us a call (batched: well under 1 us); "
+                   f"certify evaluates a 4-state system some 1e8 times, {per_call * 1e8 / 60:.0f} min at "
+                   "this speed: write it with numpy functions of x[..., i] or x[i] (np.sin, not math.sin; "
+                   "np.where, not if; a matrix solve in closed form)", err=True)

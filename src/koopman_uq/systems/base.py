@@ -34,10 +34,11 @@ class ControlSystem(abc.ABC):
     ``batching`` says how ``f`` is evaluated on a batch: "vectorised" (as it is: every built-in), or for
     an imported function (`load_function_system`) "vectorised, its result transposed", "by
     coordinates" (one call with the coordinates as rows) or "looped" (one call per row: correct, tens
-    of times slower).
+    of times slower), and ``unbatched_because`` why it is looped (the error of the coordinates' form).
     """
 
     batching: str = "vectorised"
+    unbatched_because: str = ""
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
     name: str | None = None

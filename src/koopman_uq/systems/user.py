@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import traceback
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -100,13 +101,13 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
         raise DimensionError(f"--system {spec!r} returned shape {out.shape} for x of shape ({n},) (n from "
                              f"--x0-box) and u of shape ({m},) (m from --input-box); it must return ({n},): "
                              "give one l:h per state in --x0-box and per input in --input-box")
-    batching, g = _batch_form(f, x0_box, input_box, params)
+    batching, g, why = _batch_form(f, x0_box, input_box, params)
     if batches_only and batching != "looped":
         batching = batching.replace("vectorised", "vectorised (batches only: one state as a batch of one)", 1)
     system = FunctionSystem(g, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
                             [f"u{j + 1}" for j in range(m)] if input_names is None else input_names,
                             params, x0_box=x0_box, input_box=input_box, name=str(spec))
-    system.batching = batching
+    system.batching, system.unbatched_because = batching, why
     return system
 
 
@@ -134,9 +135,9 @@ def _call(spec, f, x, u, params) -> np.ndarray:
 
 
 def _batch_form(f, x0_box, input_box, params):
-    """``(batching, g)``: the first of ``f`` as it is, `_transposed` and `_by_coordinates` that maps a
-    batch ``(B, n)`` as ``f`` maps each of its rows (checked on B = n + 2 points of the domain), else
-    `_looped`."""
+    """``(batching, g, why)``: the first of ``f`` as it is, `_transposed` and `_by_coordinates` that
+    maps a batch ``(B, n)`` as ``f`` maps each of its rows (checked on B = n + 2 points of the domain),
+    else `_looped`, with ``why`` the coordinates' form failed ("" where one was taken)."""
     n = x0_box[0].size
     frac = np.linspace(0.1, 0.9, n + 2)[:, None]
     x = x0_box[0] + frac * (x0_box[1] - x0_box[0])
@@ -145,17 +146,32 @@ def _batch_form(f, x0_box, input_box, params):
         try:
             rows = np.array([np.asarray(f(0.0, xi, ui, params), dtype=float)
                              for xi, ui in zip(x, u, strict=True)])
-        except Exception:  # not even row-wise on the domain: the loop is the safe choice
-            return "looped", _looped(f)
+        except Exception as exc:  # not even row-wise on the domain: the loop is the safe choice
+            return "looped", _looped(f), f"one state at a time it raised {_where(exc, f)}"
+        why = ""
         for batching, g in (("vectorised", f), ("vectorised, its result transposed", _transposed(f)),
                             ("by coordinates", _by_coordinates(f))):
             try:
                 batch = np.asarray(g(0.0, x, u, params), dtype=float)
-            except Exception:  # this form does not take a batch
+            except Exception as exc:  # this form does not take a batch
+                why = f"with the coordinates as rows (x[i] a batch) it raised {_where(exc, f)}"
                 continue
             if batch.shape == (x.shape[0], n) and np.allclose(batch, rows, rtol=1e-12, atol=1e-12):
-                return batching, g
-    return "looped", _looped(f)
+                return batching, g, ""
+            why = "with the coordinates as rows (x[i] a batch) it gave other values than one state at a time"
+    return "looped", _looped(f), why
+
+
+def _where(exc: Exception, f) -> str:
+    """``exc`` in one line, at the deepest line of ``f``'s source file in its traceback."""
+    try:
+        source = inspect.getsourcefile(f)
+    except TypeError:
+        source = None
+    lines = [fr for fr in traceback.extract_tb(exc.__traceback__) if source and fr.filename == source]
+    at = f" at line {lines[-1].lineno} of {lines[-1].filename}" if lines else ""
+    message = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}({message}){at}"
 
 
 def _transposed(f):
