@@ -621,6 +621,53 @@ def platoon(t, x, u, params):
     g, v1, v2, F = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     return np.array([v1 - v2, u[..., 0] - 0.05 * v1**2 - 0.1, F - 0.05 * v2**2 - 0.1, (u[..., 1] - F) / 0.3])
 
+
+# Batch 6 (session 26), in more users' styles: for batches only (x[:, i]), np.clip / np.tanh
+# non-smoothness, Hill functions, exp(-M) drug effects.
+def battery(t, x, u, params):
+    """A lithium cell (scaled): state of charge s, polarisation voltage v over an RC pair whose
+    resistance falls with temperature, temperature T above ambient; the current I (discharge > 0)."""
+    s, v, T = x[0], x[1], x[2]
+    current = u[0]
+    r1 = 0.5 * np.exp(-T)
+    return np.array([-0.2 * current, (current - v / r1) / 2.0, 0.3 * current**2 * (0.2 + np.exp(-T)) - 0.2 * T])
+
+
+def servo(t, x, u, params):
+    """A DC servo (scaled): angle, speed, armature current; a saturating amplifier (gain 2, limits
+    +-1.2), Coulomb friction smoothed by tanh, an unbalanced load; the voltage command."""
+    th, w, i = x[..., 0], x[..., 1], x[..., 2]
+    volts = np.clip(2.0 * u[..., 0], -1.2, 1.2)
+    return np.stack([w, 2.0 * i - 0.2 * w - 0.3 * np.tanh(20.0 * w) - 0.5 * np.sin(th),
+                     (volts - i - 0.5 * w) / 0.2], axis=-1)
+
+
+def repressilator(t, x, u, params):
+    """Three genes repressing each other in a ring (proteins p1-p3, Hill coefficient 2); an inducer
+    adds to the first gene's expression."""
+    p1, p2, p3 = x
+    return [2.0 / (1 + p3**2) - p1 + 0.5 * u[0], 2.0 / (1 + p1**2) - p2, 2.0 / (1 + p2**2) - p3]
+
+
+def tumor(t, x, u, params):
+    """Tumour-immune-normal cells under chemotherapy (de Pillis-style, scaled, rates x 3): tumour T,
+    immune I, normal N, drug M; the dose rate; the kill fraction 1 - exp(-M)."""
+    T, I, N, M = np.moveaxis(x, -1, 0)
+    kill = 1 - np.exp(-M)
+    return np.stack([1.5 * T * (1 - T) - 3.0 * I * T - 0.9 * kill * T,
+                     1.0 + 0.03 * I * T / (0.3 + T) - 0.6 * I - 3.0 * I * T - 0.6 * kill * I,
+                     3.0 * N * (1 - N) - 3.0 * T * N - 0.3 * kill * N,
+                     u[..., 0] - 3.0 * M], axis=-1)
+
+
+def vessel(t, x, u, params):
+    """A surface vessel following a line (scaled), written for batches only: surge speed U, yaw rate r,
+    heading psi, cross-track offset y; thrust and rudder; quadratic drag."""
+    U, r, psi, y = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
+    thrust, rudder = u[:, 0], u[:, 1]
+    return np.stack([thrust - 0.4 * U * np.abs(U), 0.8 * U * rudder - 1.2 * r - 0.3 * r * np.abs(r), r,
+                     U * np.sin(psi)], axis=1)
+
 '''
 BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-1:1"),
        "rossler": ("-1:1,-1:1,-1:1", "-1:1"), "drone": ("-1:1,-1:1,-1:1", "-1:1,-1:1"),
@@ -670,7 +717,12 @@ BOX = {"unicycle": ("-1:1,-1:1,-1:1", "-1:1,-1:1"), "cstr": ("0:1,-1:1,-1:1", "-
        "reactionwheel": ("-1:1,-1:1,-2:2", "-1:1"), "windturbine": ("0.5:1.5,0.5:1.5,-0.2:0.2", "0:1"),
        "cstr_level": ("0.5:1.5,0:1,0:1", "0.2:0.8,0:1"),
        "smib_avr": ("0.3:0.9,-1:1,0.8:1.2,0.8:1.2", "0.8:1.3"),
-       "platoon": ("0.5:1.5,0.5:1.5,0.5:1.5,0:0.5", "-0.5:0.5,-0.5:0.5")}
+       "platoon": ("0.5:1.5,0.5:1.5,0.5:1.5,0:0.5", "-0.5:0.5,-0.5:0.5"),
+       # added on 2026-12-25 (session 26), written before any run in more users' styles, and run once
+       "battery": ("0.2:0.9,-0.2:0.2,0:0.5", "-1:1"), "servo": ("-1:1,-1:1,-1:1", "-1:1"),
+       "repressilator": ("0.2:1.5,0.2:1.5,0.2:1.5", "0:1"),
+       "tumor": ("0.1:0.6,0.1:1,0.5:1,0:1", "0:2"),
+       "vessel": ("0.2:1.2,-0.5:0.5,-0.8:0.8,-1:1", "0:1,-1:1")}
 MODULE = "kuq_unseen_systems"
 
 

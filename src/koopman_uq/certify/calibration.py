@@ -331,6 +331,12 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
                 raise
             why_not = str(exc)
         else:
+            if system.batching == "looped":  # `koopman_uq.systems.user`: tens of times slower
+                logger.warning("%s takes no batch of states (%s), so it is called once per state: the "
+                               "simulated calibration and reach-kd's samples (some 1e8 states for 4 states) "
+                               "can take an hour; write it batched (see `simulate`'s note), or certify on "
+                               "held-out trajectories of the data (--calibration-source heldout)",
+                               system.name, system.unbatched_because)
             if (system.n_states, system.n_inputs) != (data.n_states, data.n_inputs):
                 raise ConfigError(f"the recorded system has n={system.n_states}, m={system.n_inputs} but "
                                   f"the data n={data.n_states}, m={data.n_inputs}; pass --calibration FILE")
