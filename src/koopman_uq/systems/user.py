@@ -101,7 +101,7 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
         raise DimensionError(f"--system {spec!r} returned shape {out.shape} for x of shape ({n},) (n from "
                              f"--x0-box) and u of shape ({m},) (m from --input-box); it must return ({n},): "
                              "give one l:h per state in --x0-box and per input in --input-box")
-    batching, g, why = _batch_form(f, x0_box, input_box, params)
+    batching, g, why = _batch_form(f, x0_box, input_box, params, batches_only)
     if batches_only and batching != "looped":
         batching = batching.replace("vectorised", "vectorised (batches only: one state as a batch of one)", 1)
     system = FunctionSystem(g, [f"x{i + 1}" for i in range(n)] if state_names is None else state_names,
@@ -134,10 +134,11 @@ def _call(spec, f, x, u, params) -> np.ndarray:
     return out
 
 
-def _batch_form(f, x0_box, input_box, params):
-    """``(batching, g, why)``: the first of ``f`` as it is, `_transposed` and `_by_coordinates` that
-    maps a batch ``(B, n)`` as ``f`` maps each of its rows (checked on B = n + 2 points of the domain),
-    else `_looped`, with ``why`` the coordinates' form failed ("" where one was taken)."""
+def _batch_form(f, x0_box, input_box, params, batches_only: bool = False):
+    """``(batching, g, why)``: the first of ``f`` as it is, `_transposed` and `_by_coordinates` (not for
+    a function of batches only) that maps a batch ``(B, n)`` as ``f`` maps each of its rows (checked on
+    B = n + 2 points of the domain), else `_looped`, with ``why`` the last form failed ("" where one
+    was taken)."""
     n = x0_box[0].size
     frac = np.linspace(0.1, 0.9, n + 2)[:, None]
     x = x0_box[0] + frac * (x0_box[1] - x0_box[0])
@@ -148,24 +149,27 @@ def _batch_form(f, x0_box, input_box, params):
                              for xi, ui in zip(x, u, strict=True)])
         except Exception as exc:  # not even row-wise on the domain: the loop is the safe choice
             return "looped", _looped(f), f"one state at a time it raised {_where(exc, f)}"
-        why = ""
-        for batching, g in (("vectorised", f), ("vectorised, its result transposed", _transposed(f)),
-                            ("by coordinates", _by_coordinates(f))):
+        forms = [("vectorised", f, "on a batch (B, n)"),
+                 ("vectorised, its result transposed", _transposed(f), "on a batch (B, n)")]
+        if not batches_only:
+            forms.append(("by coordinates", _by_coordinates(f),
+                          "with the coordinates as rows (x[i] a batch)"))
+        for batching, g, called in forms:
             try:
                 batch = np.asarray(g(0.0, x, u, params), dtype=float)
             except Exception as exc:  # this form does not take a batch
-                why = f"with the coordinates as rows (x[i] a batch) it raised {_where(exc, f)}"
+                why = f"{called} it raised {_where(exc, f)}"
                 continue
             if batch.shape == (x.shape[0], n) and np.allclose(batch, rows, rtol=1e-12, atol=1e-12):
                 return batching, g, ""
-            why = "with the coordinates as rows (x[i] a batch) it gave other values than one state at a time"
+            why = f"{called} it gave other values than one state at a time"
     return "looped", _looped(f), why
 
 
 def _where(exc: Exception, f) -> str:
     """``exc`` in one line, at the deepest line of ``f``'s source file in its traceback."""
     try:
-        source = inspect.getsourcefile(f)
+        source = inspect.getsourcefile(inspect.unwrap(f))
     except TypeError:
         source = None
     lines = [fr for fr in traceback.extract_tb(exc.__traceback__) if source and fr.filename == source]
@@ -222,7 +226,8 @@ def _looped(f):
 
 
 def _named_after(wrapper, f):
-    """``wrapper`` with ``f``'s name (only: ``functools.wraps`` would give it ``f``'s module and qualified
-    name too, and pickling by reference would then find ``f`` itself)."""
+    """``wrapper`` with ``f``'s name and ``__wrapped__`` (only: ``functools.wraps`` would give it ``f``'s
+    module and qualified name too, and pickling by reference would then find ``f`` itself)."""
     wrapper.__name__ = getattr(f, "__name__", "f")
+    wrapper.__wrapped__ = f
     return wrapper
