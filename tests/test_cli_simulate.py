@@ -49,6 +49,12 @@ def batch_only_rows(t, x, u, params):
     """for batches only, its coordinates as rows: (3, B)"""
     return np.array([x[:, 1], -x[:, 0] + u[:, 0], -x[:, 2]])
 
+def batch_only_of_one(t, x, u, params):
+    """for batches of one state only (x.item-style code): looped, each state as a batch of one"""
+    if x.shape[0] != 1:
+        raise ValueError("one state at a time")
+    return np.stack([x[:, 1], -np.sin(x[:, 0]) + u[:, 0], -x[:, 2]], axis=1)
+
 def three_args(t, x, u):
     return x
 
@@ -104,7 +110,8 @@ def test_user_system_vectorised_or_not_gives_the_same_data(user_module, tmp_path
                                               ("batch_only", "vectorised (batches only: one state as a "
                                                              "batch of one)"),
                                               ("batch_only_rows", "vectorised (batches only: one state as "
-                                                                  "a batch of one), its result transposed")])
+                                                                  "a batch of one), its result transposed"),
+                                              ("batch_only_of_one", "looped")])
 def test_a_function_of_one_state_is_called_on_the_batch_at_once_where_it_can(user_module, fn, batching):
     import importlib
 
@@ -114,6 +121,9 @@ def test_a_function_of_one_state_is_called_on_the_batch_at_once_where_it_can(use
     box = (np.array([-1.0, -1.0, -0.5]), np.array([1.0, 1.0, 0.5]))
     system = load_function_system(f"{user_module}:{fn}", box, (np.array([-1.0]), np.array([1.0])))
     assert system.batching == batching
+    # why a looped one is looped: its own batch call's error, at its line
+    why = "on a batch (B, n) it raised ValueError(one state at a time) at line"
+    assert (why in system.unbatched_because) == (fn == "batch_only_of_one")
     rng = np.random.default_rng(3)
     for B in (1, 3, 50):  # B = n too: the coordinates' form must not mistake the batch for the state
         x, u = rng.uniform(-1, 1, (B, 3)), rng.uniform(-1, 1, (B, 1))
