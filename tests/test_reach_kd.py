@@ -1013,3 +1013,62 @@ def test_corner_pairs_are_the_corners_of_the_leaf_and_input_boxes(monkeypatch):
     x, u = reach_kd._corner_pairs(lo70, hi70, np.zeros(1), np.ones(1),
                                   reach_kd._corner_bits(71, np.random.default_rng(0)))
     assert x.shape == (1, 10, 70) and np.all((x == 0) | (x == 1)) and np.all((u == 0) | (u == 1))
+
+
+def _f_saturated(t, x, u, params):
+    """SYSTEM driven through a saturating amplifier (gain 2, limits +-1.2): a kink in u."""
+    a, b, c = x[..., 0], x[..., 1], x[..., 2]
+    return np.stack([b, -np.sin(a) - 0.3 * b + np.clip(2 * u[..., 0], -1.2, 1.2), -c + a * b], axis=-1)
+
+
+SATURATED = FunctionSystem(_f_saturated, ("a", "b", "c"), ("u",), x0_box=(np.full(3, -1.0), np.full(3, 1.0)),
+                           input_box=(np.array([-1.0]), np.array([1.0])))
+
+
+def test_corner_inputs_give_every_leaf_a_validated_box_at_each_corner_of_the_input_box():
+    """corner_inputs: at a corner of the input box (a square wave's input) every leaf uses a residual
+    box of its own there where that is smaller once widened (never a larger one); every held-out pair
+    at that corner lies inside it; the reach sets under a square wave are tighter, with the truth's
+    check passed the same way as `check_assumption` computes it; the tables survive the round trip,
+    and a tube saved before them has none."""
+    train = random_dataset(SATURATED, seed=0, n_trajectories=200, n_steps=60, dt=0.02)
+    cal = heldout_trajectories(150, 60, 1, SATURATED, 0.02)  # half under square waves: at the corners
+    opts = dict(min_train=40, min_held=15, pool=0.0, ridge=0.0, true_step=OneStep(SATURATED, 0.02))
+    on = KDReachTube(**opts).fit(None, train, cal)
+    off = KDReachTube(corner_inputs=False, **opts).fit(None, train, cal)
+    assert on.corner_u_.tolist() == [[-1.0], [1.0]] and not off.corner_u_.size
+    np.testing.assert_array_equal(on.widened_, off.widened_)  # the leaves' own boxes are the same
+    held = cal.pairs()
+    for j, cu in enumerate(on.corner_u_):
+        w = on.corner_widened_[j]
+        assert np.all(np.linalg.norm(w, axis=1) <= np.linalg.norm(on.widened_, axis=1))
+        inside = ~on.partition_.beyond_of
+        assert np.mean(np.any(w != on.widened_, axis=1)[inside]) > 0.5  # most leaves inside have one
+        at = np.flatnonzero(held.u[:, 0] == cu[0])
+        offset, frame, widened = on._table(j)
+        leaf, y = on._scaled_residuals(held.x[at], held.u[at], held.x_next[at], widened, offset=offset,
+                                       frame=frame)
+        assert at.size > 1000 and np.all(np.abs(y[leaf >= 0]) <= 1 + 1e-9)
+    # a square wave from the middle of the box: smaller reach sets, the same check as by hand
+    u = square_wave(50, 0.02, period=0.3)
+    truth = simulate(SATURATED, np.zeros((1, 3)), u[None], 0.02)
+    x = truth.x[0]
+    roll = _roll(x)
+    r_on = np.array(on.radius(None, x[0], u, roll).radius)
+    r_off = np.array(off.radius(None, x[0], u, roll).radius)
+    assert np.isfinite(r_on[25]) and r_on[25] < 0.75 * r_off[25]  # measured: 0.33 vs 0.64
+    check = on.check_assumption(None, x, u)
+    by_hand = 0
+    for k in range(50):
+        offset, frame, widened = on._table(int(on._table_of(u[k:k + 1])[0]))
+        leaf, y = on._scaled_residuals(x[k:k + 1], u[k:k + 1], x[k + 1:k + 2], widened, offset=offset,
+                                       frame=frame)
+        by_hand += int(leaf[0] >= 0 and np.abs(y).max() > 1 + 1e-12)
+    assert check.n_violations == by_hand
+    again = KDReachTube.from_state(*on.state())
+    np.testing.assert_array_equal(np.array(again.radius(None, x[0], u, roll).radius), r_on)
+    meta, arrays = on.state()
+    meta = {k: v for k, v in meta.items() if k != "corner_inputs"}
+    old = KDReachTube.from_state(meta, {k: v for k, v in arrays.items() if not k.startswith("corner_")})
+    assert not old.corner_u_.size
+    np.testing.assert_array_equal(np.array(old.radius(None, x[0], u, roll).radius), r_off)

@@ -858,6 +858,10 @@ _SAMPLE_ROWS = 200_000  # the leaves beyond are sampled in blocks of at most thi
 # (their corners add at most _MAX_CORNERS a leaf: 64 to 658 for 4 states and 2 inputs)
 # the corners (with the input box's) a leaf beyond adds to its fit's pairs, drawn where there are more
 _MAX_CORNERS = 128
+# corner_inputs "auto": up to this many states and inputs (a table per input corner: 2^m of them, each
+# with the leaves' frames, (L, n, n)), and a table only where this many held-out pairs validate it
+_MAX_CORNER_STATES, _MAX_CORNER_INPUTS, _MIN_CORNER_HELD = 4, 3, 1000
+_CORNER_ATOL = 1e-9  # an input this close to a corner of the input box (relative to its width) is there
 # a leaf beyond whose own model's residual box is over this many times the median of theirs is cut in
 # two, at most this many rounds (`KDReachTube._beyond_fits`)
 _SPLIT_RATIO = 2.0
@@ -1049,6 +1053,15 @@ class KDReachTube(AbstractModelFreeTube):
         go; the margins are then validated on the held-out pairs as ever. Why: the leaves' pairs left
         boxes 2-4.6x too thin there, and the margins validated on held-out pairs made up for it only
         on average (measured: the module docstring's table). Tubes saved before it: False.
+    corner_inputs : bool or "auto"
+        With ``true_step``: for every corner of the input box (a square wave's or a saturated
+        controller's input, held), every model leaf also gets a residual box of its model's residuals
+        at that input alone (its pairs there and its corners with it; at least ``min_held`` pairs),
+        with margins validated on the held-out pairs at that input; a step whose input is that corner
+        uses them, where their widened box is smaller than the leaf's own (never larger). Why: a model
+        polynomial in u misses a non-smooth input map (an amplifier's saturation) by a bias that the
+        box over all inputs must hold both ways, while at one input it is one offset (measured: the
+        module docstring's table). "auto": on up to 4 states and 3 inputs. Tubes saved before it: off.
     """
 
     name = "reach-kd"
@@ -1066,7 +1079,7 @@ class KDReachTube(AbstractModelFreeTube):
                  axis_margins: bool | str = "auto", root_extension: float | str = "auto",
                  excursion_data=None, true_step=None, leaf_samples: float = 1.0,
                  beyond_models: bool | str = "auto", root_slack: float | str = "auto",
-                 leaf_corners: bool = True):
+                 leaf_corners: bool = True, corner_inputs: bool | str = "auto"):
         self.min_train = min_train
         self.min_held = min_held
         self.margin = margin
@@ -1096,6 +1109,7 @@ class KDReachTube(AbstractModelFreeTube):
         self.beyond_models = beyond_models
         self.root_slack = root_slack
         self.leaf_corners = leaf_corners
+        self.corner_inputs = corner_inputs
 
     # --- fitting -----------------------------------------------------------------------------------
 
@@ -1128,6 +1142,8 @@ class KDReachTube(AbstractModelFreeTube):
                 raise ConfigError(f"{option} must be true, false or 'auto', got {value!r}")
             if option == "beyond_models":
                 return n is not None and n <= _MAX_BEYOND_STATES
+            if option == "corner_inputs":
+                return n is not None and n <= _MAX_CORNER_STATES and m is not None and m <= _MAX_CORNER_INPUTS
             if option != "xu_quadratic" or n is None:
                 return self.tube_data is not None
             size = features(np.zeros((0, n)), np.zeros((0, m)), self.x_degree, self.u_degree,
@@ -1223,7 +1239,118 @@ class KDReachTube(AbstractModelFreeTube):
         if own.size:
             self.margin_source_ += (f"; {own.size} leaves beyond the training box with models of their "
                                     f"own ({self.n_beyond_samples_} pairs of the system's step)")
+        self.corner_u_, self.corner_tables_ = np.zeros((0, m)), ()
+        if self.true_step is not None and use_held and self._resolved("corner_inputs", n, m):
+            self._fit_corner_tables(p, F, held, excursions)
         self._prepare()
+
+    def _fit_corner_tables(self, p, F, held, excursions) -> None:
+        """Per corner of the input box with `_MIN_CORNER_HELD` held-out pairs there, a table of
+        residual boxes ``(offset (L, n), frame (L, n, n), half (L, n), margin (L,) or (L, n))``: a model
+        leaf with ``min_held`` fit pairs at that input gets the box of its model's residuals at them and
+        at its corners with that input, its margins validated on the held-out (and excursion) pairs
+        there; the other leaves, and any whose widened box would not be smaller, keep their own (see
+        ``corner_inputs``). Sets ``corner_u_ (C, m)`` and ``corner_tables_``."""
+        part = self.partition_
+        n = self.n_states_
+        u_lo, u_hi = (np.asarray(b, dtype=float) for b in self.true_step.input_box)
+        corners = np.where(_corner_bits(u_lo.size, None) > 0, u_hi, u_lo)
+        leaf = part.locate(p.x)
+        inside = leaf >= 0
+        shared = inside & ~self.own_model_[np.maximum(leaf, 0)]  # the leaves with their model leaf's model
+        group = np.where(shared, part.model_of[np.maximum(leaf, 0)], -1)
+        Lm = int(part.model_of.max()) + 1
+        # every model leaf's model is that of its leaves (one of them stands for it) and its box's corners
+        rep = np.full(Lm, -1)
+        mine = np.flatnonzero(~self.own_model_)
+        rep[part.model_of[mine]] = mine
+        m_lo, m_hi = self._model_leaf_boxes()
+        bits = _corner_bits(n, np.random.default_rng((_SAMPLE_SEED + 4,)))
+        xc = np.where(bits[None] > 0, m_hi[:, None], m_lo[:, None])  # (Lm, Cx, n)
+        general = (self.offset_, self.frame_, self.half_, self.leaf_margin_)
+        widened = np.linalg.norm(self._widened(), axis=1)
+        keep = (self.margin_, self.margin_source_, self.needed_margin_)
+        used, tables, notes = [], [], []
+        rng = np.random.default_rng((_SAMPLE_SEED + 5,))
+        for cu in corners:
+            at_held = _at_input(held.u, cu, u_lo, u_hi)
+            if at_held.sum() < _MIN_CORNER_HELD:
+                continue
+            rows = np.flatnonzero(_at_input(p.u, cu, u_lo, u_hi) & (group >= 0))
+            rows = rows[np.argsort(group[rows], kind="stable")]
+            cuts = np.searchsorted(group[rows], np.arange(Lm + 1))
+            good = np.flatnonzero(rep >= 0)
+            # every model leaf's own pairs at this input are few where the trajectories pass it only in a
+            # transient (a state that a switch of the input leaves): as many of the system's step from
+            # states uniform in it as `min_held` x 2, and its corners, all at this input
+            k = 2 * int(self.min_held)
+            uniform = rng.uniform(m_lo[good, None], m_hi[good, None], (good.size, k, n))
+            x_s = np.concatenate([uniform, xc[good]], axis=1)
+            flat = x_s.reshape(-1, n)
+            u_s = np.broadcast_to(cu, (flat.shape[0], cu.size))
+            xn_s = self.true_step(flat, u_s, rng).reshape(x_s.shape)
+            F_s = self._phi(flat, u_s).reshape(good.size, x_s.shape[1], F.shape[1])
+            offset, frame, half = (a.copy() for a in general[:3])
+            new_of = np.full(Lm, False)
+            boxes = {}
+            for i, g in enumerate(good):
+                sl = rows[cuts[g]:cuts[g + 1]]
+                theta = self.theta_[rep[g]]
+                ok = np.all(np.isfinite(xn_s[i]), axis=1)
+                Fi = np.concatenate([F[sl], F_s[i][:k][ok[:k]]])
+                x_next = np.concatenate([p.x_next[sl], xn_s[i][:k][ok[:k]]])
+                if x_next.shape[0] < int(self.min_held):  # the step diverges over most of the leaf
+                    continue
+                size = float(np.abs(x_next).max(initial=0.0)) + float(
+                    (np.abs(Fi).max(axis=0) @ np.abs(theta)).max(initial=0.0))
+                extra = xn_s[i][k:][ok[k:]] - F_s[i][k:][ok[k:]] @ theta
+                boxes[g] = _residual_box(x_next - Fi @ theta, size, extra)
+                new_of[g] = True
+            leaves = np.flatnonzero(~self.own_model_ & new_of[part.model_of])
+            for c in leaves:
+                offset[c], frame[c], half[c] = boxes[part.model_of[c]]
+            # margins on the held-out (and excursion) pairs at this input, as the leaves' own are
+            self.offset_, self.frame_, self.half_ = offset, frame, half
+            at = np.flatnonzero(at_held)
+            self._set_margins(_rows_of(held, at))
+            if excursions is not None:
+                at_exc = np.flatnonzero(_at_input(excursions.u, cu, u_lo, u_hi))
+                if at_exc.size:
+                    self._raise_to_excursions(_rows_of(excursions, at_exc), None)
+            margin = self.leaf_margin_.reshape(part.n_leaves, -1).copy()
+            own_margin = general[3].reshape(part.n_leaves, -1)
+            # a leaf keeps its own box where that is not larger (or it has no box at this input)
+            smaller = np.zeros(part.n_leaves, dtype=bool)
+            smaller[leaves] = np.linalg.norm(_widen(half[leaves], margin[leaves]), axis=1) < widened[leaves]
+            for a, b in ((offset, general[0]), (frame, general[1]), (half, general[2]),
+                         (margin, own_margin)):
+                a[~smaller] = b[~smaller]
+            used.append(cu)
+            tables.append((offset, frame, half, margin if self.axis_margins_ else margin[:, 0]))
+            notes.append(f"{int(smaller.sum())} at u = {np.array2string(cu, precision=3, separator=',')}")
+        self.offset_, self.frame_, self.half_, self.leaf_margin_ = general
+        self.margin_, self.margin_source_, self.needed_margin_ = keep
+        self.corner_u_ = np.array(used).reshape(-1, u_lo.size)
+        self.corner_input_box_ = (u_lo, u_hi)
+        self.corner_tables_ = tuple(tables)
+        if tables:
+            self.margin_source_ += ("; leaves with boxes of their own at the input box's corners "
+                                    f"(validated there): {', '.join(notes)}")
+
+    def _table_of(self, u: np.ndarray) -> np.ndarray:
+        """Per input ``u (T, m)``: the index of the corner table it uses (`corner_inputs`), -1 for none."""
+        idx = np.full(u.shape[0], -1)
+        if len(self.corner_tables_):
+            u_lo, u_hi = self.corner_input_box_
+            for j, cu in enumerate(self.corner_u_):
+                idx[(idx < 0) & _at_input(u, cu, u_lo, u_hi)] = j
+        return idx
+
+    def _table(self, j: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(offset, frame, widened)`` of the leaves' boxes: their own (j = -1) or corner table j's."""
+        if j < 0:
+            return self.offset_, self.frame_, self.widened_
+        return self.corner_tables_[j][0], self.corner_tables_[j][1], self.corner_widened_[j]
 
     def _raise_own(self, own: np.ndarray, need: np.ndarray) -> None:
         """The margins of the leaves ``own`` (with models of their own) at least ``safety`` x ``need``
@@ -1777,23 +1904,27 @@ class KDReachTube(AbstractModelFreeTube):
         cuts = np.searchsorted(leaf[rows], np.arange(self.partition_.n_leaves + 1))
         return leaf, rows, self._phi(x[rows], u[rows]), cuts
 
-    def _scaled_residuals(self, x, u, x_next, half, by_leaf=None):
+    def _scaled_residuals(self, x, u, x_next, half, by_leaf=None, offset=None, frame=None):
         """Leaf of every pair and its residual in the leaf's frame, relative to the centre and divided
         by ``half (L, n)``: ``(P,)``, ``(P, n)`` (rows of pairs outside the root are NaN). ``by_leaf``:
-        `_by_leaf` of ``x, u``, where it is at hand."""
+        `_by_leaf` of ``x, u``, where it is at hand; ``offset``, ``frame``: the boxes' (the leaves' own
+        where None)."""
         leaf, rows, F, cuts = self._by_leaf(x, u) if by_leaf is None else by_leaf
+        offset = self.offset_ if offset is None else offset
+        frame = self.frame_ if frame is None else frame
         y = np.full(x.shape, np.nan)
         # per leaf, not by gathering theta_ per pair: (pairs, features, n) would not fit in memory
         for c in np.flatnonzero(np.diff(cuts)):
             a, b = cuts[c], cuts[c + 1]
-            r = x_next[rows[a:b]] - F[a:b] @ self.theta_[c] - self.offset_[c]
-            y[rows[a:b]] = (r @ self.frame_[c]) / half[c]
+            r = x_next[rows[a:b]] - F[a:b] @ self.theta_[c] - offset[c]
+            y[rows[a:b]] = (r @ frame[c]) / half[c]
         return leaf, y
 
     def _prepare(self) -> None:
         """Per-leaf maps are built per input at propagation; here the widened half-widths and the
         quadratic forms."""
         self.widened_ = self._widened()
+        self.corner_widened_ = tuple(_widen(t[2], t[3]) for t in self.corner_tables_)
         n, m = self.n_states_, self.n_inputs_
         self._n_linear = n * (1 + m * int(self.x_degree)) + m * int(self.u_degree) + 1
         n_pairs = n * (n + 1) // 2
@@ -1836,6 +1967,7 @@ class KDReachTube(AbstractModelFreeTube):
         boxes = self._distribute(lo[None], hi[None])
         every = max(1, int(self.rebox_every))
         T = u.shape[0]
+        tables = self._table_of(u)
         k = 0
         while boxes is not None:
             # a period: the boxes become zonotopes and are mapped, each with the model of the leaf of
@@ -1857,7 +1989,7 @@ class KDReachTube(AbstractModelFreeTube):
                 if j and pairs[0].size > int(self.max_pairs):
                     break
                 out.append((c - r, c + r))
-                c, G = self._step(c, G, c - r, c + r, u[k], pairs)
+                c, G = self._step(c, G, c - r, c + r, u[k], pairs, self._table(tables[k]))
                 k += 1
             if boxes is None or k == T and len(out) == T + 1:
                 break
@@ -1893,10 +2025,12 @@ class KDReachTube(AbstractModelFreeTube):
         part = self.partition_
         return not (np.any(lo < part.root_lo) or np.any(hi > part.root_hi))
 
-    def _step(self, c, G, lo, hi, u_k, pairs):
+    def _step(self, c, G, lo, hi, u_k, pairs, table):
         """One step of the module docstring's recursion for every piece: zonotopes ``c (K, n)``,
         ``G (K, n, p)`` with bounding boxes ``[lo, hi] (K, n)`` meeting the leaves ``pairs`` (from
-        `KDPartition.overlapping_many`); returns ``(K, n)``, ``(K, n, q)``."""
+        `KDPartition.overlapping_many`), with the leaves' residual boxes ``table`` (`_table`) at
+        ``u_k``; returns ``(K, n)``, ``(K, n, q)``."""
+        offset, frame, widened = table
         part = self.partition_
         n = self.n_states_
         ki, li = pairs
@@ -1910,7 +2044,7 @@ class KDReachTube(AbstractModelFreeTube):
                                self.u_degree)
         H_met = self._quad_at(u_k, met)  # (., n, n, n) or None
         at_li, at_ref = np.searchsorted(met, li), np.searchsorted(met, ref)
-        Q = self.frame_[ref]  # (K, n, n)
+        Q = frame[ref]  # (K, n, n)
         QpT = np.swapaxes(Q, 1, 2)[ki]
         # (f_t - f_ref)(x) in the frame Q over x in [lo, hi] n leaf_t (expanded at the box's middle)
         # and over the zonotope (expanded at its centre), per pair; the tighter of the two is kept
@@ -1920,8 +2054,8 @@ class KDReachTube(AbstractModelFreeTube):
         r = np.abs(G).sum(axis=2)
         box_mid, box_half = _frame_bound(QpT, dM, dv, dH, (b_lo + b_hi) / 2, None, (b_hi - b_lo) / 2)
         zono_mid, zono_half = _frame_bound(QpT, dM, dv, dH, c[ki], G[ki], r[ki])
-        w_mid = _mv(QpT, self.offset_[li])
-        w_half = _mv(np.abs(np.matmul(QpT, self.frame_[li])), self.widened_[li])
+        w_mid = _mv(QpT, offset[li])
+        w_half = _mv(np.abs(np.matmul(QpT, frame[li])), widened[li])
         p_lo = np.minimum.reduceat(np.maximum(box_mid - box_half, zono_mid - zono_half) + w_mid - w_half,
                                    starts, axis=0)
         p_hi = np.maximum.reduceat(np.minimum(box_mid + box_half, zono_mid + zono_half) + w_mid + w_half,
@@ -1956,7 +2090,8 @@ class KDReachTube(AbstractModelFreeTube):
         if getattr(self, "_fp", None) is None:
             h = hashlib.sha1()
             for a in (self.theta_, self.offset_, self.frame_, self.widened_, self.partition_.lo,
-                      self.partition_.hi,
+                      self.partition_.hi, self.corner_u_, *(a for t in self.corner_tables_ for a in t[:2]),
+                      *self.corner_widened_,
                       np.array([float(self.rebox_every), float(self.order), float(self.max_pairs),
                                 float(self.max_leaves_met)])):
                 h.update(np.ascontiguousarray(a).tobytes())
@@ -1999,6 +2134,12 @@ class KDReachTube(AbstractModelFreeTube):
         x_true = np.asarray(x_true, dtype=float)
         u = np.asarray(u, dtype=float)
         leaf, y = self._scaled_residuals(x_true[:-1], u, x_true[1:], self.widened_)
+        tables = self._table_of(u)
+        for j in np.unique(tables[tables >= 0]):  # the steps at a corner input: that table's boxes
+            at = np.flatnonzero(tables == j)
+            offset, frame, widened = self._table(int(j))
+            y[at] = self._scaled_residuals(x_true[at], u[at], x_true[at + 1], widened, offset=offset,
+                                           frame=frame)[1]
         ok = leaf >= 0
         bad = np.zeros_like(ok)
         bad[ok] = np.abs(y[ok]).max(axis=1) > 1.0 + 1e-12
@@ -2026,6 +2167,11 @@ class KDReachTube(AbstractModelFreeTube):
                 "assumption": self.assumption}
         arrays = {"theta": self.theta_, "offset": self.offset_, "frame": self.frame_, "half": self.half_,
                   "leaf_margin": self.leaf_margin_, "own_model": self.own_model_.astype(float)}
+        if len(self.corner_tables_):
+            arrays["corner_u"] = self.corner_u_
+            arrays["corner_input_box"] = np.array(self.corner_input_box_)
+            for i, k in enumerate(("offset", "frame", "half", "margin")):
+                arrays[f"corner_{k}"] = np.stack([t[i] for t in self.corner_tables_])
         arrays.update({f"partition_{k}": v for k, v in self.partition_.arrays().items()})
         return meta, arrays
 
@@ -2035,6 +2181,7 @@ class KDReachTube(AbstractModelFreeTube):
         # margins (one per leaf), the root (the training box) and the leaf samples (none)
         obj = cls(**{"x_quadratic": False, "ridge": 0.0, "axis_margins": False, "root_extension": 0.0,
                      "leaf_samples": 0.0, "beyond_models": False, "root_slack": 0.0, "leaf_corners": False,
+                     "corner_inputs": False,
                      **{k: meta[k] for k in _OPTIONS if k in meta}})
         obj.xu_quadratic_, obj.axis_margins_ = obj._resolved("xu_quadratic"), obj._resolved("axis_margins")
         obj.beyond_models_ = bool(obj.beyond_models)
@@ -2055,6 +2202,14 @@ class KDReachTube(AbstractModelFreeTube):
         own = arrays.get("own_model")
         obj.own_model_ = (np.zeros(obj.partition_.n_leaves, dtype=bool) if own is None
                           else np.asarray(own) > 0)
+        # the corner inputs' tables (none in tubes saved before `corner_inputs`)
+        obj.corner_u_, obj.corner_tables_ = np.zeros((0, obj.n_inputs_)), ()
+        if "corner_u" in arrays:
+            obj.corner_u_ = np.asarray(arrays["corner_u"], dtype=float)
+            box = np.asarray(arrays["corner_input_box"], dtype=float)
+            obj.corner_input_box_ = (box[0], box[1])
+            obj.corner_tables_ = tuple(zip(*(np.asarray(arrays[f"corner_{k}"], dtype=float)
+                                             for k in ("offset", "frame", "half", "margin")), strict=True))
         obj._prepare()
         return obj
 
@@ -2062,7 +2217,8 @@ class KDReachTube(AbstractModelFreeTube):
 _OPTIONS = ("min_train", "min_held", "margin", "safety", "min_margin", "default_margin", "rebox_every",
             "order", "reliable", "smooth", "pool", "x_degree", "u_degree", "x_quadratic", "max_leaves_met",
             "max_pairs", "ridge", "train_per_feature", "xu_quadratic", "refine_held",
-            "axis_margins", "root_extension", "leaf_samples", "beyond_models", "root_slack", "leaf_corners")
+            "axis_margins", "root_extension", "leaf_samples", "beyond_models", "root_slack", "leaf_corners",
+            "corner_inputs")
 
 
 def _affine(theta: np.ndarray, u: np.ndarray, n: int, m: int, x_degree: int, u_degree: int):
@@ -2100,6 +2256,18 @@ def _corner_pairs(lo: np.ndarray, hi: np.ndarray, u_lo, u_hi,
     x = np.where(bits[None, :, :n] > 0, hi[:, None, :], lo[:, None, :])
     u = np.broadcast_to(np.where(bits[:, n:] > 0, u_hi, u_lo), (lo.shape[0], bits.shape[0], u_lo.size))
     return x, np.array(u)
+
+
+def _at_input(u: np.ndarray, corner: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray) -> np.ndarray:
+    """Which inputs ``u (P, m)`` are the input box's corner ``corner (m,)`` (to `_CORNER_ATOL` of the
+    box's width: a square wave's values, rounded)."""
+    tol = _CORNER_ATOL * np.maximum(np.asarray(u_hi) - np.asarray(u_lo), 1e-300)
+    return np.all(np.abs(np.asarray(u) - corner) <= tol, axis=-1)
+
+
+def _rows_of(pairs, rows: np.ndarray):
+    """The pairs ``rows`` of a pair set (`koopman_uq.data` pairs)."""
+    return type(pairs)(**{k: getattr(pairs, k)[rows] for k in ("x", "u", "x_next", "trajectory", "step")})
 
 
 def _widen(half: np.ndarray, margin: np.ndarray) -> np.ndarray:
