@@ -116,6 +116,11 @@ def test_the_cost_limit_counts_the_clips_and_a_stop_says_why(monkeypatch):
     _, cut = _clip(cube, np.full(3, -0.5), np.full(3, 0.5))
     kept, free = _clip(cube, np.full(3, -2.0), np.full(3, 2.0))
     assert cut > 0 and free == 0 and np.array_equal(kept, cube)
+    # a clip whose crossings alone pass the budget stops before building them (they took 47 GiB)
+    limit = reach._MAX_HULL_POINTS
+    monkeypatch.setattr(reach, "_MAX_HULL_POINTS", 20)
+    assert _clip(cube, np.full(3, -0.5), np.full(3, 0.5)) == (None, np.inf)
+    monkeypatch.setattr(reach, "_MAX_HULL_POINTS", limit)
     train, _, _, rng = _system(n=3, nt=80, T=50)
     tube = ReachTube(cell_size=0.7, margin=0.2, pool_points=0, min_points=20, stop_radius=np.inf)
     tube.fit(None, train)

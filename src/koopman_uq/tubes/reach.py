@@ -148,7 +148,8 @@ def _prune(P: np.ndarray) -> np.ndarray:
 
 def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray | None, int]:
     """conv(P) intersected with the box [lo, hi], as a vertex list (exact), or None if empty; and the
-    number of candidate vertices hulled on the way (the cost).
+    number of candidate vertices hulled on the way (the cost; inf, with None, where one half-space's
+    crossings would pass `_MAX_HULL_POINTS` on their own).
 
     For a half-space: conv(P) n H = conv(inside points, crossings of every segment inside-outside);
     every edge is such a segment, so no adjacency is needed.
@@ -164,6 +165,10 @@ def _clip(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray | N
             if not inside.any():
                 return None, hulled
             Pi, Po, si, so = P[inside], P[~inside], s[inside], s[~inside]
+            if hulled + Pi.shape[0] * (1 + Po.shape[0]) > _MAX_HULL_POINTS:
+                # the crossings alone would pass the whole budget (a 4-state tumour model: 54 252 x
+                # 28 978 of them, 12 GiB for t and 4x that for X): stop before building them
+                return None, math.inf
             t = si[:, None] / (si[:, None] - so[None, :])
             X = Pi[:, None, :] + t[..., None] * (Po[None, :, :] - Pi[:, None, :])
             X[..., j] = bound
@@ -607,6 +612,8 @@ class ReachTube(AbstractModelFreeTube):
             else:
                 C, cost = _clip(Y, box_lo, box_hi)
                 hulled += cost
+                if not math.isfinite(hulled):  # over the budget: the caller stops
+                    return hulled
             if C is None:
                 continue
             if np.any(idx < 0) or np.any(idx >= shape):
