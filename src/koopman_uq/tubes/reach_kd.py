@@ -25,11 +25,15 @@ oriented box (the residuals' principal axes ``Q_c``): ``W_c = {o_c + Q_c y : |y_
 a_ci}``, ``a_c`` the half-widths of the residuals in that frame (at least 1% of the largest, and
 1e-12 of the size of the residual's terms, above their rounding) and
 ``m_c`` the leaf's margin. With ``true_step`` (``leaf_corners``) the box also holds the model's residuals
-at its model leaf's corners with the input box's, where a smooth residual peaks.
+at its model leaf's corners with the input box's, where a smooth residual peaks. With it too
+(``corner_inputs``), every leaf also has a box ``W_cj`` for each corner ``j`` of the input box (a
+square wave's or a saturated controller's input): of its model's residuals at that input alone,
+validated on the held-out pairs there, and kept where it is smaller once widened (else ``W_c``).
 
 Assumption (checked exactly by `KDReachTube.check_assumption`): whenever the true state ``x_k`` lies
-in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c``; and the initial state is
-``x0`` (or lies in the box ``x0_set``). Under it the true state lies in a union of zonotope pieces.
+in leaf c, the true residual ``x_{k+1} - f_c(x_k, u_k)`` lies in ``W_c`` (in ``W_cj`` where ``u_k``
+is corner j); and the initial state is ``x0`` (or lies in the box ``x0_set``). Under it the true
+state lies in a union of zonotope pieces.
 A piece ``X`` steps with the model of the leaf r of its centre: for every leaf t its bounding box meets,
 
     x_{k+1} = f_r(x_k) + [(f_t - f_r)(x_k) + w_k]  in  f_r(X) (+) P,
@@ -829,6 +833,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 
 import numpy as np
 import scipy.linalg
@@ -928,14 +933,16 @@ def _cover(x0_box, excursions) -> tuple[np.ndarray, np.ndarray] | None:
     return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
 
 
-def _assumption(margin: float, quadratic: bool = True, per_axis: bool = False) -> str:
+def _assumption(margin: float, quadratic: bool = True, per_axis: bool = False, corners: int = 0) -> str:
     form = "model (quadratic in x)" if quadratic else "affine model"
     m = "m_ci" if per_axis else "m_c"
     what = "the leaf's margin along axis i of its frame" if per_axis else "the leaf's margin"
+    at = ("" if not corners else
+          f"; where u_k is one of {corners} corners of the input box, the leaf's box at that input instead")
     return ("the initial state is x0 (or lies in the given initial box), and whenever the true state "
             "x_k lies in a leaf c of the k-d partition the true one-step residual x_{k+1} - f_c(x_k, u_k) "
             f"of that leaf's {form} lies in the leaf's oriented box {{o_c + Q_c y : |y_i| <= "
-            f"(1 + 2 {m}) a_ci}} of its training residuals ({m} >= {margin:.4g}: {what})")
+            f"(1 + 2 {m}) a_ci}} of its training residuals ({m} >= {margin:.4g}: {what}){at}")
 
 
 class KDReachTube(AbstractModelFreeTube):
@@ -1251,6 +1258,7 @@ class KDReachTube(AbstractModelFreeTube):
         at its corners with that input, its margins validated on the held-out (and excursion) pairs
         there; the other leaves, and any whose widened box would not be smaller, keep their own (see
         ``corner_inputs``). Sets ``corner_u_ (C, m)`` and ``corner_tables_``."""
+        start = time.perf_counter()
         part = self.partition_
         n = self.n_states_
         u_lo, u_hi = (np.asarray(b, dtype=float) for b in self.true_step.input_box)
@@ -1335,7 +1343,8 @@ class KDReachTube(AbstractModelFreeTube):
         self.corner_tables_ = tuple(tables)
         if tables:
             self.margin_source_ += ("; leaves with boxes of their own at the input box's corners "
-                                    f"(validated there): {', '.join(notes)}")
+                                    f"(validated there): {', '.join(notes)} "
+                                    f"({time.perf_counter() - start:.1f} s)")
 
     def _table_of(self, u: np.ndarray) -> np.ndarray:
         """Per input ``u (T, m)``: the index of the corner table it uses (`corner_inputs`), -1 for none."""
@@ -2123,7 +2132,7 @@ class KDReachTube(AbstractModelFreeTube):
     def assumption(self) -> str:
         return _assumption(getattr(self, "margin_", float(self.min_margin)), self.x_quadratic,
                            self.axis_margins_ if hasattr(self, "axis_margins_")
-                           else self._resolved("axis_margins"))
+                           else self._resolved("axis_margins"), len(getattr(self, "corner_tables_", ())))
 
     # --- assumption check --------------------------------------------------------------------------
 
