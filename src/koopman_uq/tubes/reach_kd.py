@@ -810,6 +810,22 @@ for 20 000 uniform ones)                                  same; radii at 1 s wit
                                                           0.043 / 0.048 / 0.070, violations 40 -> 27
                                                           steps, its fit 347 s either way (side by
                                                           side). Kept
+a box per corner of the input box (``corner_inputs``):    in memory as above, the two side by side:
+a DC servo with a saturating amplifier (unseen_flow.py,   the servo 0 / 0 / 0 -> 8 / 0 / 5 (median
+session 26) kept r <= D/4 for 0.12-0.41 s, its model's    0.24 -> 0.91 s under simulate's wave); the
+own error 0.1-0.2 of D/4 = 1.0; without the clip 2.0 s.   car's lateral dynamics 25 / 18 / 23 -> 25
+The leaf models, polynomial in u, miss the clip by a      / 24 / 25 (r at 1 s 0.355 -> 0.078); the
+bias that the box over all inputs holds both ways; at     cylinder 23 / 1 / 0 -> 25 / 15 / 1 (0.564
+u = +-1 alone the servo's boxes are 14x thinner. With     -> 0.182); the bicycle 0.057 -> 0.042; the
+the pairs at that input only, the leaves a switch of      tank with a free level 0.0111 -> 0.0097
+the input crosses in a transient had none: the first     (fresh check violations 0 -> 1 step of 40
+try gave 0.46 s; with 2 x min_held fresh steps at that   000); the pendula, the machine, the platoon,
+input in every model leaf, 0.91 s (what is left: its     the wind turbine, the converter, three
+Coulomb friction, tanh(20 w), steep at w = 0)            tanks, Chua, the quadrotor's altitude: the
+                                                          same counts, radii 0-3% smaller, fresh
+                                                          checks 0; Van der Pol's README flow 7.0 s,
+                                                          701 / 701, largest r 0.506 either way. The
+                                                          fits +6-15% (two at once on 2 cores). Kept
 ========================================================  =========================================
 
 The 2- to 6-state figures of the tube of the data alone (no ``tube_data``, as `reproduce` fits it)
