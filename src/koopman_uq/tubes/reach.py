@@ -359,9 +359,27 @@ class ReachTube(AbstractModelFreeTube):
         return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out]
 
     def _build_vertices(self):
-        verts, self._A, self._b = self._widened(self.cell_margin_)
-        self.w_offsets_ = np.concatenate([[0], np.cumsum([v.shape[0] for v in verts])])
-        self.w_vertices_ = np.concatenate(verts)
+        """Forget the widened sets: `_widened_sets` builds them from the cells' margins on first use (a
+        certificate restores every method, and a 4-state grid's hulls took predict 25 s where it used
+        another method)."""
+        self._sets = None
+
+    def _widened_sets(self) -> tuple:
+        """``(vertices, offsets, A, b)``: every cell's ``W_c`` as stacked vertex lists (cell i's rows
+        ``offsets[i]:offsets[i + 1]``) and H-representations."""
+        if getattr(self, "_sets", None) is None:
+            verts, A, b = self._widened(self.cell_margin_)
+            offsets = np.concatenate([[0], np.cumsum([v.shape[0] for v in verts])])
+            self._sets = (np.concatenate(verts), offsets, A, b)
+        return self._sets
+
+    @property
+    def w_vertices_(self) -> np.ndarray:
+        return self._widened_sets()[0]
+
+    @property
+    def w_offsets_(self) -> np.ndarray:
+        return self._widened_sets()[1]
 
     def _keep_cells(self, keep: np.ndarray) -> None:
         """Leave the cells where ``keep`` is False unmodelled (the tube stops where it reaches them)."""
@@ -496,10 +514,11 @@ class ReachTube(AbstractModelFreeTube):
         ci = np.array([self._index.get(int(k), -1) for k in keys], dtype=np.int64)
         excess = np.full(x.shape[0], np.nan)
         F = features(x, u, self.x_degree, self.u_degree)
+        _, _, A, b = self._widened_sets()
         for i in np.unique(ci[ci >= 0]):
             sel = ci == i
             r = x_next[sel] - F[sel] @ self.theta_[i]
-            excess[sel] = np.max(r @ self._A[i].T - self._b[i], axis=1)
+            excess[sel] = np.max(r @ A[i].T - b[i], axis=1)
         return ci, excess
 
     def _check(self):
@@ -558,10 +577,11 @@ class ReachTube(AbstractModelFreeTube):
         yield [np.asarray(V, dtype=float) for V in pieces.values()]
         for k in range(u.shape[0]):
             new: dict[int, list[np.ndarray]] = {}
+            w_vertices, w_offsets = self._widened_sets()[:2]
             for key, V in pieces.items():
                 i = self._index[key]
                 M, v = self._affine(i, u[k])
-                Wv = self.w_vertices_[self.w_offsets_[i]:self.w_offsets_[i + 1]]
+                Wv = w_vertices[w_offsets[i]:w_offsets[i + 1]]
                 if two:  # ordered polygons: exact sums and clips, hulls only to merge
                     if i not in wlist:
                         wlist[i] = _hull2([tuple(w) for w in Wv.tolist()])
