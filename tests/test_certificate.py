@@ -195,3 +195,23 @@ def test_prediction_radii_stop_the_sound_radius_after_a_failed_check_along_the_t
     assert bad["check"].first_violation == k and bad["check"].first_failure == k
     np.testing.assert_array_equal(bad["radius"][: k + 1], clean["radius"][: k + 1])
     assert np.all(np.isinf(bad["radius"][k + 1:]))
+
+
+def test_the_grid_tube_is_left_out_by_default_beyond_two_states_and_says_so():
+    """Without a list of methods, `reach` (the grid, whose cost grows as (1/h)^n) is fitted on 2 states
+    only: on 3 it is recorded as left out, with how to ask for it; asked for by name it is fitted."""
+    from koopman_uq.certify.certificate import LEFT_OUT
+    from koopman_uq.cli.certify import summary
+
+    rng = np.random.default_rng(1)
+    A = np.diag([0.9, 0.85, 0.8])
+    model = linear_state_model(A, np.array([[0.0], [1.0], [0.5]]))
+    u = rng.uniform(-1, 1, (40, 30, 1))
+    data = data_from_residuals(model, rng.uniform(-1, 1, (40, 3)), u, rng.uniform(-0.01, 0.01, (40, 30, 3)))
+    train, val = data.subset(slice(0, 30)), data.subset(slice(30, 40))
+    cert = certify(model, train, validation=val, max_steps=20)
+    assert "reach" not in cert.methods and cert.method_errors["reach"].startswith(LEFT_OUT)
+    assert "--methods" in cert.method_errors["reach"]
+    assert "method left out        : reach" in summary(cert, "c.json")
+    asked = certify(model, train, validation=val, methods=["reach"], max_steps=20)
+    assert "reach" in asked.methods or not asked.method_errors["reach"].startswith(LEFT_OUT)

@@ -53,6 +53,10 @@ DEFAULT_PREFERENCE = ("reach-kd", "reach", "hull", "paper-box")
 # The calibrated method used for "radius_calibrated" when none is asked for.
 CALIBRATED_PREFERENCE = ("conformal-path", "conformal-step")
 HORIZON_THRESHOLD = 1.0  # radius (state units) that ends the reported "certified horizon"
+# Without a list of methods, the grid tube (`reach`) only up to this many states: in 4 its cells'
+# hulls took 326 s of a 462 s certify (a tumour model), and reach-kd replaces it as the default
+GRID_MAX_STATES = 2
+LEFT_OUT = "left out by default"
 
 _SEP = "__"  # npz key separator: "<part>__<name>__<array>"
 
@@ -347,6 +351,12 @@ def _certified(model, train, validation, calibration, methods, lipschitz_solver,
     if noise is not None:
         noise = noise.check_states(int(model.n_states_))
     names = list(TUBE_METHODS) if methods is None else list(methods)
+    left_out = {}
+    if methods is None and int(model.n_states_) > GRID_MAX_STATES and "reach" in names:
+        names.remove("reach")
+        left_out["reach"] = (f"{LEFT_OUT} on {model.n_states_} states (its grid's cost grows as (1/h)^n: "
+                             "a 4-state certify spent 326 s of 462 in it); reach-kd is the default sound "
+                             "tube; ask for it by name (--methods ...,reach) to fit it anyway")
     unknown = [n for n in names if n not in TUBE_METHODS]
     if unknown:
         raise ConfigError(f"unknown tube method(s) {unknown}; choose from {sorted(TUBE_METHODS)}")
@@ -400,7 +410,7 @@ def _certified(model, train, validation, calibration, methods, lipschitz_solver,
                "lipschitz_solver": lipschitz_solver, "noise": noise, "confidence": confidence,
                "tube_data": tube_data, "excursion_data": excursion_data, "true_step": true_step}
     assert set(context) == set(SHARED_QUANTITIES), "SHARED_QUANTITIES must name the context"
-    fitted, errors, info = {}, {}, {}
+    fitted, errors, info = {}, dict(left_out), {}
     with shared_predictions():  # the conformal tubes predict the calibration data once
         for name in names:
             t0 = time.perf_counter()

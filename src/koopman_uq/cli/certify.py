@@ -138,6 +138,7 @@ def command(model_dir, data_path, methods, solver, calibration_path, calibration
 
 
 def summary(cert, path) -> str:
+    from koopman_uq.certify.certificate import LEFT_OUT
     from koopman_uq.certify.invariant import stability_text
 
     inv = cert.invariant
@@ -193,7 +194,8 @@ def summary(cert, path) -> str:
             given = ", ".join(f"{k}={v!r}" for k, v in info["options"].items())
             lines.append(f"  {name:<22} : options {given}")
     for name, err in cert.method_errors.items():
-        lines.append(f"  method failed          : {name}: {err.splitlines()[0][:160]}")
+        label = "method left out" if err.startswith(LEFT_OUT) else "method failed"
+        lines.append(f"  {label:<22} : {name}: {err.splitlines()[0][:160]}")
     lines.append(f"  default sound method   : {cert.default_method}")
     ref = cert.reference or {}
     m = (ref.get("methods") or {}).get(cert.default_method or "", {})
