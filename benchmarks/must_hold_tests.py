@@ -16,6 +16,15 @@ rest cannot pass) and why each failing test fails.
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/must_hold_tests.py --work /tmp/kuq_unseen_flow \
         --systems quadtank,arm_flat [--tests 50] [--period 1.0]
 
+Measured 2026-12-25, session 26, on the five systems unseen_flow.py added that day (written before any run;
+through `certify`, 25 tests under simulate's / a 0.3 s-period / a 1 s / a 2 s wave, one stream at load
+1-2): a lithium cell 25 / 23 / 25 / 25 (a calibrated share 0.72), a repressilator 25 / 25 / 25 / 22 and,
+certified after the fixes of that day (the grid tube's memory, reach-kd's ``corner_inputs``), a tumour
+model 25 / 25 / 25 / 21 (calibrated shares 0.90-0.93 and more) and a surface vessel 25 / 25 / 25 / 25; a
+DC servo with a saturating amplifier 0 / 0 / 0 / 0, recertified with ``corner_inputs`` 8 / 6 / 0 / 5 (r <=
+D/4 for 0.91 s median under simulate's wave, its model's own error within D/4 on all 25: the reach sets
+widen where its Coulomb friction's tanh(20 w) is steep).
+
 Measured 2026-12-25, session 25, on the five systems unseen_flow.py added that day (written before any run,
 in users' styles; through `certify`, 25 / 25 / 25 tests, two streams at load 1-2), with the code of that
 morning: a pendulum with a reaction wheel and a stirred tank with a free level 25 / 25 / 25, a wind

@@ -148,6 +148,26 @@ epidemics simulated, fitted and certified afresh: r <= D/4 for 2.0 s on all 5 te
 `radius_calibrated` at every step, fresh check violations 0 / 0 (SEIR in memory without it: 2 / 2),
 certify 87 and 167 s.
 
+Five more were added on 2026-12-25 (session 26), written before any run (the same check) in more users'
+styles: a lithium cell with a thermal state (3 states; scipy's style), a DC servo with a saturating
+amplifier and tanh Coulomb friction (3), a repressilator with an inducer (3; a list), a tumour-immune
+model under chemotherapy (4; ``np.moveaxis``) and a surface vessel written for batches only (4 states, 2
+inputs; ``x[:, 0]``, which `simulate` refused until that day). Run once with the code of that morning
+(one stream, load 1-2): the cell and the repressilator r <= D/4 for 1.7-2.0 s on all 5 tests, fresh
+check violations 1 / 0 each; **the servo 0.16-0.41 s** (its leaf models, polynomial in u, miss the
+amplifier's clip; without the clip 2.0 s, its reach sets as thin as its model's error); the tumour model's
+certify killed for memory (the grid tube's clip built 54 252 x 28 978 crossings before checking its cost
+budget). With that fixed, reach-kd's ``corner_inputs`` (boxes per corner of the input box) and the grid
+tube left out by default beyond 2 states: the tumour model and the vessel 2.0 s on all 5 tests, fresh
+checks 0 / 0 each, certify 471 and 244 s with the grid tube at load 2-3 (the tumour's 77 s without it,
+alone), predict 27.6 s while a certificate's grid tube built its hulls on restore (2.3 s once built on
+first use). In must_hold_tests.py (also under a 0.3 s-period wave, `simulate --signal square-period`):
+the cell 25 / 23 / 25 / 25 under simulate's / 0.3 s / 1 s / 2 s waves (a calibrated share 0.72), the
+repressilator 25 / 25 / 25 / 22 (calibrated shares 0.66-0.87), the tumour model 25 / 25 / 25 / 21
+(calibrated shares), the vessel 25 / 25 / 25 / 25; the servo 0 / 0 / 0 / 0 -> 8 / 6 / 0 / 5 with
+``corner_inputs`` (recertified), its reach sets now ending where its friction's tanh(20 w) is steep, at w
+= 0.
+
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/unseen_flow.py [--systems unicycle,arm] [--work DIR] \
         [--option reach-kd.axis_margins=true ...]
 
@@ -630,7 +650,8 @@ def battery(t, x, u, params):
     s, v, T = x[0], x[1], x[2]
     current = u[0]
     r1 = 0.5 * np.exp(-T)
-    return np.array([-0.2 * current, (current - v / r1) / 2.0, 0.3 * current**2 * (0.2 + np.exp(-T)) - 0.2 * T])
+    heat = 0.3 * current**2 * (0.2 + np.exp(-T))
+    return np.array([-0.2 * current, (current - v / r1) / 2.0, heat - 0.2 * T])
 
 
 def servo(t, x, u, params):
