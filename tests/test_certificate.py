@@ -211,7 +211,7 @@ def test_the_grid_tube_is_left_out_by_default_beyond_two_states_and_says_so():
     train, val = data.subset(slice(0, 30)), data.subset(slice(30, 40))
     cert = certify(model, train, validation=val, max_steps=20)
     assert "reach" not in cert.methods and cert.method_errors["reach"].startswith(LEFT_OUT)
-    assert "--methods" in cert.method_errors["reach"]
+    assert "--method reach" in cert.method_errors["reach"]
     assert "method left out        : reach" in summary(cert, "c.json")
     asked = certify(model, train, validation=val, methods=["reach"], max_steps=20)
     assert "reach" in asked.methods or not asked.method_errors["reach"].startswith(LEFT_OUT)

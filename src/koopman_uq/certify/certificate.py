@@ -356,7 +356,8 @@ def _certified(model, train, validation, calibration, methods, lipschitz_solver,
         names.remove("reach")
         left_out["reach"] = (f"{LEFT_OUT} on {model.n_states_} states (its grid's cost grows as (1/h)^n: "
                              "a 4-state certify spent 326 s of 462 in it); reach-kd is the default sound "
-                             "tube; ask for it by name (--methods ...,reach) to fit it anyway")
+                             "tube; ask for it by name (certify --method reach, with the others you "
+                             "want) to fit it")
     unknown = [n for n in names if n not in TUBE_METHODS]
     if unknown:
         raise ConfigError(f"unknown tube method(s) {unknown}; choose from {sorted(TUBE_METHODS)}")

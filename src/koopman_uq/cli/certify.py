@@ -50,7 +50,8 @@ def parse_method_options(items) -> dict[str, dict]:
 @click.option("--data", "data_path", required=True, type=click.Path(dir_okay=False),
               help="The data file the model was fitted on (the recorded split is recreated).")
 @click.option("--method", "methods", multiple=True,
-              help="Tube method to fit (repeatable; default: every registered method).")
+              help="Tube method to fit (repeatable; default: every registered method, the grid tube "
+                   "reach on 2 states only).")
 @click.option("--solver", type=click.Choice(["auto", "clarabel", "scs", "barrier"]), default="auto",
               show_default=True, help="Solver of the Lipschitz SDP.")
 @click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False), default=None,
