@@ -1269,11 +1269,14 @@ class KDReachTube(AbstractModelFreeTube):
 
     def _fit_corner_tables(self, p, F, held, excursions) -> None:
         """Per corner of the input box with `_MIN_CORNER_HELD` held-out pairs there, a table of
-        residual boxes ``(offset (L, n), frame (L, n, n), half (L, n), margin (L,) or (L, n))``: a model
-        leaf with ``min_held`` fit pairs at that input gets the box of its model's residuals at them and
-        at its corners with that input, its margins validated on the held-out (and excursion) pairs
-        there; the other leaves, and any whose widened box would not be smaller, keep their own (see
-        ``corner_inputs``). Sets ``corner_u_ (C, m)`` and ``corner_tables_``."""
+        residual boxes ``(offset (L, n), frame (L, n, n), half (L, n), margin (L,) or (L, n))``: every
+        model leaf gets the box of its model's residuals at that input, at its fit pairs there, at 2 x
+        ``min_held`` steps of ``true_step`` from states uniform in it and at its corners, with margins
+        validated on the held-out (and excursion) pairs there; the leaves with models of their own,
+        any whose samples mostly diverge and any whose widened box would not be smaller keep their own
+        (see ``corner_inputs``). Sets ``corner_u_ (C, m)`` and ``corner_tables_``. The samples'
+        features take leaves x (2 min_held + 2^n) x features floats at once (0.5 GB for 20 000 model
+        leaves of 4 states, per corner in turn)."""
         start = time.perf_counter()
         part = self.partition_
         n = self.n_states_
