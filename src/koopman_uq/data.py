@@ -38,6 +38,10 @@ class Pairs:
     def __len__(self) -> int:
         return self.x.shape[0]
 
+    def subset(self, index) -> Pairs:
+        """The pairs at ``index`` (an index array, a mask or a slice)."""
+        return Pairs(**{k: getattr(self, k)[index] for k in ("x", "u", "x_next", "trajectory", "step")})
+
     def joined(self, other: Pairs) -> Pairs:
         """These pairs, then ``other``'s, whose trajectories are numbered after these."""
         start = int(self.trajectory.max()) + 1 if len(self) else 0

@@ -319,6 +319,7 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
     ``tube_data`` (see the module docstring). ConfigError when ``seed`` is the data's own
     recorded seed (the calibration would repeat the data's initial states)."""
     from koopman_uq.systems.registry import system_from_record
+    from koopman_uq.systems.user import looped_note
 
     if source not in SOURCES:
         raise ConfigError(f"calibration source must be one of {SOURCES}, got {source!r}")
@@ -332,11 +333,8 @@ def calibration_for(system_record: Mapping | None, data: TrajectorySet, fraction
             why_not = str(exc)
         else:
             if system.batching == "looped":  # `koopman_uq.systems.user`: tens of times slower
-                logger.warning("%s takes no batch of states (%s), so it is called once per state: the "
-                               "simulated calibration and reach-kd's samples (some 1e8 states for 4 states) "
-                               "can take an hour; write it batched (see `simulate`'s note), or certify on "
-                               "held-out trajectories of the data (--calibration-source heldout)",
-                               system.name, system.unbatched_because)
+                logger.warning("%s; or certify on held-out trajectories of the data (--calibration-source "
+                               "heldout), which simulates nothing", looped_note(system))
             if (system.n_states, system.n_inputs) != (data.n_states, data.n_inputs):
                 raise ConfigError(f"the recorded system has n={system.n_states}, m={system.n_inputs} but "
                                   f"the data n={data.n_states}, m={data.n_inputs}; pass --calibration FILE")

@@ -61,6 +61,7 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
     from koopman_uq.systems.datasets import signal_dataset
     from koopman_uq.systems.noise import add_measurement_noise, noise_rng
     from koopman_uq.systems.signals import box_square_wave
+    from koopman_uq.systems.user import looped_note
 
     params = parse_params(param_items)
     if input_sign is not None:
@@ -107,9 +108,5 @@ def command(system, param_items, x0_box_text, input_box_text, trajectories, step
     noise = "".join(f", {k} {np.array2string(v, precision=3, separator=',')}" for k, v in data.noise.items())
     click.echo(f"wrote {out_path}: {data.n_trajectories} {noun} x {data.n_steps} steps of "
                f"{data.dt:g} s ({system}, {n} states, {m} inputs, input {signal}, seed {seed}{noise})")
-    if sys_.batching == "looped":  # certify evaluates it on ~1e8 states (4 states, 2 inputs; measured)
-        click.echo(f"koopman-uq: note: {system} takes no batch of states ({sys_.unbatched_because}), so it "
-                   f"is called once per state, {per_call * 1e6:.0f} us a call (batched: well under 1 us); "
-                   f"certify evaluates a 4-state system some 1e8 times, {per_call * 1e8 / 60:.0f} min at "
-                   "this speed: write it with numpy functions of x[..., i] or x[i] (np.sin, not math.sin; "
-                   "np.where, not if; a matrix solve in closed form)", err=True)
+    if sys_.batching == "looped":  # certify evaluates it some 1e8 times
+        click.echo(f"koopman-uq: note: {looped_note(sys_, per_call)}", err=True)

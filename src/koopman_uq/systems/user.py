@@ -24,6 +24,23 @@ import numpy as np
 from koopman_uq.exceptions import ConfigError, DimensionError
 from koopman_uq.systems.base import FunctionSystem, as_box
 
+# state evaluations of a 4-state, 2-input user system in `certify` (counted on a platoon's: 65% reach-kd's
+# samples beyond the training box, 27% the simulated calibration)
+CERTIFY_EVALUATIONS = 1e8
+
+
+def looped_note(system, per_call: float | None = None) -> str:
+    """Why ``system`` (a `load_function_system` with ``batching == "looped"``) is called once per
+    state, what that costs `certify` (at ``per_call`` seconds a call where measured) and how to write
+    it instead."""
+    cost = "" if per_call is None else f", {per_call * 1e6:.0f} us a call (batched: well under 1 us)"
+    minutes = (f"{per_call * CERTIFY_EVALUATIONS / 60:.0f} min at this speed" if per_call is not None
+               else f"{30e-6 * CERTIFY_EVALUATIONS / 60:.0f} min at 30 us a call, a two-link arm's")
+    return (f"{system.name} takes no batch of states ({system.unbatched_because}), so it is called once "
+            f"per state{cost}; certify evaluates a 4-state system some {int(CERTIFY_EVALUATIONS):,} times "
+            f"({minutes}): write it with numpy functions of x[..., i] or x[i] (np.sin, not math.sin; "
+            "np.where, not if; a matrix solve in closed form)")
+
 
 def is_function_spec(name: str) -> bool:
     """Whether ``name`` has the form ``package.module:function`` (rather than a built-in's name)."""
@@ -90,11 +107,12 @@ def load_function_system(spec: str, x0_box, input_box, params: Mapping[str, Any]
     try:
         out = _call(spec, f, x_c, u_c, params)
     except ConfigError as single:  # perhaps written for batches only (``x[:, 0]``)
+        one = _one_as_batch(f)
         try:
-            out = _call(spec, _one_as_batch(f), x_c, u_c, params)
+            out = _call(spec, one, x_c, u_c, params)
         except ConfigError:
             raise single from None
-        f, batches_only = _one_as_batch(f), True
+        f, batches_only = one, True
     else:
         batches_only = False
     if out.shape != (n,):

@@ -337,7 +337,7 @@ class ReachTube(AbstractModelFreeTube):
                 raise ConfigError(f"margin must be >= 0 or 'auto', got {self.margin}")
             self.cell_margin_ = np.full(len(cells), self.margin_)
             self.margin_source_ = "user"
-        self._build_vertices()
+        self._forget_widened_sets()
         logger.info("reach tube: %d cells, margin %.4g (%s), %.2f s", len(cells), self.margin_,
                     self.margin_source_, time.perf_counter() - t0)
 
@@ -358,7 +358,7 @@ class ReachTube(AbstractModelFreeTube):
         out = [self._widened_cell(i, margins[i]) for i in range(self.cells_.size)]
         return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out]
 
-    def _build_vertices(self):
+    def _forget_widened_sets(self):
         """Forget the widened sets: `_widened_sets` builds them from the cells' margins on first use (a
         certificate restores every method, and a 4-state grid's hulls took predict 25 s where it used
         another method)."""
@@ -575,9 +575,9 @@ class ReachTube(AbstractModelFreeTube):
             pieces = self._merge(new, two)
         wlist = {}
         yield [np.asarray(V, dtype=float) for V in pieces.values()]
+        w_vertices, w_offsets = self._widened_sets()[:2]
         for k in range(u.shape[0]):
             new: dict[int, list[np.ndarray]] = {}
-            w_vertices, w_offsets = self._widened_sets()[:2]
             for key, V in pieces.items():
                 i = self._index[key]
                 M, v = self._affine(i, u[k])
@@ -820,7 +820,7 @@ class ReachTube(AbstractModelFreeTube):
         obj.hull_offsets_ = np.asarray(arrays["hull_offsets"]).astype(np.int64)
         obj.hull_v_ = np.asarray(arrays["hull_vertices"], dtype=float)
         obj._index = {int(k): i for i, k in enumerate(obj.cells_)}
-        obj._build_vertices()
+        obj._forget_widened_sets()
         return obj
 
 

@@ -1299,6 +1299,8 @@ class KDReachTube(AbstractModelFreeTube):
         keep = (self.margin_, self.margin_source_, self.needed_margin_)
         used, tables, notes = [], [], []
         rng = np.random.default_rng((_SAMPLE_SEED + 5,))
+        good = np.flatnonzero(rep >= 0)
+        k = 2 * int(self.min_held)
         for cu in corners:
             at_held = _at_input(held.u, cu, u_lo, u_hi)
             if at_held.sum() < _MIN_CORNER_HELD:
@@ -1306,11 +1308,9 @@ class KDReachTube(AbstractModelFreeTube):
             rows = np.flatnonzero(_at_input(p.u, cu, u_lo, u_hi) & (group >= 0))
             rows = rows[np.argsort(group[rows], kind="stable")]
             cuts = np.searchsorted(group[rows], np.arange(Lm + 1))
-            good = np.flatnonzero(rep >= 0)
             # every model leaf's own pairs at this input are few where the trajectories pass it only in a
             # transient (a state that a switch of the input leaves): as many of the system's step from
             # states uniform in it as `min_held` x 2, and its corners, all at this input
-            k = 2 * int(self.min_held)
             uniform = rng.uniform(m_lo[good, None], m_hi[good, None], (good.size, k, n))
             x_s = np.concatenate([uniform, xc[good]], axis=1)
             flat = x_s.reshape(-1, n)
@@ -1338,12 +1338,11 @@ class KDReachTube(AbstractModelFreeTube):
                 offset[c], frame[c], half[c] = boxes[part.model_of[c]]
             # margins on the held-out (and excursion) pairs at this input, as the leaves' own are
             self.offset_, self.frame_, self.half_ = offset, frame, half
-            at = np.flatnonzero(at_held)
-            self._set_margins(_rows_of(held, at))
+            self._set_margins(held.subset(at_held))
             if excursions is not None:
-                at_exc = np.flatnonzero(_at_input(excursions.u, cu, u_lo, u_hi))
-                if at_exc.size:
-                    self._raise_to_excursions(_rows_of(excursions, at_exc), None)
+                at_exc = _at_input(excursions.u, cu, u_lo, u_hi)
+                if at_exc.any():
+                    self._raise_to_excursions(excursions.subset(at_exc), None)
             margin = self.leaf_margin_.reshape(part.n_leaves, -1).copy()
             own_margin = general[3].reshape(part.n_leaves, -1)
             # a leaf keeps its own box where that is not larger (or it has no box at this input)
@@ -1699,8 +1698,7 @@ class KDReachTube(AbstractModelFreeTube):
         # thinned evenly to a bounded share of the data: the fit's cost follows the user's data
         keep = keep[::max(1, int(np.ceil(keep.size / (_TUBE_PAIRS_PER_TRAIN * len(p.x)))))]
         self.n_tube_pairs_ = int(keep.size)
-        kept = type(e)(**{k: getattr(e, k)[keep] for k in ("x", "u", "x_next", "trajectory", "step")})
-        return p.joined(kept), held
+        return p.joined(e.subset(keep)), held
 
     def _model_leaf_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """Every model leaf's box, its low and high corners ``(Lm, n)``: the union of its (refined) leaves
@@ -2161,13 +2159,13 @@ class KDReachTube(AbstractModelFreeTube):
         self._check()
         x_true = np.asarray(x_true, dtype=float)
         u = np.asarray(u, dtype=float)
-        leaf, y = self._scaled_residuals(x_true[:-1], u, x_true[1:], self.widened_)
         tables = self._table_of(u)
-        for j in np.unique(tables[tables >= 0]):  # the steps at a corner input: that table's boxes
+        leaf, y = np.full(u.shape[0], -1), np.full((u.shape[0], self.n_states_), np.nan)
+        for j in np.unique(tables):  # every step with the boxes of its input (`_table_of`)
             at = np.flatnonzero(tables == j)
             offset, frame, widened = self._table(int(j))
-            y[at] = self._scaled_residuals(x_true[at], u[at], x_true[at + 1], widened, offset=offset,
-                                           frame=frame)[1]
+            leaf[at], y[at] = self._scaled_residuals(x_true[at], u[at], x_true[at + 1], widened,
+                                                     offset=offset, frame=frame)
         ok = leaf >= 0
         bad = np.zeros_like(ok)
         bad[ok] = np.abs(y[ok]).max(axis=1) > 1.0 + 1e-12
@@ -2291,11 +2289,6 @@ def _at_input(u: np.ndarray, corner: np.ndarray, u_lo: np.ndarray, u_hi: np.ndar
     box's width: a square wave's values, rounded)."""
     tol = _CORNER_ATOL * np.maximum(np.asarray(u_hi) - np.asarray(u_lo), 1e-300)
     return np.all(np.abs(np.asarray(u) - corner) <= tol, axis=-1)
-
-
-def _rows_of(pairs, rows: np.ndarray):
-    """The pairs ``rows`` of a pair set (`koopman_uq.data` pairs)."""
-    return type(pairs)(**{k: getattr(pairs, k)[rows] for k in ("x", "u", "x_next", "trajectory", "step")})
 
 
 def _widen(half: np.ndarray, margin: np.ndarray) -> np.ndarray:
